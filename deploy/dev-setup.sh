@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# One-time developer/CI set-up: system packages the tests need, a venv, every part installed.
+# Idempotent. Usage: deploy/dev-setup.sh   (env: PYTHON=python3.11, VENV=.venv)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+PYTHON=${PYTHON:-python3}
+VENV=${VENV:-.venv}
+# Debian packages the test suite needs (none yet beyond Python itself).
+APT_PACKAGES=()
+
+log() { printf '[setup] %s\n' "$*" >&2; }
+
+if ! "$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null; then
+  log "need Python 3.11 or newer as \$PYTHON (found: $("$PYTHON" --version 2>&1 || echo none))"
+  exit 1
+fi
+
+if ((${#APT_PACKAGES[@]})); then
+  missing=()
+  for p in "${APT_PACKAGES[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
+  if ((${#missing[@]})); then
+    if [[ $(id -u) -ne 0 ]]; then
+      log "missing Debian packages: ${missing[*]} (run as root, or: sudo apt-get install ${missing[*]})"
+      exit 1
+    fi
+    log "installing ${missing[*]}"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}"
+  fi
+fi
+
+if [[ ! -x $VENV/bin/python ]]; then
+  log "creating $VENV"
+  "$PYTHON" -m venv "$VENV"
+fi
+log "installing Python packages (pinned by constraints.txt)"
+"$VENV/bin/python" -m pip install -q --upgrade pip
+"$VENV/bin/python" -m pip install -q -c constraints.txt \
+  -e client-sdk -e registry -e dns -e vps-node -r requirements-dev.txt
+log "done: $("$VENV/bin/openflame" --help >/dev/null && echo 'openflame command ready')"
