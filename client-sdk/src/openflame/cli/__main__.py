@@ -1,0 +1,3 @@
+from openflame.cli.main import main
+
+main()

@@ -1,0 +1,50 @@
+"""Root of the ``openflame`` tool.
+
+Every part adds its sub-commands through the ``openflame.commands`` entry-point group: an
+entry point ``NAME = module:attr`` whose ``attr`` is a :class:`typer.Typer` becomes
+``openflame NAME ...``. A part that is not installed simply has no sub-command.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from importlib.metadata import entry_points
+
+import typer
+
+app = typer.Typer(
+    name="openflame",
+    help="OpenFLAME: a federated visual positioning system. Each part adds a command group.",
+    no_args_is_help=True,
+    add_completion=False,
+)
+
+
+@app.callback()
+def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="log at debug level")) -> None:
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def _load_plugins() -> None:
+    for ep in sorted(entry_points(group="openflame.commands"), key=lambda e: e.name):
+        try:
+            sub = ep.load()
+        except Exception as e:  # a broken part must not take the whole tool down
+            print(f"openflame: cannot load command group {ep.name!r}: {e}", file=sys.stderr)
+            continue
+        if isinstance(sub, typer.Typer):
+            app.add_typer(sub, name=ep.name)
+        elif callable(sub):
+            app.command(name=ep.name)(sub)
+
+
+_load_plugins()
+
+
+def main() -> None:
+    app()

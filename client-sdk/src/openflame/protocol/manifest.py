@@ -1,0 +1,202 @@
+"""The service manifest: what a registry vouches for about one VPS service.
+
+The pydantic models here are the single source of the manifest's shape;
+``schemas/manifest.schema.json`` is generated from them (``openflame manifest schema``) and a
+test keeps the committed file current, so other implementations can validate against it.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+from urllib.parse import urlsplit
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from . import coverage as _coverage
+from .dnssd import SERVICE_ID_RE
+from .keys import PublicKey
+from .pose import GeoPose
+from .timefmt import TIME_RE, parse_time
+
+MANIFEST_TYPE = "openflame/service-manifest"
+SPEC_VERSION = "1.0"
+#: Largest manifest envelope a client accepts, in bytes (checked before parsing).
+MAX_MANIFEST_BYTES = 64 * 1024
+MAX_SAFE_INTEGER = 2**53 - 1
+
+Timestamp = Annotated[str, Field(pattern=TIME_RE.pattern, description="RFC 3339 UTC, whole seconds")]
+DomainName = Annotated[
+    str,
+    Field(
+        max_length=253,
+        pattern=r"^([a-z0-9]([a-z0-9-]{0,61}[a-z0-9])?\.)+[a-z]([a-z0-9-]{0,61}[a-z0-9])?$",
+        description="lower-case DNS name without trailing dot",
+    ),
+]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Organization(_Strict):
+    domain: DomainName = Field(description="the domain the organization proved it controls")
+    name: str = Field(min_length=1, max_length=200)
+
+
+class Endpoint(_Strict):
+    url: str = Field(max_length=2000, description="base URL of the localization API")
+
+    @field_validator("url")
+    @classmethod
+    def _url(cls, v: str) -> str:
+        p = urlsplit(v)
+        if p.scheme not in ("https", "http") or not p.hostname:
+            raise ValueError("endpoint url must be an absolute http(s) URL")
+        return v
+
+    @property
+    def host(self) -> str:
+        return (urlsplit(self.url).hostname or "").lower()
+
+
+class KeyVal(_Strict):
+    public: str = Field(pattern=r"^[0-9a-f]{64}$")
+
+
+class NodeKey(_Strict):
+    keytype: Literal["ed25519"] = "ed25519"
+    scheme: Literal["ed25519"] = "ed25519"
+    keyval: KeyVal
+
+    def to_public_key(self) -> PublicKey:
+        return PublicKey(self.keyval.public, self.keytype, self.scheme)
+
+
+class AltitudeRange(_Strict):
+    min_m: float
+    max_m: float
+    datum: Literal["wgs84-ellipsoid", "egm96-geoid", "local-floor"] = "wgs84-ellipsoid"
+
+    @model_validator(mode="after")
+    def _order(self) -> AltitudeRange:
+        if self.min_m > self.max_m:
+            raise ValueError("altitude min_m is above max_m")
+        return self
+
+
+class Coverage(_Strict):
+    geometry: dict[str, Any] = Field(description="GeoJSON Polygon or MultiPolygon (RFC 7946)")
+    altitude: AltitudeRange | None = None
+    floors: list[Annotated[str, Field(min_length=1, max_length=32)]] | None = Field(default=None, max_length=200)
+
+    @field_validator("geometry")
+    @classmethod
+    def _geometry(cls, v: dict[str, Any]) -> dict[str, Any]:
+        if v.get("type") not in ("Polygon", "MultiPolygon"):
+            raise ValueError("coverage geometry must be a GeoJSON Polygon or MultiPolygon")
+        try:
+            _coverage.parse_coverage(v)
+        except _coverage.CoverageError as e:
+            raise ValueError(str(e)) from e
+        return v
+
+    def shape(self):
+        return _coverage.parse_coverage(self.geometry)
+
+
+class MapFrame(_Strict):
+    frame_id: str = Field(min_length=1, max_length=128, description="identifier of the map's coordinate frame")
+    metric_scale: bool = Field(description="true when one map unit is one metre")
+    geo_anchor: GeoPose | None = Field(
+        default=None,
+        description="GeoPose of the map frame's origin: position of the origin, quaternion "
+        "rotating map-frame vectors into the local East-North-Up frame there",
+    )
+
+
+class Capabilities(_Strict):
+    apis: list[Literal["openflame-localize/1", "oscp-geopose/2", "openflame-legacy/1"]] = Field(min_length=1)
+    image_formats: list[Literal["image/jpeg", "image/png"]] = ["image/jpeg"]
+    max_image_bytes: int = Field(default=8 * 1024 * 1024, ge=1, le=MAX_SAFE_INTEGER)
+    max_pixels: int = Field(default=12_000_000, ge=1, le=MAX_SAFE_INTEGER)
+    confidence_methods: list[str] = []
+
+
+class AccessPolicy(_Strict):
+    mode: Literal["public", "token"]
+    token_issuer: str | None = Field(default=None, description="where clients obtain bearer tokens")
+
+    @model_validator(mode="after")
+    def _issuer(self) -> AccessPolicy:
+        if self.mode == "token" and not self.token_issuer:
+            raise ValueError("access mode 'token' needs a token_issuer")
+        return self
+
+
+class PrivacyPolicy(_Strict):
+    stores_images: bool = False
+    retention_days: int = Field(default=0, ge=0, le=3650)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> PrivacyPolicy:
+        if self.stores_images != (self.retention_days > 0):
+            raise ValueError("stores_images must be true exactly when retention_days > 0")
+        return self
+
+
+class ServiceManifest(_Strict):
+    """The ``signed`` body of a manifest envelope."""
+
+    type: Literal["openflame/service-manifest"] = Field(MANIFEST_TYPE, alias="_type")
+    spec_version: Literal["1.0"] = SPEC_VERSION
+    service_id: str = Field(pattern=SERVICE_ID_RE.pattern)
+    version: int = Field(ge=1, le=MAX_SAFE_INTEGER, description="increases with every change")
+    issued: Timestamp
+    expires: Timestamp
+    registry: DomainName = Field(description="apex of the registry that signed this")
+    organization: Organization
+    endpoint: Endpoint
+    node_key: NodeKey
+    coverage: Coverage
+    map: MapFrame
+    capabilities: Capabilities
+    access: AccessPolicy
+    privacy: PrivacyPolicy = PrivacyPolicy()
+    extensions: dict[str, Any] = Field(default_factory=dict, description="vendor fields, namespaced by domain")
+
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+    @model_validator(mode="after")
+    def _checks(self) -> ServiceManifest:
+        if parse_time(self.expires) <= parse_time(self.issued):
+            raise ValueError("expires must be after issued")
+        host, dom = self.endpoint.host, self.organization.domain
+        if host != dom and not host.endswith("." + dom):
+            raise ValueError(f"endpoint host {host!r} is not under the organization's domain {dom!r}")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return self.model_dump(mode="json", by_alias=True, exclude_none=True)
+
+    @classmethod
+    def from_dict(cls, d: Any) -> ServiceManifest:
+        return cls.model_validate(d)
+
+
+class Signature(_Strict):
+    keyid: str = Field(pattern=r"^[0-9a-f]{64}$")
+    sig: str = Field(pattern=r"^[0-9a-f]{128}$", description="hex Ed25519 signature over JCS(signed)")
+
+
+class ManifestEnvelope(_Strict):
+    signed: ServiceManifest
+    signatures: list[Signature] = Field(min_length=1, max_length=16)
+
+
+def manifest_json_schema() -> dict[str, Any]:
+    schema = ManifestEnvelope.model_json_schema(by_alias=True)
+    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    schema["$id"] = "urn:openflame:schema:manifest-envelope:1"
+    schema["title"] = "OpenFLAME signed service manifest envelope, spec 1.0"
+    return schema
