@@ -1,0 +1,412 @@
+"""Build the protocol test vectors (JSON) that every OpenFLAME implementation must pass.
+
+Run ``python tests/vectors/generate.py`` after a deliberate change to the protocol; the
+test ``test_vectors_are_current`` fails while the committed files differ from what this
+builds. Hand-entered vectors from the RFCs (8785, 8032) and the geohash literature live in
+``independent.json`` and are not generated.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from openflame.protocol import coverage, covering, dnssd, geocell, pose
+from openflame.protocol.canonical import canonical_bytes
+from openflame.protocol.keys import KeySet, SigningKey
+from openflame.protocol.manifest import ServiceManifest
+from openflame.protocol.signing import manifest_digest, sign_manifest
+
+HERE = Path(__file__).resolve().parent
+#: The fixed "now" for manifest vectors.
+NOW = "2026-06-01T12:00:00Z"
+
+
+def fixed_key(name: str) -> SigningKey:
+    """Deterministic test keys: seed = SHA-256 of the name. Never use these for real."""
+    return SigningKey.from_seed(hashlib.sha256(name.encode()).digest())
+
+
+def room(lon0: float, lat0: float, dx_m: float, dy_m: float) -> dict:
+    kx = 111_320.0 * np.cos(np.radians(lat0))
+    dlon, dlat = dx_m / kx, dy_m / 110_574.0
+    ring = [[lon0, lat0], [lon0 + dlon, lat0], [lon0 + dlon, lat0 + dlat], [lon0, lat0 + dlat], [lon0, lat0]]
+    return {"type": "Polygon", "coordinates": [[[round(a, 9), round(b, 9)] for a, b in ring]]}
+
+
+def geocell_vectors() -> dict:
+    points = [
+        (40.44330, -79.94360),
+        (-33.85678, 151.21530),
+        (0.0, 0.0),
+        (89.99999, 179.99999),
+        (-89.99999, -179.99999),
+        (51.50072, -0.12462),
+        (35.65858, 139.74544),
+    ]
+    apex = "vps.example.org"
+    out = []
+    for lat, lon in points:
+        for p in (1, 5, 7, 9, 12):
+            c = geocell.encode(lat, lon, p)
+            b = geocell.bounds(c)
+            out.append(
+                {
+                    "lat": lat,
+                    "lon": lon,
+                    "precision": p,
+                    "cell": c,
+                    "apex": apex,
+                    "name": geocell.cell_to_name(c, apex),
+                    "bounds": [b.min_lat, b.min_lon, b.max_lat, b.max_lon],
+                }
+            )
+    bad = [
+        {"name": "7.u.r.5.r.d.other.org", "apex": apex, "error": "not under the apex"},
+        {"name": "7u.r.5.r.d.vps.example.org", "apex": apex, "error": "one geohash character"},
+        {"name": "a.r.d.vps.example.org", "apex": apex, "error": "outside the geohash alphabet"},
+    ]
+    return {
+        "description": "geohash cells <-> DNS names: one label per character, deepest first",
+        "cells": out,
+        "bad_names": bad,
+    }
+
+
+def query_vectors() -> dict:
+    cases = []
+    for lat, lon in [(40.44330, -79.94360), (-33.85678, 151.21530), (0.0, 179.9995), (64.1466, -21.9426)]:
+        for r in (0.0, 5.0, 30.0, 100.0, 500.0):
+            plan = covering.query_cells(lat, lon, r)
+            cases.append(
+                {
+                    "lat": lat,
+                    "lon": lon,
+                    "radius_m": r,
+                    "precision": plan.precision,
+                    "max_cells": covering.DEFAULT_MAX_QUERY_CELLS,
+                    "cells": list(plan.cells),
+                    "ancestors": list(plan.ancestors),
+                }
+            )
+    errors = [
+        {"lat": 89.999, "lon": 0.0, "radius_m": 100.0, "precision": 7, "max_cells": 256, "error": "QueryTooLarge"},
+        {"lat": 40.0, "lon": -79.0, "radius_m": 6000.0, "precision": 7, "max_cells": 256, "error": "QueryTooLarge"},
+    ]
+    return {
+        "description": "query cells for a fix: cells at the precision within the effective radius, "
+        "plus all their ancestors (sorted, shortest first)",
+        "effective_radius": {
+            "relative_margin": covering.RADIUS_MARGIN_REL,
+            "absolute_margin_m": covering.RADIUS_MARGIN_ABS_M,
+            "earth_radius_m": covering.EARTH_RADIUS_M,
+        },
+        "cases": cases,
+        "errors": errors,
+    }
+
+
+def covering_vectors() -> dict:
+    polys = {
+        "room_3m": room(-79.94360, 40.44330, 3, 3),
+        "building_100m": room(-79.94500, 40.44300, 100, 80),
+        "campus_1km": room(-79.95000, 40.44000, 1000, 1000),
+        "district_5km": room(-79.98000, 40.42000, 5000, 5000),
+        "near_pole_room": room(10.0, 89.9, 10, 10),
+        "antimeridian_cut": {
+            "type": "MultiPolygon",
+            "coordinates": [
+                [
+                    [
+                        [179.9990, -16.5000],
+                        [180.0, -16.5000],
+                        [180.0, -16.4990],
+                        [179.9990, -16.4990],
+                        [179.9990, -16.5000],
+                    ]
+                ],
+                [
+                    [
+                        [-180.0, -16.5000],
+                        [-179.9990, -16.5000],
+                        [-179.9990, -16.4990],
+                        [-180.0, -16.4990],
+                        [-180.0, -16.5000],
+                    ]
+                ],
+            ],
+        },
+    }
+    cases = []
+    for name, g in polys.items():
+        geom = coverage.parse_coverage(g)
+        cov = covering.cover_polygon(geom)
+        cases.append(
+            {
+                "name": name,
+                "geometry": g,
+                "precision": covering.DEFAULT_PRECISION,
+                "max_cells": covering.DEFAULT_MAX_PUBLISH_CELLS,
+                "result_precision": cov.precision,
+                "cells": list(cov.cells),
+            }
+        )
+    bad = [
+        {
+            "name": "self_intersecting",
+            "error": "Self-intersection",
+            "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [0.001, 0.001], [0.001, 0], [0, 0.001], [0, 0]]]},
+        },
+        {
+            "name": "not_closed",
+            "error": "not closed",
+            "geometry": {
+                "type": "Polygon",
+                "coordinates": [[[0, 0], [0.001, 0], [0.001, 0.001], [0, 0.001], [0, 0.0001]]],
+            },
+        },
+        {
+            "name": "uncut_antimeridian",
+            "error": "antimeridian",
+            "geometry": {
+                "type": "Polygon",
+                "coordinates": [[[179.999, 0], [-179.999, 0], [-179.999, 0.001], [179.999, 0.001], [179.999, 0]]],
+            },
+        },
+        {
+            "name": "latitude_out_of_range",
+            "error": "latitude",
+            "geometry": {
+                "type": "Polygon",
+                "coordinates": [[[0, 89.9], [0.1, 89.9], [0.1, 90.1], [0, 90.1], [0, 89.9]]],
+            },
+        },
+        {
+            "name": "zero_area",
+            "error": "not a valid polygon",
+            "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [0.001, 0], [0.002, 0], [0, 0]]]},
+        },
+        {
+            "name": "point_not_polygon",
+            "error": "Polygon or MultiPolygon",
+            "geometry": {"type": "Point", "coordinates": [0, 0]},
+        },
+    ]
+    for b in bad:
+        try:
+            coverage.parse_coverage(b["geometry"])
+        except coverage.CoverageError as e:
+            assert b["error"].lower() in str(e).lower(), (b["name"], str(e))
+        else:
+            raise AssertionError(f"{b['name']} should be rejected")
+    return {
+        "description": "publication coverings: cells at the precision meeting the polygon, "
+        "coarsened while over max_cells; and coverages that must be rejected",
+        "cases": cases,
+        "invalid": bad,
+    }
+
+
+def sample_manifest(version: int = 7, expires: str = "2026-06-08T12:00:00Z") -> ServiceManifest:
+    node = fixed_key("openflame test node key 1")
+    return ServiceManifest.from_dict(
+        {
+            "_type": "openflame/service-manifest",
+            "spec_version": "1.0",
+            "service_id": "cmu-lab-a",
+            "version": version,
+            "issued": "2026-06-01T00:00:00Z",
+            "expires": expires,
+            "registry": "vps.example.org",
+            "organization": {"domain": "cmu.edu", "name": "Carnegie Mellon University"},
+            "endpoint": {"url": "https://vps.cs.cmu.edu:8443/"},
+            "node_key": {"keytype": "ed25519", "scheme": "ed25519", "keyval": {"public": node.public_key.public_hex}},
+            "coverage": {
+                "geometry": room(-79.94360, 40.44330, 12, 10),
+                "altitude": {"min_m": 280.0, "max_m": 290.5, "datum": "wgs84-ellipsoid"},
+                "floors": ["3"],
+            },
+            "map": {
+                "frame_id": "cmu-lab-a/2026-05",
+                "metric_scale": True,
+                "geo_anchor": {
+                    "position": {"lat": 40.4433, "lon": -79.9436, "h": 281.0},
+                    "quaternion": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+                },
+            },
+            "capabilities": {
+                "apis": ["openflame-localize/1"],
+                "image_formats": ["image/jpeg"],
+                "max_image_bytes": 8388608,
+                "max_pixels": 12000000,
+                "confidence_methods": ["inlier-calibrated"],
+            },
+            "access": {"mode": "token", "token_issuer": "https://auth.cs.cmu.edu/openflame"},
+            "privacy": {"stores_images": False, "retention_days": 0},
+        }
+    )
+
+
+def manifest_vectors() -> dict:
+    reg1, reg2, rogue = (fixed_key(f"openflame test registry key {i}") for i in (1, 2, 3))
+    keyset = KeySet()
+    keyset.add(reg1.public_key)
+    keyset.add(reg2.public_key)
+    m = sample_manifest()
+    body = m.to_dict()
+    doc = sign_manifest(m, [reg1])
+    sig = json.loads(doc)["signatures"][0]["sig"]
+    env = json.loads(doc)
+    tampered = json.loads(doc)
+    tampered["signed"]["endpoint"]["url"] = "https://vps.evil.cmu.edu/"
+    attacks = {
+        "wrong_key": (sign_manifest(m, [rogue]).decode(), None, "untrusted_key"),
+        "tampered_body": (canonical_bytes(tampered).decode(), None, "bad_signature"),
+        "expired": (sign_manifest(sample_manifest(expires="2026-06-01T06:00:00Z"), [reg1]).decode(), None, "expired"),
+        "rollback": (sign_manifest(sample_manifest(version=6), [reg1]).decode(), None, "rollback"),
+        "oversize": (
+            canonical_bytes({**env, "signed": {**body, "extensions": {"pad.example": "x" * 70000}}}).decode(),
+            None,
+            "too_large",
+        ),
+        "digest_mismatch": (doc.decode(), "0" * 64, "digest_mismatch"),
+    }
+    return {
+        "description": "manifest canonical bytes, Ed25519 signatures and the attack matrix; verify with "
+        "the key set, now = 'now', clock skew 300 s, max 65536 bytes, and for 'rollback' a "
+        "previously seen version 7 of the same service",
+        "now": NOW,
+        "test_keys": {
+            name: {
+                "seed_hex": hashlib.sha256(name.encode()).hexdigest(),
+                "keyid": k.keyid,
+                "public_hex": k.public_key.public_hex,
+            }
+            for name, k in [
+                ("openflame test registry key 1", reg1),
+                ("openflame test registry key 2", reg2),
+                ("openflame test registry key 3", rogue),
+            ]
+        },
+        "keyset": keyset.to_dict(),
+        "valid": {
+            "signed": body,
+            "canonical_signed": canonical_bytes(body).decode(),
+            "signature": sig,
+            "document": doc.decode(),
+            "sha256": manifest_digest(doc),
+        },
+        "attacks": [{"name": k, "document": d, "expected_sha256": h, "reason": r} for k, (d, h, r) in attacks.items()],
+    }
+
+
+def dnssd_vectors() -> dict:
+    inst = dnssd.ServiceInstance(
+        "cmu-lab-a", "vps.cs.cmu.edu", 8443, "https://registry.vps.example.org/v1/manifests/cmu-lab-a", "9f" * 32, 7
+    )
+    records = dnssd.records_for_service(inst, ["dppnhf6", "dppnhf7"], "vps.example.org")
+    txt_cases = [
+        {"strings": ["txtvers=1", "url=https://r.example/m/a", "sha256=" + "ab" * 32], "ok": True},
+        {
+            "strings": ["TXTVERS=1", "URL=https://r.example/m/a", "sha256=" + "AB" * 32, "url=https://x/y", "new=1"],
+            "ok": True,
+            "comment": "keys case-insensitive; first occurrence wins; unknown keys ignored",
+        },
+        {"strings": ["url=https://r.example/m/a", "sha256=" + "ab" * 32], "ok": False, "error": "txtvers"},
+        {
+            "strings": ["txtvers=2", "url=https://r.example/m/a", "sha256=" + "ab" * 32],
+            "ok": False,
+            "error": "not supported",
+        },
+        {"strings": ["txtvers=1", "sha256=" + "ab" * 32], "ok": False, "error": "lacks 'url'"},
+        {"strings": ["txtvers=1", "url=ftp://r.example/m", "sha256=" + "ab" * 32], "ok": False, "error": "http"},
+        {"strings": ["txtvers=1", "url=https://r.example/m/a", "sha256=abc"], "ok": False, "error": "64 hex"},
+    ]
+    return {
+        "description": "DNS-SD records of one service and TXT parsing cases",
+        "ttl": {"cell_ptr": dnssd.CELL_TTL, "instance": dnssd.INSTANCE_TTL, "negative": dnssd.NEGATIVE_TTL},
+        "service": {
+            "service_id": inst.service_id,
+            "host": inst.host,
+            "port": inst.port,
+            "manifest_url": inst.manifest_url,
+            "manifest_sha256": inst.manifest_sha256,
+            "manifest_version": inst.manifest_version,
+            "cells": ["dppnhf6", "dppnhf7"],
+            "apex": "vps.example.org",
+        },
+        "records": [{"name": n, "ttl": t, "type": ty, "rdata": rd} for n, t, ty, rd in records],
+        "txt_cases": txt_cases,
+    }
+
+
+def pose_vectors() -> dict:
+    rng = np.random.default_rng(20261214)
+    cases = []
+    for _ in range(6):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        R_cw = pose.quat_to_matrix(q)
+        t_cw = rng.normal(size=3) * 5
+        p = pose.from_cam_from_world(R_cw, t_cw)
+        gl = p.with_camera_axes("opengl")
+        cases.append(
+            {
+                "cam_from_world": {
+                    "quaternion_xyzw": [float(v) for v in (q if q[3] >= 0 else -q)],
+                    "translation": t_cw.tolist(),
+                },
+                "camera_to_map_opencv": {
+                    "quaternion_xyzw": pose.matrix_to_quat(p.R).tolist(),
+                    "position": p.t.tolist(),
+                },
+                "camera_to_map_opengl": {
+                    "quaternion_xyzw": pose.matrix_to_quat(gl.R).tolist(),
+                    "position": gl.t.tolist(),
+                },
+            }
+        )
+    anchor = pose.GeoPose(
+        position=pose.GeoPosition(lat=40.4433, lon=-79.9436, h=281.0),
+        quaternion=pose.QuaternionXYZW(x=0.0, y=0.0, z=0.0, w=1.0),
+    )
+    geo = []
+    for t in ([0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [0.0, 100.0, 1.5], [-250.0, 40.0, -3.0]):
+        cam = pose.RigidPose(np.eye(3), np.array(t), "opencv")
+        g = pose.map_pose_to_geopose(cam, anchor)
+        geo.append(
+            {"camera_to_map_position": t, "camera_to_map_quaternion_xyzw": [0, 0, 0, 1], "geopose": g.model_dump()}
+        )
+    return {
+        "description": "pose conversions: COLMAP cam_from_world -> camera-to-map (OpenCV axes) -> "
+        "OpenGL/WebXR axes; map poses -> OGC GeoPose Basic-Quaternion given an ENU anchor "
+        "(map x=East, y=North, z=Up at the anchor)",
+        "anchor": anchor.model_dump(),
+        "conversions": cases,
+        "geopose": geo,
+    }
+
+
+def build_all() -> dict[str, dict]:
+    return {
+        "geocell_names.json": geocell_vectors(),
+        "query_cells.json": query_vectors(),
+        "coverings.json": covering_vectors(),
+        "manifest_signatures.json": manifest_vectors(),
+        "dnssd_records.json": dnssd_vectors(),
+        "pose_conversions.json": pose_vectors(),
+    }
+
+
+def render(data: dict) -> str:
+    return json.dumps(data, indent=1, sort_keys=True, ensure_ascii=False) + "\n"
+
+
+if __name__ == "__main__":
+    for name, data in build_all().items():
+        (HERE / name).write_text(render(data), encoding="utf-8")
+        print(f"wrote {name}", file=sys.stderr)
