@@ -1,0 +1,106 @@
+"""Fan-out: one camera frame to several services at once (docs/protocol.md §11).
+
+``POST <endpoint>/v1/localize`` as ``multipart/form-data`` with the ``image`` part and the
+``request`` JSON (a :class:`~openflame.protocol.localization.LocalizationRequest`, with the VIO
+pose as ``vio_prior``). Requests run concurrently under a cap; each has its own deadline, so a
+slow or dead service never delays the answer beyond ``timeout_s``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from dataclasses import dataclass
+
+import httpx
+import numpy as np
+from pydantic import ValidationError
+
+from openflame.protocol.localization import GpsFix, Intrinsics, LocalizationRequest, LocalizationResponse
+from openflame.protocol.pose import CameraAxes, RigidPose
+
+
+@dataclass(frozen=True)
+class Frame:
+    image: bytes
+    intrinsics: Intrinsics
+    vio_pose: np.ndarray  # 4x4 camera-to-VIO, OpenCV camera axes
+    timestamp: float
+    content_type: str = "image/jpeg"
+    gps: GpsFix | None = None
+
+
+@dataclass(frozen=True)
+class Target:
+    service_id: str
+    endpoint: str  # the manifest's endpoint.url
+    token: str | None = None  # bearer token for access mode "token"
+
+
+@dataclass(frozen=True)
+class Reply:
+    service_id: str
+    response: LocalizationResponse | None
+    error: str | None
+    elapsed_ms: float
+
+    @property
+    def ok(self) -> bool:
+        return self.response is not None and self.response.status == "ok"
+
+
+def build_request(frame: Frame, request_id: str, camera_axes: CameraAxes = "opencv") -> LocalizationRequest:
+    vio = RigidPose(frame.vio_pose[:3, :3], frame.vio_pose[:3, 3], "opencv").to_wire("device-vio")
+    return LocalizationRequest(
+        intrinsics=frame.intrinsics,
+        gps=frame.gps,
+        vio_prior=vio,
+        timestamp=frame.timestamp,
+        request_id=request_id,
+        camera_axes=camera_axes,
+    )
+
+
+async def _one(http: httpx.AsyncClient, frame: Frame, t: Target, sem: asyncio.Semaphore, timeout_s: float) -> Reply:
+    t0 = time.perf_counter()
+    req = build_request(frame, f"{t.service_id}-{frame.timestamp:.6f}")
+    url = t.endpoint.rstrip("/") + "/v1/localize"
+    headers = {"Authorization": f"Bearer {t.token}"} if t.token else {}
+
+    async def go() -> Reply:
+        async with sem:
+            r = await http.post(
+                url,
+                files={"image": ("frame", frame.image, frame.content_type)},
+                data={"request": req.model_dump_json(exclude_none=True)},
+                headers=headers,
+                timeout=timeout_s,
+            )
+        ms = (time.perf_counter() - t0) * 1e3
+        if r.status_code not in (200, 401):
+            return Reply(t.service_id, None, f"HTTP {r.status_code}: {r.text[:200]}", ms)
+        try:
+            resp = LocalizationResponse.model_validate_json(r.content)
+        except ValidationError as e:
+            return Reply(t.service_id, None, f"invalid answer: {e.errors()[0]['msg']}", ms)
+        if resp.service_id is not None and resp.service_id != t.service_id:
+            return Reply(t.service_id, None, f"answer names service {resp.service_id!r}", ms)
+        return Reply(t.service_id, resp, None, ms)
+
+    try:
+        # The deadline covers the wait for the cap too, so the whole fan-out ends by timeout_s.
+        return await asyncio.wait_for(go(), timeout_s)
+    except (TimeoutError, httpx.TimeoutException):
+        return Reply(t.service_id, None, f"timeout after {timeout_s:.2f} s", (time.perf_counter() - t0) * 1e3)
+    except httpx.HTTPError as e:
+        return Reply(t.service_id, None, f"{type(e).__name__}: {e}", (time.perf_counter() - t0) * 1e3)
+
+
+async def fan_out(
+    http: httpx.AsyncClient, frame: Frame, targets: list[Target], *, timeout_s: float = 1.0, concurrency: int = 4
+) -> list[Reply]:
+    """Send ``frame`` to every target; one :class:`Reply` per target, in the targets' order."""
+    if concurrency < 1:
+        raise ValueError("concurrency must be >= 1")
+    sem = asyncio.Semaphore(concurrency)
+    return list(await asyncio.gather(*(_one(http, frame, t, sem, timeout_s) for t in targets)))

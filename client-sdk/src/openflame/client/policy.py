@@ -1,0 +1,86 @@
+"""The app's policy: which services a frame may go to, and how many per cycle.
+
+- ``allowed_tlds`` / ``denied_tlds`` and ``allowed_domains`` / ``denied_domains`` match the
+  organization's *verified* domain and the endpoint host (a domain rule matches the name and
+  every name under it). Denials win.
+- ``verified_only``: keep only services that came through a verified manifest (always true for
+  DNS and HTTP discovery here; a service added by hand is unverified).
+- ``max_services_per_cycle``: the privacy budget, the most services one image is sent to.
+- ``subset``: which services fill the budget when there are more: ``trusted`` (best trust score
+  first, then unscored ones), ``nearest`` (smallest coverage distance first) or ``random``.
+- ``quarantined``: service ids the app never wants to contact.
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Literal
+
+
+def _norm(d: str) -> str:
+    return d.strip().strip(".").lower()
+
+
+def _under(name: str, domain: str) -> bool:
+    name, domain = _norm(name), _norm(domain)
+    return name == domain or name.endswith("." + domain)
+
+
+@dataclass
+class Policy:
+    allowed_tlds: set[str] | None = None  # None: any
+    denied_tlds: set[str] = field(default_factory=set)
+    allowed_domains: set[str] | None = None
+    denied_domains: set[str] = field(default_factory=set)
+    verified_only: bool = True
+    max_services_per_cycle: int = 3
+    subset: Literal["trusted", "nearest", "random"] = "trusted"
+    quarantined: set[str] = field(default_factory=set)
+
+    def __post_init__(self) -> None:
+        if self.max_services_per_cycle < 1:
+            raise ValueError("max_services_per_cycle must be >= 1")
+        if self.subset not in ("trusted", "nearest", "random"):
+            raise ValueError(f"subset must be trusted, nearest or random, got {self.subset!r}")
+        self.allowed_tlds = None if self.allowed_tlds is None else {_norm(t) for t in self.allowed_tlds}
+        self.denied_tlds = {_norm(t) for t in self.denied_tlds}
+
+    def check(self, service_id: str, domain: str, host: str, *, verified: bool = True) -> str | None:
+        """None when the service may be used, else the reason it may not."""
+        if service_id in self.quarantined:
+            return "policy: quarantined"
+        if self.verified_only and not verified:
+            return "policy: not a verified domain"
+        for name in {_norm(domain), _norm(host)}:
+            tld = name.rsplit(".", 1)[-1]
+            if tld in self.denied_tlds:
+                return f"policy: TLD .{tld} is denied"
+            if self.allowed_tlds is not None and tld not in self.allowed_tlds:
+                return f"policy: TLD .{tld} is not allowed"
+            if any(_under(name, d) for d in self.denied_domains):
+                return f"policy: domain {name} is denied"
+            if self.allowed_domains is not None and not any(_under(name, d) for d in self.allowed_domains):
+                return f"policy: domain {name} is not allowed"
+        return None
+
+    def choose(
+        self,
+        candidates: Iterable[str],
+        *,
+        trust: Mapping[str, float] | None = None,
+        distance_m: Mapping[str, float] | None = None,
+        rng: random.Random | None = None,
+    ) -> list[str]:
+        """At most ``max_services_per_cycle`` of the candidates, by the ``subset`` rule."""
+        c = sorted({s for s in candidates if s not in self.quarantined})
+        if self.subset == "random":
+            (rng or random.Random()).shuffle(c)
+        elif self.subset == "nearest":
+            d = distance_m or {}
+            c.sort(key=lambda s: d.get(s, float("inf")))
+        else:
+            t = trust or {}
+            c.sort(key=lambda s: (s not in t, t.get(s, 0.0)))
+        return c[: self.max_services_per_cycle]

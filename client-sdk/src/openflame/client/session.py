@@ -1,0 +1,196 @@
+"""The session loop: discover, fan out, trust, select, stitch, report (paper §5).
+
+Every ``period_s`` (1 s by default) a cycle:
+
+1. rediscovers when there is no discovery yet or the GPS fix has moved past the radius of the
+   last discovery;
+2. keeps sending to the selected service alone while its trust holds (scored, ATE at most
+   ``trust_ate_m``, not quarantined); otherwise fans out to a policy-chosen subset (privacy budget);
+3. feeds every ``ok`` answer to the selector and the stitcher;
+4. selects the best trusted service, linking it into the frame graph (one continuous app frame);
+5. emits the device pose in the app frame, the map pose in the selected service's map, and a
+   GeoPose when that map is geo-registered.
+
+Apps subscribe to events with :meth:`Session.on` (``"*"`` for all): ``discovered``, ``answer``,
+``selected``, ``trust_lost``, ``quarantined``, ``pose``, ``error``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections import defaultdict
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import httpx
+import numpy as np
+
+from openflame.protocol.localization import GpsFix
+from openflame.protocol.pose import GeoPose, RigidPose, map_pose_to_geopose
+
+from .discovery import DiscoveredService, Discoverer, DiscoveryResult
+from .fanout import Frame, Reply, Target, fan_out
+from .policy import Policy
+from .selector import Selector
+from .stitcher import FrameGraph, Stitcher
+
+
+@dataclass(frozen=True)
+class Event:
+    kind: str
+    data: dict[str, Any]
+
+
+@dataclass
+class CycleReport:
+    cycle: int
+    sent_to: list[str]
+    replies: list[Reply]
+    selected: str | None
+    app_pose: np.ndarray | None  # 4x4 camera-to-app frame
+    map_pose: np.ndarray | None  # 4x4 camera-to-map of the selected service
+    geopose: GeoPose | None
+    rediscovered: bool
+    status: str  # ok | not_yet | no_services
+
+
+def _dist_m(a: GpsFix, b: GpsFix) -> float:
+    la1, la2 = math.radians(a.lat), math.radians(b.lat)
+    h = math.sin((la2 - la1) / 2) ** 2 + math.cos(la1) * math.cos(la2) * math.sin(math.radians(b.lon - a.lon) / 2) ** 2
+    return 2 * 6_371_008.8 * math.asin(min(1.0, math.sqrt(h)))
+
+
+@dataclass
+class Session:
+    discoverer: Discoverer
+    http: httpx.AsyncClient
+    next_frame: Callable[[], Awaitable[Frame]]  # the app's camera + VIO + GPS
+    policy: Policy = field(default_factory=Policy)
+    period_s: float = 1.0
+    timeout_s: float = 1.0
+    concurrency: int = 4
+    trust_ate_m: float = 0.5
+    tokens: dict[str, str] = field(default_factory=dict)
+    # Where to send a service's frames; default its manifest endpoint (override for a tunnel or proxy).
+    endpoint_for: Callable[[DiscoveredService], str] | None = None
+    selector: Selector = field(default_factory=Selector)
+    stitcher: Stitcher = field(default_factory=Stitcher)
+
+    def __post_init__(self) -> None:
+        self.graph = FrameGraph(self.stitcher)
+        self.services: dict[str, DiscoveredService] = {}
+        self.discovery: DiscoveryResult | None = None
+        self._fix: GpsFix | None = None
+        self._subs: dict[str, list[Callable[[Event], None]]] = defaultdict(list)
+        self.selected: str | None = None
+        self.cycle = 0
+        self._stop = asyncio.Event()
+        self._quarantine_seen: set[str] = set()
+
+    # ------------------------------------------------------------------ events
+
+    def on(self, kind: str, callback: Callable[[Event], None]) -> None:
+        self._subs[kind].append(callback)
+
+    def _emit(self, kind: str, **data: Any) -> None:
+        ev = Event(kind, data)
+        for cb in [*self._subs.get(kind, []), *self._subs.get("*", [])]:
+            cb(ev)
+
+    # ------------------------------------------------------------------ loop
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    async def run(self, cycles: int | None = None) -> None:
+        """Run cycles every ``period_s`` until :meth:`stop` (or ``cycles`` cycles)."""
+        loop = asyncio.get_running_loop()
+        while not self._stop.is_set() and (cycles is None or self.cycle < cycles):
+            t0 = loop.time()
+            try:
+                await self.step()
+            except Exception as e:  # a failed cycle is reported; the loop goes on
+                self._emit("error", message=f"{type(e).__name__}: {e}")
+            delay = self.period_s - (loop.time() - t0)
+            if delay > 0:
+                try:
+                    await asyncio.wait_for(self._stop.wait(), delay)
+                except TimeoutError:
+                    pass
+
+    def _trusted(self, sid: str | None) -> bool:
+        if sid is None or sid not in self.services or sid in self.policy.quarantined:
+            return False
+        s = self.selector.score(sid)
+        return s.status == "ok" and s.ate_m is not None and s.ate_m <= self.trust_ate_m
+
+    async def step(self) -> CycleReport:
+        self.cycle += 1
+        frame = await self.next_frame()
+        rediscovered = False
+        fix = frame.gps
+        if fix is not None and (
+            self.discovery is None or self._fix is None or _dist_m(fix, self._fix) > max(self._fix.accuracy_m, 1.0)
+        ):
+            self.discovery = await self.discoverer.discover(fix.lat, fix.lon, fix.accuracy_m, self.policy)
+            self.services = {s.service_id: s for s in self.discovery.services}
+            self._fix, rediscovered = fix, True
+            self._emit("discovered", result=self.discovery)
+        if not self.services:
+            return CycleReport(self.cycle, [], [], None, None, None, None, rediscovered, "no_services")
+
+        if self._trusted(self.selected):
+            chosen = [self.selected]
+        else:
+            trust = {s.service_id: s.ate_m for s in self.selector.ranking() if s.status == "ok" and s.ate_m is not None}
+            cands = [s for s in self.services if not self.selector.is_quarantined(s)]
+            chosen = self.policy.choose(cands, trust=trust)
+        where = self.endpoint_for or (lambda svc: svc.manifest.endpoint.url)
+        targets = [Target(s, where(self.services[s]), self.tokens.get(s)) for s in chosen]
+        replies = await fan_out(self.http, frame, targets, timeout_s=self.timeout_s, concurrency=self.concurrency)
+
+        for rep in replies:
+            self._emit("answer", reply=rep)
+            if not rep.ok:
+                continue
+            r = rep.response
+            pose = RigidPose.from_wire(r.pose).with_camera_axes("opencv").matrix()
+            metric = self.services[rep.service_id].manifest.map.metric_scale
+            self.selector.add(
+                rep.service_id, frame.timestamp, frame.vio_pose, pose, r.confidence.value, metric_scale=metric
+            )
+            self.stitcher.add(rep.service_id, frame.vio_pose, pose, metric_scale=metric)
+        for sid, why in self.selector.quarantined.items():
+            if sid not in self._quarantine_seen:
+                self._quarantine_seen.add(sid)
+                self._emit("quarantined", service_id=sid, reason=why)
+
+        if self.selected is not None and not self._trusted(self.selected):
+            self._emit("trust_lost", service_id=self.selected, score=self.selector.score(self.selected))
+            self.selected = None
+        if self.selected is None:
+            best = self.selector.best()
+            if best is not None and best.service_id in self.services and self._trusted(best.service_id):
+                if self.graph.use(best.service_id):
+                    self.selected = best.service_id
+                    self._emit("selected", service_id=best.service_id, score=best)
+
+        app_pose = map_pose = geo = None
+        if self.selected is not None:
+            app_pose = self.graph.app_pose(frame.vio_pose)
+            X = self.stitcher.map_from_vio(self.selected)
+            if X is not None:
+                map_pose = X.apply_pose(frame.vio_pose)
+                mf = self.services[self.selected].manifest.map
+                if mf.geo_anchor is not None:
+                    geo = map_pose_to_geopose(
+                        RigidPose(map_pose[:3, :3], map_pose[:3, 3]),
+                        mf.geo_anchor,
+                        1.0 if mf.metric_scale else 1.0 / X.s,
+                    )
+        status = "ok" if app_pose is not None else "not_yet"
+        report = CycleReport(self.cycle, chosen, replies, self.selected, app_pose, map_pose, geo, rediscovered, status)
+        self._emit("pose", report=report)
+        return report

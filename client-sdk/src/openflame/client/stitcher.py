@@ -1,0 +1,168 @@
+"""Stitcher: transforms between services' map frames, and one continuous app frame (paper §5).
+
+Every answer of service ``i`` at frame ``k`` gives one estimate of the map-from-VIO transform,
+``X_ik = C_ik D_k^-1`` (``C`` camera-to-map, ``D`` camera-to-VIO). The transform between two
+maps is then paper eq. 4, ``T_12 = C_V1 C_D^-1 C'_D C'_V2^-1 = X_1 X_2^-1``, where each ``X_i``
+is estimated from *all* of service ``i``'s answers in a window jointly:
+
+- rotation: robust single-rotation averaging of ``R_C R_D^T`` (chordal L2 start, then geodesic
+  L1 IRLS, :func:`~openflame.client.geometry.average_rotations`);
+- scale (maps without metric scale): Umeyama Sim(3) of the map positions onto VIO positions;
+- translation: the geometric median (Weiszfeld L1 IRLS) of ``t_C - s R t_D`` given that rotation,
+  so the averaged rotation, not each answer's noisy one, carries the lever arm.
+
+Answers are weighted by recency (half-life in answers) because VIO drifts: the newest answers
+describe the current map-from-VIO best.
+
+:class:`FrameGraph` gives the app one frame: the first anchored service's map. When another
+service becomes the one in use, the edge app-from-map is fixed from the stitcher at that
+moment (so the app pose does not jump), refined over the next ``refine_answers`` answers of the
+new service, and then frozen, while the new service's map-from-VIO keeps absorbing VIO drift.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .geometry import AlignmentError, Sim3, average_rotations, geometric_median, umeyama
+
+
+@dataclass
+class _Obs:
+    metric_scale: bool
+    vio: deque = field(default_factory=deque)  # (4, 4) camera-to-VIO
+    maps: deque = field(default_factory=deque)  # (4, 4) camera-to-map
+    count: int = 0  # answers ever added
+    cached: Sim3 | None = None
+    dirty: bool = True
+
+
+class Stitcher:
+    """Per-service map-from-VIO transforms and pairwise map-to-map transforms."""
+
+    def __init__(self, window: int = 30, *, half_life: float = 10.0, min_scale_spread_m: float = 0.2) -> None:
+        if window < 1:
+            raise ValueError("window must be >= 1")
+        self.window = window
+        self.half_life = half_life
+        self.min_scale_spread_m = min_scale_spread_m
+        self._obs: dict[str, _Obs] = {}
+
+    def add(self, service_id: str, vio_pose: np.ndarray, map_pose: np.ndarray, *, metric_scale: bool = True) -> None:
+        vio_pose, map_pose = np.asarray(vio_pose, dtype=float), np.asarray(map_pose, dtype=float)
+        if vio_pose.shape != (4, 4) or map_pose.shape != (4, 4):
+            raise ValueError("poses must be 4x4 matrices")
+        if not (np.all(np.isfinite(vio_pose)) and np.all(np.isfinite(map_pose))):
+            raise ValueError("poses must be finite")
+        o = self._obs.setdefault(service_id, _Obs(metric_scale))
+        o.metric_scale = metric_scale
+        o.vio.append(vio_pose)
+        o.maps.append(map_pose)
+        if len(o.vio) > self.window:
+            o.vio.popleft()
+            o.maps.popleft()
+        o.count += 1
+        o.dirty = True
+
+    def services(self) -> list[str]:
+        return list(self._obs)
+
+    def answers(self, service_id: str) -> int:
+        o = self._obs.get(service_id)
+        return o.count if o else 0
+
+    def map_from_vio(self, service_id: str) -> Sim3 | None:
+        """``X_i`` (VIO -> map of service i), or None while it cannot be estimated (no answers,
+        or for a scale-free map, too little motion to fix the scale)."""
+        o = self._obs.get(service_id)
+        if o is None:
+            return None
+        if o.dirty:
+            o.cached, o.dirty = self._estimate(o), False
+        return o.cached
+
+    def transform(self, a: str, b: str) -> Sim3 | None:
+        """``T_ab``: map of ``b`` -> map of ``a`` (paper eq. 4), or None while unknown."""
+        Xa, Xb = self.map_from_vio(a), self.map_from_vio(b)
+        if Xa is None or Xb is None:
+            return None
+        return Xa @ Xb.inverse()
+
+    def _estimate(self, o: _Obs) -> Sim3 | None:
+        D = np.array(o.vio)
+        C = np.array(o.maps)
+        n = len(D)
+        w = 0.5 ** (np.arange(n)[::-1] / self.half_life) if self.half_life > 0 else np.ones(n)
+        R = average_rotations(np.einsum("nij,nkj->nik", C[:, :3, :3], D[:, :3, :3]), w)
+        s = 1.0
+        if not o.metric_scale:
+            spread = np.sqrt(np.mean(np.sum((D[:, :3, 3] - D[:, :3, 3].mean(axis=0)) ** 2, axis=1)))
+            if n < 3 or spread < self.min_scale_spread_m:
+                return None
+            try:
+                s = umeyama(D[:, :3, 3], C[:, :3, 3], with_scale=True).s
+            except AlignmentError:
+                return None
+        t = geometric_median(C[:, :3, 3] - s * D[:, :3, 3] @ R.T, w)
+        return Sim3(R, t, s)
+
+
+class FrameGraph:
+    """One continuous app frame across service switches."""
+
+    def __init__(self, stitcher: Stitcher, *, refine_answers: int = 10) -> None:
+        self.stitcher = stitcher
+        self.refine_answers = refine_answers
+        self.anchor: str | None = None  # the service whose map is the app frame
+        self._app_from_map: dict[str, Sim3] = {}
+        self._edge_source: dict[str, tuple[str, int]] = {}  # service -> (parent, answers at creation)
+        self.current: str | None = None
+
+    def app_from_map(self, service_id: str) -> Sim3 | None:
+        """The fixed transform from a service's map into the app frame, once linked."""
+        self._refine(service_id)
+        return self._app_from_map.get(service_id)
+
+    def use(self, service_id: str) -> bool:
+        """Make ``service_id`` the service whose answers drive the app pose. True once linked."""
+        if self.stitcher.map_from_vio(service_id) is None:
+            return False
+        if self.anchor is None:
+            self.anchor = service_id
+            self._app_from_map[service_id] = Sim3()
+        elif service_id not in self._app_from_map:
+            parent = self.current if self.current in self._app_from_map else self.anchor
+            T = self.stitcher.transform(parent, service_id)
+            if T is None:
+                return False
+            self._app_from_map[service_id] = self._app_from_map[parent] @ T
+            self._edge_source[service_id] = (parent, self.stitcher.answers(service_id))
+        self.current = service_id
+        return True
+
+    def _refine(self, sid: str) -> None:
+        src = self._edge_source.get(sid)
+        if src is None:
+            return
+        parent, start = src
+        if self.stitcher.answers(sid) - start >= self.refine_answers:
+            del self._edge_source[sid]  # frozen from now on
+            return
+        T = self.stitcher.transform(parent, sid)
+        if T is not None and parent in self._app_from_map:
+            self._app_from_map[sid] = self._app_from_map[parent] @ T
+
+    def app_from_vio(self) -> Sim3 | None:
+        """VIO -> app frame through the service in use (None before any service is linked)."""
+        if self.current is None:
+            return None
+        A, X = self.app_from_map(self.current), self.stitcher.map_from_vio(self.current)
+        return None if A is None or X is None else A @ X
+
+    def app_pose(self, vio_pose: np.ndarray) -> np.ndarray | None:
+        """A camera-to-VIO pose as a camera-to-app-frame pose."""
+        T = self.app_from_vio()
+        return None if T is None else T.apply_pose(np.asarray(vio_pose, dtype=float))

@@ -1,0 +1,171 @@
+"""Selector (trust by ATE against VIO, quarantine) and stitcher (eq. 4, robust averaging, frame graph)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from openflame.client.geometry import Sim3, average_rotations, geometric_median, rotation_angle_deg, so3_exp
+from openflame.client.selector import QuarantineRule, Selector
+from openflame.client.simulator import random_rotation
+from openflame.client.stitcher import FrameGraph, Stitcher
+
+
+def _walk(rng: np.random.Generator, n: int, step: float = 0.7) -> list[np.ndarray]:
+    out, p = [], np.zeros(3)
+    for _ in range(n):
+        p = p + np.append(rng.normal(size=2), 0.1 * rng.normal()) * step
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = random_rotation(rng), p
+        out.append(T)
+    return out
+
+
+def _noisy(rng, T: np.ndarray, st: float, sr_deg: float) -> np.ndarray:
+    out = T.copy()
+    out[:3, :3] = T[:3, :3] @ so3_exp(rng.normal(scale=np.radians(sr_deg), size=3))
+    out[:3, 3] += rng.normal(scale=st, size=3)
+    return out
+
+
+def test_selector_ranks_by_ate_after_three_frames_and_says_not_yet_before() -> None:
+    rng = np.random.default_rng(1)
+    vio = _walk(rng, 8)
+    good, bad = Sim3(random_rotation(rng), rng.normal(size=3) * 5), Sim3(random_rotation(rng), rng.normal(size=3))
+    sel = Selector(window=10)
+    for k, D in enumerate(vio):
+        s1 = sel.add("good", k, D, _noisy(rng, good.apply_pose(D), 0.03, 1), 0.8)
+        s2 = sel.add("noisy", k, D, _noisy(rng, bad.apply_pose(D), 0.4, 5), 0.3)
+        if k < 2:
+            assert s1.status == s2.status == "not_yet" and "frames" in s1.reason
+            assert sel.best() is None
+    assert sel.best().service_id == "good"
+    assert sel.score("good").ate_m < 0.06 < 0.2 < sel.score("noisy").ate_m
+    assert [s.service_id for s in sel.ranking()] == ["good", "noisy"]
+    assert not sel.quarantined  # low claimed confidence, large error: honest, not quarantined
+
+
+def test_too_little_motion_is_not_yet() -> None:
+    sel = Selector(min_motion_m=0.1)
+    for k in range(5):
+        T = np.eye(4)
+        T[:3, 3] = [0.01 * k, 0, 0]
+        s = sel.add("a", k, T, T, 0.9)
+    assert s.status == "not_yet" and "too little motion" in s.reason
+    assert sel.best() is None
+
+
+def test_sim3_selector_for_maps_without_metric_scale() -> None:
+    rng = np.random.default_rng(2)
+    X = Sim3(random_rotation(rng), rng.normal(size=3), 0.31)
+    sel = Selector()
+    for k, D in enumerate(_walk(rng, 6)):
+        s = sel.add("sfm", k, D, _noisy(rng, X.apply_pose(D), 0.0, 0), 0.9, metric_scale=False)
+    assert s.status == "ok" and s.ate_m < 1e-9 and abs(s.scale - 0.31) < 1e-9
+    # The same answers as if metric: SE(3) cannot explain the scale.
+    sel2 = Selector()
+    for k, D in enumerate(_walk(np.random.default_rng(2), 6)):
+        s2 = sel2.add("sfm", k, D, X.apply_pose(D), 0.9)
+    assert s2.ate_m > 0.3
+
+
+def test_malicious_service_is_quarantined_at_the_first_scored_window() -> None:
+    rng = np.random.default_rng(3)
+    X = Sim3(random_rotation(rng), rng.normal(size=3))
+    sel = Selector(quarantine=QuarantineRule(strikes=1))
+    events = []
+    for k, D in enumerate(_walk(rng, 5)):
+        T = X.apply_pose(D)
+        d = rng.normal(size=3)
+        T[:3, 3] += d / np.linalg.norm(d) * rng.uniform(0.5, 2.0)
+        events.append(sel.add("evil", k, D, T, 0.97).status)
+    assert events[:3] == ["not_yet", "not_yet", "quarantined"]
+    assert "claimed confidence 0.97" in sel.quarantined["evil"]
+    assert sel.best() is None
+    sel.release("evil")
+    assert not sel.is_quarantined("evil")
+
+
+def test_selector_refuses_bad_input() -> None:
+    sel = Selector()
+    with pytest.raises(ValueError, match="confidence"):
+        sel.add("a", 0, np.eye(4), np.eye(4), 1.5)
+    with pytest.raises(ValueError, match="4x4"):
+        sel.add("a", 0, np.eye(3), np.eye(4), 0.5)
+    bad = np.eye(4)
+    bad[0, 3] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        sel.add("a", 0, bad, np.eye(4), 0.5)
+    assert sel.score("a").frames == 0  # nothing was recorded
+    with pytest.raises(ValueError, match="window"):
+        Selector(window=2)
+
+
+def test_robust_averages_ignore_outliers() -> None:
+    rng = np.random.default_rng(4)
+    R0 = random_rotation(rng)
+    Rs = [R0 @ so3_exp(rng.normal(scale=0.01, size=3)) for _ in range(20)] + [random_rotation(rng) for _ in range(4)]
+    assert rotation_angle_deg(average_rotations(Rs).T @ R0) < 0.5
+    assert rotation_angle_deg(average_rotations(Rs, robust=False).T @ R0) > 1.0
+    P = np.vstack([rng.normal(scale=0.01, size=(20, 3)), rng.normal(scale=50, size=(4, 3))])
+    assert np.linalg.norm(geometric_median(P)) < 0.05
+
+
+def test_stitcher_recovers_map_to_map_transform_eq4() -> None:
+    rng = np.random.default_rng(5)
+    XA, XB = Sim3(random_rotation(rng), rng.normal(size=3) * 3), Sim3(random_rotation(rng), rng.normal(size=3) * 3)
+    st = Stitcher()
+    vio = _walk(rng, 12)
+    for D in vio[:6]:
+        st.add("A", D, _noisy(rng, XA.apply_pose(D), 0.0, 0))
+    assert st.transform("A", "B") is None
+    st.add("B", vio[6], XB.apply_pose(vio[6]))
+    true = XA @ XB.inverse()
+    T = st.transform("A", "B")
+    # Eq. 4 from one pair of answers, C_V1 C_D^-1 C'_D C'_V2^-1, is the same transform.
+    C1, D1, D2, C2 = XA.apply_pose(vio[0]), vio[0], vio[6], XB.apply_pose(vio[6])
+    eq4 = C1 @ np.linalg.inv(D1) @ D2 @ np.linalg.inv(C2)
+    np.testing.assert_allclose(T.matrix(), eq4, atol=1e-9)
+    np.testing.assert_allclose(T.matrix(), true.matrix(), atol=1e-9)
+
+
+def test_stitcher_is_robust_to_a_wild_answer_and_handles_sim3() -> None:
+    rng = np.random.default_rng(6)
+    XA = Sim3(random_rotation(rng), rng.normal(size=3))
+    XB = Sim3(random_rotation(rng), rng.normal(size=3), 2.5)
+    st = Stitcher(half_life=0)
+    vio = _walk(rng, 20)
+    for i, D in enumerate(vio[:10]):
+        C = _noisy(rng, XA.apply_pose(D), 0.05, 1)
+        if i == 4:
+            C = _noisy(rng, C, 3.0, 90)  # one wild answer
+        st.add("A", D, C)
+    st.add("B", vio[10], XB.apply_pose(vio[10]), metric_scale=False)
+    assert st.map_from_vio("B") is None  # scale unknown from one answer: not yet
+    for D in vio[11:14]:
+        st.add("B", D, _noisy(rng, XB.apply_pose(D), 0.02, 0.5), metric_scale=False)
+    XBe = st.map_from_vio("B")
+    assert abs(XBe.s - 2.5) < 0.1
+    XAe = st.map_from_vio("A")
+    assert rotation_angle_deg(XAe.R.T @ XA.R) < 1.0
+    assert np.linalg.norm(XAe.t - XA.t) < 0.1
+
+
+def test_frame_graph_keeps_the_app_pose_continuous_across_a_switch() -> None:
+    rng = np.random.default_rng(7)
+    XA, XB = Sim3(random_rotation(rng), rng.normal(size=3)), Sim3(random_rotation(rng), rng.normal(size=3))
+    st = Stitcher()
+    g = FrameGraph(st)
+    vio = _walk(rng, 10)
+    for D in vio[:5]:
+        st.add("A", D, _noisy(rng, XA.apply_pose(D), 0.02, 0.5))
+    assert g.use("A")
+    before = g.app_pose(vio[5])
+    st.add("B", vio[5], _noisy(rng, XB.apply_pose(vio[5]), 0.02, 0.5))
+    assert g.use("B")
+    after = g.app_pose(vio[5])
+    np.testing.assert_allclose(before, after, atol=1e-9)  # no jump at the switch
+    # The app frame is A's map: B's answers land there.
+    truth_in_a = XA.apply_pose(vio[5])
+    assert np.linalg.norm(after[:3, 3] - truth_in_a[:3, 3]) < 0.2
+    assert g.app_from_map("A") is not None and g.app_from_map("B") is not None
