@@ -391,6 +391,43 @@ def pose_vectors() -> dict:
     }
 
 
+def node_request_vectors() -> dict:
+    from openflame.protocol.registration import ServiceSpec, sign_node_request
+
+    node = fixed_key("openflame test node key 1")
+    m = sample_manifest()
+    spec = ServiceSpec.model_validate(
+        {
+            "service_id": m.service_id,
+            "name": "Lab A",
+            "endpoint_url": m.endpoint.url,
+            "coverage": m.coverage.model_dump(mode="json", exclude_none=True),
+            "map": m.map.model_dump(mode="json", exclude_none=True),
+            "capabilities": m.capabilities.model_dump(mode="json"),
+        }
+    )
+    now = parse_vector_time(NOW)
+    register = sign_node_request(
+        node, "register", "vps.example.org", m.service_id, spec, now=now, nonce="vector-nonce-0001"
+    )
+    renew = sign_node_request(node, "renew", "vps.example.org", m.service_id, now=now, nonce="vector-nonce-0002")
+    return {
+        "description": "node requests signed by 'openflame test node key 1' at 'now'; verify against registry "
+        "'vps.example.org' with a 300 s skew",
+        "now": NOW,
+        "node_keyid": node.keyid,
+        "node_public_hex": node.public_key.public_hex,
+        "register": register.decode(),
+        "renew": renew.decode(),
+    }
+
+
+def parse_vector_time(s: str):
+    from openflame.protocol.timefmt import parse_time
+
+    return parse_time(s)
+
+
 def build_all() -> dict[str, dict]:
     return {
         "geocell_names.json": geocell_vectors(),
@@ -398,6 +435,7 @@ def build_all() -> dict[str, dict]:
         "coverings.json": covering_vectors(),
         "manifest_signatures.json": manifest_vectors(),
         "dnssd_records.json": dnssd_vectors(),
+        "node_requests.json": node_request_vectors(),
         "pose_conversions.json": pose_vectors(),
     }
 
