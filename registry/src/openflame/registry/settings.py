@@ -1,0 +1,81 @@
+"""Registry configuration: one typed object, from a TOML file and OPENFLAME_REGISTRY_* variables.
+
+Precedence: explicit arguments > environment > the TOML file (``--config`` or
+``OPENFLAME_REGISTRY_CONFIG``) > defaults. Paths are relative to the working directory.
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from openflame.protocol import covering
+
+
+class RegistrySettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="OPENFLAME_REGISTRY_", extra="forbid")
+
+    data_dir: Path = Field(Path("registry-data"), description="keys, the SQLite file and published snapshots")
+    database_url: str | None = Field(
+        None, description="SQLAlchemy URL; default sqlite:///<data_dir>/registry.db. PostGIS: postgresql+pg8000://..."
+    )
+    apex: str = Field("vps.example.org", description="DNS apex the registry publishes under")
+    public_url: str = Field("http://127.0.0.1:8700", description="base URL clients reach this registry at")
+    host: str = "127.0.0.1"
+    port: int = 8700
+    precision: int = Field(covering.DEFAULT_PRECISION, ge=1, le=12)
+    max_publish_cells: int = Field(covering.DEFAULT_MAX_PUBLISH_CELLS, ge=32)
+    max_query_cells: int = Field(covering.DEFAULT_MAX_QUERY_CELLS, ge=1)
+    max_coverage_area_m2: float = Field(1_000_000.0, gt=0, description="area cap for one service's coverage")
+    lease_seconds: int = Field(300, ge=10, description="how long a registration or renewal keeps a service live")
+    manifest_ttl_seconds: int = Field(86_400, ge=60, description="manifest validity (expires - issued)")
+    manifest_refresh_seconds: int = Field(3_600, ge=10, description="re-sign manifests this long before expiry")
+    key_overlap_seconds: int = Field(7 * 86_400, ge=0, description="a rotated-out key stays trusted this long")
+    clock_skew_seconds: int = Field(300, ge=0)
+    max_body_bytes: int = Field(1_048_576, ge=1024, description="largest request body accepted")
+    publisher: str = Field("json", description="publisher plug-in: 'json', 'none', or an openflame.publishers entry")
+    publisher_options: dict[str, Any] = Field(default_factory=dict)
+    debounce_seconds: float = Field(0.5, ge=0.0, description="wait this long after a change before publishing")
+    sweep_seconds: float = Field(5.0, gt=0.0, description="how often lapsed leases and stale manifests are checked")
+    challenge_resolvers: list[str] = Field(
+        default_factory=list, description="DNS resolvers ('ip' or 'ip:port') for dns-01 checks; empty = system"
+    )
+    challenge_http_overrides: dict[str, str] = Field(
+        default_factory=dict, description="domain -> base URL for http-01 checks (tests, private networks)"
+    )
+    admin_token_hash: str | None = Field(None, description="SHA-256 of an operator token given by environment")
+
+    @field_validator("apex")
+    @classmethod
+    def _apex(cls, v: str) -> str:
+        from openflame.protocol.geocell import validate_apex
+
+        return validate_apex(v)
+
+    @property
+    def db_url(self) -> str:
+        return self.database_url or f"sqlite:///{(self.data_dir / 'registry.db').resolve()}"
+
+    @property
+    def key_dir(self) -> Path:
+        return self.data_dir / "keys"
+
+    @classmethod
+    def load(cls, config: Path | None = None, **overrides: Any) -> RegistrySettings:
+        env_config = os.environ.get("OPENFLAME_REGISTRY_CONFIG")
+        path = config or (Path(env_config) if env_config else None)
+        file_values: dict[str, Any] = {}
+        if path is not None:
+            try:
+                file_values = tomllib.loads(path.read_text()).get("registry", {})
+            except (OSError, tomllib.TOMLDecodeError) as e:
+                raise ValueError(f"cannot read registry config {path}: {e}") from e
+        env_keys = {k[len("OPENFLAME_REGISTRY_") :].lower() for k in os.environ if k.startswith("OPENFLAME_REGISTRY_")}
+        merged = {k: v for k, v in file_values.items() if k not in env_keys}
+        merged.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(**merged)
