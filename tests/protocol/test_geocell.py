@@ -61,3 +61,9 @@ def test_roundtrip_point_in_cell(lat, lon, p):
     b = geocell.bounds(c)
     assert b.min_lat <= lat <= b.max_lat and b.min_lon <= lon <= b.max_lon
     assert geocell.name_to_cell(geocell.cell_to_name(c, "a.example"), "a.example") == c
+
+
+@pytest.mark.parametrize("bad", ["not a name!", "-x.org", "x-.org", "a..b", "", "x" * 64 + ".org"])
+def test_bad_apex_rejected(bad):
+    with pytest.raises(geocell.GeoCellError):
+        geocell.validate_apex(bad)

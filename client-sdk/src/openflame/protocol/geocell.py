@@ -11,6 +11,7 @@ longitude/latitude ranges and are exact in IEEE double precision up to precision
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import pygeohash
@@ -18,6 +19,7 @@ import pygeohash
 #: The geohash base-32 alphabet (no a, i, l, o).
 ALPHABET = "0123456789bcdefghjkmnpqrstuvwxyz"
 _ALPHABET_SET = frozenset(ALPHABET)
+_LABEL_RE = re.compile(r"^[a-z0-9_]([a-z0-9-]{0,61}[a-z0-9])?$")
 #: Deepest precision this protocol uses (a precision-12 cell is about 3.7 cm x 1.9 cm).
 MAX_PRECISION = 12
 
@@ -56,8 +58,10 @@ def validate_apex(apex: str) -> str:
         raise GeoCellError("apex must be a non-empty DNS name")
     labels = apex.split(".")
     for label in labels:
-        if not 1 <= len(label) <= 63:
-            raise GeoCellError(f"apex {apex!r} has an empty or over-long label")
+        if not _LABEL_RE.match(label):
+            raise GeoCellError(
+                f"apex {apex!r}: label {label!r} must be 1-63 of [a-z0-9-], not starting or ending with '-'"
+            )
     if len(apex) + 2 * MAX_PRECISION + 1 > 253:
         raise GeoCellError(f"apex {apex!r} is too long to hold precision-{MAX_PRECISION} cells")
     return apex
