@@ -1,4 +1,4 @@
-"""OpenFLAME VPS node: map building and localization. Not built yet (issue 5).
+"""OpenFLAME VPS node: map building (SfM, posed captures, COLMAP import) and the localization server.
 
-Wire formats come from openflame.protocol.
+Wire formats come from openflame.protocol. See docs/node-guide.md.
 """

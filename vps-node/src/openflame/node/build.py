@@ -1,0 +1,144 @@
+"""Map building: the steps chained (hloc's pipeline shape), each resumable from its files.
+
+    features (extract_features) -> pairs + matches (match_features) -> database + verification
+    -> incremental SfM | triangulation with known poses (reconstruction) -> geo-registration
+    -> bundle (bundle.write_bundle)
+
+``work_dir`` keeps the intermediate files; a re-run reuses the finished features and matches.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import pycolmap
+
+from . import extract_features, match_features, reconstruction
+from .bundle import MapMetadata, write_bundle
+from .config import get_conf
+from .georegister import geo_register
+from .kapture import read_colmap_model, read_kapture
+
+log = logging.getLogger(__name__)
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png"}
+
+
+def list_images(image_dir: Path) -> list[str]:
+    names = sorted(str(p.relative_to(image_dir)) for p in image_dir.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not names:
+        raise ValueError(f"{image_dir}: no JPEG or PNG images")
+    return names
+
+
+def _features_and_matches(
+    image_dir: Path, names: list[str], work_dir: Path, conf: dict, num_pairs: int
+) -> tuple[Path, Path, list[tuple[str, str]]]:
+    featurizer = extract_features.QueryFeaturizer(conf)
+    fdir = extract_features.main(image_dir, names, work_dir / "features", conf, featurizer)
+    globals_ = {}
+    for n in names:
+        f = extract_features.load_features(fdir, n)
+        if "global" in f:
+            globals_[n] = f["global"]
+    if len(globals_) == len(names) and num_pairs > 0:
+        pairs = match_features.pairs_from_retrieval(names, globals_, num_pairs)
+    else:
+        pairs = match_features.pairs_exhaustive(names)
+    mpath = match_features.main(pairs, fdir, work_dir / "matches.npz", featurizer.extractor.match_conf)
+    return fdir, mpath, pairs
+
+
+def build(
+    out: Path,
+    image_dir: Path,
+    conf_name: str = "sift",
+    *,
+    names: list[str] | None = None,
+    work_dir: Path | None = None,
+    sfm_dir: Path | None = None,
+    frame_id: str | None = None,
+    cameras: dict[str, pycolmap.Camera] | None = None,
+    poses: dict[str, pycolmap.Rigid3d] | None = None,
+    gnss: dict[str, tuple[float, float, float]] | None = None,
+    metric: bool | None = None,
+    source: str | None = None,
+    seed: int = 0,
+    num_pairs: int = 20,
+) -> Path:
+    """Build a bundle at ``out``. With ``poses`` the poses are kept and points triangulated."""
+    conf = get_conf(conf_name)
+    image_dir = Path(image_dir)
+    names = sorted(names or (list(poses) if poses else list_images(image_dir)))
+    if poses:
+        missing = [n for n in names if n not in poses]
+        if missing:
+            raise ValueError(f"images without a pose: {', '.join(missing[:5])}")
+    work_dir = Path(work_dir or Path(out).with_name(Path(out).name + ".work"))
+    sfm_dir = Path(sfm_dir or work_dir / "sfm")
+    sfm_dir.mkdir(parents=True, exist_ok=True)
+    fdir, mpath, pairs = _features_and_matches(image_dir, names, work_dir, conf, num_pairs)
+    keep = set(names)
+    pairs = [p for p in pairs if p[0] in keep and p[1] in keep]
+    db = sfm_dir / "database.db"
+    skeleton = reconstruction.create_database(db, names, fdir, mpath, cameras, poses)
+    reconstruction.verify(db, pairs, sfm_dir, seed)
+    if poses:
+        rec = reconstruction.triangulate(skeleton, db, image_dir, sfm_dir / "model", seed)
+        metric = bool(metric) if metric is not None else True
+    else:
+        rec = reconstruction.incremental_sfm(db, image_dir, sfm_dir / "models", seed)
+        metric = False
+    notes = [f"{rec.num_reg_images()} of {len(names)} images registered, {rec.num_points3D()} points"]
+    anchor = None
+    if gnss:
+        anchor, metric, note = geo_register(rec, gnss, metric)
+        notes.append(note)
+    log.info("; ".join(notes))
+    meta = MapMetadata(
+        frame_id=frame_id or Path(out).name,
+        conf_name=conf_name,
+        conf=conf,
+        metric_scale=metric,
+        geo_anchor=anchor,
+        source=source or ("posed" if poses else "sfm"),
+        notes=notes,
+    )
+    return write_bundle(Path(out), rec, fdir, meta)
+
+
+def build_from_kapture(out: Path, kapture_dir: Path, conf_name: str = "sift", **kw) -> Path:
+    cap = read_kapture(kapture_dir)
+    names = kw.pop("names", None) or sorted(cap.poses)
+    return build(
+        out,
+        cap.image_dir,
+        conf_name,
+        names=names,
+        cameras=cap.cameras,
+        poses=cap.poses,
+        gnss=cap.gnss,
+        metric=kw.pop("metric", True),
+        source="posed",
+        **kw,
+    )
+
+
+def build_from_colmap(out: Path, model_dir: Path, image_dir: Path, conf_name: str = "sift", **kw) -> Path:
+    """Re-triangulate an existing COLMAP model's poses with this node's features.
+
+    A COLMAP model's scale is arbitrary unless its maker says otherwise (``metric=True``).
+    """
+    cameras, poses = read_colmap_model(model_dir)
+    names = kw.pop("names", None) or sorted(poses)
+    return build(
+        out,
+        image_dir,
+        conf_name,
+        names=names,
+        cameras=cameras,
+        poses=poses,
+        metric=kw.pop("metric", False),
+        source="colmap",
+        **kw,
+    )

@@ -1,0 +1,108 @@
+"""``openflame node ...``: build maps, serve them, and query a running node."""
+
+from __future__ import annotations
+
+import json
+import mimetypes
+import sys
+from pathlib import Path
+
+import typer
+
+node_app = typer.Typer(name="node", help="VPS node: build maps and serve localization.", no_args_is_help=True)
+
+
+@node_app.command("build")
+def build_cmd(
+    out: Path = typer.Argument(..., help="map bundle directory to write"),
+    images: Path | None = typer.Option(None, help="folder of unposed images (incremental SfM)"),
+    kapture: Path | None = typer.Option(None, help="posed capture in kapture 1.1 form (triangulation, metric)"),
+    colmap: Path | None = typer.Option(None, help="existing COLMAP model folder (re-triangulated); needs --images"),
+    conf: str = typer.Option("sift", help="named configuration: sift, sift-gem, xfeat, xfeat-800"),
+    frame_id: str | None = typer.Option(None, help="map frame id (default: the bundle's folder name)"),
+    work_dir: Path | None = typer.Option(None, help="intermediate files (default OUT.work); re-runs resume"),
+    metric: bool | None = typer.Option(None, help="declare the map metric (default: posed yes, COLMAP/SfM no)"),
+    seed: int = typer.Option(0, help="random seed of the mapper and RANSAC"),
+) -> None:
+    from .build import build, build_from_colmap, build_from_kapture
+
+    kw = {"frame_id": frame_id, "work_dir": work_dir, "seed": seed}
+    try:
+        if kapture:
+            path = build_from_kapture(out, kapture, conf, metric=True if metric is None else metric, **kw)
+        elif colmap:
+            if images is None:
+                raise typer.BadParameter("--colmap needs --images (the model's image folder)")
+            path = build_from_colmap(out, colmap, images, conf, metric=bool(metric), **kw)
+        elif images:
+            path = build(out, images, conf, **kw)
+        else:
+            raise typer.BadParameter("give --images, --kapture or --colmap")
+    except (ValueError, FileNotFoundError, RuntimeError) as e:
+        typer.echo(f"openflame node build: {e}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo((path / "metadata.json").read_text(encoding="utf-8"))
+
+
+@node_app.command("serve")
+def serve_cmd(
+    map_: Path | None = typer.Option(None, "--map", help="map bundle directory"),
+    config: Path | None = typer.Option(None, help="settings file (.toml or .json); env OPENFLAME_NODE_* also apply"),
+    host: str | None = typer.Option(None),
+    port: int | None = typer.Option(None),
+) -> None:
+    import uvicorn
+
+    from .config import load_settings
+    from .server import create_app
+
+    try:
+        settings = load_settings(config, {"map": map_, "host": host, "port": port})
+        app = create_app(settings)
+    except (ValueError, FileNotFoundError) as e:
+        typer.echo(f"openflame node serve: {e}", err=True)
+        raise typer.Exit(2) from None
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
+
+
+def parse_intrinsics(text: str, width: int, height: int) -> dict:
+    """JSON ``{model, width, height, params}``, or ``MODEL:p1,p2,...`` (size from the image)."""
+    text = text.strip()
+    if text.startswith("{"):
+        return json.loads(text)
+    model, _, params = text.partition(":")
+    return {"model": model, "width": width, "height": height, "params": [float(p) for p in params.split(",") if p]}
+
+
+@node_app.command("localize")
+def localize_cmd(
+    image: Path = typer.Argument(..., exists=True, dir_okay=False),
+    url: str = typer.Option(..., help="node base URL, e.g. http://127.0.0.1:8080"),
+    intrinsics: str | None = typer.Option(None, help="JSON, or MODEL:params (default: a SIMPLE_RADIAL guess)"),
+    camera_axes: str = typer.Option("opencv"),
+    timeout: float = typer.Option(60.0),
+) -> None:
+    import httpx
+    from PIL import Image
+
+    with Image.open(image) as im:
+        w, h = im.size
+    k = (
+        parse_intrinsics(intrinsics, w, h)
+        if intrinsics
+        else {"model": "SIMPLE_RADIAL", "width": w, "height": h, "params": [1.2 * max(w, h), w / 2, h / 2, 0.0]}
+    )
+    req = {"intrinsics": k, "camera_axes": camera_axes}
+    mime = mimetypes.guess_type(image.name)[0] or "application/octet-stream"
+    try:
+        r = httpx.post(
+            url.rstrip("/") + "/v1/localize",
+            files={"image": (image.name, image.read_bytes(), mime), "request": (None, json.dumps(req))},
+            timeout=timeout,
+        )
+    except httpx.HTTPError as e:
+        typer.echo(f"openflame node localize: {e}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(json.dumps(r.json(), indent=2))
+    if r.status_code >= 400:
+        sys.exit(1)

@@ -1,0 +1,71 @@
+"""Step 1: local features (and global descriptors) of every map image.
+
+Writes one ``<name>.npz`` per image under the output folder (keypoints in original-image
+pixels, COLMAP convention; descriptors float16; the image size), so an interrupted build resumes
+where it stopped and a re-run with the same configuration skips finished images.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from .extractors import Features, load_extractor
+from .files import atomic_save_npz, feature_path
+from .images import read_image, resize_max, to_gray
+from .retrieval import load_retrieval
+
+log = logging.getLogger(__name__)
+
+
+class QueryFeaturizer:
+    """Models loaded once; turns an RGB image into local features and a global descriptor."""
+
+    def __init__(self, conf: dict[str, Any]) -> None:
+        self.conf = conf
+        fc, rc = conf["features"], conf["retrieval"]
+        self.extractor = load_extractor(fc["name"], fc.get("conf"))
+        self.retrieval = load_retrieval(rc["name"], rc.get("conf"))
+        self.resize_max = fc.get("resize_max")
+
+    def local(self, rgb: np.ndarray) -> Features:
+        gray, scale = resize_max(to_gray(rgb), self.resize_max)
+        f = self.extractor.extract(gray)
+        return Features((f.keypoints * scale).astype(np.float32), f.descriptors, f.scores)
+
+    def global_(self, rgb: np.ndarray) -> np.ndarray | None:
+        return None if self.retrieval is None else self.retrieval.describe(rgb)
+
+
+def main(
+    image_dir: Path, names: list[str], out_dir: Path, conf: dict[str, Any], featurizer: QueryFeaturizer | None = None
+) -> Path:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    todo = [n for n in names if not feature_path(out_dir, n).exists()]
+    if len(todo) < len(names):
+        log.info("features: %d of %d images already done", len(names) - len(todo), len(names))
+    if todo:
+        featurizer = featurizer or QueryFeaturizer(conf)
+        for name in tqdm(todo, desc="features", unit="img"):
+            rgb = read_image(image_dir / name)
+            f = featurizer.local(rgb)
+            g = featurizer.global_(rgb)
+            arrays = {
+                "keypoints": f.keypoints,
+                "descriptors": f.descriptors.astype(np.float16),
+                "scores": f.scores,
+                "image_size": np.array(rgb.shape[1::-1], np.int64),
+            }
+            if g is not None:
+                arrays["global"] = g
+            atomic_save_npz(feature_path(out_dir, name), arrays)
+    return out_dir
+
+
+def load_features(out_dir: Path, name: str) -> dict[str, np.ndarray]:
+    with np.load(feature_path(out_dir, name)) as z:
+        return {k: z[k] for k in z.files}

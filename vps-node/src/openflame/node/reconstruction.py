@@ -1,0 +1,122 @@
+"""Step 3: a COLMAP database from our features and matches, geometric verification, and then
+either incremental SfM (unposed images) or triangulation with known poses (posed captures,
+imported COLMAP models).
+
+Our own keypoints go into the database, so the reconstruction's 2D points are exactly the
+bundle's keypoints (the same indices) for every backend, SIFT or XFeat alike.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from .extract_features import load_features
+from .match_features import load_matches
+
+log = logging.getLogger(__name__)
+
+
+def guess_camera(camera_id: int, width: int, height: int) -> pycolmap.Camera:
+    """COLMAP's default for photos without EXIF: SIMPLE_RADIAL, focal 1.2 x the long side."""
+    cam = pycolmap.Camera(
+        camera_id=camera_id,
+        model="SIMPLE_RADIAL",
+        width=width,
+        height=height,
+        params=[1.2 * max(width, height), width / 2, height / 2, 0.0],
+    )
+    cam.has_prior_focal_length = False
+    return cam
+
+
+def create_database(
+    db_path: Path,
+    names: list[str],
+    features_dir: Path,
+    matches_path: Path,
+    cameras: dict[str, pycolmap.Camera] | None = None,
+    poses: dict[str, pycolmap.Rigid3d] | None = None,
+) -> pycolmap.Reconstruction:
+    """Write cameras, images, keypoints and raw matches; return the matching skeleton reconstruction.
+
+    ``cameras`` (known intrinsics) and ``poses`` (``cam_from_world``) are per image name; images
+    without a known camera get :func:`guess_camera`.
+    """
+    if db_path.exists():
+        db_path.unlink()
+    rec = pycolmap.Reconstruction()
+    ids: dict[str, int] = {}
+    with pycolmap.Database.open(db_path) as db:
+        for i, name in enumerate(sorted(names), start=1):
+            f = load_features(features_dir, name)
+            w, h = (int(v) for v in f["image_size"])
+            if cameras and name in cameras:
+                src = cameras[name]
+                cam = pycolmap.Camera(
+                    camera_id=i, model=src.model_name, width=src.width, height=src.height, params=src.params
+                )
+                cam.has_prior_focal_length = True
+                if (cam.width, cam.height) != (w, h):
+                    raise ValueError(f"{name}: camera is {cam.width}x{cam.height} but the image is {w}x{h}")
+            else:
+                cam = guess_camera(i, w, h)
+            rec.add_camera_with_trivial_rig(cam)
+            pose = poses[name] if poses and name in poses else pycolmap.Rigid3d()
+            rec.add_image_with_trivial_frame(pycolmap.Image(name=name, camera_id=i, image_id=i), pose)
+            db.write_camera(cam, use_camera_id=True)
+            db.write_rig(rec.rig(i), use_rig_id=True)
+            db.write_frame(rec.frame(i), use_frame_id=True)
+            db.write_image(rec.image(i), use_image_id=True)
+            db.write_keypoints(i, f["keypoints"].astype(np.float32))
+            ids[name] = i
+        for (a, b), m in load_matches(matches_path).items():
+            if a in ids and b in ids and len(m):
+                db.write_matches(ids[a], ids[b], m.astype(np.uint32))
+    return rec
+
+
+def verify(db_path: Path, pairs: list[tuple[str, str]], work_dir: Path, seed: int) -> None:
+    pairs_txt = work_dir / "pairs.txt"
+    pairs_txt.write_text("".join(f"{a} {b}\n" for a, b in pairs), encoding="utf-8")
+    opts = pycolmap.TwoViewGeometryOptions()
+    opts.ransac.random_seed = seed
+    pycolmap.verify_matches(db_path, pairs_txt, opts)
+
+
+def _pipeline_options(seed: int, threads: int) -> pycolmap.IncrementalPipelineOptions:
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.random_seed = seed
+    # One thread: COLMAP's mapper is only run-to-run reproducible without parallel BA.
+    opts.num_threads = threads
+    opts.extract_colors = False
+    return opts
+
+
+def incremental_sfm(db_path: Path, image_dir: Path, out_dir: Path, seed: int = 0, threads: int = 1):
+    """The largest model of incremental mapping (pycolmap), with fixed seeds."""
+    pycolmap.set_random_seed(seed)
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    out_dir.mkdir(parents=True)
+    models = pycolmap.incremental_mapping(db_path, image_dir, out_dir, _pipeline_options(seed, threads))
+    if not models:
+        raise RuntimeError("incremental mapping registered no images (too few verified matches?)")
+    best = max(models.values(), key=lambda r: r.num_reg_images())
+    log.info("sfm: %d models; the largest has %d images", len(models), best.num_reg_images())
+    return best
+
+
+def triangulate(
+    skeleton: pycolmap.Reconstruction, db_path: Path, image_dir: Path, out_dir: Path, seed: int = 0, threads: int = 1
+) -> pycolmap.Reconstruction:
+    """3D points from the known poses and intrinsics of ``skeleton`` (kept fixed: metric scale is kept)."""
+    pycolmap.set_random_seed(seed)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return pycolmap.triangulate_points(
+        skeleton, db_path, image_dir, out_dir, options=_pipeline_options(seed, threads), refine_intrinsics=False
+    )

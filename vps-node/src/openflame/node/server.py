@@ -1,0 +1,131 @@
+"""The localization server (FastAPI): ``POST /v1/localize``, ``/health``, ``/metrics``.
+
+The map and the models are loaded once in :func:`create_app`. The endpoint is a plain ``def``,
+so FastAPI runs it in its thread pool: requests run concurrently, with no lock on the hot path
+(the Localizer is read-only). Every bad input is answered with a clear 4xx or a protocol status,
+never a 500: the limits are checked before decoding, in this order: body size, part size,
+request JSON, image header (format, pixel count), decoding, intrinsics.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import time
+
+import anyio
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Histogram, generate_latest
+from pydantic import ValidationError
+
+from openflame.protocol.localization import LocalizationRequest, LocalizationResponse
+
+from .bundle import MapBundle
+from .config import NodeSettings
+from .images import ImageError, decode_upload
+from .localizer import Localizer, RequestError
+
+log = logging.getLogger(__name__)
+
+
+def _error(status: int, message: str) -> JSONResponse:
+    return JSONResponse({"detail": message}, status_code=status)
+
+
+def create_app(settings: NodeSettings, localizer: Localizer | None = None) -> FastAPI:
+    if localizer is None:
+        if settings.map is None:
+            raise ValueError("settings.map: no map bundle given")
+        localizer = Localizer(MapBundle(settings.map), settings)
+
+    @contextlib.asynccontextmanager
+    async def lifespan(_: FastAPI):
+        # The pool that runs the pipeline: at most this many requests are processed at once.
+        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.workers_threads
+        yield
+
+    app = FastAPI(title="OpenFLAME VPS node", version="0.1.0", lifespan=lifespan)
+    registry = CollectorRegistry()
+    requests = Counter("openflame_localize_requests", "localization requests by outcome", ["status"], registry=registry)
+    latency = Histogram(
+        "openflame_localize_seconds",
+        "localization latency",
+        buckets=(0.05, 0.1, 0.2, 0.3, 0.5, 1, 2, 5, 10),
+        registry=registry,
+    )
+    app.state.localizer = localizer
+    app.state.settings = settings
+
+    @app.get("/health")
+    def health() -> dict:
+        m = localizer.bundle.meta
+        return {
+            "status": "ok",
+            "map": {
+                "frame_id": m.frame_id,
+                "metric_scale": m.metric_scale,
+                "images": m.num_images,
+                "points3D": m.num_points3D,
+            },
+            "conf": m.conf_name,
+        }
+
+    @app.get("/metrics")
+    def metrics() -> Response:
+        return Response(generate_latest(registry), media_type=CONTENT_TYPE_LATEST)
+
+    @app.post("/v1/localize")
+    async def localize(request: Request):
+        length = request.headers.get("content-length")
+        if length is not None and length.isdigit() and int(length) > settings.max_image_bytes + 65536:
+            requests.labels("rejected").inc()
+            return _error(413, f"request body of {length} bytes exceeds the limit of {settings.max_image_bytes} bytes")
+        try:
+            form = await request.form(max_files=1, max_fields=4, max_part_size=65536)
+        except Exception as e:  # starlette raises on oversize parts and broken multipart bodies
+            requests.labels("rejected").inc()
+            return _error(413 if "exceed" in str(e).lower() else 400, f"multipart body: {e}")
+        upload, raw_req = form.get("image"), form.get("request")
+        if upload is None or isinstance(upload, str):
+            return _error(422, "image: missing file part 'image'")
+        if raw_req is None:
+            return _error(422, "request: missing part 'request' (JSON)")
+        if not isinstance(raw_req, str):
+            raw_req = (await raw_req.read()).decode("utf-8", "replace")
+        data = await upload.read()
+        if len(data) > settings.max_image_bytes:
+            requests.labels("rejected").inc()
+            return _error(413, f"image of {len(data)} bytes exceeds the limit of {settings.max_image_bytes} bytes")
+        try:
+            req = LocalizationRequest.model_validate_json(raw_req)
+        except ValidationError as e:
+            requests.labels("rejected").inc()
+            where = "; ".join(f"request.{'.'.join(str(x) for x in err['loc'])}: {err['msg']}" for err in e.errors())
+            return _error(422, where or "request: invalid JSON")
+        # Decoding and the pipeline are CPU work: run them in the thread pool, off the event loop.
+        return await anyio.to_thread.run_sync(_work, data, req)
+
+    def _work(data: bytes, req: LocalizationRequest):
+        t0 = time.perf_counter()
+        try:
+            rgb = decode_upload(data, settings.max_pixels)
+        except ImageError as e:
+            requests.labels("rejected").inc()
+            return _error(413 if "pixels" in str(e) else 422, f"image: {e}")
+        timings = {"decode": (time.perf_counter() - t0) * 1e3}
+        try:
+            resp = localizer.localize(rgb, req, timings)
+        except RequestError as e:
+            requests.labels("rejected").inc()
+            return _error(422, str(e))
+        except Exception as e:  # a pipeline bug must not take the server down: answer 'failed' and log it
+            log.exception("localization failed")
+            resp = LocalizationResponse(
+                status="failed", request_id=req.request_id, message=f"internal error: {type(e).__name__}"
+            )
+        requests.labels(resp.status).inc()
+        latency.observe(time.perf_counter() - t0)
+        return JSONResponse(resp.model_dump(mode="json", exclude_none=True))
+
+    return app
