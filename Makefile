@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.openflame-setup
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test lint bench vectors schema clean
+.PHONY: setup demo test lint bench bench-dns bench-registry bench-client bench-node eval-client vectors schema clean
 
 setup: $(STAMP)
 
@@ -24,6 +24,22 @@ lint: setup
 
 bench: setup
 	$(PY) bench/protocol_bench.py
+
+bench-node: setup
+	$(PY) bench/node_bench.py
+
+bench-registry: setup
+	$(PY) bench/registry_bench.py
+
+bench-dns: setup
+	$(PY) bench/dns_bench.py
+
+bench-client: setup
+	$(PY) bench/client_bench.py
+
+eval-client: setup
+	$(VENV)/bin/openflame eval stitching --out out/eval
+	$(VENV)/bin/openflame eval selector --out out/eval
 
 vectors: setup
 	$(PY) tests/vectors/generate.py

@@ -6,8 +6,9 @@ cd "$(dirname "$0")/.."
 
 PYTHON=${PYTHON:-python3}
 VENV=${VENV:-.venv}
-# Debian packages the test suite needs (none yet beyond Python itself).
-APT_PACKAGES=()
+# Debian packages the test suite needs: PostgreSQL + PostGIS (the registry's production backend,
+# which the tests start as a throwaway cluster on a spare loopback port).
+APT_PACKAGES=(postgresql-15 postgresql-15-postgis-3)
 
 log() { printf '[setup] %s\n' "$*" >&2; }
 
@@ -39,3 +40,5 @@ log "installing Python packages (pinned by constraints.txt)"
 "$VENV/bin/python" -m pip install -q -c constraints.txt \
   -e client-sdk -e registry -e dns -e vps-node -r requirements-dev.txt
 log "done: $("$VENV/bin/openflame" --help >/dev/null && echo 'openflame command ready')"
+# DNS part: the slim CoreDNS, built once per machine into ~/.cache/openflame (needs Go >= 1.26).
+"$VENV/bin/openflame" dns build >/dev/null || log "CoreDNS build failed (see above): the DNS tests will fail"

@@ -1,4 +1,5 @@
-"""OpenFLAME DNS: geohash zones served by CoreDNS. Not built yet (issue 4).
+"""OpenFLAME DNS: geohash zones rendered from the registry's published set, served by CoreDNS.
 
-Wire formats come from openflame.protocol.
+Wire formats (names, DNS-SD records) come from openflame.protocol; this package decides the
+zone layout, writes the files and runs CoreDNS.
 """

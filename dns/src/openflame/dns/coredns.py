@@ -1,0 +1,243 @@
+"""The slim CoreDNS build, its Corefile, and a managed CoreDNS process.
+
+The Go module in ``gobuild/`` imports only the plugins the Corefile uses. The binary is cached
+outside the repository, keyed by the CoreDNS version and a hash of the module's files, so a
+set-up or CI run builds it once per machine:
+
+- ``$OPENFLAME_COREDNS``: use this binary as is (no build);
+- otherwise ``$OPENFLAME_CACHE_DIR`` (default ``$XDG_CACHE_HOME/openflame`` or ``~/.cache/openflame``)
+  ``/coredns/<version>-<hash>/coredns``.
+"""
+
+from __future__ import annotations
+
+import atexit
+import fcntl
+import hashlib
+import os
+import shutil
+import socket
+import subprocess
+import tempfile
+import time
+import urllib.request
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import dns.exception
+import dns.message
+import dns.query
+import dns.rdatatype
+from openflame.protocol.keys import write_atomic
+
+from .keys import ZoneKey
+from .zones import ZONE_MARKER, zone_file_name
+
+COREDNS_VERSION = "v1.15.0"
+GOBUILD_DIR = Path(__file__).parent / "gobuild"
+BINARY_ENV = "OPENFLAME_COREDNS"
+CACHE_ENV = "OPENFLAME_CACHE_DIR"
+
+
+class CoreDnsError(RuntimeError):
+    """CoreDNS could not be built, configured or started; the message says why."""
+
+
+def cache_root() -> Path:
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV])
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "openflame"
+
+
+def build_key() -> str:
+    """CoreDNS version plus a hash of the Go module, so editing main.go rebuilds."""
+    h = hashlib.sha256()
+    for name in ("go.mod", "go.sum", "main.go"):
+        h.update(name.encode() + b"\0" + (GOBUILD_DIR / name).read_bytes())
+    return f"{COREDNS_VERSION}-{h.hexdigest()[:12]}"
+
+
+def cached_binary_path() -> Path:
+    if os.environ.get(BINARY_ENV):
+        return Path(os.environ[BINARY_ENV])
+    return cache_root() / "coredns" / build_key() / "coredns"
+
+
+def build_coredns(force: bool = False, log=print) -> Path:
+    """Return the path of a runnable CoreDNS, building it (a few minutes) if the cache lacks it."""
+    target = cached_binary_path()
+    if os.environ.get(BINARY_ENV):
+        if not os.access(target, os.X_OK):
+            raise CoreDnsError(f"${BINARY_ENV}={target} is not an executable file")
+        return target
+    if target.is_file() and not force:
+        return target
+    go = shutil.which("go")
+    if go is None:
+        raise CoreDnsError(
+            "CoreDNS is not built and the Go toolchain is missing: install Go >= 1.26 (Debian: golang-go) "
+            f"or point ${BINARY_ENV} at a CoreDNS binary"
+        )
+    target.parent.mkdir(parents=True, exist_ok=True)
+    # One build at a time per cache entry: parallel set-ups wait for the first one.
+    with open(target.parent / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if target.is_file() and not force:
+            return target
+        tmp = target.parent / f".coredns.{os.getpid()}.tmp"
+        log(f"building CoreDNS {COREDNS_VERSION} into {target} (takes minutes the first time)")
+        t0 = time.monotonic()
+        env = dict(os.environ, CGO_ENABLED="0")
+        cmd = [go, "build", "-trimpath", "-buildvcs=false", "-ldflags", "-s -w", "-o", str(tmp), "."]
+        proc = subprocess.run(cmd, cwd=GOBUILD_DIR, env=env, capture_output=True, text=True)
+        if proc.returncode != 0:
+            tmp.unlink(missing_ok=True)
+            raise CoreDnsError(f"go build of CoreDNS failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
+        os.replace(tmp, target)
+        log(f"built CoreDNS in {time.monotonic() - t0:.0f} s: {target.stat().st_size / 1e6:.1f} MB")
+    return target
+
+
+@dataclass
+class CorefileOptions:
+    zone_dir: Path
+    origins: Sequence[str]  # every zone to serve; the shortest is the apex
+    port: int
+    bind: str = "127.0.0.1"
+    reload: str = "1s"  # how often CoreDNS checks each zone file's SOA serial
+    ready_port: int | None = None
+    transfer_to: Sequence[str] = ()  # addresses allowed to AXFR/IXFR ("*" for anyone)
+    keys: Sequence[ZoneKey] = ()  # DNSSEC: sign answers online with these
+    log_queries: bool = False
+    extra: dict[str, str] = field(default_factory=dict)
+
+
+def render_corefile(opts: CorefileOptions) -> str:
+    """One server block per zone: with the ``file`` plugin each block reloads its own zone file,
+    and DS queries for a child zone are routed to the parent block that holds the DS."""
+    if not opts.origins:
+        raise CoreDnsError("no zones to serve")
+    apex = min(opts.origins, key=len)
+    snippet = ["(openflame) {", f"    bind {opts.bind}", "    errors"]
+    if opts.log_queries:
+        snippet.append("    log")
+    snippet.append("}")
+    out = ["# Rendered by openflame-dns; regenerate rather than edit.", *snippet, ""]
+    for origin in sorted(opts.origins, key=lambda o: (len(o), o)):
+        path = (Path(opts.zone_dir) / zone_file_name(origin)).resolve()
+        out.append(f"{origin}:{opts.port} {{")
+        out.append("    import openflame")
+        if origin == apex and opts.ready_port:
+            out.append(f"    ready {opts.bind}:{opts.ready_port}")
+        if opts.keys:
+            files = " ".join(str(Path(k.base).resolve()) for k in opts.keys)
+            out.append(f"    dnssec {origin} {{\n        key file {files}\n    }}")
+        if opts.transfer_to:
+            out.append(f"    transfer {{\n        to {' '.join(opts.transfer_to)}\n    }}")
+        out.append(f"    file {path} {origin} {{\n        reload {opts.reload}\n    }}")
+        out.append("}")
+    return "\n".join(out) + "\n"
+
+
+def served_origins(zone_dir: Path) -> list[str]:
+    """The zones the publisher wrote in ``zone_dir`` (files ``db.<origin>`` with its marker)."""
+    origins = []
+    for p in sorted(Path(zone_dir).glob("db.*")):
+        with open(p, encoding="utf-8", errors="replace") as f:
+            if f.readline().startswith(ZONE_MARKER):
+                origins.append(p.name[3:])
+    return origins
+
+
+def free_port() -> int:
+    """A port free for both UDP and TCP on loopback (DNS needs both)."""
+    for _ in range(50):
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as t:
+            t.bind(("127.0.0.1", 0))
+            port = t.getsockname()[1]
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
+                try:
+                    u.bind(("127.0.0.1", port))
+                except OSError:
+                    continue
+            return port
+    raise CoreDnsError("no free port on 127.0.0.1")
+
+
+class CoreDnsServer:
+    """A CoreDNS process on a zone directory; start() waits until it answers for the apex."""
+
+    def __init__(self, opts: CorefileOptions, binary: Path | None = None, workdir: Path | None = None) -> None:
+        self.opts = opts
+        self.binary = binary or build_coredns()
+        self._own_workdir = workdir is None
+        self.workdir = Path(workdir or tempfile.mkdtemp(prefix="openflame-coredns-"))
+        self.proc: subprocess.Popen | None = None
+        self.log_path = self.workdir / "coredns.log"
+
+    @property
+    def apex(self) -> str:
+        return min(self.opts.origins, key=len)
+
+    def start(self, timeout: float = 20.0) -> CoreDnsServer:
+        corefile = self.workdir / "Corefile"
+        write_atomic(corefile, render_corefile(self.opts).encode())
+        self._log = open(self.log_path, "wb")
+        self.proc = subprocess.Popen(
+            [str(self.binary), "-conf", str(corefile)], stdout=self._log, stderr=subprocess.STDOUT, cwd=self.workdir
+        )
+        atexit.register(self.stop)  # a caller that crashes before stop() must not leave CoreDNS running
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise CoreDnsError(f"CoreDNS exited with {self.proc.returncode}:\n{self.log_text()[-3000:]}")
+            if self._answers() and self._ready():
+                return self
+            time.sleep(0.05)
+        self.stop()
+        raise CoreDnsError(f"CoreDNS did not answer within {timeout} s:\n{self.log_text()[-3000:]}")
+
+    def _answers(self) -> bool:
+        q = dns.message.make_query(self.apex + ".", dns.rdatatype.SOA)
+        try:
+            r = dns.query.udp(q, self.opts.bind, port=self.opts.port, timeout=0.3)
+        except (dns.exception.Timeout, OSError):
+            return False
+        return any(rr.rdtype == dns.rdatatype.SOA for rr in r.answer)
+
+    def _ready(self) -> bool:
+        if not self.opts.ready_port:
+            return True
+        try:
+            with urllib.request.urlopen(f"http://{self.opts.bind}:{self.opts.ready_port}/ready", timeout=0.5) as r:
+                return r.status == 200
+        except OSError:
+            return False
+
+    def log_text(self) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        if getattr(self, "_log", None):
+            self._log.close()
+        atexit.unregister(self.stop)
+        if self._own_workdir:
+            shutil.rmtree(self.workdir, ignore_errors=True)
+
+    def __enter__(self) -> CoreDnsServer:
+        return self.start() if self.proc is None else self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
