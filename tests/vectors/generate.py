@@ -422,6 +422,55 @@ def node_request_vectors() -> dict:
     }
 
 
+def access_token_vectors() -> dict:
+    """Access tokens (protocol section 16): Ed25519 signatures are deterministic, so tokens are fixed."""
+    import base64
+
+    from openflame.protocol.access import issue_token
+
+    issuer = fixed_key("openflame test token issuer 1")
+    now = int(parse_vector_time(NOW).timestamp())
+    iss = "https://tokens.example.org"
+    good = issue_token(issuer, "lab-a", issuer=iss, ttl_s=3600, now=now, subject="device-1")
+    h, payload, sig = good.split(".")
+    # A payload changed after signing (audience swapped): the signature no longer verifies.
+    tampered_payload = base64.urlsafe_b64encode(
+        base64.urlsafe_b64decode(payload + "=" * (-len(payload) % 4)).replace(b"lab-a", b"lab-b")
+    ).rstrip(b"=")
+    unsigned = base64.urlsafe_b64encode(b'{"alg":"none","typ":"JWT"}').rstrip(b"=").decode() + "." + payload + "."
+    claims = {"aud": "lab-a", "exp": now + 3600, "iat": now, "iss": iss, "sub": "device-1"}
+    base = {"audience": "lab-a", "issuer": iss, "now": now + 60}
+    return {
+        "description": "EdDSA access tokens by 'openflame test token issuer 1'; verify with its public key, "
+        "30 s leeway; expect 'ok' (with the claims) or the AccessDenied reason",
+        "issuer_public_hex": issuer.public_key.public_hex,
+        "issuer_keyid": issuer.keyid,
+        "cases": [
+            {"name": "valid", "token": good, "expect": "ok", "claims": claims, **base},
+            {
+                "name": "valid_without_issuer_check",
+                "token": good,
+                "expect": "ok",
+                "claims": claims,
+                **base,
+                "issuer": None,
+            },
+            {"name": "expired", "token": good, "expect": "expired", **base, "now": now + 3600 + 31},
+            {"name": "in_leeway", "token": good, "expect": "ok", "claims": claims, **base, "now": now + 3600 + 29},
+            {"name": "other_service", "token": good, "expect": "wrong_audience", **base, "audience": "lab-b"},
+            {
+                "name": "other_issuer",
+                "token": good,
+                "expect": "wrong_issuer",
+                **base,
+                "issuer": "https://other.example",
+            },
+            {"name": "tampered", "token": f"{h}.{tampered_payload.decode()}.{sig}", "expect": "bad_signature", **base},
+            {"name": "alg_none", "token": unsigned, "expect": "malformed", **base},
+        ],
+    }
+
+
 def parse_vector_time(s: str):
     from openflame.protocol.timefmt import parse_time
 
@@ -436,6 +485,7 @@ def build_all() -> dict[str, dict]:
         "manifest_signatures.json": manifest_vectors(),
         "dnssd_records.json": dnssd_vectors(),
         "node_requests.json": node_request_vectors(),
+        "access_tokens.json": access_token_vectors(),
         "pose_conversions.json": pose_vectors(),
     }
 

@@ -12,9 +12,10 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+import numpy as np
 import pycolmap
 
-from . import extract_features, match_features, reconstruction
+from . import extract_features, gate, match_features, reconstruction
 from .bundle import MapMetadata, write_bundle
 from .config import get_conf
 from .georegister import geo_register
@@ -65,9 +66,18 @@ def build(
     source: str | None = None,
     seed: int = 0,
     num_pairs: int = 20,
+    masking: dict | None = None,
 ) -> Path:
-    """Build a bundle at ``out``. With ``poses`` the poses are kept and points triangulated."""
+    """Build a bundle at ``out``. With ``poses`` the poses are kept and points triangulated.
+
+    ``masking`` (``{"name": "centernet"|"yolo", "conf": {"classes": [...], ...}}``) drops keypoints
+    on movable objects; it is recorded in the map's configuration, so queries are masked alike.
+    The work directory's cached features are per image name: use a separate ``work_dir`` for a
+    masked and an unmasked build of the same images.
+    """
     conf = get_conf(conf_name)
+    if masking:
+        conf["masking"] = masking
     image_dir = Path(image_dir)
     names = sorted(names or (list(poses) if poses else list_images(image_dir)))
     if poses:
@@ -104,7 +114,14 @@ def build(
         source=source or ("posed" if poses else "sfm"),
         notes=notes,
     )
-    return write_bundle(Path(out), rec, fdir, meta)
+    extras = {}
+    # Place-gate threshold from the map's own images (leave-one-out; see gate.py).
+    g = [extract_features.load_features(fdir, i.name).get("global") for i in rec.images.values() if i.has_pose]
+    if len(g) >= 2 and all(x is not None for x in g):
+        cal = gate.calibrate(np.stack(g).astype(np.float32))
+        extras[gate.GATE_FILE] = cal.model_dump_json(indent=2)
+        notes.append(f"place gate threshold {cal.threshold:.3f} (leave-one-out min {cal.loo_min:.3f})")
+    return write_bundle(Path(out), rec, fdir, meta.model_copy(update={"notes": notes}), extras)
 
 
 def build_from_kapture(out: Path, kapture_dir: Path, conf_name: str = "sift", **kw) -> Path:

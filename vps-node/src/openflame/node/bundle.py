@@ -5,7 +5,11 @@ A bundle is a directory (format ``openflame-map/1``, documented in docs/node-gui
     metadata.json          frame id, configuration, scale, geo-anchor (a protocol GeoPose), provenance
     reconstruction/        COLMAP binary model (cameras, images, points3D, rigs, frames)
     features/<image>.npz   per map image: keypoints (the model's 2D points, same order), descriptors,
-                           scores, image size, and its global descriptor when the configuration has one
+                           scores, image size, and its global descriptor (plus a 320 px JPEG
+                           thumbnail, ``thumb_jpeg``) when the configuration has one
+    gate.json              place-gate calibration (gate.py), written at build time
+    gate_head.npz          optional projection head of the gate (``openflame node calibrate``)
+    confidence.json        optional pose-confidence calibration (confidence.py)
 
 It is written to a temporary sibling directory and renamed into place, so a crashed or
 failed build never leaves a half-written bundle where the server looks.
@@ -50,8 +54,17 @@ class MapMetadata(BaseModel):
     notes: list[str] = []
 
 
-def write_bundle(out: Path, rec: pycolmap.Reconstruction, features_dir: Path, meta: MapMetadata) -> Path:
-    """Write the bundle atomically (a temporary sibling, then a rename); return its path."""
+def write_bundle(
+    out: Path,
+    rec: pycolmap.Reconstruction,
+    features_dir: Path,
+    meta: MapMetadata,
+    extras: dict[str, str] | None = None,
+) -> Path:
+    """Write the bundle atomically (a temporary sibling, then a rename); return its path.
+
+    ``extras`` are further text files (name -> content) written inside the bundle before the rename.
+    """
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp"))
@@ -66,6 +79,8 @@ def write_bundle(out: Path, rec: pycolmap.Reconstruction, features_dir: Path, me
             shutil.copyfile(feature_path(features_dir, img.name), dst)
         meta = meta.model_copy(update={"num_images": rec.num_reg_images(), "num_points3D": rec.num_points3D()})
         (tmp / "metadata.json").write_text(meta.model_dump_json(indent=2), encoding="utf-8")
+        for name, text in (extras or {}).items():
+            (tmp / name).write_text(text, encoding="utf-8")
         if out.exists():
             old = out.with_name(f".{out.name}.old{os.getpid()}")
             os.replace(out, old)
@@ -85,6 +100,9 @@ class MapImage:
     image_id: int
     descriptors: np.ndarray  # float32 [m, d]: only keypoints with a 3D point
     point3D_ids: np.ndarray  # noqa: N815 int64 [m]
+    keypoints: np.ndarray  # float32 [m, 2]: where those points are seen in this image
+    image_size: tuple[int, int]  # width, height
+    thumb: np.ndarray | None = None  # JPEG bytes (uint8) of a 320 px thumbnail, for render-and-compare
 
 
 class MapBundle:
@@ -113,7 +131,18 @@ class MapBundle:
             if len(p3d) != len(f["keypoints"]):
                 raise ValueError(f"{path}: {img.name} has {len(p3d)} 2D points but {len(f['keypoints'])} keypoints")
             keep = p3d >= 0
-            self.images.append(MapImage(img.name, image_id, f["descriptors"][keep].astype(np.float32), p3d[keep]))
+            w, h = (int(v) for v in f["image_size"])
+            self.images.append(
+                MapImage(
+                    img.name,
+                    image_id,
+                    f["descriptors"][keep].astype(np.float32),
+                    p3d[keep],
+                    f["keypoints"][keep].astype(np.float32),
+                    (w, h),
+                    f.get("thumb_jpeg"),
+                )
+            )
             if "global" in f:
                 globals_.append(f["global"].astype(np.float32))
         self.globals = np.stack(globals_) if globals_ and len(globals_) == len(self.images) else None

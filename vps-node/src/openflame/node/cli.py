@@ -23,10 +23,21 @@ def build_cmd(
     work_dir: Path | None = typer.Option(None, help="intermediate files (default OUT.work); re-runs resume"),
     metric: bool | None = typer.Option(None, help="declare the map metric (default: posed yes, COLMAP/SfM no)"),
     seed: int = typer.Option(0, help="random seed of the mapper and RANSAC"),
+    mask: str | None = typer.Option(None, help="drop keypoints on movable objects: centernet or yolo"),
+    mask_classes: str = typer.Option(
+        "person,chair,backpack,handbag,suitcase,keyboard,laptop,bicycle,umbrella", help="COCO classes to mask"
+    ),
+    mask_model: str | None = typer.Option(None, help="detector ONNX file (default: the plugin's)"),
+    mask_min_score: float = typer.Option(0.3, help="detections below this score are ignored"),
 ) -> None:
     from .build import build, build_from_colmap, build_from_kapture
 
     kw = {"frame_id": frame_id, "work_dir": work_dir, "seed": seed}
+    if mask:
+        mconf = {"classes": [c.strip() for c in mask_classes.split(",") if c.strip()], "min_score": mask_min_score}
+        if mask_model:
+            mconf["model"] = mask_model
+        kw["masking"] = {"name": mask, "conf": mconf}
     try:
         if kapture:
             path = build_from_kapture(out, kapture, conf, metric=True if metric is None else metric, **kw)
@@ -42,6 +53,25 @@ def build_cmd(
         typer.echo(f"openflame node build: {e}", err=True)
         raise typer.Exit(2) from None
     typer.echo((path / "metadata.json").read_text(encoding="utf-8"))
+
+
+@node_app.command("calibrate")
+def calibrate_cmd(
+    map_: Path = typer.Argument(..., help="map bundle directory (calibrated in place)"),
+    images: Path = typer.Option(..., help="the map's image folder (positives are crops of them)"),
+    negatives: list[Path] = typer.Option([], help="images or folders of other places (neighbouring maps)"),
+    head: bool = typer.Option(False, help="also train the place gate's projection head on the negatives"),
+    seed: int = typer.Option(0),
+) -> None:
+    """Fit pose confidence (inlier-calibrated, render-compare) and optionally the gate's head."""
+    from .calibrate import calibrate_map
+
+    try:
+        summary = calibrate_map(map_, images, list(negatives), head=head, seed=seed)
+    except (ValueError, FileNotFoundError) as e:
+        typer.echo(f"openflame node calibrate: {e}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(json.dumps(summary, indent=2, default=str))
 
 
 @node_app.command("serve")

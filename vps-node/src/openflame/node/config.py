@@ -13,9 +13,9 @@ import json
 import os
 import tomllib
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 CONFS: dict[str, dict[str, Any]] = {
     # The default: COLMAP SIFT, no model files; retrieval ranks every map image (small maps).
@@ -47,6 +47,74 @@ def get_conf(name: str) -> dict[str, Any]:
     return copy.deepcopy(CONFS[name])
 
 
+class AccessSettings(BaseModel):
+    """Who may localize: everyone (``public``) or holders of a token the organization issued."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    mode: Literal["public", "token"] = "public"
+    issuer_keys: list[str] = Field(
+        default_factory=list, description="Ed25519 public keys (64 hex) of the token issuer; several during rotation"
+    )
+    issuer: str | None = Field(default=None, description="expected 'iss' claim, and the manifest's token_issuer")
+    leeway_s: float = Field(default=30.0, ge=0, le=600, description="clock skew tolerated on exp/nbf")
+
+    @model_validator(mode="after")
+    def _keys(self) -> AccessSettings:
+        from openflame.protocol.keys import PublicKey
+
+        if self.mode == "token" and not self.issuer_keys:
+            raise ValueError("access.mode 'token' needs access.issuer_keys")
+        for k in self.issuer_keys:
+            PublicKey(k)  # raises on a malformed key: fail at start, not per request
+        return self
+
+
+class PrivacySettings(BaseModel):
+    """Query-image retention; published as the manifest's privacy field (protocol section 8)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    retention_days: int = Field(default=0, ge=0, le=3650, description="0: query images are never stored")
+    store_dir: Path | None = Field(default=None, description="where kept query images go (needed when retention > 0)")
+
+    @model_validator(mode="after")
+    def _dir(self) -> PrivacySettings:
+        if self.retention_days > 0 and self.store_dir is None:
+            raise ValueError("privacy.retention_days > 0 needs privacy.store_dir")
+        return self
+
+
+class RegistrationSettings(BaseModel):
+    """Self-registration with a registry (protocol section 14); off when ``registry_url`` is unset."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    registry_url: str | None = Field(default=None, description="base URL of the registry API")
+    apex: str | None = Field(default=None, description="the registry's apex (signed into each request)")
+    key_file: Path | None = Field(default=None, description="the node's Ed25519 key (PKCS#8 PEM), enrolled by its org")
+    name: str | None = Field(default=None, description="human-readable service name (default: the service id)")
+    endpoint_url: str | None = Field(default=None, description="the public base URL clients reach this node at")
+    coverage: dict[str, Any] | None = Field(default=None, description="protocol Coverage: {geometry, floors?, ...}")
+    coverage_file: Path | None = Field(default=None, description="a JSON file holding the coverage instead")
+    capabilities: dict[str, Any] = Field(default_factory=dict, description="merged over what the node derives")
+    renew_fraction: float = Field(default=0.5, gt=0.05, lt=0.95, description="renew after this part of the lease")
+    lease_s: float = Field(default=300.0, ge=10, description="assumed lease when the registry does not say")
+    backoff_initial_s: float = Field(default=1.0, gt=0)
+    backoff_max_s: float = Field(default=60.0, gt=0)
+    timeout_s: float = Field(default=10.0, gt=0)
+
+    @model_validator(mode="after")
+    def _complete(self) -> RegistrationSettings:
+        if self.registry_url:
+            missing = [f for f in ("apex", "key_file", "endpoint_url") if getattr(self, f) is None]
+            if self.coverage is None and self.coverage_file is None:
+                missing.append("coverage (or coverage_file)")
+            if missing:
+                raise ValueError(f"registration.registry_url is set but {', '.join(missing)} missing")
+        return self
+
+
 class NodeSettings(BaseModel):
     """The localization server's settings (one typed object, FastAPI-template style)."""
 
@@ -59,8 +127,15 @@ class NodeSettings(BaseModel):
     max_image_bytes: int = Field(default=10 * 2**20, ge=1024, description="largest accepted upload")
     max_pixels: int = Field(default=24_000_000, ge=1024, description="largest accepted width x height")
     top_k: int = Field(default=5, ge=1, description="map images retrieved per query")
-    place_gate: float = Field(
-        default=0.5, ge=-1.0, le=1.0, description="out_of_coverage when the best global-descriptor cosine is below"
+    place_gate: float | None = Field(
+        default=None,
+        ge=-1.0,
+        le=1.0,
+        description="out_of_coverage when the best global-descriptor cosine is below; "
+        "default: the map's calibrated threshold (gate.json), else 0.5",
+    )
+    confidence_method: Literal["auto", "inlier", "render"] = Field(
+        default="auto", description="auto: render-compare when the map is calibrated for it, else inlier"
     )
     min_inliers: int = Field(default=30, ge=4, description="fewer PnP inliers give status failed")
     ransac_max_error: float = Field(default=12.0, gt=0, description="PnP inlier threshold in pixels")
@@ -70,6 +145,9 @@ class NodeSettings(BaseModel):
     )
     pnp_threads: int = Field(default=1, ge=1)
     workers_threads: int = Field(default=8, ge=1, description="requests processed at once")
+    access: AccessSettings = AccessSettings()
+    privacy: PrivacySettings = PrivacySettings()
+    registration: RegistrationSettings = RegistrationSettings()
 
 
 def load_settings(path: Path | None = None, overrides: dict[str, Any] | None = None) -> NodeSettings:
@@ -83,7 +161,8 @@ def load_settings(path: Path | None = None, overrides: dict[str, Any] | None = N
     for name in fields:
         env = os.environ.get(f"OPENFLAME_NODE_{name.upper()}")
         if env is not None:
-            values[name] = env
+            # Nested sections (access, privacy, registration) come as JSON objects.
+            values[name] = json.loads(env) if env.lstrip().startswith("{") else env
     values.update({k: v for k, v in (overrides or {}).items() if v is not None})
     try:
         return NodeSettings.model_validate(values)

@@ -14,28 +14,45 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from .confidence import encode_thumb
 from .extractors import Features, load_extractor
 from .files import atomic_save_npz, feature_path
 from .images import read_image, resize_max, to_gray
+from .masking import Detections, load_masker, points_in_boxes
 from .retrieval import load_retrieval
 
 log = logging.getLogger(__name__)
 
 
 class QueryFeaturizer:
-    """Models loaded once; turns an RGB image into local features and a global descriptor."""
+    """Models loaded once; turns an RGB image into local features and a global descriptor.
+
+    With a ``masking`` entry in the configuration, keypoints inside detected movable objects are
+    dropped here, so map building and localization mask alike.
+    """
 
     def __init__(self, conf: dict[str, Any]) -> None:
         self.conf = conf
         fc, rc = conf["features"], conf["retrieval"]
         self.extractor = load_extractor(fc["name"], fc.get("conf"))
         self.retrieval = load_retrieval(rc["name"], rc.get("conf"))
+        self.masker = load_masker(conf.get("masking"))
         self.resize_max = fc.get("resize_max")
 
-    def local(self, rgb: np.ndarray) -> Features:
+    def local_masked(self, rgb: np.ndarray) -> tuple[Features, np.ndarray, Detections | None]:
+        """Kept features, the dropped keypoints [m, 2] and the detections (None without masking)."""
         gray, scale = resize_max(to_gray(rgb), self.resize_max)
         f = self.extractor.extract(gray)
-        return Features((f.keypoints * scale).astype(np.float32), f.descriptors, f.scores)
+        kps = (f.keypoints * scale).astype(np.float32)
+        if self.masker is None:
+            return Features(kps, f.descriptors, f.scores), np.zeros((0, 2), np.float32), None
+        det = self.masker.detections(rgb)
+        drop = points_in_boxes(kps, self.masker.boxes(rgb, det))
+        keep = ~drop
+        return Features(kps[keep], f.descriptors[keep], f.scores[keep]), kps[drop], det
+
+    def local(self, rgb: np.ndarray) -> Features:
+        return self.local_masked(rgb)[0]
 
     def global_(self, rgb: np.ndarray) -> np.ndarray | None:
         return None if self.retrieval is None else self.retrieval.describe(rgb)
@@ -62,6 +79,8 @@ def main(
             }
             if g is not None:
                 arrays["global"] = g
+                # A small JPEG of the image: what render-and-compare confidence warps (see confidence.py).
+                arrays["thumb_jpeg"] = encode_thumb(rgb)
             atomic_save_npz(feature_path(out_dir, name), arrays)
     return out_dir
 

@@ -1,4 +1,5 @@
-"""The localization hot path: place gate, local features, retrieval, 2D-3D matches, PnP.
+"""The localization hot path: place gate, (masked) local features, retrieval, 2D-3D matches, PnP,
+pose confidence.
 
 One :class:`Localizer` holds the models and the map for the life of the server. It keeps no
 mutable state between requests (per-thread SIFT buffers aside), so requests run concurrently
@@ -9,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -18,11 +20,16 @@ from openflame.protocol.localization import Confidence, Inliers, LocalizationReq
 from openflame.protocol.pose import from_cam_from_world, map_pose_to_geopose
 
 from .bundle import MapBundle
+from .confidence import RenderCompare, count_inliers, inlier_features, load_calibration
 from .config import NodeSettings
 from .extract_features import QueryFeaturizer
+from .gate import PlaceGate
 from .matching import match_mutual_nn
 
+#: The uncalibrated heuristic (maps without confidence.json).
 CONFIDENCE_METHOD = "inlier-logistic"
+INLIER_CALIBRATED = "inlier-calibrated"
+RENDER_COMPARE = "render-compare"
 
 
 class RequestError(ValueError):
@@ -47,12 +54,43 @@ def camera_from_request(req: LocalizationRequest, width: int, height: int) -> py
     return cam
 
 
+@dataclass
+class Estimate:
+    """What one PnP run produced: the pose (cam_from_world), its support, and the matches behind it."""
+
+    R: np.ndarray
+    t: np.ndarray
+    num_inliers: int
+    num_matches: int
+    pts2d: np.ndarray
+    pts3d: np.ndarray
+    camera: pycolmap.Camera
+
+
 class Localizer:
     def __init__(self, bundle: MapBundle, settings: NodeSettings, featurizer: QueryFeaturizer | None = None) -> None:
         self.bundle = bundle
         self.settings = settings
         self.featurizer = featurizer or QueryFeaturizer(bundle.meta.conf)
         self.match_conf = self.featurizer.extractor.match_conf
+        retrieval = self.featurizer.retrieval
+        has_gate = bundle.globals is not None and retrieval is not None
+        self.gate = PlaceGate.load(bundle.path, bundle.globals) if has_gate else None
+        self.calibration = load_calibration(bundle.path)
+        has_thumbs = any(m.thumb is not None for m in bundle.images)
+        self.renderer = RenderCompare(bundle, retrieval.describe) if retrieval is not None and has_thumbs else None
+
+    def gate_threshold(self) -> float | None:
+        return None if self.gate is None else self.gate.threshold(self.settings.place_gate)
+
+    def confidence_method(self) -> str:
+        want, cal = self.settings.confidence_method, self.calibration
+        render_ok = self.renderer is not None and cal is not None and cal.render is not None
+        if want == "render" or (want == "auto" and render_ok):
+            if not render_ok:
+                raise ValueError("confidence_method 'render' needs a map calibrated for it (openflame node calibrate)")
+            return RENDER_COMPARE
+        return INLIER_CALIBRATED if cal is not None and cal.inlier is not None else CONFIDENCE_METHOD
 
     def _pose_options(self) -> tuple[pycolmap.AbsolutePoseEstimationOptions, pycolmap.AbsolutePoseRefinementOptions]:
         s = self.settings
@@ -65,6 +103,26 @@ class Localizer:
         ref.refine_focal_length = s.estimate_focal_length
         ref.refine_extra_params = s.estimate_focal_length
         return est, ref
+
+    def pose_scores(self, rgb: np.ndarray, e: Estimate, R: np.ndarray | None = None, t: np.ndarray | None = None):
+        """Both confidence scores of a pose (default: the estimate's own), {method: value}.
+
+        Given another (R, t), the inlier statistics are recounted under that pose, so a wrong
+        pose can be scored by either method.
+        """
+        R = e.R if R is None else R
+        t = e.t if t is None else t
+        n_inl = count_inliers(e.pts2d, e.pts3d, e.camera, R, t, self.settings.ransac_max_error)
+        cal = self.calibration
+        out: dict[str, float] = {CONFIDENCE_METHOD: inlier_confidence(n_inl, self.settings.min_inliers)}
+        if cal is not None and cal.inlier is not None:
+            out[INLIER_CALIBRATED] = float(cal.inlier.predict(inlier_features(n_inl, e.num_matches))[0])
+        if self.renderer is not None:
+            r = self.renderer.render(rgb, e.camera, R, t)
+            out["render_cosine"], out["render_coverage"], out["render_ncc"] = (float(v) for v in r.features())
+            if cal is not None and cal.render is not None:
+                out[RENDER_COMPARE] = float(cal.render.predict(r.features())[0])
+        return out
 
     def localize(
         self, rgb: np.ndarray, req: LocalizationRequest, timings: dict[str, float] | None = None
@@ -84,18 +142,46 @@ class Localizer:
 
         # Place gate: a global descriptor against the map's, before any local features.
         candidates = list(range(len(b.images)))
-        if b.globals is not None and self.featurizer.retrieval is not None:
+        if self.gate is not None:
             t = time.perf_counter()
             g = self.featurizer.global_(rgb)
-            sims = b.globals @ g
+            best = self.gate.best(g)
             timings["global"] = (time.perf_counter() - t) * 1e3
-            best = float(sims.max())
-            if best < s.place_gate:
-                return done(
-                    "out_of_coverage", message=f"place gate: best global similarity {best:.3f} < {s.place_gate}"
-                )
+            thr = self.gate_threshold()
+            if best < thr:
+                return done("out_of_coverage", message=f"place gate: best global similarity {best:.3f} < {thr:.3f}")
+            sims = b.globals @ g
             candidates = [int(i) for i in np.argsort(-sims, kind="stable")[: s.top_k]]
 
+        e, why, n_inl, num_matches = self.estimate(rgb, camera, candidates, timings)
+        if e is None:
+            return done("failed", inliers=Inliers(num_inliers=n_inl, num_matches=num_matches), message=why)
+        pose = from_cam_from_world(e.R, e.t).with_camera_axes(req.camera_axes)
+        geopose = None
+        if b.meta.geo_anchor is not None:
+            geopose = map_pose_to_geopose(pose, b.meta.geo_anchor, 1.0)
+        t = time.perf_counter()
+        method = self.confidence_method()
+        if method == RENDER_COMPARE:
+            value = self.pose_scores(rgb, e)[RENDER_COMPARE]
+        elif method == INLIER_CALIBRATED:
+            value = float(self.calibration.inlier.predict(inlier_features(e.num_inliers, e.num_matches))[0])
+        else:
+            value = inlier_confidence(e.num_inliers, s.min_inliers)
+        timings["confidence"] = (time.perf_counter() - t) * 1e3
+        return done(
+            "ok",
+            pose=pose.to_wire(b.meta.frame_id),
+            confidence=Confidence(value=float(np.clip(value, 0.0, 1.0)), method=method),
+            inliers=Inliers(num_inliers=e.num_inliers, num_matches=e.num_matches),
+            geopose=geopose,
+        )
+
+    def estimate(
+        self, rgb: np.ndarray, camera: pycolmap.Camera, candidates: list[int], timings: dict[str, float]
+    ) -> tuple[Estimate | None, str, int, int]:
+        """(estimate or None, why not, inliers, matches): masked features, 2D-3D matches, PnP."""
+        s, b = self.settings, self.bundle
         t = time.perf_counter()
         f = self.featurizer.local(rgb)
         timings["features"] = (time.perf_counter() - t) * 1e3
@@ -115,11 +201,8 @@ class Localizer:
         timings["matching"] = (time.perf_counter() - t) * 1e3
         num_matches = len(pairs)
         if num_matches < s.min_inliers:
-            return done(
-                "failed",
-                inliers=Inliers(num_inliers=0, num_matches=num_matches),
-                message=f"too few 2D-3D matches ({num_matches} < {s.min_inliers}): another place or no texture",
-            )
+            why = f"too few 2D-3D matches ({num_matches} < {s.min_inliers}): another place or no texture"
+            return None, why, 0, num_matches
 
         t = time.perf_counter()
         est, ref = self._pose_options()
@@ -129,20 +212,9 @@ class Localizer:
         timings["pose"] = (time.perf_counter() - t) * 1e3
         n_inl = int(result["num_inliers"]) if result else 0
         if not result or n_inl < s.min_inliers:
-            return done(
-                "failed",
-                inliers=Inliers(num_inliers=n_inl, num_matches=num_matches),
-                message=f"no pose with enough inliers ({n_inl} < {s.min_inliers})",
-            )
+            return None, f"no pose with enough inliers ({n_inl} < {s.min_inliers})", n_inl, num_matches
         cfw: pycolmap.Rigid3d = result["cam_from_world"]
-        pose = from_cam_from_world(cfw.rotation.matrix(), cfw.translation).with_camera_axes(req.camera_axes)
-        geopose = None
-        if b.meta.geo_anchor is not None:
-            geopose = map_pose_to_geopose(pose, b.meta.geo_anchor, 1.0)
-        return done(
-            "ok",
-            pose=pose.to_wire(b.meta.frame_id),
-            confidence=Confidence(value=inlier_confidence(n_inl, s.min_inliers), method=CONFIDENCE_METHOD),
-            inliers=Inliers(num_inliers=n_inl, num_matches=num_matches),
-            geopose=geopose,
-        )
+        # With estimate_focal_length the refined camera is the one the pose belongs to.
+        cam = result.get("camera", camera) if isinstance(result, dict) else camera
+        e = Estimate(cfw.rotation.matrix(), np.asarray(cfw.translation), n_inl, num_matches, pts2d, pts3d, cam)
+        return e, "", n_inl, num_matches

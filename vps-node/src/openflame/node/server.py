@@ -1,5 +1,11 @@
 """The localization server (FastAPI): ``POST /v1/localize``, ``/health``, ``/metrics``.
 
+Token-mode services check the bearer token first, before the body is read: an unauthorized
+request gets 401 with a ``LocalizationResponse`` of status ``unauthorized`` and costs no decoding
+and no pipeline run. Query images are kept only when the privacy settings say so (privacy.py).
+With registration configured, the node registers with its registry at start-up, renews in the
+background and deregisters at shutdown (registration.py); localization never waits for it.
+
 The map and the models are loaded once in :func:`create_app`. The endpoint is a plain ``def``,
 so FastAPI runs it in its thread pool: requests run concurrently, with no lock on the hot path
 (the Localizer is read-only). Every bad input is answered with a clear 4xx or a protocol status,
@@ -19,12 +25,15 @@ from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Histogram, generate_latest
 from pydantic import ValidationError
 
+from openflame.protocol.access import AccessDenied, bearer_token, verify_token
+from openflame.protocol.keys import PublicKey
 from openflame.protocol.localization import LocalizationRequest, LocalizationResponse
 
 from .bundle import MapBundle
 from .config import NodeSettings
 from .images import ImageError, decode_upload
-from .localizer import Localizer, RequestError
+from .localizer import CONFIDENCE_METHOD, INLIER_CALIBRATED, RENDER_COMPARE, Localizer, RequestError
+from .privacy import QueryStore, manifest_policy
 
 log = logging.getLogger(__name__)
 
@@ -33,21 +42,55 @@ def _error(status: int, message: str) -> JSONResponse:
     return JSONResponse({"detail": message}, status_code=status)
 
 
-def create_app(settings: NodeSettings, localizer: Localizer | None = None) -> FastAPI:
+def _unauthorized(e: AccessDenied, service_id: str | None) -> JSONResponse:
+    body = LocalizationResponse(status="unauthorized", service_id=service_id, message=f"{e.reason}: {e.message}")
+    # RFC 6750: say why in WWW-Authenticate too.
+    err = "invalid_request" if e.reason == "missing" else "invalid_token"
+    return JSONResponse(
+        body.model_dump(mode="json", exclude_none=True),
+        status_code=401,
+        headers={"WWW-Authenticate": f'Bearer error="{err}", error_description="{e.reason}"'},
+    )
+
+
+def create_app(settings: NodeSettings, localizer: Localizer | None = None, registrar=None) -> FastAPI:
     if localizer is None:
         if settings.map is None:
             raise ValueError("settings.map: no map bundle given")
         localizer = Localizer(MapBundle(settings.map), settings)
+    access = settings.access
+    issuer_keys = [PublicKey(k) for k in access.issuer_keys]
+    if access.mode == "token" and not settings.service_id:
+        raise ValueError("access.mode 'token' needs service_id (the tokens' audience)")
+    store = QueryStore(settings.privacy)
+    methods = [localizer.confidence_method()]
+    for m in (RENDER_COMPARE, INLIER_CALIBRATED, CONFIDENCE_METHOD):
+        if m not in methods and (m == CONFIDENCE_METHOD or localizer.calibration is not None):
+            methods.append(m)
+    if registrar is None and settings.registration.registry_url:
+        from .registration import Registrar, service_spec
+
+        spec = service_spec(settings, localizer.bundle.meta, manifest_policy(settings.privacy), methods)
+        registrar = Registrar(settings, spec)
 
     @contextlib.asynccontextmanager
     async def lifespan(_: FastAPI):
         # The pool that runs the pipeline: at most this many requests are processed at once.
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.workers_threads
-        yield
+        if registrar is not None:
+            registrar.start()
+        try:
+            yield
+        finally:
+            if registrar is not None:
+                await anyio.to_thread.run_sync(registrar.stop)
 
     app = FastAPI(title="OpenFLAME VPS node", version="0.1.0", lifespan=lifespan)
     registry = CollectorRegistry()
     requests = Counter("openflame_localize_requests", "localization requests by outcome", ["status"], registry=registry)
+    pipeline_runs = Counter(
+        "openflame_pipeline_runs", "requests that reached the localization pipeline", registry=registry
+    )
     latency = Histogram(
         "openflame_localize_seconds",
         "localization latency",
@@ -56,6 +99,8 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None) -> Fa
     )
     app.state.localizer = localizer
     app.state.settings = settings
+    app.state.registrar = registrar
+    app.state.query_store = store
 
     @app.get("/health")
     def health() -> dict:
@@ -69,6 +114,12 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None) -> Fa
                 "points3D": m.num_points3D,
             },
             "conf": m.conf_name,
+            "place_gate": localizer.gate_threshold(),
+            "confidence_method": localizer.confidence_method(),
+            "masking": (m.conf.get("masking") or {}).get("name"),
+            "access": access.mode,
+            "privacy": manifest_policy(settings.privacy).model_dump(),
+            "registration": registrar.status() if registrar is not None else None,
         }
 
     @app.get("/metrics")
@@ -77,6 +128,19 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None) -> Fa
 
     @app.post("/v1/localize")
     async def localize(request: Request):
+        if access.mode == "token":
+            # Before reading the body: an unauthorized caller costs a header parse and a signature check.
+            try:
+                verify_token(
+                    bearer_token(request.headers.get("authorization")),
+                    issuer_keys,
+                    audience=settings.service_id,
+                    issuer=access.issuer,
+                    leeway_s=access.leeway_s,
+                )
+            except AccessDenied as e:
+                requests.labels("unauthorized").inc()
+                return _unauthorized(e, settings.service_id)
         length = request.headers.get("content-length")
         if length is not None and length.isdigit() and int(length) > settings.max_image_bytes + 65536:
             requests.labels("rejected").inc()
@@ -114,6 +178,11 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None) -> Fa
             requests.labels("rejected").inc()
             return _error(413 if "pixels" in str(e) else 422, f"image: {e}")
         timings = {"decode": (time.perf_counter() - t0) * 1e3}
+        try:
+            store.store(data, req.request_id)
+        except OSError:  # a full disk must not fail localization; the policy only allows keeping
+            log.exception("privacy: could not keep the query image")
+        pipeline_runs.inc()
         try:
             resp = localizer.localize(rgb, req, timings)
         except RequestError as e:
