@@ -84,7 +84,7 @@ def test_keygen_sign_verify_roundtrip(tmp_path: Path):
 
 
 def test_demo_runs():
-    out = run("demo")
+    out = run("demo", "--protocol-only")
     assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout.strip().splitlines()[-1].removeprefix("summary: "))
     assert summary["found"] == 3

@@ -1,15 +1,15 @@
-"""``openflame demo``: what exists so far, end to end, in one process.
-
-Until the local federation (registry, CoreDNS, nodes, client) is built, the demo walks the
-wire protocol: three organizations' rooms are covered with geohash cells, their DNS-SD
-records and signed manifests are produced, and a client with a GPS fix plans its queries,
-matches records, verifies manifests against the DNS digest and filters by coverage.
+"""``openflame demo``: the local federation (see :mod:`openflame.demo.federation`), or with
+``--protocol-only`` a walkthrough of the wire protocol in one process: three organizations'
+rooms are covered with geohash cells, their DNS-SD records and signed manifests are produced,
+and a client with a GPS fix plans its queries, matches records, verifies manifests against the
+DNS digest and filters by coverage.
 """
 
 from __future__ import annotations
 
 import json
 from datetime import UTC, datetime, timedelta
+from pathlib import Path
 
 import typer
 
@@ -35,16 +35,28 @@ def _room(lon0: float) -> dict:
 
 
 def demo(
-    lat: float = typer.Option(40.44334, help="the client's GPS latitude"),
-    lon: float = typer.Option(-79.94372, help="the client's GPS longitude"),
-    accuracy: float = typer.Option(8.0, help="the client's GPS accuracy radius, metres"),
+    work_dir: Path = typer.Option(Path("out/demo"), help="where logs, zones, the plot and summary.json go"),
+    cycles: int | None = typer.Option(None, help="localization cycles (default: the whole walk)"),
+    seed: int = typer.Option(2026, help="seed of the building, the scans and the walk"),
+    conf: str = typer.Option("sift", help="the nodes' named configuration"),
+    step: float = typer.Option(1.0, help="metres walked per cycle"),
+    keep: bool = typer.Option(False, help="keep the zone files after the run"),
+    protocol_only: bool = typer.Option(False, "--protocol-only", help="only the in-process protocol walkthrough"),
+    lat: float = typer.Option(40.44334, help="--protocol-only: the client's GPS latitude"),
+    lon: float = typer.Option(-79.94372, help="--protocol-only: the client's GPS longitude"),
+    accuracy: float = typer.Option(8.0, help="--protocol-only: the client's GPS accuracy radius, metres"),
 ) -> None:
-    """Run the protocol walkthrough (the full local federation demo is not built yet)."""
+    """Run a whole federation on this machine: registry, CoreDNS, three nodes and a walking client."""
+    if not protocol_only:
+        from openflame.demo.federation import run
+
+        raise typer.Exit(run(work_dir, cycles, seed, conf, step, keep))
+    walkthrough(lat, lon, accuracy)
+
+
+def walkthrough(lat: float, lon: float, accuracy: float) -> None:
     say = typer.echo
-    say(
-        "OpenFLAME demo: protocol walkthrough (registry, CoreDNS and nodes are not built yet;\n"
-        "this runs the wire formats they will speak, in one process).\n"
-    )
+    say("OpenFLAME protocol walkthrough: the wire formats of every part, in one process.\n")
     registry_key = SigningKey.generate()
     keyset = KeySet()
     keyset.add(registry_key.public_key)

@@ -5,7 +5,8 @@ Every ``period_s`` (1 s by default) a cycle:
 1. rediscovers when there is no discovery yet or the GPS fix has moved past the radius of the
    last discovery;
 2. keeps sending to the selected service alone while its trust holds (scored, ATE at most
-   ``trust_ate_m``, not quarantined); otherwise fans out to a policy-chosen subset (privacy budget);
+   ``trust_ate_m``, not quarantined, fewer than ``max_consecutive_failures`` failed answers in a
+   row); otherwise fans out to a policy-chosen subset (privacy budget);
 3. feeds every ``ok`` answer to the selector and the stitcher;
 4. selects the best trusted service, linking it into the frame graph (one continuous app frame);
 5. emits the device pose in the app frame, the map pose in the selected service's map, and a
@@ -72,6 +73,9 @@ class Session:
     timeout_s: float = 1.0
     concurrency: int = 4
     trust_ate_m: float = 0.5
+    # The selected service keeps the frames only while it answers: this many failed answers in a
+    # row (the device walked out of its map, or it is down) drop its trust and fan out again.
+    max_consecutive_failures: int = 2
     tokens: dict[str, str] = field(default_factory=dict)
     # Where to send a service's frames; default its manifest endpoint (override for a tunnel or proxy).
     endpoint_for: Callable[[DiscoveredService], str] | None = None
@@ -88,6 +92,7 @@ class Session:
         self.cycle = 0
         self._stop = asyncio.Event()
         self._quarantine_seen: set[str] = set()
+        self._failures: dict[str, int] = defaultdict(int)
 
     # ------------------------------------------------------------------ events
 
@@ -123,6 +128,8 @@ class Session:
     def _trusted(self, sid: str | None) -> bool:
         if sid is None or sid not in self.services or sid in self.policy.quarantined:
             return False
+        if self._failures[sid] >= self.max_consecutive_failures:
+            return False
         s = self.selector.score(sid)
         return s.status == "ok" and s.ate_m is not None and s.ate_m <= self.trust_ate_m
 
@@ -153,6 +160,7 @@ class Session:
 
         for rep in replies:
             self._emit("answer", reply=rep)
+            self._failures[rep.service_id] = 0 if rep.ok else self._failures[rep.service_id] + 1
             if not rep.ok:
                 continue
             r = rep.response
