@@ -1,0 +1,167 @@
+"""Commands and files the deployment uses: every `openflame ...` line parses, every COPY source exists."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+from typer.testing import CliRunner
+
+from tests.deploy.deployfiles import (
+    DEPLOY,
+    ROOT,
+    as_list,
+    check_openflame_command,
+    copy_sources,
+    dockerfiles,
+    dockerignore_allows,
+    interpolate,
+    load_compose,
+    parse_dockerfile,
+    readme_openflame_commands,
+    shell_openflame_commands,
+)
+
+
+def deployment_commands() -> dict[str, list[str]]:
+    """Every openflame command line of compose.yaml, the Dockerfiles, the entrypoint and deploy/README.md."""
+    out: dict[str, list[str]] = {}
+    for name, svc in load_compose()["services"].items():
+        argv = [interpolate(a) for a in as_list(svc.get("command"))]
+        if argv[:1] == ["openflame"]:
+            out[f"compose.yaml: {name}"] = argv
+    for df_path in dockerfiles():
+        df = parse_dockerfile(df_path)
+        cmd = df.exec_form("CMD")
+        if cmd and cmd[0] == "openflame":
+            out[f"{df_path.relative_to(ROOT)}: CMD"] = cmd
+    for sh in sorted(DEPLOY.glob("*/*.sh")):
+        for i, argv in enumerate(shell_openflame_commands(sh.read_text(encoding="utf-8"))):
+            out[f"{sh.relative_to(ROOT)}: #{i}"] = argv
+    for i, argv in enumerate(readme_openflame_commands((DEPLOY / "README.md").read_text(encoding="utf-8"))):
+        out[f"deploy/README.md: #{i}"] = argv
+    return out
+
+
+def test_the_deployment_uses_the_expected_commands():
+    cmds = [" ".join(a[:3]) for a in deployment_commands().values()]
+    for expected in ("openflame registry serve", "openflame dns serve", "openflame node serve", "openflame dns init"):
+        assert expected in cmds, expected
+    assert "openflame registry init" in cmds and "openflame dns keygen" in cmds  # documented first-time steps
+
+
+@pytest.mark.parametrize("where", sorted(deployment_commands()))
+def test_openflame_command_parses(where):
+    argv = deployment_commands()[where]
+    assert check_openflame_command(argv) == [], where
+
+
+@pytest.mark.parametrize(
+    ("argv", "problem"),
+    [
+        (["openflame", "registry", "serv"], "no sub-command 'serv'"),
+        (["openflame", "dns", "serve", "--zones", "/z", "--prot", "53"], "--prot"),
+        (["openflame", "dns", "serve", "--zones", "/z", "--port", "fifty-three"], "fifty-three"),
+        (["openflame", "dns", "serve", "--port", "53"], "--zones"),
+        (["openflame", "node", "serve", "--map-dir", "/maps/x"], "--map-dir"),
+        (["openflame", "registry"], "no sub-command given"),
+    ],
+)
+def test_a_broken_command_is_detected(argv, problem):
+    problems = check_openflame_command(argv)
+    assert len(problems) == 1 and problem in problems[0], problems
+
+
+def test_compose_commands_print_help_through_the_cli():
+    """The same command lines, run with --help through typer's CliRunner."""
+    import typer
+
+    from openflame.cli.main import app
+
+    runner = CliRunner()
+    for where, argv in deployment_commands().items():
+        if not where.startswith("compose.yaml"):
+            continue
+        r = runner.invoke(app, [*argv[1:], "--help"])
+        assert r.exit_code == 0, f"{where}: {r.output}"
+        assert "Usage" in r.output
+    assert isinstance(app, typer.Typer)
+
+
+def test_help_through_python_dash_m():
+    """One subprocess per command group, as an operator would run it in the image."""
+    for group in ("registry serve", "dns serve", "node serve"):
+        r = subprocess.run(
+            [sys.executable, "-m", "openflame.cli", *group.split(), "--help"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert r.returncode == 0, r.stderr
+        assert "--help" in r.stdout
+
+
+@pytest.mark.parametrize("dockerfile", [p.parent.name for p in dockerfiles()])
+def test_copy_sources_exist_and_reach_the_build(dockerfile):
+    df = parse_dockerfile(DEPLOY / dockerfile / "Dockerfile")
+    ignore = DEPLOY / dockerfile / "Dockerfile.dockerignore"
+    assert ignore.is_file()
+    sources = copy_sources(df)
+    assert sources
+    for src in sources:
+        assert (ROOT / src).exists(), f"{dockerfile}: COPY {src}: no such path in the repository"
+        assert dockerignore_allows(ignore, src), f"{dockerfile}: COPY {src} is excluded by {ignore.name}"
+    for junk in ("client-sdk/src/openflame/__pycache__", ".venv", "tests", ".git"):
+        assert not dockerignore_allows(ignore, junk), f"{dockerfile}: {junk} would enter the build context"
+
+
+def test_a_missing_copy_source_is_detected(tmp_path):
+    bad = tmp_path / "Dockerfile"
+    text = (DEPLOY / "registry" / "Dockerfile").read_text(encoding="utf-8")
+    bad.write_text(text.replace("COPY registry/ registry/", "COPY registri/ registry/"))
+    missing = [s for s in copy_sources(parse_dockerfile(bad)) if not (ROOT / s).exists()]
+    assert missing == ["registri/"]
+
+
+def test_copy_from_another_stage_is_not_a_context_path():
+    df = parse_dockerfile(DEPLOY / "coredns" / "Dockerfile")
+    assert "/out/coredns" not in copy_sources(df)
+    assert any(r.startswith("--from=build") for r in df.args("COPY"))
+
+
+def test_coredns_is_built_from_the_repository_go_module():
+    df = parse_dockerfile(DEPLOY / "coredns" / "Dockerfile")
+    srcs = copy_sources(df)
+    for f in ("go.mod", "go.sum", "main.go"):
+        assert f"dns/src/openflame/dns/gobuild/{f}" in srcs
+    froms = df.args("FROM")
+    assert froms[0].startswith("golang:") and froms[-1].startswith("python:3.11-slim")
+    # The build flags are those of openflame.dns.coredns.build_coredns.
+    run = " ".join(df.args("RUN"))
+    assert "CGO_ENABLED=0 go build -trimpath -buildvcs=false" in run
+
+
+@pytest.mark.parametrize(
+    ("dockerfile", "service"), [("registry", "registry"), ("coredns", "coredns"), ("node", "node")]
+)
+def test_image_defaults_agree_with_compose(dockerfile, service):
+    """The image runs the same command and health check when started without compose."""
+    df = parse_dockerfile(DEPLOY / dockerfile / "Dockerfile").final_stage()
+    svc = load_compose()["services"][service]
+    assert df.args("HEALTHCHECK"), f"{dockerfile}: no HEALTHCHECK"
+    hc = df.args("HEALTHCHECK")[0]
+    assert hc.split("CMD ", 1)[1].strip() == __import__("json").dumps(svc["healthcheck"]["test"][1:])
+    cmd = df.exec_form("CMD")
+    compose_cmd = [interpolate(a) for a in as_list(svc["command"])]
+    assert cmd[:3] == compose_cmd[:3]
+    if service == "coredns":
+        assert cmd == compose_cmd
+        assert df.exec_form("ENTRYPOINT") == ["sh", "/opt/openflame/entrypoint.sh"]
+
+
+def test_every_python_image_installs_with_the_constraints():
+    for path in dockerfiles():
+        df = parse_dockerfile(path).final_stage()
+        installs = [r for r in df.args("RUN") if "pip install" in r]
+        assert installs and all("-c constraints.txt" in r for r in installs), path
