@@ -53,7 +53,7 @@ ORGS = {  # room -> (organization slug, name, domain)
 ANCHOR = GeoPose(
     position=GeoPosition(lat=40.44330, lon=-79.94360, h=280.0), quaternion=QuaternionXYZW(x=0.0, y=0.0, z=0.0, w=1.0)
 )
-MAP_VERSION = "1"  # bump when the building or the scan changes, to invalidate cached maps
+MAP_VERSION = "2"  # bump when the building or the scan changes, to invalidate cached maps
 
 
 def say(msg: str = "") -> None:
@@ -102,6 +102,11 @@ def build_maps(b: bld.Building, cache: Path, conf: str, seed: int) -> dict[str, 
         shutil.rmtree(tmp, ignore_errors=True)
         say(f"  map {room.name}: building ({conf}, posed capture, metric)")
         build_from_kapture(tmp, work / "kapture", conf, work_dir=work / "work", frame_id=f"{room.name}-scan")
+        # The organization geo-registers its scan: it knows where the room is in the building.
+        meta_path = tmp / "metadata.json"
+        meta = json.loads(meta_path.read_text())
+        meta["geo_anchor"] = map_anchor(room.T_B_M).model_dump(mode="json")
+        meta_path.write_text(json.dumps(meta, indent=2))
         shutil.rmtree(target, ignore_errors=True)
         tmp.rename(target)  # a crash mid-build never leaves a half map that looks cached
         shutil.rmtree(work, ignore_errors=True)
@@ -544,7 +549,32 @@ class LocalFederation:
             "/v1/org/node-keys", json={"public_hex": key.public_key.public_hex, "label": sid}, headers=h
         ).raise_for_status()
         port = free_port()
-        args = command or cli("node", "serve", "--map", str(map_dir))
+        spec = self.room_spec(sid, f"{name}: {room.name}", domain, port, room)
+        t0 = time.time()
+        if command is None:
+            # A real node registers itself: its configuration names the registry, its key, its
+            # public URL and its coverage; it renews its lease and deregisters when stopped.
+            cfg = self.work / "nodes" / sid / "node.json"
+            cfg.write_text(
+                json.dumps(
+                    {
+                        "node": {
+                            "service_id": sid,
+                            "registration": {
+                                "registry_url": self.registry_url,
+                                "apex": APEX,
+                                "key_file": str(self.work / "nodes" / sid / "node.pem"),
+                                "name": spec.name,
+                                "endpoint_url": spec.endpoint_url,
+                                "coverage": spec.coverage.model_dump(mode="json", exclude_none=True),
+                            },
+                        }
+                    }
+                )
+            )
+            args = [*cli("node", "serve", "--map", str(map_dir), "--config", str(cfg))]
+        else:
+            args = command
         node = Proc(
             f"node {sid}",
             [*args, "--port", str(port)],
@@ -553,19 +583,29 @@ class LocalFederation:
         ).start()
         self.procs[sid] = node
         node.wait_http(f"http://127.0.0.1:{port}/health", timeout=120)
-        spec = self.room_spec(sid, f"{name}: {room.name}", domain, port, room)
-        r = self.register(key, spec)
+        if command is not None:  # a node of the test's own making: register it on its behalf
+            self.register(key, spec)
+        info = self._wait_registered(sid, h)
         self.nodes[sid] = {
             "port": port,
             "key": key,
             "spec": spec,
             "token": h,
-            "registered_at": time.time(),
-            "version": r["service"]["version"],
-            "cells": r["service"]["cells"],
+            "registered_at": t0,
+            "version": info["version"],
+            "cells": info["cells"],
             "domain": domain,
         }
         return sid
+
+    def _wait_registered(self, sid: str, h: dict[str, str], timeout: float = 60.0) -> dict:
+        end = time.time() + timeout
+        while time.time() < end:
+            r = self.api.get(f"/v1/org/services/{sid}", headers=h)
+            if r.status_code == 200 and r.json()["live"]:
+                return r.json()
+            time.sleep(0.1)
+        raise RuntimeError(f"{sid} did not register within {timeout} s; see {self.logs}")
 
     def register(self, key: SigningKey, spec: ServiceSpec) -> dict:
         r = self.api.post(
@@ -667,7 +707,7 @@ def run(work: Path, cycles: int | None, seed: int, conf: str, step_m: float, kee
         last_sid = f"{ORGS[last_room.name][0]}-{last_room.name}"
         fed.wait_published(last_sid, last_room)
         reg_to_dns = time.time() - fed.nodes[last_sid]["registered_at"]
-        say(f"  DNS answers {last_sid}'s PTR {reg_to_dns:.2f} s after its registration")
+        say(f"  DNS answers {last_sid}'s PTR {reg_to_dns:.2f} s after its node started (load, self-register, publish)")
 
         say("== 4. the walk")
         walker = Walker(b, seed, step_m)
@@ -688,7 +728,7 @@ def run(work: Path, cycles: int | None, seed: int, conf: str, step_m: float, kee
             "app_pose_error_m": _stats([a for a, _ in app]),
             "app_pose_error_deg": _stats([d for _, d in app]),
             "stitching": out["stitching"],
-            "registration_to_dns_s": round(reg_to_dns, 3),
+            "node_start_to_dns_s": round(reg_to_dns, 3),
             "mean_cycle_s": round(float(np.mean([r["seconds"] for r in rows])), 2),
             "total_s": round(time.time() - t_start, 1),
         }
