@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.openflame-setup
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test lint bench bench-dns bench-registry bench-client bench-node bench-node-federation eval-client vectors schema clean
+.PHONY: setup demo test lint bench bench-dns bench-registry bench-client bench-node bench-node-federation bench-federation eval-client vectors schema clean
 
 setup: $(STAMP)
 
@@ -27,6 +27,9 @@ bench: setup
 
 bench-node: setup
 	$(PY) bench/node_bench.py
+
+bench-federation: setup
+	$(PY) bench/federation_bench.py
 
 bench-node-federation: setup
 	$(PY) bench/node_federation_bench.py
