@@ -4,6 +4,7 @@ says, with policy filters applied."""
 from __future__ import annotations
 
 import asyncio
+import time
 
 import httpx
 import numpy as np
@@ -43,3 +44,69 @@ def test_discovery_finds_exactly_the_covering_services(federation, building, dem
     assert dropped[sids[1]].startswith("policy")
     res = asyncio.run(go(lat, lon, 30.0, Policy(allowed_tlds={"edu"}), state="q"))
     assert res.services == [] and len(res.dropped) >= 3
+
+
+def test_dropped_with_reasons_through_real_dns(federation, building, demo_maps, tmp_path):
+    """Wrong pinned keys, a rolled-back version, a digest that DNS does not vouch for: each service
+    is dropped with a reason code the app can read."""
+    from openflame.client.config import FileVersionStore
+    from openflame.protocol.keys import KeySet, SigningKey
+
+    fed, lab = federation, building.rooms[0]
+    sid = fed.add_room(lab, demo_maps["lab"])
+    fed.wait_published(sid, lab)
+    lat, lon = geo_of(np.array([*lab.centre, 0.0]))
+
+    async def go(cfg, **kw):
+        async with httpx.AsyncClient() as http, Discoverer(cfg, http=http, **kw) as d:
+            return await d.discover(lat, lon, 3.0)
+
+    def reasons(res) -> dict[str, str]:
+        return {d.name: d.reason for d in res.dropped}
+
+    # Keys pinned for another registry key: the manifest's signature is not by a trusted key.
+    cfg = fed.client_config(tmp_path / "k")
+    other = KeySet()
+    other.add(SigningKey.generate().public_key)
+    cfg = type(cfg)(
+        registries=(type(cfg.registries[0])(**{**cfg.registries[0].__dict__, "keys": other}),),
+        resolver=cfg.resolver,
+        state_dir=cfg.state_dir,
+    )
+    assert reasons(asyncio.run(go(cfg)))[sid] == "untrusted_key"
+    # The client has seen version 99 before: version 1 is a rollback.
+    cfg = fed.client_config(tmp_path / "r")
+    store = FileVersionStore(tmp_path / "r" / "versions.json")
+    store.put(sid, 99, "0" * 64)
+    assert reasons(asyncio.run(go(cfg, version_stores={"vps.test": store})))[sid] == "rollback"
+    # DNS vouches for other bytes than the registry serves (a tampered TXT digest in the zone).
+    inst = fed.zone_dir / "db._openflame._tcp.vps.test"
+    text = inst.read_text()
+    real = fed.api.get(f"/v1/manifests/{sid}").headers["etag"].strip('"')
+    assert real in text
+    lines = text.splitlines()
+    soa = next(i for i, line in enumerate(lines) if " SOA " in line)
+    parts = lines[soa].split()
+    serial_at = len(parts) - 5
+    parts[serial_at] = str(int(parts[serial_at]) + 1)
+    lines[soa] = " ".join(parts)
+    inst.write_text("\n".join(lines).replace(real, "f" * 64) + "\n")
+    deadline = time.time() + 10
+    while True:
+        res = asyncio.run(go(fed.client_config(tmp_path / f"d{deadline}")))
+        if reasons(res).get(sid) == "digest_mismatch" or time.time() > deadline:
+            break
+    assert reasons(res)[sid] == "digest_mismatch"
+
+
+def test_stopping_a_node_removes_it_from_dns(federation, building, demo_maps):
+    """A node deregisters on a clean shutdown (SIGTERM): its PTR leaves DNS; its peers stay."""
+    fed = federation
+    lab, museum = building.rooms[0], building.rooms[1]
+    a = fed.add_room(lab, demo_maps["lab"])
+    b = fed.add_room(museum, demo_maps["museum"])
+    fed.wait_published(a, lab)
+    fed.wait_published(b, museum)
+    fed.procs[a].stop()
+    assert fed.wait_published(a, lab, present=False, timeout=15) < 15
+    assert fed.wait_published(b, museum, timeout=1) < 1
