@@ -45,7 +45,7 @@ def pct(xs: list[float], q: float) -> float:
 
 def bulk_insert(store: RegistryStore, org_id: int, start: int, n: int, rng: random.Random) -> None:
     now = time.time()
-    rows, cells, geog = [], [], []
+    rows, cells = [], []
     for i in range(start, start + n):
         lat, lon = LAT0 + rng.uniform(0, 0.09), LON0 + rng.uniform(0, 0.12)
         d = 0.0001
@@ -75,14 +75,18 @@ def bulk_insert(store: RegistryStore, org_id: int, start: int, n: int, rng: rand
             }
         )
         poly = f"MULTIPOLYGON((({lon} {lat},{lon + d} {lat},{lon + d} {lat + d},{lon} {lat + d},{lon} {lat})))"
-        geog.append({"id": i + 1, "wkt": f"SRID=4326;{poly}"})
         for c in covering.cover_polygon(wkt.loads(poly)).cells:
             cells.append({"service_pk": i + 1, "cell": c})
     with store.engine.begin() as conn:
         conn.execute(insert(Service), rows)
         conn.execute(insert(ServiceCell), cells)
-        if store.postgis:
-            conn.execute(text("UPDATE services SET coverage_geog = ST_GeogFromText(:wkt) WHERE id = :id"), geog)
+        if store.postgis:  # the bulk rooms are boxes: their envelope is their coverage
+            conn.execute(
+                text(
+                    "UPDATE services SET coverage_geog = ST_Multi(ST_MakeEnvelope(min_lon, min_lat, "
+                    "max_lon, max_lat, 4326))::geography WHERE coverage_geog IS NULL"
+                )
+            )
 
 
 def run_backend(name: str, url: str | None, sizes: list[int]) -> dict:
@@ -136,9 +140,10 @@ def run_backend(name: str, url: str | None, sizes: list[int]) -> dict:
             )
         out["discovery"] = growth
         t = time.perf_counter()
-        for _ in range(100):
-            c.get("/v1/discover", params={"lat": LAT0 + 0.045, "lon": LON0 + 0.06, "radius": 2000})
-        out["spatial_2km_ms"] = round((time.perf_counter() - t) * 10, 2)
+        for _ in range(10):
+            r = c.get("/v1/discover", params={"lat": LAT0 + 0.045, "lon": LON0 + 0.06, "radius": 2000})
+        out["spatial_2km_ms"] = round((time.perf_counter() - t) * 100, 2)
+        out["spatial_2km_services"] = len(r.json()["services"])
     store.close()
     dns.close()
     return out

@@ -465,12 +465,24 @@ class RegistryStore:
             return [self._view(s, r, org) for r in rows]
 
     def _views(self, s: Session, rows: list[Service]) -> list[ServiceView]:
+        """Views of many services with two extra queries in all (organizations, cell counts)."""
         org_ids = {r.org_id for r in rows}
         orgs = {o.id: o for o in s.scalars(select(Organization).where(Organization.id.in_(org_ids)))}
-        return [self._view(s, r, orgs[r.org_id]) for r in rows]
+        counts: dict[int, int] = {}
+        pks = [r.id for r in rows]
+        for i in range(0, len(pks), 500):
+            q = (
+                select(ServiceCell.service_pk, func.count())
+                .where(ServiceCell.service_pk.in_(pks[i : i + 500]))
+                .group_by(ServiceCell.service_pk)
+            )
+            counts.update({pk: int(n) for pk, n in s.execute(q)})
+        return [self._view(s, r, orgs[r.org_id], counts.get(r.id, 0)) for r in rows]
 
-    def _view(self, s: Session, svc: Service, org: Organization) -> ServiceView:
-        n = s.scalar(select(func.count()).select_from(ServiceCell).where(ServiceCell.service_pk == svc.id)) or 0
+    def _view(self, s: Session, svc: Service, org: Organization, cells: int | None = None) -> ServiceView:
+        n = cells
+        if n is None:
+            n = s.scalar(select(func.count()).select_from(ServiceCell).where(ServiceCell.service_pk == svc.id)) or 0
         return ServiceView(
             service_id=svc.service_id,
             organization=org.slug,
