@@ -50,6 +50,12 @@ class ServiceSpec(_Strict):
             raise ValueError("endpoint_url must be an absolute http(s) URL")
         if p.query or p.fragment:
             raise ValueError("endpoint_url must not have a query or fragment")
+        try:
+            port = p.port  # raises on ":abc", ":-" and out-of-range ports
+        except ValueError as e:
+            raise ValueError(f"endpoint_url has an invalid port: {e}") from e
+        if port == 0:
+            raise ValueError("endpoint_url port must be 1-65535")
         return v
 
     @property

@@ -9,6 +9,7 @@ from typing import Annotated
 from fastapi import Depends, FastAPI, Header, Query, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from openflame.protocol import covering
@@ -51,6 +52,10 @@ ERRORS = {
     409: {"model": ErrorOut},
     413: {"model": ErrorOut},
     422: {"model": ErrorOut},
+}
+MANIFEST_HEADERS = {
+    "ETag": {"description": "the manifest's SHA-256, quoted", "schema": {"type": "string"}},
+    "Cache-Control": {"description": "public, max-age up to 300 s", "schema": {"type": "string"}},
 }
 
 
@@ -132,6 +137,15 @@ def create_app(
     @app.exception_handler(RegistryError)
     async def _registry_error(_r: Request, e: RegistryError) -> JSONResponse:
         return JSONResponse(ErrorOut(error=e.code, message=e.message).model_dump(), status_code=e.status)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(_r: Request, e: StarletteHTTPException) -> JSONResponse:
+        # Starlette's own refusals (a JSON body that is not UTF-8, an unknown route or method) in the same
+        # ErrorOut shape as every other error, not FastAPI's default {"detail": ...}.
+        code = {400: "bad_request", 404: "not_found", 405: "method_not_allowed"}.get(e.status_code, "http_error")
+        return JSONResponse(
+            ErrorOut(error=code, message=str(e.detail)).model_dump(), status_code=e.status_code, headers=e.headers
+        )
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_r: Request, e: RequestValidationError) -> JSONResponse:
@@ -385,7 +399,14 @@ def create_app(
 
     @app.get(
         "/v1/manifests/{service_id}",
-        responses={200: {"content": {"application/json": {}}}, **ERRORS},
+        responses={
+            200: {"content": {"application/json": {}}, "headers": MANIFEST_HEADERS},
+            304: {
+                "description": "Not Modified: the If-None-Match ETag is the current manifest's",
+                "headers": MANIFEST_HEADERS,
+            },
+            **ERRORS,
+        },
         tags=["discovery"],
     )
     def get_manifest(service_id: str, if_none_match: Annotated[str | None, Header()] = None) -> Response:

@@ -390,6 +390,8 @@ class RegistryStore:
                 )
             except dnssd.RecordError as e:
                 raise RegistryError(422, "bad_endpoint", str(e)) from e
+            except ValueError as e:  # urllib's port parsing: 'https://h:99999/' passes ServiceSpec's URL check
+                raise RegistryError(422, "bad_endpoint", f"endpoint_url: {e}") from e
             key_pk = via_node_key_id
             if key_pk is None and node_keyid is not None:
                 nk = s.scalar(select(NodeKey).where(NodeKey.keyid == node_keyid))
