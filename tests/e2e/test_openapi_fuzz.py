@@ -416,52 +416,11 @@ def node(tmp_path_factory) -> Iterator[NodeWorld]:
 
 
 def node_contract(served: dict) -> dict:
-    """The node's OpenAPI completed with what protocol section 11 says of ``POST /v1/localize``:
-    the multipart body (``image``, ``request``), the answers (200 and 401: a LocalizationResponse;
-    4xx: ``{"detail": message}``), and ``/metrics`` as Prometheus text."""
-    import copy
+    """The node's served OpenAPI, which declares protocol section 11 (openflame.node.openapi); the
+    completion is idempotent, so it is applied again here to pin the contract the test checks."""
+    from openflame.node.openapi import complete_openapi
 
-    from openflame.protocol.localization import LocalizationRequest, LocalizationResponse
-
-    doc = copy.deepcopy(served)
-    schemas = doc.setdefault("components", {}).setdefault("schemas", {})
-    for model in (LocalizationRequest, LocalizationResponse):
-        js = model.model_json_schema(ref_template="#/components/schemas/{model}")
-        schemas.update(js.pop("$defs", {}))
-        schemas[model.__name__] = js
-    answer = {"content": {"application/json": {"schema": {"$ref": "#/components/schemas/LocalizationResponse"}}}}
-    error = {
-        "type": "object",
-        "required": ["detail"],
-        "properties": {"detail": {"type": "string", "minLength": 1}},
-    }
-    refused = {"content": {"application/json": {"schema": error}}}
-    post = doc["paths"]["/v1/localize"]["post"]
-    post["requestBody"] = {
-        "required": True,
-        "content": {
-            "multipart/form-data": {
-                "schema": {
-                    "type": "object",
-                    "required": ["image", "request"],
-                    "properties": {
-                        "image": {"type": "string", "format": "binary"},
-                        "request": {"$ref": "#/components/schemas/LocalizationRequest"},
-                    },
-                },
-                "encoding": {"request": {"contentType": "application/json"}},
-            }
-        },
-    }
-    post["responses"] = {
-        "200": {"description": "an answer (ok, out_of_coverage, failed)", **answer},
-        "401": {"description": "token mode: no or a bad token", **answer},
-        **{str(s): {"description": "refused input", **refused} for s in (400, 413, 422)},
-    }
-    doc["paths"]["/metrics"]["get"]["responses"] = {
-        "200": {"description": "Prometheus text format", "content": {"text/plain": {"schema": {"type": "string"}}}}
-    }
-    return doc
+    return complete_openapi(served)
 
 
 @pytest.fixture(scope="module")
@@ -525,14 +484,6 @@ def test_node_cases_per_operation(node: NodeWorld):
     assert {400, 413, 422} & set(node.statuses["POST /v1/localize"])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="node bug (vps-node/src/openflame/node/server.py): the served OpenAPI documents no request body for "
-    "POST /v1/localize (the multipart image + request of protocol section 11) and only a 200 with an empty schema "
-    "(it answers 422 to a POST without a body, and 400, 413 and, in token mode, 401 otherwise); GET /metrics is "
-    "documented as application/json but serves Prometheus text (text/plain; version=1.0.0; charset=utf-8)",
-)
 def test_node_served_openapi_conforms(node: NodeWorld):
     """Fuzz against the node's own served OpenAPI, all checks: its answers must be the documented ones."""
     schema = schemathesis.openapi.from_dict(node.served, config=FUZZ_CONFIG)

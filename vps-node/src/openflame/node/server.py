@@ -122,6 +122,19 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
             "registration": registrar.status() if registrar is not None else None,
         }
 
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            from fastapi.openapi.utils import get_openapi
+
+            from .openapi import complete_openapi
+
+            app.openapi_schema = complete_openapi(
+                get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+            )
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
     @app.get("/metrics")
     def metrics() -> Response:
         return Response(generate_latest(registry), media_type=CONTENT_TYPE_LATEST)
