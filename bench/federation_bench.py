@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import logging
 import statistics
@@ -142,7 +143,8 @@ def main() -> None:
     args = ap.parse_args()
     logging.getLogger("httpx").setLevel(logging.WARNING)
     b = bld.Building(SEED)
-    maps = build_maps(b, maps_cache(SEED), "sift", SEED)
+    with contextlib.redirect_stdout(sys.stderr):  # progress to stderr: stdout is the JSON
+        maps = build_maps(b, maps_cache(SEED), "sift", SEED)
     work = Path(tempfile.mkdtemp(prefix="openflame-fedbench-"))
     with LocalFederation(work / "fed", DEMO_NODE_ENV) as fed:
         for room in b.rooms:
