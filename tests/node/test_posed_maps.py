@@ -26,63 +26,18 @@ from openflame.node.localizer import Localizer
 from openflame.protocol.localization import LocalizationRequest
 from openflame.protocol.pose import RigidPose, geodetic_to_ecef
 
+from . import scenes
 from .conftest import SACRE, SHARED, need, rotation_error_deg
 
 W, H, F = 640, 480, 500.0
-ROOM = (6.0, 3.0, 5.0)  # x (width), y (height, y down: floor at y = +1.5), z (depth) in metres
-
-
-def _planes():
-    """(origin, u-axis, v-axis) of each textured face; u, v span the face (metres)."""
-    X, Y, Z = (s / 2 for s in ROOM)
-    return [
-        (np.array([-X, -Y, Z]), np.array([2 * X, 0, 0]), np.array([0, 2 * Y, 0])),  # far wall z = +Z
-        (np.array([X, -Y, -Z]), np.array([-2 * X, 0, 0]), np.array([0, 2 * Y, 0])),  # near wall
-        (np.array([-X, -Y, -Z]), np.array([0, 0, 2 * Z]), np.array([0, 2 * Y, 0])),  # left wall x = -X
-        (np.array([X, -Y, Z]), np.array([0, 0, -2 * Z]), np.array([0, 2 * Y, 0])),  # right wall
-        (np.array([-X, Y, Z]), np.array([2 * X, 0, 0]), np.array([0, 0, -2 * Z])),  # floor y = +Y
-        (np.array([-X, -Y, -Z]), np.array([2 * X, 0, 0]), np.array([0, 0, 2 * Z])),  # ceiling
-    ]
 
 
 def render(R_cw: np.ndarray, t_cw: np.ndarray, textures) -> np.ndarray:
-    """Ray-cast the room: nearest face hit per pixel, texture sampled bilinearly (exact geometry)."""
-    K_inv = np.linalg.inv(np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1]]))
-    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
-    rays = (R_cw.T @ (K_inv @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)]))).T  # world directions
-    c = -R_cw.T @ t_cw
-    best = np.full(u.size, np.inf)
-    out = np.zeros((u.size, 3), np.float32)
-    for (o, a, b), tex in zip(_planes(), textures, strict=True):
-        n = np.cross(a, b)
-        denom = rays @ n
-        with np.errstate(divide="ignore", invalid="ignore"):
-            lam = ((o - c) @ n) / denom
-        p = c + lam[:, None] * rays - o
-        s, t = p @ a / (a @ a), p @ b / (b @ b)
-        hit = (lam > 0) & (lam < best) & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
-        th, tw = tex.shape[:2]
-        x, y = s[hit] * (tw - 1), t[hit] * (th - 1)
-        x0, y0 = np.minimum(x.astype(int), tw - 2), np.minimum(y.astype(int), th - 2)
-        ax, ay = (x - x0)[:, None], (y - y0)[:, None]
-        out[hit] = (
-            tex[y0, x0] * (1 - ax) * (1 - ay)
-            + tex[y0, x0 + 1] * ax * (1 - ay)
-            + tex[y0 + 1, x0] * (1 - ax) * ay
-            + tex[y0 + 1, x0 + 1] * ax * ay
-        )
-        best[hit] = lam[hit]
-    return out.reshape(H, W, 3).clip(0, 255).astype(np.uint8)
+    """Ray-cast the room (the shared scene renderer of tests/node/scenes.py, same room)."""
+    return scenes.render(R_cw, t_cw, scenes.room_planes(), textures)
 
 
-def look_at(centre, target):
-    z = np.asarray(target, float) - centre
-    z /= np.linalg.norm(z)
-    x = np.cross([0, 1, 0], z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R_cw = np.stack([x, y, z])
-    return R_cw, -R_cw @ centre
+look_at = scenes.look_at
 
 
 def write_kapture(root, views):
