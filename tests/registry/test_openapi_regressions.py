@@ -80,7 +80,27 @@ def test_endpoint_with_a_bad_port_is_refused_not_a_500(client, store, dns_server
     key = enroll(client, h)
     body = spec("room", "cmu.edu", endpoint_url=url)
     r = client.put("/v1/org/services/room", json=body, headers=h, params={"node_keyid": key.keyid})
-    assert r.status_code == 422 and r.json()["error"] == "bad_endpoint" and "port" in r.json()["message"].lower()
-    r, _ = node_request(client, key, settings.apex, "register", "room", body)
-    assert r.status_code == 422 and r.json()["error"] == "bad_endpoint", r.text
+    # The protocol's ServiceSpec now refuses such URLs itself, so the request fails validation.
+    assert r.status_code == 422 and r.json()["error"] == "invalid" and "port" in r.json()["message"].lower()
+    # The same spec in a signed node request (signed by hand: the SDK would refuse to build it).
+    import secrets
+    from datetime import UTC, datetime
+
+    from openflame.protocol.canonical import canonical_bytes
+    from openflame.protocol.timefmt import format_time
+
+    signed = {
+        "_type": "openflame/node-request",
+        "action": "register",
+        "registry": settings.apex,
+        "service_id": "room",
+        "timestamp": format_time(datetime.now(UTC)),
+        "nonce": secrets.token_urlsafe(18),
+        "service": body,
+    }
+    doc = canonical_bytes(
+        {"signed": signed, "signatures": [{"keyid": key.keyid, "sig": key.sign(canonical_bytes(signed)).hex()}]}
+    )
+    r, _ = node_request(client, key, settings.apex, "register", "room", document=doc)
+    assert r.status_code == 422 and r.json()["error"] == "invalid" and "port" in r.json()["message"].lower(), r.text
     assert client.get("/v1/org/services/room", headers=h).status_code == 404
