@@ -45,20 +45,7 @@ class PostgisCluster:
             pw = pwd.getpwnam(self.user)
             os.chown(self.dir, pw.pw_uid, pw.pw_gid)
         self._run("initdb", "-D", str(self.dir / "data"), "-A", "trust", "-U", "postgres", "--no-sync")
-        self._run(
-            "pg_ctl",
-            "-D",
-            str(self.dir / "data"),
-            "-l",
-            str(self.dir / "log"),
-            "-w",
-            "-t",
-            "60",
-            "-o",
-            f"-p {self.port} -k {self.dir} -c listen_addresses=127.0.0.1 -c fsync=off "
-            "-c synchronous_commit=off -c full_page_writes=off",
-            "start",
-        )
+        self._pg_ctl("start")
         self._counter = itertools.count()
 
     def _run(self, tool: str, *args: str) -> None:
@@ -91,23 +78,18 @@ class PostgisCluster:
         self.psql(f"CREATE DATABASE {name}")
         return f"postgresql+pg8000://postgres@127.0.0.1:{self.port}/{name}"
 
-    def restart(self) -> None:
-        # -l: the new postmaster must not inherit our pipes, or the call would wait for it to exit.
-        self._run(
-            "pg_ctl",
-            "-D",
-            str(self.dir / "data"),
-            "-l",
-            str(self.dir / "log"),
-            "-w",
-            "-t",
-            "60",
-            "-m",
-            "fast",
-            "restart",
-            "-o",
-            f"-p {self.port} -k {self.dir} -c listen_addresses=127.0.0.1 -c fsync=off",
+    def _pg_ctl(self, *action: str) -> None:
+        # -l: the postmaster must not inherit our pipes, or the call would wait for it to exit.
+        opts = (
+            f"-p {self.port} -k {self.dir} -c listen_addresses=127.0.0.1 -c fsync=off "
+            "-c synchronous_commit=off -c full_page_writes=off"
         )
+        self._run(
+            "pg_ctl", "-D", str(self.dir / "data"), "-l", str(self.dir / "log"), "-w", "-t", "60", "-o", opts, *action
+        )
+
+    def restart(self) -> None:
+        self._pg_ctl("-m", "fast", "restart")
 
     def stop(self) -> None:
         try:
