@@ -29,8 +29,6 @@ import httpx
 import numpy as np
 
 from openflame.client.discovery import Discoverer
-from openflame.client.policy import Policy
-from openflame.client.session import Session
 from openflame.demo import building as bld
 from openflame.demo.federation import DEMO_NODE_ENV, LocalFederation, Walker, build_maps, geo_of, maps_cache
 
@@ -82,16 +80,7 @@ async def discovery_cache(fed: LocalFederation, room: bld.Room, work: Path) -> d
 async def cycles(fed: LocalFederation, walker: Walker, n: int, work: Path) -> dict:
     rows = []
     async with httpx.AsyncClient() as http, Discoverer(fed.client_config(work / "walk"), http=http) as d:
-        s = Session(
-            d,
-            http,
-            walker.next_frame,
-            policy=Policy(max_services_per_cycle=3),
-            period_s=0.0,
-            timeout_s=20.0,
-            concurrency=3,
-            endpoint_for=fed.endpoint_for,
-        )
+        s = fed.session(d, http, walker.next_frame)
         sel, sti = s.selector, s.stitcher
         timers = {"select": 0.0, "stitch": 0.0}
 

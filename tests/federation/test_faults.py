@@ -30,16 +30,7 @@ def lab_walker(building) -> Walker:
 
 
 def session(fed, disc, http, walker, **kw) -> Session:
-    return Session(
-        disc,
-        http,
-        walker.next_frame,
-        period_s=0.0,
-        timeout_s=kw.pop("timeout_s", 20.0),
-        concurrency=3,
-        endpoint_for=fed.endpoint_for,
-        **kw,
-    )
+    return fed.session(disc, http, walker.next_frame, **kw)
 
 
 async def steps(s: Session, n: int) -> list:

@@ -178,8 +178,9 @@ class Building:
             if not front.any() or np.dot(c - q.origin, q.normal) <= 0:
                 continue
             lam = np.where(front, ((q.origin - c) @ q.normal) / np.where(front, denom, -1.0), np.inf)
-            p = c + lam[:, None] * rays - q.origin
-            s, t = p @ q.a / (q.a @ q.a), p @ q.b / (q.b @ q.b)
+            with np.errstate(invalid="ignore"):  # rays that miss the plane carry inf; `hit` drops them
+                p = c + lam[:, None] * rays - q.origin
+                s, t = p @ q.a / (q.a @ q.a), p @ q.b / (q.b @ q.b)
             hit = front & (lam > 0) & (lam < best) & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
             if not hit.any():
                 continue

@@ -258,9 +258,7 @@ def rot_err_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
 
 async def _client(fed: LocalFederation, walker: Walker, cycles: int, out: dict) -> None:
     from openflame.client.discovery import Discoverer
-    from openflame.client.policy import Policy
     from openflame.client.selector import QuarantineRule, Selector
-    from openflame.client.session import Session
 
     # A fresh registry signs with a fresh key from version 1: a client state from an earlier run
     # would (rightly) see that as a rollback, so the demo's client starts with no history.
@@ -272,19 +270,9 @@ async def _client(fed: LocalFederation, walker: Walker, cycles: int, out: dict) 
     svc_room = {f"{ORGS[r][0]}-{r}": r for r in rooms}
     rows: list[dict] = []
     async with httpx.AsyncClient() as http, Discoverer(cfg, http=http) as disc:
-        session = Session(
-            disc,
-            http,
-            walker.next_frame,
-            policy=Policy(max_services_per_cycle=3),
-            period_s=0.0,
-            timeout_s=20.0,
-            concurrency=3,
-            endpoint_for=fed.endpoint_for,
-            # An honest node can be wrong once (a glimpse through a door): quarantine takes two
-            # disagreeing windows in a row here.
-            selector=Selector(quarantine=QuarantineRule(strikes=2)),
-        )
+        # An honest node can be wrong once (a glimpse through a door): quarantine takes two
+        # disagreeing windows in a row here.
+        session = fed.session(disc, http, walker.next_frame, selector=Selector(quarantine=QuarantineRule(strikes=2)))
         switches, last = [], None
         for _ in range(cycles):
             t0 = time.perf_counter()
@@ -646,6 +634,21 @@ class LocalFederation:
         return ClientConfig(
             registries=(pin,), resolver=ResolverConfig(("127.0.0.1",), self.dns_port, 2.0), state_dir=state_dir
         )
+
+    def session(self, discoverer, http: httpx.AsyncClient, next_frame, **overrides: Any):
+        """A client session on this federation: cycles back to back (no 1 s period), frames sent
+        to the nodes' addresses as the federation's DNS resolves them; ``overrides`` win."""
+        from openflame.client.policy import Policy
+        from openflame.client.session import Session
+
+        kw: dict[str, Any] = {
+            "policy": Policy(max_services_per_cycle=3),
+            "period_s": 0.0,
+            "timeout_s": 20.0,
+            "concurrency": 3,
+            "endpoint_for": self.endpoint_for,
+        }
+        return Session(discoverer, http, next_frame, **{**kw, **overrides})
 
     def endpoint_for(self, svc) -> str:
         """Resolve the node's host through the federation's DNS, as a phone would."""
