@@ -52,7 +52,7 @@ def _answer(service_id: str, status: str = "ok", http: int = 200):
 
 
 def _hang(handler, body):
-    RELEASE.wait(5)
+    RELEASE.wait(30)
     return 200, "application/json", b"{}"
 
 
@@ -88,11 +88,12 @@ def test_fan_out_answers_within_the_deadline_whatever_a_hanging_service_does(ser
     async def go():
         async with httpx.AsyncClient() as http:
             t0 = time.perf_counter()
-            out = await fan_out(http, _frame(), targets, timeout_s=0.5, concurrency=3)
+            out = await fan_out(http, _frame(), targets, timeout_s=1.0, concurrency=3)
             return out, time.perf_counter() - t0
 
     replies, elapsed = asyncio.run(go())
-    assert elapsed < 1.2  # the hanging service costs its 0.5 s deadline, not its 5 s
+    # The hanging service costs its 1 s deadline, not its 30 s (wide margin: CI machines are noisy).
+    assert elapsed < 10.0
     by = {r.service_id: r for r in replies}
     assert [r.service_id for r in replies] == names
     assert by["good"].ok

@@ -26,8 +26,11 @@ from .test_discovery import APEX, LAT, LON, REG, _manifest, _room
 
 
 def test_session_selects_the_honest_service_quarantines_the_liar_and_emits_poses(tmp_path) -> None:
-    rng = np.random.default_rng(11)
-    sim = SimFederation(rng, n_rooms=1)
+    _run_session(tmp_path, 11)
+
+
+def _run_session(tmp_path, seed: int) -> None:
+    sim = SimFederation(np.random.default_rng(seed), n_rooms=1)
     poses, rooms = sim.walk([(0, 12)])
     vio = sim.vio(poses)
     models = {"room-0": sim.services["room-0"], "malicious": sim.services["malicious"]}
@@ -42,6 +45,9 @@ def test_session_selects_the_honest_service_quarantines_the_liar_and_emits_poses
             }
             k = int(parts["image"].decode().split("-")[1])
             req = json.loads(parts["request"])
+            # One generator per (service, frame): the answers do not depend on the order in
+            # which the server's threads happen to serve the two concurrent requests.
+            rng = np.random.default_rng([seed, k, sorted(models).index(sid)])
             C, conf = models[sid].answer(rng, poses[k], rooms[k])
             resp = LocalizationResponse(
                 status="ok", service_id=sid, request_id=req["request_id"], timestamp=req["timestamp"],
@@ -86,9 +92,10 @@ def test_session_selects_the_honest_service_quarantines_the_liar_and_emits_poses
     events: list[str] = []
 
     async def go():
+        # A generous timeout: a slow CI machine must not turn answers into timeouts.
         async with httpx.AsyncClient() as client, Discoverer(cfg, http=client) as d:
             s = Session(
-                d, client, next_frame, policy=Policy(max_services_per_cycle=2), period_s=0.0, timeout_s=2.0,
+                d, client, next_frame, policy=Policy(max_services_per_cycle=2), period_s=0.0, timeout_s=10.0,
                 endpoint_for=lambda svc: f"{http.url}/{svc.service_id}/",  # *.example.test does not resolve here
             )  # fmt: skip
             s.on("*", lambda e: events.append(e.kind))
