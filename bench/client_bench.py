@@ -4,7 +4,7 @@ One cycle: every service gets one answer; the selector scores all of them (Umeya
 window) and picks the best; the stitcher updates every service's map-from-VIO (robust rotation
 and translation averaging over the window) and the transform from the best service to each other
 one. Paper (phone): selector 1.43 ms, stitcher 0.03 ms. Prints one JSON object and a summary line.
-Discovery latency against local CoreDNS is not measured here yet (the DNS part is being built).
+Discovery latency and query count against local CoreDNS (cold, warm) are in federation_bench.py.
 """
 
 from __future__ import annotations

@@ -73,6 +73,21 @@ def test_eval_cli_writes_figures_and_json(tmp_path: Path) -> None:
     assert res.exit_code == 2 and "cannot read" in res.output
 
 
+def test_eval_drift_choice_is_fitted_from_the_named_trajectory(tmp_path: Path) -> None:
+    runner = CliRunner()
+    res = runner.invoke(app, ["eval", "stitching", "--trials", "2", "--drift", "fr2_desk", "--out", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    drift = json.loads((tmp_path / "stitching.json").read_text())["config"]["drift"]
+    assert drift["source"].endswith("fr2_desk_ORB.txt") and 0.0 < drift["rot_rate_deg_per_sqrt_s"] < 0.5
+    res = runner.invoke(app, ["eval", "stitching", "--trials", "2", "--drift", "none", "--out", str(tmp_path)])
+    assert (
+        res.exit_code == 0
+        and json.loads((tmp_path / "stitching.json").read_text())["config"]["drift"]["source"] == "none"
+    )
+    res = runner.invoke(app, ["eval", "selector", "--trials", "2", "--drift", "imu", "--out", str(tmp_path)])
+    assert res.exit_code == 2 and "--drift must be one of" in res.output
+
+
 def test_sim_config_is_honoured() -> None:
     r = run_stitching(3, seed=1, after=1, cfg=SimConfig(vps_sigma_t=0.0, vps_sigma_r_deg=0.0))
     assert r["config"]["vps_sigma_r_deg"] == 0.0

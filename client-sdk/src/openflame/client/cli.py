@@ -80,21 +80,38 @@ def _write(out: Path, name: str, result: dict) -> None:
     typer.echo(json.dumps(clean))
 
 
-def _cfg(vps_sigma_t: float, vps_sigma_r: float, drift_from_shared: bool):
+#: Drift profiles ``--drift`` can fit: (ground truth, estimate) in ``shared/data/trajectories``.
+DRIFT_SOURCES = {
+    "v102": ("V102_groundtruth.csv", "V102.txt"),  # VIO on a micro aerial vehicle (EuRoC)
+    "fr2_desk": ("fr2_desk_groundtruth.txt", "fr2_desk_ORB.txt"),  # hand-held RGB-D camera, ORB-SLAM
+    "fr1_xyz": ("freiburg1_xyz-groundtruth.txt", "freiburg1_xyz-rgbdslam.txt"),  # hand-held, RGBD-SLAM
+}
+
+
+def _cfg(vps_sigma_t: float, vps_sigma_r: float, drift_name: str = "v102"):
     from .evaluation import SimConfig
-    from .simulator import DEFAULT_DRIFT, fit_drift_profile
+    from .simulator import DEFAULT_DRIFT, DriftProfile, fit_drift_profile
     from .trajectory import read_trajectory
 
+    if drift_name == "none":
+        return SimConfig(vps_sigma_t, vps_sigma_r, DriftProfile(0.0, 0.0, 0.0, 0.0, "none"))
+    if drift_name not in DRIFT_SOURCES:
+        _fail(f"--drift must be one of {', '.join([*DRIFT_SOURCES, 'none'])}, got {drift_name!r}")
     drift = DEFAULT_DRIFT
     root = Path(os.environ.get("OPENFLAME_SHARED", Path(__file__).resolve().parents[4].parent / "shared"))
     shared = root / "data" / "trajectories"
-    if drift_from_shared and (shared / "V102.txt").exists():
-        drift = fit_drift_profile(
-            read_trajectory(shared / "V102_groundtruth.csv"),
-            read_trajectory(shared / "V102.txt"),
-            source=str(shared / "V102.txt"),
-        )
+    gt, est = (shared / f for f in DRIFT_SOURCES[drift_name])
+    if gt.exists() and est.exists():
+        drift = fit_drift_profile(read_trajectory(gt), read_trajectory(est), source=str(est))
+    elif drift_name != "v102":
+        _fail(f"--drift {drift_name} needs {gt} and {est} (set OPENFLAME_SHARED to the shared folder)")
     return SimConfig(vps_sigma_t, vps_sigma_r, drift)
+
+
+_DRIFT_HELP = (
+    "VIO drift model, fitted to a shared real trajectory against its ground truth: "
+    "v102 (EuRoC VIO, the default), fr2_desk, fr1_xyz (hand-held SLAM), or none"
+)
 
 
 @eval_app.command("stitching")
@@ -104,12 +121,13 @@ def eval_stitching(
     out: Path = typer.Option(Path("out/eval"), help="folder for stitching.json and stitching.png"),
     vps_sigma_t: float = typer.Option(0.05, help="VPS position noise per axis, m"),
     vps_sigma_r: float = typer.Option(1.0, help="VPS rotation noise per axis, degrees"),
+    drift: str = typer.Option("v102", help=_DRIFT_HELP),
 ) -> None:
     """Stitching error vs number of localizations in the new map (paper Fig.: stitching)."""
     from .evaluation import run_stitching
     from .plots import plot_stitching
 
-    r = run_stitching(trials, seed, cfg=_cfg(vps_sigma_t, vps_sigma_r, True))
+    r = run_stitching(trials, seed, cfg=_cfg(vps_sigma_t, vps_sigma_r, drift))
     plot_stitching(r, out / "stitching.png")
     _write(out, "stitching", r)
 
@@ -121,12 +139,13 @@ def eval_selector(
     out: Path = typer.Option(Path("out/eval"), help="folder for selector.json and selector.png"),
     vps_sigma_t: float = typer.Option(0.05),
     vps_sigma_r: float = typer.Option(1.0),
+    drift: str = typer.Option("v102", help=_DRIFT_HELP),
 ) -> None:
     """The correct service's mean rank vs localization cycles (paper Fig.: selector)."""
     from .evaluation import run_selector
     from .plots import plot_selector
 
-    r = run_selector(trials, seed, cfg=_cfg(vps_sigma_t, vps_sigma_r, True))
+    r = run_selector(trials, seed, cfg=_cfg(vps_sigma_t, vps_sigma_r, drift))
     plot_selector(r, out / "selector.png")
     _write(out, "selector", r)
 

@@ -43,7 +43,7 @@ class _Obs:
 class Stitcher:
     """Per-service map-from-VIO transforms and pairwise map-to-map transforms."""
 
-    def __init__(self, window: int = 30, *, half_life: float = 10.0, min_scale_spread_m: float = 0.2) -> None:
+    def __init__(self, window: int = 30, *, half_life: float = 3.0, min_scale_spread_m: float = 0.2) -> None:
         if window < 1:
             raise ValueError("window must be >= 1")
         self.window = window
