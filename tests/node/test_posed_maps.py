@@ -96,11 +96,42 @@ def test_synthetic_room_metric_accuracy(room):
     assert np.isfinite(t_err).sum() >= len(t_err) - 1
 
 
-@pytest.mark.xfail(
-    reason="known gap: re-triangulating maupertuis keeps only 3-12 points from 365 verified matches (cause not found)",
-    strict=True,
-)
+def test_pose_verification_keeps_the_matches_the_known_poses_explain(tmp_path):
+    """Two posed cameras, 60 true matches and 40 wrong ones: the true ones are kept, not the wrong."""
+    from openflame.node.reconstruction import verify_with_poses
+
+    rng = np.random.default_rng(3)
+    X = rng.uniform([-2, -1, 4], [2, 1, 8], size=(100, 3))
+    cams = {"a.png": pycolmap.Rigid3d(), "b.png": pycolmap.Rigid3d(pycolmap.Rotation3d([0, 0.1, 0]), [-1.0, 0, 0])}
+    rec = pycolmap.Reconstruction()
+    kps = {}
+    with pycolmap.Database.open(tmp_path / "db.db") as db:
+        for i, (name, T) in enumerate(cams.items(), start=1):
+            cam = pycolmap.Camera(camera_id=i, model="PINHOLE", width=W, height=H, params=[F, F, W / 2, H / 2])
+            rec.add_camera_with_trivial_rig(cam)
+            rec.add_image_with_trivial_frame(pycolmap.Image(name=name, camera_id=i, image_id=i), T)
+            Xc = X @ T.rotation.matrix().T + T.translation
+            kps[name] = (Xc[:, :2] / Xc[:, 2:] * F + [W / 2, H / 2]).astype(np.float32)
+            db.write_camera(cam, use_camera_id=True)
+            db.write_rig(rec.rig(i), use_rig_id=True)
+            db.write_frame(rec.frame(i), use_frame_id=True)
+            db.write_image(rec.image(i), use_image_id=True)
+            db.write_keypoints(i, kps[name])
+        idx = np.arange(100)
+        wrong = np.roll(idx[60:], 7)  # every one of the 40 paired with another point
+        db.write_matches(1, 2, np.stack([idx, np.r_[idx[:60], wrong]], axis=1).astype(np.uint32))
+    kept = verify_with_poses(tmp_path / "db.db", rec, [("a.png", "b.png")], max_error_px=2.0)
+    with pycolmap.Database.open(tmp_path / "db.db") as db:
+        inl = db.read_two_view_geometry(1, 2).inlier_matches
+    true = inl[:, 0] == inl[:, 1]
+    assert kept == {("a.png", "b.png"): len(inl)}
+    assert true.sum() == 60  # every true match kept
+    assert (~true).sum() <= 3  # a wrong match survives only if it happens to lie on its epipolar line
+
+
 def test_colmap_import_localizes_held_out_view(tmp_path):
+    """The imported model's poses are kept; matches are checked against them (not RANSAC) and
+    two-view tracks are triangulated: with 3 map images most tracks are two-view."""
     model = need(SHARED / "data" / "kapture" / "maupertuis" / "colmap")
     ref = pycolmap.Reconstruction(str(model / "reconstruction"))
     by_name = {img.name: img for img in ref.images.values()}

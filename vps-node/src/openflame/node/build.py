@@ -92,7 +92,10 @@ def build(
     pairs = [p for p in pairs if p[0] in keep and p[1] in keep]
     db = sfm_dir / "database.db"
     skeleton = reconstruction.create_database(db, names, fdir, mpath, cameras, poses)
-    reconstruction.verify(db, pairs, sfm_dir, seed)
+    if poses:
+        reconstruction.verify_with_poses(db, skeleton, pairs)
+    else:
+        reconstruction.verify(db, pairs, sfm_dir, seed)
     if poses:
         rec = reconstruction.triangulate(skeleton, db, image_dir, sfm_dir / "model", seed)
         metric = bool(metric) if metric is not None else True

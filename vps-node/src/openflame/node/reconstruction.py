@@ -88,6 +88,51 @@ def verify(db_path: Path, pairs: list[tuple[str, str]], work_dir: Path, seed: in
     pycolmap.verify_matches(db_path, pairs_txt, opts)
 
 
+def verify_with_poses(
+    db_path: Path, skeleton: pycolmap.Reconstruction, pairs: list[tuple[str, str]], max_error_px: float = 4.0
+) -> dict[tuple[str, str], int]:
+    """Keep the raw matches that agree with the known poses (hloc's verification for triangulation).
+
+    With poses known, the epipolar geometry of every pair is known too: a match is kept when
+    both points lie within ``max_error_px`` of the other's epipolar line (measured in normalised
+    camera coordinates, scaled by each camera's focal length). No RANSAC model is estimated, so
+    a pair with few correct matches among many wrong ones (wide baselines, strong rotation) keeps
+    its correct ones instead of losing them to a wrong homography. Returns inliers per pair.
+    """
+    by_name = {img.name: img for img in skeleton.images.values()}
+    kept: dict[tuple[str, str], int] = {}
+    with pycolmap.Database.open(db_path) as db:
+        for a, b in pairs:
+            ia, ib = by_name[a], by_name[b]
+            if not db.exists_matches(ia.image_id, ib.image_id):
+                continue
+            m = db.read_matches(ia.image_id, ib.image_id)
+            if len(m) == 0:
+                continue
+            ca, cb = skeleton.cameras[ia.camera_id], skeleton.cameras[ib.camera_id]
+            xa = ca.cam_from_img(db.read_keypoints(ia.image_id)[m[:, 0], :2].astype(np.float64))
+            xb = cb.cam_from_img(db.read_keypoints(ib.image_id)[m[:, 1], :2].astype(np.float64))
+            b_from_a = ib.cam_from_world() * ia.cam_from_world().inverse()
+            t = np.asarray(b_from_a.translation)
+            E = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ b_from_a.rotation.matrix()
+            ha, hb = np.c_[xa, np.ones(len(m))], np.c_[xb, np.ones(len(m))]
+            la, lb = ha @ E.T, hb @ E  # epipolar lines in b (of a's points) and in a (of b's points)
+            res = np.abs(np.sum(hb * la, axis=1))
+            d_b = res / np.maximum(np.hypot(la[:, 0], la[:, 1]), 1e-12)
+            d_a = res / np.maximum(np.hypot(lb[:, 0], lb[:, 1]), 1e-12)
+            fa = 0.5 * (ca.focal_length_x + ca.focal_length_y)
+            fb = 0.5 * (cb.focal_length_x + cb.focal_length_y)
+            ok = (d_a * fa <= max_error_px) & (d_b * fb <= max_error_px)
+            tvg = pycolmap.TwoViewGeometry()
+            tvg.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+            tvg.inlier_matches = np.ascontiguousarray(m[ok], dtype=np.uint32)
+            tvg.E, tvg.cam2_from_cam1 = E, b_from_a
+            db.write_two_view_geometry(ia.image_id, ib.image_id, tvg)
+            kept[(a, b)] = int(ok.sum())
+    log.info("pose-verified matches: %d pairs, %d inliers", len(kept), sum(kept.values()))
+    return kept
+
+
 def _pipeline_options(seed: int, threads: int) -> pycolmap.IncrementalPipelineOptions:
     opts = pycolmap.IncrementalPipelineOptions()
     opts.random_seed = seed
@@ -117,6 +162,9 @@ def triangulate(
     """3D points from the known poses and intrinsics of ``skeleton`` (kept fixed: metric scale is kept)."""
     pycolmap.set_random_seed(seed)
     out_dir.mkdir(parents=True, exist_ok=True)
-    return pycolmap.triangulate_points(
-        skeleton, db_path, image_dir, out_dir, options=_pipeline_options(seed, threads), refine_intrinsics=False
-    )
+    opts = _pipeline_options(seed, threads)
+    # COLMAP's mapper skips tracks seen in only two images (it cannot trust them while poses are
+    # still being estimated). With known poses a two-view point is as good as its two rays, and
+    # small or wide-baseline captures (maupertuis: 3 images) have little else.
+    opts.triangulation.ignore_two_view_tracks = False
+    return pycolmap.triangulate_points(skeleton, db_path, image_dir, out_dir, options=opts, refine_intrinsics=False)
