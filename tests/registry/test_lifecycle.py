@@ -159,3 +159,27 @@ def test_rotation_keeps_old_manifests_verifiable_in_overlap(client, store, setti
     except ManifestRejected as e:
         assert e.reason == "untrusted_key"
     assert ManifestVerifier(keyset, clock=lambda: later).verify(new_doc).manifest.version == 2
+
+
+def test_discovery_is_bounded_and_says_when_it_cut(client, store, settings, dns_server):
+    h = make_org(client, admin(store), "cmu")
+    prove_domain_dns(client, h, dns_server, "cs.cmu.edu")
+    key = enroll(client, h)
+    names = [f"lab-{c}" for c in "edcba"]
+    for i, sid in enumerate(names):
+        r, _ = node_request(
+            client, key, settings.apex, "register", sid, spec(sid, "cs.cmu.edu", lon=-79.9436 + i * 1e-5)
+        )
+        assert r.status_code == 200, r.text
+    here = {"lat": 40.4433, "lon": -79.9436}
+    for radius, method in ((20, "cells"), (5000, "spatial")):
+        full = client.get("/v1/discover", params={**here, "radius": radius}).json()
+        assert full["method"] == method and not full["truncated"]
+        assert [s["service_id"] for s in full["services"]] == sorted(names)
+        cut = client.get("/v1/discover", params={**here, "radius": radius, "limit": 2}).json()
+        assert cut["truncated"] and [s["service_id"] for s in cut["services"]] == ["lab-a", "lab-b"]
+        exact = client.get("/v1/discover", params={**here, "radius": radius, "limit": 5}).json()
+        assert not exact["truncated"] and len(exact["services"]) == 5
+    for bad in (0, 1001, "many"):
+        r = client.get("/v1/discover", params={**here, "limit": bad})
+        assert r.status_code == 422 and "limit" in r.text

@@ -356,6 +356,8 @@ class Discoverer:
         except (httpx.HTTPError, ValueError, KeyError, TypeError) as e:
             res.notes.append(f"{pin.apex}: HTTP discovery failed: {e}")
             return False
+        if body.get("truncated"):
+            res.notes.append(f"{pin.apex}: HTTP discovery listed only the first {len(rows)} services (truncated)")
         entries = []
         for row in rows:
             try:

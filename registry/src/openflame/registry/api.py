@@ -44,6 +44,10 @@ from .settings import RegistrySettings
 from .store import Principal, RegistryError, RegistryStore, ServiceView, hash_secret
 
 log = logging.getLogger("openflame.registry")
+#: HTTP discovery answers at most this many services per request (``limit``, default below).
+MAX_DISCOVERY_LIMIT = 1000
+DEFAULT_DISCOVERY_LIMIT = 200
+
 ERRORS = {
     400: {"model": ErrorOut},
     401: {"model": ErrorOut},
@@ -426,16 +430,22 @@ def create_app(
         lat: Annotated[float, Query(ge=-90, le=90)],
         lon: Annotated[float, Query(ge=-180, le=180)],
         radius: Annotated[float, Query(ge=0, le=100_000, description="accuracy radius, metres")] = 30.0,
+        limit: Annotated[
+            int, Query(ge=1, le=MAX_DISCOVERY_LIMIT, description="most services returned (by service id)")
+        ] = DEFAULT_DISCOVERY_LIMIT,
     ) -> DiscoveryOut:
         try:
             plan = covering.query_cells(lat, lon, radius, settings.precision, settings.max_query_cells)
-            views, method, n = store.discover_cells(plan.all_cells), "cells", len(plan)
+            views, method, n = store.discover_cells(plan.all_cells, limit), "cells", len(plan)
         except covering.QueryTooLarge:
-            views, method, n = store.discover_near(lat, lon, radius), "spatial", 0
+            views, method, n = store.discover_near(lat, lon, radius, limit), "spatial", 0
+        truncated = len(views) > limit
+        views = views[:limit]
         return DiscoveryOut(
             method=method,
             precision=settings.precision,
             query_cells=n,
+            truncated=truncated,
             services=[
                 DiscoveredService(
                     service_id=v.service_id,

@@ -108,6 +108,9 @@ class DiscoveryOut(BaseModel):
     )
     precision: int
     query_cells: int
+    truncated: bool = Field(
+        False, description="more services matched than `limit`; the first `limit` by service id are listed"
+    )
     services: list[DiscoveredService]
 
 
