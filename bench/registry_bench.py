@@ -144,6 +144,7 @@ def run_backend(name: str, url: str | None, sizes: list[int]) -> dict:
             r = c.get("/v1/discover", params={"lat": LAT0 + 0.045, "lon": LON0 + 0.06, "radius": 2000})
         out["spatial_2km_ms"] = round((time.perf_counter() - t) * 100, 2)
         out["spatial_2km_services"] = len(r.json()["services"])
+        out["spatial_2km_truncated"] = r.json()["truncated"]  # the answer is capped at `limit` (default 200)
     store.close()
     dns.close()
     return out
