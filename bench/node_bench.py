@@ -8,6 +8,7 @@ Usage: .venv/bin/python bench/node_bench.py [--repeats N]
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import sys
@@ -29,7 +30,7 @@ def main() -> None:
     args = ap.parse_args()
     from openflame.node.build import build
     from openflame.node.bundle import MapBundle
-    from openflame.node.config import NodeSettings
+    from openflame.node.config import NodeSettings, get_conf
     from openflame.node.extract_features import QueryFeaturizer
     from openflame.node.images import read_image
     from openflame.node.localizer import Localizer
@@ -52,10 +53,13 @@ def main() -> None:
 
     queries = [read_image(image_dir / n) for n in names]
     locs = {}
+    paths = {}
     for conf in ("sift", "xfeat"):
-        path = cache / conf
+        # Cached per configuration content: a changed configuration builds a new map.
+        digest = hashlib.sha256(json.dumps(get_conf(conf), sort_keys=True).encode()).hexdigest()[:12]
+        path = paths[conf] = cache / f"{conf}-{digest}"
         if not (path / "metadata.json").exists():
-            build(path, image_dir, conf, work_dir=cache / f"{conf}.work")
+            build(path, image_dir, conf, work_dir=cache / f"{conf}-{digest}.work")
         locs[conf] = Localizer(MapBundle(path), settings)
         for side in (640, 800, 1024):
             ts, ok = [], 0
@@ -86,8 +90,8 @@ def main() -> None:
         locs["xfeat"].localize(rgb, request(rgb))
         ts_loaded.append(time.perf_counter() - t)
         t = time.perf_counter()
-        b = MapBundle(cache / "xfeat")
-        Localizer(b, settings, QueryFeaturizer(b.meta.conf)).localize(rgb, request(rgb))
+        b = MapBundle(paths["xfeat"])
+        Localizer(b, settings, QueryFeaturizer(b.meta.conf, query=True)).localize(rgb, request(rgb))
         ts_reload.append(time.perf_counter() - t)
     out["reload_per_request"] = {
         "loaded_ms": round(1e3 * float(np.median(ts_loaded)), 1),

@@ -79,22 +79,10 @@ def run_folds(conf_name: str, work):
     return rows
 
 
-@pytest.mark.parametrize(
-    "conf_name",
-    [
-        "sift",
-        pytest.param(
-            "xfeat",
-            marks=pytest.mark.xfail(
-                reason="known gap: XFeat folds localize (251-2300 inliers) but 1-11 deg off; its 9-image maps are "
-                "1-7 deg off reference_sfm (1.2 px mean reprojection error, no sub-pixel keypoints)",
-                strict=True,
-            ),
-        ),
-    ],
-)
+# xfeat and xfeat-800 build the same maps; xfeat-800 extracts queries at 800 px.
+@pytest.mark.parametrize("conf_name", ["sift", "xfeat", "xfeat-800"])
 def test_leave_one_out_sacre_coeur(conf_name, tmp_path_factory):
-    if conf_name == "xfeat":
+    if conf_name.startswith("xfeat"):
         need(MODELS / "xfeat_backbone.onnx")
     work = tmp_path_factory.mktemp(f"loo-{conf_name}")
     rows = run_folds(conf_name, work)
@@ -108,10 +96,3 @@ def test_leave_one_out_sacre_coeur(conf_name, tmp_path_factory):
     if r.status == "ok":
         a, b = r.pose.position, rows[0]["pose"]["position"]
         assert np.allclose([a.x, a.y, a.z], [b["x"], b["y"], b["z"]], atol=1e-9)
-
-
-def test_xfeat_folds_all_localize(tmp_path_factory):
-    """What XFeat does reach today: every held-out image localizes, with many inliers."""
-    need(MODELS / "xfeat_backbone.onnx")
-    rows = run_folds("xfeat", tmp_path_factory.mktemp("loo-xfeat-ok"))
-    assert all(r["status"] == "ok" and r["inliers"] >= 100 for r in rows), rows

@@ -95,7 +95,8 @@ def build(
     if poses:
         reconstruction.verify_with_poses(db, skeleton, pairs)
     else:
-        reconstruction.verify(db, pairs, sfm_dir, seed)
+        # The configuration's verification threshold (COLMAP's 4 px unless it says otherwise).
+        reconstruction.verify(db, pairs, sfm_dir, seed, float(conf["features"].get("verify_max_error", 4.0)))
     if poses:
         rec = reconstruction.triangulate(skeleton, db, image_dir, sfm_dir / "model", seed)
         metric = bool(metric) if metric is not None else True

@@ -28,13 +28,31 @@ CONFS: dict[str, dict[str, Any]] = {
         "features": {"name": "sift", "resize_max": 1024, "conf": {"max_num_features": 4096}},
         "retrieval": {"name": "gem", "conf": {}},
     },
+    # XFeat. Map images: score maps averaged over 4 pixel shifts and three image scales (see
+    # extractors/xfeat.py; about 5x the single-pass time, SfM-grade keypoints). Queries: one
+    # pass (``query_conf``), as accurate against such a map in the leave-one-out test.
     "xfeat": {
-        "features": {"name": "xfeat", "resize_max": 1024, "conf": {"top_k": 4096}},
+        "features": {
+            "name": "xfeat",
+            "resize_max": 1024,
+            "conf": {"top_k": 4096, "shifts": [[4, 0], [0, 4], [4, 4]], "scales": [1.0, 0.6, 0.36]},
+            "query_conf": {"shifts": [], "scales": [1.0]},
+            # Two-view verification threshold (px): at COLMAP's 4 px, XFeat's matches of repeated
+            # structures one period off along the epipolar lines pass and bend the map by 1-5 deg.
+            "verify_max_error": 2.0,
+        },
         "retrieval": {"name": "gem", "conf": {}},
     },
-    # Faster variant for phones' uploads: 800 px long side.
+    # The same maps; queries at 800 px long side, faster for phones' uploads.
     "xfeat-800": {
-        "features": {"name": "xfeat", "resize_max": 800, "conf": {"top_k": 4096}},
+        "features": {
+            "name": "xfeat",
+            "resize_max": 1024,
+            "query_resize_max": 800,
+            "conf": {"top_k": 4096, "shifts": [[4, 0], [0, 4], [4, 4]], "scales": [1.0, 0.6, 0.36]},
+            "query_conf": {"shifts": [], "scales": [1.0]},
+            "verify_max_error": 2.0,
+        },
         "retrieval": {"name": "gem", "conf": {}},
     },
 }

@@ -31,13 +31,17 @@ class QueryFeaturizer:
     dropped here, so map building and localization mask alike.
     """
 
-    def __init__(self, conf: dict[str, Any]) -> None:
+    def __init__(self, conf: dict[str, Any], *, query: bool = False) -> None:
         self.conf = conf
         fc, rc = conf["features"], conf["retrieval"]
-        self.extractor = load_extractor(fc["name"], fc.get("conf"))
+        # A configuration may extract queries more cheaply than map images (``query_conf``
+        # overrides ``conf`` and ``query_resize_max`` overrides ``resize_max`` for queries):
+        # map keypoints want accuracy, queries want speed.
+        econf = {**(fc.get("conf") or {}), **(fc.get("query_conf") or {})} if query else fc.get("conf")
+        self.extractor = load_extractor(fc["name"], econf)
         self.retrieval = load_retrieval(rc["name"], rc.get("conf"))
         self.masker = load_masker(conf.get("masking"))
-        self.resize_max = fc.get("resize_max")
+        self.resize_max = fc.get("query_resize_max", fc.get("resize_max")) if query else fc.get("resize_max")
 
     def local_masked(self, rgb: np.ndarray) -> tuple[Features, np.ndarray, Detections | None]:
         """Kept features, the dropped keypoints [m, 2] and the detections (None without masking)."""

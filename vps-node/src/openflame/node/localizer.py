@@ -71,7 +71,7 @@ class Localizer:
     def __init__(self, bundle: MapBundle, settings: NodeSettings, featurizer: QueryFeaturizer | None = None) -> None:
         self.bundle = bundle
         self.settings = settings
-        self.featurizer = featurizer or QueryFeaturizer(bundle.meta.conf)
+        self.featurizer = featurizer or QueryFeaturizer(bundle.meta.conf, query=True)
         self.match_conf = self.featurizer.extractor.match_conf
         retrieval = self.featurizer.retrieval
         has_gate = bundle.globals is not None and retrieval is not None

@@ -80,11 +80,13 @@ def create_database(
     return rec
 
 
-def verify(db_path: Path, pairs: list[tuple[str, str]], work_dir: Path, seed: int) -> None:
+def verify(db_path: Path, pairs: list[tuple[str, str]], work_dir: Path, seed: int, max_error: float = 4.0) -> None:
+    """Two-view geometric verification; ``max_error`` is the RANSAC inlier threshold in pixels."""
     pairs_txt = work_dir / "pairs.txt"
     pairs_txt.write_text("".join(f"{a} {b}\n" for a, b in pairs), encoding="utf-8")
     opts = pycolmap.TwoViewGeometryOptions()
     opts.ransac.random_seed = seed
+    opts.ransac.max_error = max_error
     pycolmap.verify_matches(db_path, pairs_txt, opts)
 
 
