@@ -184,3 +184,15 @@ def test_berlin_geo_registration(tmp_path):
     print(f"\nberlin {name}: GeoPose {d:.2f} m from its GNSS fix; {bundle.meta.notes}")
     # The fixes' DOP is 5: the fitted camera must land within the GNSS error.
     assert d < 10.0
+
+
+def test_work_dir_features_are_not_reused_under_another_configuration(room, tmp_path):
+    """The room's work dir holds sift features: an xfeat build there is refused, nothing lost."""
+    _, _, root = room
+    work = root / "work"
+    before = sorted(p.name for p in (work / "features").iterdir())
+    kap = root / "kapture"
+    with pytest.raises(ValueError, match="another configuration"):
+        build_from_kapture(tmp_path / "map", kap, "sift-gem", work_dir=work)
+    assert sorted(p.name for p in (work / "features").iterdir()) == before
+    assert not (tmp_path / "map").exists()

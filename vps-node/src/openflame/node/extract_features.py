@@ -2,11 +2,13 @@
 
 Writes one ``<name>.npz`` per image under the output folder (keypoints in original-image
 pixels, COLMAP convention; descriptors float16; the image size), so an interrupted build resumes
-where it stopped and a re-run with the same configuration skips finished images.
+where it stopped and a re-run with the same configuration skips finished images. The folder
+records the configuration (``conf.json``); a build with another one is refused there.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -16,7 +18,7 @@ from tqdm import tqdm
 
 from .confidence import encode_thumb
 from .extractors import Features, load_extractor
-from .files import atomic_save_npz, feature_path
+from .files import atomic_save_npz, atomic_write_text, feature_path
 from .images import read_image, resize_max, to_gray
 from .masking import Detections, load_masker, points_in_boxes
 from .retrieval import load_retrieval
@@ -62,10 +64,29 @@ class QueryFeaturizer:
         return None if self.retrieval is None else self.retrieval.describe(rgb)
 
 
+CACHE_CONF = "conf.json"
+
+
+def _check_cache_conf(out_dir: Path, conf: dict[str, Any]) -> None:
+    """Features cached in ``out_dir`` are reused only under the configuration that made them."""
+    made = {k: conf.get(k) for k in ("features", "retrieval", "masking")}
+    path = out_dir / CACHE_CONF
+    if path.exists():
+        before = json.loads(path.read_text(encoding="utf-8"))
+        if before != json.loads(json.dumps(made)):
+            raise ValueError(
+                f"{out_dir} holds features made with another configuration ({json.dumps(before, sort_keys=True)}); "
+                "use a new work directory (--work-dir) or delete this one"
+            )
+    else:
+        atomic_write_text(path, json.dumps(made, indent=2, sort_keys=True) + "\n")
+
+
 def main(
     image_dir: Path, names: list[str], out_dir: Path, conf: dict[str, Any], featurizer: QueryFeaturizer | None = None
 ) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
+    _check_cache_conf(out_dir, conf)
     todo = [n for n in names if not feature_path(out_dir, n).exists()]
     if len(todo) < len(names):
         log.info("features: %d of %d images already done", len(names) - len(todo), len(names))
