@@ -99,7 +99,11 @@ def test_hanging_node_does_not_delay_the_client(federation, building, demo_maps,
     try:
 
         async def go() -> tuple[float, object]:
-            async with httpx.AsyncClient() as http, Discoverer(fed.client_config(tmp_path / "c"), http=http) as d:
+            # httpx's own timeout far away (120 s): only the session's 2 s deadline can end the wait.
+            async with (
+                httpx.AsyncClient(timeout=120.0) as http,
+                Discoverer(fed.client_config(tmp_path / "c"), http=http) as d,
+            ):
                 s = session(fed, d, http, lab_walker(building), timeout_s=2.0)
                 t0 = time.perf_counter()
                 rep = await s.step()
@@ -107,7 +111,9 @@ def test_hanging_node_does_not_delay_the_client(federation, building, demo_maps,
 
         elapsed, rep = asyncio.run(go())
         assert rep.sent_to == [sid] and not rep.replies[0].ok and rep.replies[0].error
-        assert elapsed < 2.0 + 3.0  # the timeout, plus discovery and rendering the frame
+        # The 2 s deadline plus discovery and rendering the frame, with room for a slow machine;
+        # without the deadline the step would wait for httpx's 120 s.
+        assert elapsed < 2.0 + 15.0
     finally:
         os.kill(node.pid, signal.SIGCONT)
 
