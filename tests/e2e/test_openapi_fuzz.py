@@ -291,6 +291,12 @@ def checks_for(case, steered: set[str]) -> list:
     return [c for c in CHECKS if c is not negative_data_rejection or not (negative & steered)]
 
 
+def _tally(world, case, response) -> None:
+    """Count the call per operation and per status (the coverage report at the end reads these)."""
+    world.counts[case.operation.label] += 1
+    world.statuses.setdefault(case.operation.label, Counter())[response.status_code] += 1
+
+
 REGISTRY = schemathesis.pytest.from_fixture("registry_schema")
 
 
@@ -300,8 +306,7 @@ REGISTRY = schemathesis.pytest.from_fixture("registry_schema")
 def test_registry_openapi(case, data, registry: RegistryWorld):
     checks = checks_for(case, steer_registry(registry, case, data))
     response = case.call_and_validate(base_url=registry.url, session=registry.session, checks=checks, timeout=60)
-    registry.counts[case.operation.label] += 1
-    registry.statuses.setdefault(case.operation.label, Counter())[response.status_code] += 1
+    _tally(registry, case, response)
 
 
 def test_registry_cases_per_operation(registry: RegistryWorld, registry_schema):
@@ -467,8 +472,7 @@ NODE = schemathesis.pytest.from_fixture("node_contract_schema")
 def test_node_openapi(case, data, node: NodeWorld):
     checks = checks_for(case, steer_node(node, case, data))
     response = case.call_and_validate(base_url=node.url, session=node.session, checks=checks, timeout=120)
-    node.counts[case.operation.label] += 1
-    node.statuses.setdefault(case.operation.label, Counter())[response.status_code] += 1
+    _tally(node, case, response)
     if case.operation.path == "/v1/localize" and response.status_code == 200:
         node.localize[response.json()["status"]] += 1
 
