@@ -116,3 +116,14 @@ def test_bad_org_and_domain_input(client, store, org):
     assert r.status_code == 422 and "not a DNS domain" in r.json()["message"]
     assert client.post("/v1/org/domains", json={"name": "x.org", "method": "smtp"}, headers=h).status_code == 422
     assert client.post("/v1/org/node-keys", json={"public_hex": "zz" * 32}, headers=h).status_code == 422
+    # Control characters in free text (PostgreSQL cannot store NUL at all): 422, nothing stored.
+    keys_before = client.get("/v1/org/node-keys", headers=h).json()
+    for body in ({"public_hex": "ab" * 32, "label": "lab\u0000"}, {"public_hex": "ab" * 32, "label": "a\nb"}):
+        r = client.post("/v1/org/node-keys", json=body, headers=h)
+        assert r.status_code == 422 and "label" in r.json()["message"], r.text
+    assert client.get("/v1/org/node-keys", headers=h).json() == keys_before
+    r = client.post("/v1/admin/organizations", json={"slug": "nul-org", "name": "N\u0000L"}, headers=adm)
+    assert r.status_code == 422 and "name" in r.json()["message"]
+    assert (
+        client.post("/v1/admin/organizations", json={"slug": "nul-org", "name": "Née"}, headers=adm).status_code == 201
+    )

@@ -35,13 +35,19 @@ DomainName = Annotated[
 ]
 
 
+#: Free text a person reads (organization and service names, labels): no control characters.
+#: PostgreSQL cannot store NUL at all, and control characters in a name only serve to spoof
+#: what logs and user interfaces show.
+PLAIN_TEXT_PATTERN = r"^[^\x00-\x1f\x7f]*$"
+
+
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
 class Organization(_Strict):
     domain: DomainName = Field(description="the domain the organization proved it controls")
-    name: str = Field(min_length=1, max_length=200)
+    name: str = Field(min_length=1, max_length=200, pattern=PLAIN_TEXT_PATTERN)
 
 
 class Endpoint(_Strict):

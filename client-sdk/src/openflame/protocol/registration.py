@@ -21,7 +21,16 @@ from pydantic import Field, ValidationError, field_validator
 from .canonical import CanonicalJSONError, canonical_bytes, strict_loads
 from .dnssd import SERVICE_ID_RE
 from .keys import PublicKey, SigningKey
-from .manifest import AccessPolicy, Capabilities, Coverage, MapFrame, PrivacyPolicy, Timestamp, _Strict
+from .manifest import (
+    PLAIN_TEXT_PATTERN,
+    AccessPolicy,
+    Capabilities,
+    Coverage,
+    MapFrame,
+    PrivacyPolicy,
+    Timestamp,
+    _Strict,
+)
 from .timefmt import format_time, parse_time
 
 NODE_REQUEST_TYPE = "openflame/node-request"
@@ -34,7 +43,7 @@ class ServiceSpec(_Strict):
     """A service as its organization describes it; the registry adds identity, version and times."""
 
     service_id: str = Field(pattern=SERVICE_ID_RE.pattern)
-    name: str = Field(min_length=1, max_length=200)
+    name: str = Field(min_length=1, max_length=200, pattern=PLAIN_TEXT_PATTERN)
     endpoint_url: str = Field(max_length=2000, description="base URL of the localization API")
     coverage: Coverage
     map: MapFrame

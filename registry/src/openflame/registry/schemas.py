@@ -7,6 +7,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from openflame.protocol.keys import PublicKey
+from openflame.protocol.manifest import PLAIN_TEXT_PATTERN
 
 
 class _In(BaseModel):
@@ -15,7 +16,7 @@ class _In(BaseModel):
 
 class OrgCreate(_In):
     slug: str = Field(min_length=1, max_length=63, examples=["cmu-robotics"])
-    name: str = Field(min_length=1, max_length=200)
+    name: str = Field(min_length=1, max_length=200, pattern=PLAIN_TEXT_PATTERN)
 
 
 class OrgOut(BaseModel):
@@ -26,7 +27,7 @@ class OrgOut(BaseModel):
 
 class TokenCreate(_In):
     scopes: list[Literal["read", "write"]] = Field(default=["read", "write"], min_length=1)
-    label: str = Field(default="", max_length=200)
+    label: str = Field(default="", max_length=200, pattern=PLAIN_TEXT_PATTERN)
 
 
 class TokenOut(BaseModel):
@@ -57,7 +58,7 @@ class DomainOut(BaseModel):
 
 class NodeKeyCreate(_In):
     public_hex: str = Field(min_length=64, max_length=64, pattern=r"^[0-9a-fA-F]{64}$")
-    label: str = Field(default="", max_length=200)
+    label: str = Field(default="", max_length=200, pattern=PLAIN_TEXT_PATTERN)
 
 
 class NodeKeyOut(BaseModel):
