@@ -201,3 +201,30 @@ def test_unreachable_registry_backs_off_without_blocking(sacre_map, tmp_path):
     # Doubling with +-20 % jitter, capped.
     assert waits[0] < 0.61 and waits[1] > 0.79 and waits[4] <= 4.8 and waits[4] >= 3.2
     r.stop()
+
+
+def test_a_gravity_aligned_map_declares_its_up_axis(sacre_map, tmp_path):
+    """``up`` in the bundle's metadata reaches the service spec (and from it the manifest)."""
+    from openflame.node.bundle import MapBundle
+    from openflame.node.config import NodeSettings
+    from openflame.node.registration import service_spec
+    from openflame.protocol.manifest import PrivacyPolicy
+
+    key = SigningKey.generate()
+    key.save(tmp_path / "k.pem")
+    s = NodeSettings(
+        map=sacre_map,
+        service_id="lab",
+        registration={
+            "registry_url": "http://127.0.0.1:1",
+            "apex": "vps.test.openflame.example",
+            "key_file": str(tmp_path / "k.pem"),
+            "endpoint_url": "https://vps.cmu.edu/",
+            "coverage": spec("lab", "cmu.edu")["coverage"],
+        },
+    )
+    meta = MapBundle(sacre_map).meta
+    assert service_spec(s, meta, PrivacyPolicy(), ["inlier-logistic"]).map.up is None
+    up_meta = type(meta).model_validate({**meta.model_dump(), "up": {"x": 0.0, "y": -1.0, "z": 0.0}})
+    spec_ = service_spec(s, up_meta, PrivacyPolicy(), ["inlier-logistic"])
+    assert spec_.map.up_axis() == (0.0, -1.0, 0.0)

@@ -258,3 +258,29 @@ def test_times_must_be_utc_whole_seconds():
     with pytest.raises(ValueError):
         ServiceManifest.from_dict(body)
     assert parse_time("2026-06-01T00:00:00Z") == datetime(2026, 6, 1, tzinfo=UTC)
+
+
+def test_map_up_axis_declared_or_implied_by_the_geo_anchor():
+    from pydantic import ValidationError
+
+    from openflame.protocol.manifest import MapFrame
+
+    anchored = sample_manifest().map
+    assert anchored.up is None and anchored.up_axis() == pytest.approx((0.0, 0.0, 1.0))
+    # An anchor turning map vectors 90 degrees about east: the map's +y is ENU up.
+    s = 2**-0.5
+    tilted = {"position": {"lat": 1.0, "lon": 2.0, "h": 3.0}, "quaternion": {"x": s, "y": 0.0, "z": 0.0, "w": s}}
+    assert MapFrame(frame_id="f", metric_scale=True, geo_anchor=tilted).up_axis() == pytest.approx((0.0, 1.0, 0.0))
+    y_up = MapFrame(frame_id="f", metric_scale=True, up={"x": 0.0, "y": 1.0, "z": 0.0})
+    assert y_up.up_axis() == (0.0, 1.0, 0.0)
+    assert MapFrame(frame_id="f", metric_scale=True).up_axis() is None
+    assert MapFrame(frame_id="f", metric_scale=True, geo_anchor=tilted, up={"x": 0, "y": 1, "z": 0}).up is not None
+    for up, msg in (
+        ({"x": 0.0, "y": 0.0, "z": 2.0}, "unit vector"),
+        ({"x": 0.0, "y": 0.0, "z": 0.0}, "unit vector"),
+        ({"x": 0.0, "y": 0.0, "z": float("nan")}, "finite"),
+    ):
+        with pytest.raises(ValidationError, match=msg):
+            MapFrame(frame_id="f", metric_scale=True, up=up)
+    with pytest.raises(ValidationError, match="degrees from the up axis the geo_anchor implies"):
+        MapFrame(frame_id="f", metric_scale=True, geo_anchor=tilted, up={"x": 0.0, "y": 0.0, "z": 1.0})

@@ -7,6 +7,7 @@ test keeps the committed file current, so other implementations can validate aga
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Any, Literal
 from urllib.parse import urlsplit
 
@@ -15,7 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from . import coverage as _coverage
 from .dnssd import SERVICE_ID_RE
 from .keys import PublicKey
-from .pose import GeoPose
+from .pose import GeoPose, Vector3, quat_to_matrix
 from .timefmt import TIME_RE, parse_time
 
 MANIFEST_TYPE = "openflame/service-manifest"
@@ -111,6 +112,11 @@ class Coverage(_Strict):
         return _coverage.parse_coverage(self.geometry)
 
 
+#: How far a declared ``up`` may be from unit length, and from the up axis a geo anchor implies.
+UP_NORM_TOLERANCE = 1e-3
+UP_AGREEMENT_DEG = 1.0
+
+
 class MapFrame(_Strict):
     frame_id: str = Field(min_length=1, max_length=128, description="identifier of the map's coordinate frame")
     metric_scale: bool = Field(description="true when one map unit is one metre")
@@ -119,6 +125,49 @@ class MapFrame(_Strict):
         description="GeoPose of the map frame's origin: position of the origin, quaternion "
         "rotating map-frame vectors into the local East-North-Up frame there",
     )
+    up: Vector3 | None = Field(
+        default=None,
+        description="unit vector, in map coordinates, pointing up (against gravity), for a "
+        "gravity-aligned map; a map with a geo_anchor is gravity-aligned and may omit it",
+    )
+
+    @model_validator(mode="after")
+    def _check_up(self) -> MapFrame:
+        if self.up is None:
+            return self
+        u = [self.up.x, self.up.y, self.up.z]
+        if not all(math.isfinite(c) for c in u):
+            raise ValueError("map.up must be finite")
+        n = math.sqrt(sum(c * c for c in u))
+        if abs(n - 1.0) > UP_NORM_TOLERANCE:
+            raise ValueError(f"map.up must be a unit vector, its length is {n:.6g}")
+        implied = _anchor_up(self.geo_anchor)
+        if implied is not None:
+            cos = sum(a * b for a, b in zip(u, implied, strict=True)) / n
+            angle = math.degrees(math.acos(max(-1.0, min(1.0, cos))))
+            if angle > UP_AGREEMENT_DEG:
+                raise ValueError(
+                    f"map.up is {angle:.2f} degrees from the up axis the geo_anchor implies "
+                    f"(at most {UP_AGREEMENT_DEG} allowed)"
+                )
+        return self
+
+    def up_axis(self) -> tuple[float, float, float] | None:
+        """The map's up axis in map coordinates: ``up``, else the one its geo anchor implies,
+        else None (the map's orientation to gravity is unknown)."""
+        if self.up is not None:
+            n = math.sqrt(self.up.x**2 + self.up.y**2 + self.up.z**2)
+            return (self.up.x / n, self.up.y / n, self.up.z / n)
+        return _anchor_up(self.geo_anchor)
+
+
+def _anchor_up(anchor: GeoPose | None) -> tuple[float, float, float] | None:
+    """ENU up (0, 0, 1) in map coordinates: the third row of the anchor's map-to-ENU rotation."""
+    if anchor is None:
+        return None
+    q = anchor.quaternion
+    R = quat_to_matrix([q.x, q.y, q.z, q.w])
+    return (float(R[2, 0]), float(R[2, 1]), float(R[2, 2]))
 
 
 class Capabilities(_Strict):

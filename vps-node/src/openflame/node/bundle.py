@@ -30,7 +30,7 @@ import numpy as np
 import pycolmap
 from pydantic import BaseModel, ConfigDict, Field
 
-from openflame.protocol.pose import GeoPose
+from openflame.protocol.pose import GeoPose, Vector3
 
 from .extract_features import load_features
 from .files import feature_path
@@ -47,6 +47,9 @@ class MapMetadata(BaseModel):
     conf: dict[str, Any]
     metric_scale: bool = Field(description="one map unit is one metre")
     geo_anchor: GeoPose | None = Field(default=None, description="GeoPose of the map origin (protocol section 10)")
+    up: Vector3 | None = Field(
+        default=None, description="up axis in map coordinates for a gravity-aligned map (protocol section 8, map.up)"
+    )
     source: str = Field(description="sfm | posed | colmap")
     created: float = Field(default_factory=time.time)
     num_images: int = 0

@@ -53,6 +53,8 @@ def service_spec(settings: NodeSettings, map_meta: Any, privacy: PrivacyPolicy, 
     mp: dict[str, Any] = {"frame_id": map_meta.frame_id, "metric_scale": map_meta.metric_scale}
     if map_meta.geo_anchor is not None:
         mp["geo_anchor"] = map_meta.geo_anchor.model_dump(mode="json")
+    if map_meta.up is not None:
+        mp["up"] = map_meta.up.model_dump(mode="json")
     return ServiceSpec.model_validate(
         {
             "service_id": settings.service_id,
