@@ -5,7 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from openflame.client.geometry import Sim3, average_rotations, geometric_median, rotation_angle_deg, so3_exp
+from openflame.client.geometry import (
+    Sim3,
+    average_headings,
+    average_rotations,
+    frame_with_up,
+    geometric_median,
+    rotation_angle_deg,
+    so3_exp,
+)
 from openflame.client.selector import QuarantineRule, Selector
 from openflame.client.simulator import random_rotation
 from openflame.client.stitcher import FrameGraph, Stitcher
@@ -169,3 +177,59 @@ def test_frame_graph_keeps_the_app_pose_continuous_across_a_switch() -> None:
     truth_in_a = XA.apply_pose(vio[5])
     assert np.linalg.norm(after[:3, 3] - truth_in_a[:3, 3]) < 0.2
     assert g.app_from_map("A") is not None and g.app_from_map("B") is not None
+
+
+def _gravity_map(rng: np.random.Generator, up: np.ndarray) -> Sim3:
+    """A world -> map transform of a gravity-aligned map whose up axis is ``up`` (world z up)."""
+    return Sim3(frame_with_up(up) @ so3_exp([0.0, 0.0, rng.uniform(-np.pi, np.pi)]), rng.normal(size=3) * 3)
+
+
+def test_heading_helpers() -> None:
+    rng = np.random.default_rng(8)
+    for up in ([0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0], rng.normal(size=3)):
+        Q = frame_with_up(up)
+        np.testing.assert_allclose(Q @ [0, 0, 1], np.asarray(up) / np.linalg.norm(up), atol=1e-12)
+        np.testing.assert_allclose(Q.T @ Q, np.eye(3), atol=1e-12)
+        assert np.linalg.det(Q) > 0
+    with pytest.raises(ValueError, match="up axis"):
+        frame_with_up([0.0, 0.0, 0.0])
+    # Rotations that map up_s onto up_t, each tilted by noise, plus two outliers: the average turns
+    # about up only and lands on the true heading.
+    up_t, up_s = np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0])
+    true = frame_with_up(up_t) @ so3_exp([0.0, 0.0, 0.7]) @ frame_with_up(up_s).T
+    Rs = [so3_exp(rng.normal(scale=np.radians(2.0), size=3)) @ true for _ in range(30)]
+    Rs += [random_rotation(rng) for _ in range(3)]
+    R = average_headings(np.array(Rs), up_t, up_s)
+    np.testing.assert_allclose(R @ up_s, up_t, atol=1e-12)
+    assert rotation_angle_deg(R.T @ true) < 0.6
+
+
+def test_stitcher_between_gravity_aligned_maps_turns_about_up_only() -> None:
+    rng = np.random.default_rng(9)
+    z = np.array([0.0, 0.0, 1.0])
+    upA, upB = np.array([0.0, 1.0, 0.0]), z  # e.g. an ARKit-style map (y up) and a z-up map
+    A, B = _gravity_map(rng, upA), _gravity_map(rng, upB)  # world -> map
+    true = A @ B.inverse()  # map B -> map A
+    vio = _walk(rng, 12)  # VIO = world here
+    with_up, without = Stitcher(), Stitcher()
+    for D in vio[:8]:
+        C = _noisy(rng, A.apply_pose(D), 0.02, 0.5)
+        with_up.add("A", D, C, map_up=upA)
+        without.add("A", D, C)
+    # One answer in B, tilted by 3 degrees about a horizontal axis of map B.
+    D = vio[8]
+    C = B.apply_pose(D)
+    C[:3, :3] = so3_exp(np.radians(3.0) * np.array([1.0, 0.0, 0.0])) @ C[:3, :3]
+    with_up.add("B", D, C, map_up=upB)
+    without.add("B", D, C)
+    T, T6 = with_up.transform("A", "B"), without.transform("A", "B")
+    np.testing.assert_allclose(T.R @ upB, upA, atol=1e-9)  # up in B is up in A
+    at = B.apply(D[:3, 3])  # the device, in map B
+    assert rotation_angle_deg(T.R.T @ true.R) < 0.5 < 2.5 < rotation_angle_deg(T6.R.T @ true.R)
+    assert np.linalg.norm(T.apply(at) - true.apply(at)) < 0.05  # pivots where B's answer is
+    # A map that does not declare up keeps the full 6-DoF estimate.
+    with_up.add("C", vio[9], C)
+    plain = with_up.map_from_vio("A") @ with_up.map_from_vio("C").inverse()
+    np.testing.assert_allclose(with_up.transform("A", "C").matrix(), plain.matrix(), atol=1e-12)
+    with pytest.raises(ValueError, match="map_up"):
+        with_up.add("B", D, C, map_up=(0.0, 0.0, 0.0))

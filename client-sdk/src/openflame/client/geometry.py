@@ -148,6 +148,52 @@ def average_rotations(
     return R
 
 
+def frame_with_up(up: np.ndarray) -> np.ndarray:
+    """A rotation ``Q`` with ``Q @ [0, 0, 1] = up`` (unit vector); the other two axes are any
+    fixed orthonormal completion, so ``Q`` depends only on ``up``."""
+    u = np.asarray(up, dtype=float)
+    n = float(np.linalg.norm(u))
+    if not np.isfinite(n) or n < 1e-9:
+        raise ValueError(f"up axis must be a non-zero finite vector, got {u.tolist()}")
+    z = u / n
+    a = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(a, z)
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def rot_z(theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def average_headings(
+    Rs: np.ndarray, up_target: np.ndarray, up_source: np.ndarray, weights: np.ndarray | None = None,
+    *, iters: int = 30,
+) -> np.ndarray:  # fmt: skip
+    """Robust average of (N, 3, 3) rotations constrained to map ``up_source`` onto ``up_target``.
+
+    Both frames know their up axis (gravity), so the rotation between them has one degree of
+    freedom, the heading about up: ``R = Q_t Rz(theta) Q_s^T``. Each rotation gives the heading
+    that fits it best (its tilt disagreement is dropped); the headings are averaged by the
+    weighted circular L1 median (IRLS from the weighted circular mean), which discounts outliers.
+    """
+    Qt, Qs = frame_with_up(up_target), frame_with_up(up_source)
+    M = np.einsum("ji,njk,kl->nil", Qt, np.asarray(Rs, dtype=float), Qs)
+    th = np.arctan2(M[:, 1, 0] - M[:, 0, 1], M[:, 0, 0] + M[:, 1, 1])
+    w = np.ones(len(th)) if weights is None else np.asarray(weights, dtype=float)
+    m = math.atan2(float(np.sum(w * np.sin(th))), float(np.sum(w * np.cos(th))))
+    if len(th) >= 3:
+        for _ in range(iters):
+            r = np.angle(np.exp(1j * (th - m)))
+            ww = w / np.maximum(np.abs(r), 1e-9)
+            step = float(np.sum(ww * r) / np.sum(ww))
+            m += step
+            if abs(step) < 1e-12:
+                break
+    return Qt @ rot_z(m) @ Qs.T
+
+
 def geometric_median(points: np.ndarray, weights: np.ndarray | None = None, *, iters: int = 30) -> np.ndarray:
     """Weighted L1 (geometric median) of (N, 3) points by Weiszfeld's IRLS; robust to outliers."""
     P = np.asarray(points, dtype=float)

@@ -169,7 +169,8 @@ class Session:
             self.selector.add(
                 rep.service_id, frame.timestamp, frame.vio_pose, pose, r.confidence.value, metric_scale=metric
             )
-            self.stitcher.add(rep.service_id, frame.vio_pose, pose, metric_scale=metric)
+            up = self.services[rep.service_id].manifest.map.up_axis()
+            self.stitcher.add(rep.service_id, frame.vio_pose, pose, metric_scale=metric, map_up=up)
         for sid, why in self.selector.quarantined.items():
             if sid not in self._quarantine_seen:
                 self._quarantine_seen.add(sid)

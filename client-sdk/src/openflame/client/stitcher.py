@@ -11,6 +11,11 @@ is estimated from *all* of service ``i``'s answers in a window jointly:
 - translation: the geometric median (Weiszfeld L1 IRLS) of ``t_C - s R t_D`` given that rotation,
   so the averaged rotation, not each answer's noisy one, carries the lever arm.
 
+When both maps are gravity-aligned (their manifests declare ``map.up``, or a geo anchor, which
+implies it), the transform between them can only turn about up: its rotation is projected onto
+the heading that fits it best (:func:`~openflame.client.geometry.average_headings`), pivoting
+about where ``b``'s answers were, so the tilt error of one noisy answer in a new map drops out.
+
 Answers are weighted by recency (half-life in answers) because VIO drifts: the newest answers
 describe the current map-from-VIO best.
 
@@ -27,12 +32,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .geometry import AlignmentError, Sim3, average_rotations, geometric_median, umeyama
+from .geometry import AlignmentError, Sim3, average_headings, average_rotations, geometric_median, umeyama
 
 
 @dataclass
 class _Obs:
     metric_scale: bool
+    up: np.ndarray | None = None  # the map's up axis (map coordinates), when gravity-aligned
     vio: deque = field(default_factory=deque)  # (4, 4) camera-to-VIO
     maps: deque = field(default_factory=deque)  # (4, 4) camera-to-map
     count: int = 0  # answers ever added
@@ -51,14 +57,21 @@ class Stitcher:
         self.min_scale_spread_m = min_scale_spread_m
         self._obs: dict[str, _Obs] = {}
 
-    def add(self, service_id: str, vio_pose: np.ndarray, map_pose: np.ndarray, *, metric_scale: bool = True) -> None:
+    def add(
+        self, service_id: str, vio_pose: np.ndarray, map_pose: np.ndarray, *, metric_scale: bool = True,
+        map_up: np.ndarray | tuple[float, float, float] | None = None,
+    ) -> None:  # fmt: skip
+        """One answer: the frame's camera-to-VIO and camera-to-map poses. ``map_up``: the map's
+        up axis in map coordinates when its manifest declares one (``map.up`` or a geo anchor)."""
         vio_pose, map_pose = np.asarray(vio_pose, dtype=float), np.asarray(map_pose, dtype=float)
         if vio_pose.shape != (4, 4) or map_pose.shape != (4, 4):
             raise ValueError("poses must be 4x4 matrices")
         if not (np.all(np.isfinite(vio_pose)) and np.all(np.isfinite(map_pose))):
             raise ValueError("poses must be finite")
+        up = None if map_up is None else _unit(map_up, "map_up")
         o = self._obs.setdefault(service_id, _Obs(metric_scale))
         o.metric_scale = metric_scale
+        o.up = up
         o.vio.append(vio_pose)
         o.maps.append(map_pose)
         if len(o.vio) > self.window:
@@ -85,22 +98,34 @@ class Stitcher:
         return o.cached
 
     def transform(self, a: str, b: str) -> Sim3 | None:
-        """``T_ab``: map of ``b`` -> map of ``a`` (paper eq. 4), or None while unknown."""
+        """``T_ab``: map of ``b`` -> map of ``a`` (paper eq. 4), or None while unknown; a rotation
+        about up only when both maps declare their up axis."""
         Xa, Xb = self.map_from_vio(a), self.map_from_vio(b)
         if Xa is None or Xb is None:
             return None
-        return Xa @ Xb.inverse()
+        T = Xa @ Xb.inverse()
+        oa, ob = self._obs[a], self._obs[b]
+        if oa.up is None or ob.up is None:
+            return T
+        # Both maps are gravity-aligned: keep the heading only, pivoting about b's answers.
+        R = average_headings(T.R[None], oa.up, ob.up)
+        P = np.array(ob.maps)[:, :3, 3]
+        w = self._weights(len(P))
+        pivot = (w[:, None] * P).sum(axis=0) / w.sum()
+        return Sim3(R, T.apply(pivot) - T.s * R @ pivot, T.s)
+
+    def _weights(self, n: int) -> np.ndarray:
+        return 0.5 ** (np.arange(n)[::-1] / self.half_life) if self.half_life > 0 else np.ones(n)
 
     def _estimate(self, o: _Obs) -> Sim3 | None:
         D = np.array(o.vio)
         C = np.array(o.maps)
-        n = len(D)
-        w = 0.5 ** (np.arange(n)[::-1] / self.half_life) if self.half_life > 0 else np.ones(n)
+        w = self._weights(len(D))
         R = average_rotations(np.einsum("nij,nkj->nik", C[:, :3, :3], D[:, :3, :3]), w)
         s = 1.0
         if not o.metric_scale:
             spread = np.sqrt(np.mean(np.sum((D[:, :3, 3] - D[:, :3, 3].mean(axis=0)) ** 2, axis=1)))
-            if n < 3 or spread < self.min_scale_spread_m:
+            if len(D) < 3 or spread < self.min_scale_spread_m:
                 return None
             try:
                 s = umeyama(D[:, :3, 3], C[:, :3, 3], with_scale=True).s
@@ -108,6 +133,14 @@ class Stitcher:
                 return None
         t = geometric_median(C[:, :3, 3] - s * D[:, :3, 3] @ R.T, w)
         return Sim3(R, t, s)
+
+
+def _unit(v: np.ndarray | tuple[float, float, float], what: str) -> np.ndarray:
+    a = np.asarray(v, dtype=float).reshape(-1)
+    n = float(np.linalg.norm(a)) if a.shape == (3,) else 0.0
+    if not np.isfinite(n) or n < 1e-9:
+        raise ValueError(f"{what} must be a non-zero finite 3-vector, got {np.asarray(v).tolist()}")
+    return a / n
 
 
 class FrameGraph:
