@@ -11,8 +11,8 @@ from typer.testing import CliRunner
 
 from openflame.cli.main import app
 from openflame.client.evaluation import SimConfig, real_stitching, run_selector, run_stitching
-from openflame.client.simulator import Federation, fit_drift_profile
-from openflame.client.trajectory import read_trajectory
+from openflame.client.simulator import DriftProfile, Federation, fit_drift_profile
+from openflame.client.trajectory import Trajectory, read_trajectory
 from tests.conftest import SHARED
 
 TRAJ = SHARED / "data" / "trajectories"
@@ -34,6 +34,39 @@ def test_selector_finds_the_room_service_and_quarantines_the_malicious_one() -> 
     assert r["false_quarantine_fraction"] == 0.0
 
 
+def test_drift_fit_recovers_the_profile_it_simulates() -> None:
+    """The fit and the simulator describe the same model: fitting simulated VIO gives back its rates."""
+    prof = DriftProfile(0.8, 0.4, 0.2, 0.15, 0.05, 0.02, 0.0, "test")
+    fits = []
+    for seed in range(6):
+        fed = Federation(np.random.default_rng(seed), n_rooms=4, drift=prof)
+        poses, _ = fed.walk([(0, 60), (1, 60), (2, 60), (3, 60)])
+        vio = fed.vio(poses)
+        t = np.arange(len(poses), dtype=float)
+        g, v = Trajectory.from_poses(t, np.array(poses)), Trajectory.from_poses(t, np.array(vio))
+        f = fit_drift_profile(g, v, deltas_s=(1.0, 2.0, 5.0, 10.0))
+        fits.append([f.yaw_rate_deg_per_sqrt_s, f.tilt_rate_deg_per_sqrt_s, f.horiz_rate_m_per_sqrt_m,
+                     f.vert_rate_m_per_sqrt_m, f.yaw_jitter_deg])  # fmt: skip
+    got = np.median(fits, axis=0)
+    want = np.array([0.8, 0.2, 0.05, 0.02, 0.4])
+    np.testing.assert_allclose(got, want, rtol=0.25)
+
+
+def test_gravity_aligned_maps_declare_up_and_stitch_about_it() -> None:
+    fed = Federation(np.random.default_rng(3), n_rooms=2, maps="gravity")
+    for svc in fed.services.values():
+        np.testing.assert_allclose(svc.up, [0.0, 0.0, 1.0])
+        np.testing.assert_allclose(svc.world_from_map.R @ svc.up, [0.0, 0.0, 1.0], atol=1e-12)
+    assert all(s.up is None for s in Federation(np.random.default_rng(3), n_rooms=2).services.values())
+    with pytest.raises(ValueError, match="maps must be"):
+        Federation(np.random.default_rng(3), maps="flat")  # type: ignore[arg-type]
+    g = run_stitching(40, seed=300, after=1, cfg=SimConfig(maps="gravity"))
+    r = run_stitching(40, seed=300, after=1, cfg=SimConfig(maps="random"))
+    assert g["config"]["maps"] == "gravity"
+    # One noisy answer's tilt no longer reaches the stitched rotation.
+    assert g["rotation_deg"][1]["p50"] < 0.8 * r["rotation_deg"][1]["p50"]
+
+
 def test_simulated_vio_drifts_like_its_profile() -> None:
     fed = Federation(np.random.default_rng(0), n_rooms=2)
     poses, rooms = fed.walk([(0, 40), (1, 40)])
@@ -49,7 +82,10 @@ def test_simulated_vio_drifts_like_its_profile() -> None:
 def test_drift_fit_and_real_trajectory_stitching() -> None:
     g, v = read_trajectory(TRAJ / "V102_groundtruth.csv"), read_trajectory(TRAJ / "V102.txt")
     prof = fit_drift_profile(g, v)
-    assert 0.3 < prof.rot_rate_deg_per_sqrt_s < 2.0 and 0.02 < prof.trans_rate_m_per_sqrt_m < 0.3
+    # Visual-inertial odometry: the heading drifts, the tilt hardly (gravity is observed).
+    yaw, tilt = prof.yaw_rate_deg_per_sqrt_s, prof.tilt_rate_deg_per_sqrt_s
+    assert 0.4 < yaw < 1.5 and tilt < 0.4 * yaw
+    assert 0.005 < prof.horiz_rate_m_per_sqrt_m < 0.1 and prof.vert_rate_m_per_sqrt_m < prof.horiz_rate_m_per_sqrt_m
     g2, v2 = read_trajectory(TRAJ / "fr2_desk_groundtruth.txt"), read_trajectory(TRAJ / "fr2_desk_ORB.txt")
     r = real_stitching(g2, v2, seed=1, after=3)
     assert r["localizations_in_a"] > 50
@@ -78,7 +114,9 @@ def test_eval_drift_choice_is_fitted_from_the_named_trajectory(tmp_path: Path) -
     res = runner.invoke(app, ["eval", "stitching", "--trials", "2", "--drift", "fr2_desk", "--out", str(tmp_path)])
     assert res.exit_code == 0, res.output
     drift = json.loads((tmp_path / "stitching.json").read_text())["config"]["drift"]
-    assert drift["source"].endswith("fr2_desk_ORB.txt") and 0.0 < drift["rot_rate_deg_per_sqrt_s"] < 0.5
+    assert drift["source"].endswith("fr2_desk_ORB.txt") and 0.0 < drift["yaw_rate_deg_per_sqrt_s"] < 0.5
+    # Visual-only SLAM: the tilt drifts as much as the heading.
+    assert drift["tilt_rate_deg_per_sqrt_s"] > 0.5 * drift["yaw_rate_deg_per_sqrt_s"]
     res = runner.invoke(app, ["eval", "stitching", "--trials", "2", "--drift", "none", "--out", str(tmp_path)])
     assert (
         res.exit_code == 0
@@ -86,6 +124,10 @@ def test_eval_drift_choice_is_fitted_from_the_named_trajectory(tmp_path: Path) -
     )
     res = runner.invoke(app, ["eval", "selector", "--trials", "2", "--drift", "imu", "--out", str(tmp_path)])
     assert res.exit_code == 2 and "--drift must be one of" in res.output
+    res = runner.invoke(app, ["eval", "stitching", "--trials", "2", "--maps", "gravity", "--out", str(tmp_path)])
+    assert res.exit_code == 0 and json.loads((tmp_path / "stitching.json").read_text())["config"]["maps"] == "gravity"
+    res = runner.invoke(app, ["eval", "selector", "--trials", "2", "--maps", "flat", "--out", str(tmp_path)])
+    assert res.exit_code == 2 and "--maps must be random or gravity" in res.output
 
 
 def test_sim_config_is_honoured() -> None:

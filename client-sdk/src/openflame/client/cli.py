@@ -88,13 +88,15 @@ DRIFT_SOURCES = {
 }
 
 
-def _cfg(vps_sigma_t: float, vps_sigma_r: float, drift_name: str = "v102"):
+def _cfg(vps_sigma_t: float, vps_sigma_r: float, drift_name: str = "v102", maps: str = "random"):
     from .evaluation import SimConfig
-    from .simulator import DEFAULT_DRIFT, DriftProfile, fit_drift_profile
+    from .simulator import DEFAULT_DRIFT, NO_DRIFT, fit_drift_profile
     from .trajectory import read_trajectory
 
+    if maps not in ("random", "gravity"):
+        _fail(f"--maps must be random or gravity, got {maps!r}")
     if drift_name == "none":
-        return SimConfig(vps_sigma_t, vps_sigma_r, DriftProfile(0.0, 0.0, 0.0, 0.0, "none"))
+        return SimConfig(vps_sigma_t, vps_sigma_r, NO_DRIFT, maps)
     if drift_name not in DRIFT_SOURCES:
         _fail(f"--drift must be one of {', '.join([*DRIFT_SOURCES, 'none'])}, got {drift_name!r}")
     drift = DEFAULT_DRIFT
@@ -105,9 +107,13 @@ def _cfg(vps_sigma_t: float, vps_sigma_r: float, drift_name: str = "v102"):
         drift = fit_drift_profile(read_trajectory(gt), read_trajectory(est), source=str(est))
     elif drift_name != "v102":
         _fail(f"--drift {drift_name} needs {gt} and {est} (set OPENFLAME_SHARED to the shared folder)")
-    return SimConfig(vps_sigma_t, vps_sigma_r, drift)
+    return SimConfig(vps_sigma_t, vps_sigma_r, drift, maps)
 
 
+_MAPS_HELP = (
+    "random: maps in uniformly random frames (raw SfM, no gravity known); gravity: gravity-aligned "
+    "maps with random headings that declare map.up, so the stitched transform turns about up only"
+)
 _DRIFT_HELP = (
     "VIO drift model, fitted to a shared real trajectory against its ground truth: "
     "v102 (EuRoC VIO, the default), fr2_desk, fr1_xyz (hand-held SLAM), or none"
@@ -122,12 +128,13 @@ def eval_stitching(
     vps_sigma_t: float = typer.Option(0.05, help="VPS position noise per axis, m"),
     vps_sigma_r: float = typer.Option(1.0, help="VPS rotation noise per axis, degrees"),
     drift: str = typer.Option("v102", help=_DRIFT_HELP),
+    maps: str = typer.Option("random", help=_MAPS_HELP),
 ) -> None:
     """Stitching error vs number of localizations in the new map (paper Fig.: stitching)."""
     from .evaluation import run_stitching
     from .plots import plot_stitching
 
-    r = run_stitching(trials, seed, cfg=_cfg(vps_sigma_t, vps_sigma_r, drift))
+    r = run_stitching(trials, seed, cfg=_cfg(vps_sigma_t, vps_sigma_r, drift, maps))
     plot_stitching(r, out / "stitching.png")
     _write(out, "stitching", r)
 
@@ -140,12 +147,13 @@ def eval_selector(
     vps_sigma_t: float = typer.Option(0.05),
     vps_sigma_r: float = typer.Option(1.0),
     drift: str = typer.Option("v102", help=_DRIFT_HELP),
+    maps: str = typer.Option("random", help=_MAPS_HELP),
 ) -> None:
     """The correct service's mean rank vs localization cycles (paper Fig.: selector)."""
     from .evaluation import run_selector
     from .plots import plot_selector
 
-    r = run_selector(trials, seed, cfg=_cfg(vps_sigma_t, vps_sigma_r, drift))
+    r = run_selector(trials, seed, cfg=_cfg(vps_sigma_t, vps_sigma_r, drift, maps))
     plot_selector(r, out / "selector.png")
     _write(out, "selector", r)
 
@@ -156,6 +164,9 @@ def eval_real(
     vio: Path = typer.Argument(..., help="the matching SLAM/VIO estimate"),
     seeds: int = typer.Option(20, min=1),
     out: Path = typer.Option(Path("out/eval")),
+    gravity: bool = typer.Option(
+        False, help="the two maps are gravity-aligned (random headings) and declare map.up; GT must have z up"
+    ),
 ) -> None:
     """Stitching on a real trajectory split into two services with random frames."""
     import numpy as np
@@ -168,7 +179,7 @@ def eval_real(
     except TrajectoryFormatError as e:
         _fail(str(e))
         return
-    runs = [real_stitching(g, v, seed=s) for s in range(seeds)]
+    runs = [real_stitching(g, v, seed=s, gravity=gravity) for s in range(seeds)]
     t = np.array([r["translation_m"] for r in runs])
     a = np.array([r["rotation_deg"] for r in runs])
     res = {
@@ -176,10 +187,11 @@ def eval_real(
         "gt": str(gt),
         "vio": str(vio),
         "seeds": seeds,
+        "gravity": gravity,
         "after_answers_in_b": list(range(1, t.shape[1] + 1)),
         "translation_m_median": np.median(t, axis=0).tolist(),
         "translation_m_p95": np.percentile(t, 95, axis=0).tolist(),
         "rotation_deg_median": np.median(a, axis=0).tolist(),
         "rotation_deg_p95": np.percentile(a, 95, axis=0).tolist(),
     }
-    _write(out, f"real-{g.name}", res)
+    _write(out, f"real-{g.name}{'-gravity' if gravity else ''}", res)

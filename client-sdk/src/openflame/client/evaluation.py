@@ -23,7 +23,7 @@ import numpy as np
 
 from .geometry import Sim3, rotation_angle_deg
 from .selector import Selector
-from .simulator import DEFAULT_DRIFT, DriftProfile, Federation, random_rotation
+from .simulator import DEFAULT_DRIFT, UP, DriftProfile, Federation, random_heading, random_rotation
 from .stitcher import Stitcher
 from .trajectory import Trajectory, associate_trajectories
 
@@ -38,12 +38,22 @@ class SimConfig:
     vps_sigma_t: float = 0.05
     vps_sigma_r_deg: float = 1.0
     drift: DriftProfile = DEFAULT_DRIFT
+    # "random": maps in uniformly random frames, no gravity known (6-DoF stitching);
+    # "gravity": gravity-aligned maps declaring their up axis and a gravity-aligned VIO (4-DoF).
+    maps: str = "random"
+
+
+def _federation(rng: np.random.Generator, cfg: SimConfig) -> Federation:
+    return Federation(
+        rng, n_rooms=2, vps_sigma_t=cfg.vps_sigma_t, vps_sigma_r_deg=cfg.vps_sigma_r_deg, drift=cfg.drift,
+        maps=cfg.maps,  # type: ignore[arg-type]
+    )  # fmt: skip
 
 
 def stitching_trial(seed: int, *, before: int = 20, after: int = 10, cfg: SimConfig = SimConfig()) -> np.ndarray:
     """(after + 1, 2) array of (translation m, rotation deg) errors after 0..after answers in B."""
     rng = np.random.default_rng(seed)
-    fed = Federation(rng, n_rooms=2, vps_sigma_t=cfg.vps_sigma_t, vps_sigma_r_deg=cfg.vps_sigma_r_deg, drift=cfg.drift)
+    fed = _federation(rng, cfg)
     poses, rooms = fed.walk([(0, before), (1, after)])
     vio = fed.vio(poses)
     A, B = fed.services["room-0"], fed.services["room-1"]
@@ -56,7 +66,7 @@ def stitching_trial(seed: int, *, before: int = 20, after: int = 10, cfg: SimCon
             ans = svc.answer(rng, T, room)
             if ans is None:
                 continue
-            st.add(svc.service_id, D, ans[0])
+            st.add(svc.service_id, D, ans[0], map_up=svc.up)
             if svc is B:
                 n_b += 1
                 p_b = B.world_from_map.inverse().apply(T[:3, 3])
@@ -69,7 +79,7 @@ def stitching_trial(seed: int, *, before: int = 20, after: int = 10, cfg: SimCon
 
 def selector_trial(seed: int, *, cycles: int = 10, cfg: SimConfig = SimConfig()) -> dict:
     rng = np.random.default_rng(seed)
-    fed = Federation(rng, n_rooms=2, vps_sigma_t=cfg.vps_sigma_t, vps_sigma_r_deg=cfg.vps_sigma_r_deg, drift=cfg.drift)
+    fed = _federation(rng, cfg)
     room = int(rng.integers(0, 2))
     poses, rooms = fed.walk([(room, cycles)])
     vio = fed.vio(poses)
@@ -117,13 +127,20 @@ def _pct(a: np.ndarray) -> dict[str, float]:
     return {"p5": float(p5), "p50": float(p50), "p95": float(p95), "mean": float(np.mean(a))}
 
 
+def _config(cfg: SimConfig) -> dict:
+    return {
+        "vps_sigma_t_m": cfg.vps_sigma_t, "vps_sigma_r_deg": cfg.vps_sigma_r_deg, "maps": cfg.maps,
+        "drift": vars(cfg.drift),
+    }  # fmt: skip
+
+
 def run_stitching(trials: int, seed: int = 0, *, after: int = 10, cfg: SimConfig = SimConfig()) -> dict:
     errs = np.array([stitching_trial(seed + i, after=after, cfg=cfg) for i in range(trials)])  # (trials, after+1, 2)
     return {
         "experiment": "stitching",
         "trials": trials,
         "seed": seed,
-        "config": {"vps_sigma_t_m": cfg.vps_sigma_t, "vps_sigma_r_deg": cfg.vps_sigma_r_deg, "drift": vars(cfg.drift)},
+        "config": _config(cfg),
         "localizations_in_new_map": list(range(after + 1)),
         "translation_m": [_pct(errs[:, n, 0]) for n in range(after + 1)],
         "rotation_deg": [_pct(errs[:, n, 1]) for n in range(after + 1)],
@@ -143,7 +160,7 @@ def run_selector(trials: int, seed: int = 0, *, cycles: int = 10, cfg: SimConfig
         "experiment": "selector",
         "trials": trials,
         "seed": seed,
-        "config": {"vps_sigma_t_m": cfg.vps_sigma_t, "vps_sigma_r_deg": cfg.vps_sigma_r_deg, "drift": vars(cfg.drift)},
+        "config": _config(cfg),
         "cycles": list(range(1, cycles + 1)),
         "correct_rank": [_pct(ranks[:, c]) for c in range(cycles)],
         "correct_first_fraction": [float(first[:, c].mean()) for c in range(cycles)],
@@ -155,28 +172,33 @@ def run_selector(trials: int, seed: int = 0, *, cycles: int = 10, cfg: SimConfig
 
 
 def real_stitching(gt: Trajectory, vio: Trajectory, seed: int = 0, *, vps_sigma_t: float = 0.05,
-                   vps_sigma_r_deg: float = 1.0, every: int = 10, after: int = 10) -> dict:  # fmt: skip
+                   vps_sigma_r_deg: float = 1.0, every: int = 10, after: int = 10,
+                   gravity: bool = False) -> dict:  # fmt: skip
     """Split ``gt`` in two halves as two services with random frames; ``vio`` is the device's VIO.
 
     Every ``every``-th associated frame is a localization; the first half's frames go to service
     A, the second half's to B. Returns the transform error after 1..``after`` answers in B.
+    With ``gravity`` (``gt`` has z up) the two maps are gravity-aligned with random headings and
+    declare their up axis, so the stitched transform turns about up only.
     """
     rng = np.random.default_rng(seed)
     ir, ie = associate_trajectories(gt, vio)
     G, D = gt.subset(ir).poses(), vio.subset(ie).poses()
     idx = np.arange(0, len(G), every)
     half = idx[len(idx) // 2]
-    fa = Sim3(random_rotation(rng), rng.uniform(-10, 10, size=3))  # world -> map A
-    fb = Sim3(random_rotation(rng), rng.uniform(-10, 10, size=3))  # world -> map B
+    rot = random_heading if gravity else random_rotation
+    fa = Sim3(rot(rng), rng.uniform(-10, 10, size=3))  # world -> map A
+    fb = Sim3(rot(rng), rng.uniform(-10, 10, size=3))  # world -> map B
     true = fa @ fb.inverse()
     st = Stitcher()
+    map_up = UP if gravity else None
     errs = []
     for i in idx:
         T = G[i].copy()
         T[:3, :3] = T[:3, :3] @ _rot_noise(rng, vps_sigma_r_deg)
         T[:3, 3] += rng.normal(scale=vps_sigma_t, size=3)
         name, frame = ("A", fa) if i < half else ("B", fb)
-        st.add(name, D[i], frame.apply_pose(T))
+        st.add(name, D[i], frame.apply_pose(T), map_up=map_up)
         if name == "B" and len(errs) < after:
             errs.append(transform_error(st.transform("A", "B"), true, fb.apply(G[i][:3, 3])))
     e = np.array(errs)

@@ -215,9 +215,9 @@ class Walker:
             d = np.linalg.inv(a) @ c
             step = max(float(np.linalg.norm(d[:3, 3])), 1e-3)
             prev, nxt = self.vio[-1], self.vio[-1] @ d
-            yaw = rng.normal(0, math.radians(DEFAULT_DRIFT.rot_rate_deg_per_sqrt_s) * math.sqrt(step))
+            yaw = rng.normal(0, math.radians(DEFAULT_DRIFT.yaw_rate_deg_per_sqrt_s) * math.sqrt(step))
             Ry = np.array([[math.cos(yaw), 0, math.sin(yaw)], [0, 1, 0], [-math.sin(yaw), 0, math.cos(yaw)]])
-            drift = rng.normal(0, DEFAULT_DRIFT.trans_rate_m_per_sqrt_m * math.sqrt(step) / math.sqrt(3), 3)
+            drift = rng.normal(0, DEFAULT_DRIFT.horiz_rate_m_per_sqrt_m * math.sqrt(step), 3)
             out = np.eye(4)
             out[:3, :3] = Ry @ nxt[:3, :3]
             out[:3, 3] = prev[:3, 3] + Ry @ (nxt[:3, 3] - prev[:3, 3]) + drift
