@@ -124,8 +124,10 @@ def test_eval_drift_choice_is_fitted_from_the_named_trajectory(tmp_path: Path) -
     )
     res = runner.invoke(app, ["eval", "selector", "--trials", "2", "--drift", "imu", "--out", str(tmp_path)])
     assert res.exit_code == 2 and "--drift must be one of" in res.output
-    res = runner.invoke(app, ["eval", "stitching", "--trials", "2", "--maps", "gravity", "--out", str(tmp_path)])
-    assert res.exit_code == 0 and json.loads((tmp_path / "stitching.json").read_text())["config"]["maps"] == "gravity"
+    args = ["eval", "stitching", "--trials", "2", "--maps", "gravity", "--half-life", "5", "--out", str(tmp_path)]
+    res = runner.invoke(app, args)
+    cfg = json.loads((tmp_path / "stitching.json").read_text())["config"]
+    assert res.exit_code == 0 and cfg["maps"] == "gravity" and cfg["half_life"] == 5.0
     res = runner.invoke(app, ["eval", "selector", "--trials", "2", "--maps", "flat", "--out", str(tmp_path)])
     assert res.exit_code == 2 and "--maps must be random or gravity" in res.output
 

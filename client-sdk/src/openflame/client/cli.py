@@ -88,7 +88,7 @@ DRIFT_SOURCES = {
 }
 
 
-def _cfg(vps_sigma_t: float, vps_sigma_r: float, drift_name: str = "v102", maps: str = "random"):
+def _cfg(vps_sigma_t: float, vps_sigma_r: float, drift_name: str = "v102", maps: str = "random", half_life=3.0):
     from .evaluation import SimConfig
     from .simulator import DEFAULT_DRIFT, NO_DRIFT, fit_drift_profile
     from .trajectory import read_trajectory
@@ -96,7 +96,7 @@ def _cfg(vps_sigma_t: float, vps_sigma_r: float, drift_name: str = "v102", maps:
     if maps not in ("random", "gravity"):
         _fail(f"--maps must be random or gravity, got {maps!r}")
     if drift_name == "none":
-        return SimConfig(vps_sigma_t, vps_sigma_r, NO_DRIFT, maps)
+        return SimConfig(vps_sigma_t, vps_sigma_r, NO_DRIFT, maps, half_life)
     if drift_name not in DRIFT_SOURCES:
         _fail(f"--drift must be one of {', '.join([*DRIFT_SOURCES, 'none'])}, got {drift_name!r}")
     drift = DEFAULT_DRIFT
@@ -107,7 +107,7 @@ def _cfg(vps_sigma_t: float, vps_sigma_r: float, drift_name: str = "v102", maps:
         drift = fit_drift_profile(read_trajectory(gt), read_trajectory(est), source=str(est))
     elif drift_name != "v102":
         _fail(f"--drift {drift_name} needs {gt} and {est} (set OPENFLAME_SHARED to the shared folder)")
-    return SimConfig(vps_sigma_t, vps_sigma_r, drift, maps)
+    return SimConfig(vps_sigma_t, vps_sigma_r, drift, maps, half_life)
 
 
 _MAPS_HELP = (
@@ -129,12 +129,13 @@ def eval_stitching(
     vps_sigma_r: float = typer.Option(1.0, help="VPS rotation noise per axis, degrees"),
     drift: str = typer.Option("v102", help=_DRIFT_HELP),
     maps: str = typer.Option("random", help=_MAPS_HELP),
+    half_life: float = typer.Option(3.0, min=0.0, help="the stitcher's recency half-life in answers; 0: none"),
 ) -> None:
     """Stitching error vs number of localizations in the new map (paper Fig.: stitching)."""
     from .evaluation import run_stitching
     from .plots import plot_stitching
 
-    r = run_stitching(trials, seed, cfg=_cfg(vps_sigma_t, vps_sigma_r, drift, maps))
+    r = run_stitching(trials, seed, cfg=_cfg(vps_sigma_t, vps_sigma_r, drift, maps, half_life))
     plot_stitching(r, out / "stitching.png")
     _write(out, "stitching", r)
 

@@ -41,6 +41,7 @@ class SimConfig:
     # "random": maps in uniformly random frames, no gravity known (6-DoF stitching);
     # "gravity": gravity-aligned maps declaring their up axis and a gravity-aligned VIO (4-DoF).
     maps: str = "random"
+    half_life: float = 3.0  # the stitcher's recency half-life, in answers (0: no weighting)
 
 
 def _federation(rng: np.random.Generator, cfg: SimConfig) -> Federation:
@@ -58,7 +59,7 @@ def stitching_trial(seed: int, *, before: int = 20, after: int = 10, cfg: SimCon
     vio = fed.vio(poses)
     A, B = fed.services["room-0"], fed.services["room-1"]
     true = A.world_from_map.inverse() @ B.world_from_map  # map B -> map A
-    st = Stitcher()
+    st = Stitcher(half_life=cfg.half_life)
     out = []
     n_b = 0
     for T, room, D in zip(poses, rooms, vio, strict=True):
@@ -130,6 +131,7 @@ def _pct(a: np.ndarray) -> dict[str, float]:
 def _config(cfg: SimConfig) -> dict:
     return {
         "vps_sigma_t_m": cfg.vps_sigma_t, "vps_sigma_r_deg": cfg.vps_sigma_r_deg, "maps": cfg.maps,
+        "half_life": cfg.half_life,
         "drift": vars(cfg.drift),
     }  # fmt: skip
 
@@ -187,8 +189,9 @@ def real_stitching(gt: Trajectory, vio: Trajectory, seed: int = 0, *, vps_sigma_
     idx = np.arange(0, len(G), every)
     half = idx[len(idx) // 2]
     rot = random_heading if gravity else random_rotation
-    fa = Sim3(rot(rng), rng.uniform(-10, 10, size=3))  # world -> map A
-    fb = Sim3(rot(rng), rng.uniform(-10, 10, size=3))  # world -> map B
+    frames = np.random.default_rng([seed, 1])  # frames apart: both modes see the same VPS noise
+    fa = Sim3(rot(frames), frames.uniform(-10, 10, size=3))  # world -> map A
+    fb = Sim3(rot(frames), frames.uniform(-10, 10, size=3))  # world -> map B
     true = fa @ fb.inverse()
     st = Stitcher()
     map_up = UP if gravity else None
