@@ -233,3 +233,30 @@ def test_stitcher_between_gravity_aligned_maps_turns_about_up_only() -> None:
     np.testing.assert_allclose(with_up.transform("A", "C").matrix(), plain.matrix(), atol=1e-12)
     with pytest.raises(ValueError, match="map_up"):
         with_up.add("B", D, C, map_up=(0.0, 0.0, 0.0))
+
+
+def test_positions_that_contradict_the_orientations_are_quarantined() -> None:
+    """Shifted positions that a position-only alignment absorbs: the answers' own orientations
+    pin the rotation, so the pinned ATE exposes them (the plain ATE is zero here)."""
+    rng = np.random.default_rng(10)
+    vio = _walk(rng, 3)
+    X = Sim3(random_rotation(rng), rng.normal(size=3))  # VIO -> map
+    c = np.mean([D[:3, 3] for D in vio], axis=0)
+    turn = Sim3(so3_exp([0.0, 0.0, np.radians(40.0)]), np.zeros(3))
+    turn = Sim3(turn.R, c - turn.R @ c)  # turns the positions 40 degrees about their centre
+    sel = Selector(window=10)
+    for k, D in enumerate(vio):
+        honest = X.apply_pose(D)
+        liar = honest.copy()
+        liar[:3, 3] = X.apply(turn.apply(D[:3, 3]))  # positions moved, orientations honest
+        sel.add("honest", float(k), D, honest, 0.9)
+        s = sel.add("liar", float(k), D, liar, 0.97)
+    assert s.status == "quarantined" and s.ate_m < 1e-6 < 0.25 < s.pinned_ate_m
+    assert "with its own orientations" in s.reason
+    h = sel.score("honest")
+    assert h.status == "ok" and h.pinned_ate_m < 1e-9
+    # Scale-free maps: the pinned check fits the scale too.
+    sel2 = Selector(window=10)
+    for k, D in enumerate(vio):
+        s2 = sel2.add("sim3", float(k), D, Sim3(X.R, X.t, 2.5).apply_pose(D), 0.97, metric_scale=False)
+    assert s2.status == "ok" and s2.pinned_ate_m < 1e-9

@@ -8,9 +8,14 @@ VIO metres) after alignment is the trust score, lowest first. A service is score
 before that it is ``not_yet``, never guessed.
 
 Quarantine: a service's claimed confidence implies an error bound
-``claimed_error_m(c) = error_at_zero_confidence_m * (1 - c)``. A scored window whose ATE exceeds
-``max(floor_m, factor * claimed_error_m(mean confidence))`` is one strike; ``strikes`` strikes
-in a row quarantine the service (sticky until :meth:`Selector.release`). Honest low-confidence
+``claimed_error_m(c) = error_at_zero_confidence_m * (1 - c)``. A scored window whose measured
+error exceeds ``max(floor_m, factor * claimed_error_m(mean confidence))`` is one strike;
+``strikes`` strikes in a row quarantine the service (sticky until :meth:`Selector.release`).
+The measured error is the larger of the ATE and the *pinned ATE*: the same residual with the
+alignment's rotation taken from the answers' orientations (the robust average of
+``R_D R_C^T``) instead of fitted to the positions. A few frames let a position-only alignment
+turn to absorb shifted positions; the orientations pin that rotation, and since the ATE
+minimises over every rotation, the pinned ATE is never below it. Honest low-confidence
 services are not quarantined for being noisy: their claimed bound is wide.
 """
 
@@ -22,7 +27,7 @@ from typing import Literal
 
 import numpy as np
 
-from .geometry import AlignmentError, umeyama
+from .geometry import AlignmentError, average_rotations, umeyama
 
 ScoreStatus = Literal["ok", "not_yet", "quarantined"]
 
@@ -47,6 +52,7 @@ class TrustScore:
     scale: float | None = None  # Sim(3) scale (map units per VIO metre), when aligned
     mean_confidence: float | None = None
     reason: str = ""
+    pinned_ate_m: float | None = None  # RMSE with the rotation pinned by the orientations
 
 
 @dataclass
@@ -56,6 +62,7 @@ class _Track:
     pos: deque = field(default_factory=deque)  # service camera centres (3,)
     conf: deque = field(default_factory=deque)
     stamps: deque = field(default_factory=deque)
+    rot: deque = field(default_factory=deque)  # R_D R_C^T: map -> VIO rotation of each answer
     strikes: int = 0
     quarantined: str | None = None  # the reason, once quarantined
     score: TrustScore | None = None
@@ -102,7 +109,9 @@ class Selector:
             raise ValueError("poses must be finite")
         tr = self._tracks.setdefault(service_id, _Track(metric_scale))
         tr.metric_scale = metric_scale
-        for q, v in ((tr.vio, vio_pose[:3, 3]), (tr.pos, map_pose[:3, 3]), (tr.conf, confidence), (tr.stamps, stamp)):
+        rot = vio_pose[:3, :3] @ map_pose[:3, :3].T
+        items = ((tr.vio, vio_pose[:3, 3]), (tr.pos, map_pose[:3, 3]), (tr.conf, confidence), (tr.stamps, stamp))
+        for q, v in (*items, (tr.rot, rot)):
             q.append(v)
             if len(q) > self.window:
                 q.popleft()
@@ -168,13 +177,29 @@ class Selector:
             return TrustScore(sid, "not_yet", None, n, mean_confidence=conf, reason=str(e))
         ate = float(np.sqrt(np.mean(np.sum((T.apply(pos) - vio) ** 2, axis=1))))
         scale = None if tr.metric_scale else 1.0 / T.s
+        pinned = _pinned_ate(pos, vio, np.array(tr.rot), tr.metric_scale)
         if judge:
             bound = self.rule.bound_m(conf)
-            tr.strikes = tr.strikes + 1 if ate > bound else 0
+            worst = max(ate, pinned)
+            tr.strikes = tr.strikes + 1 if worst > bound else 0
             if tr.strikes >= self.rule.strikes:
+                what = f"ATE {ate:.2f} m" if ate >= pinned else f"ATE {pinned:.2f} m with its own orientations"
                 tr.quarantined = (
-                    f"claimed confidence {conf:.2f} (error bound {bound:.2f} m) but measured ATE {ate:.2f} m "
+                    f"claimed confidence {conf:.2f} (error bound {bound:.2f} m) but measured {what} "
                     f"in {tr.strikes} window(s)"
                 )
-                return TrustScore(sid, "quarantined", ate, n, scale, conf, tr.quarantined)
-        return TrustScore(sid, "ok", ate, n, scale, conf)
+                return TrustScore(sid, "quarantined", ate, n, scale, conf, tr.quarantined, pinned)
+        return TrustScore(sid, "ok", ate, n, scale, conf, pinned_ate_m=pinned)
+
+
+def _pinned_ate(pos: np.ndarray, vio: np.ndarray, rots: np.ndarray, metric: bool) -> float:
+    """RMSE (VIO metres) of map positions aligned to VIO positions with the rotation fixed to the
+    robust average of the answers' map-to-VIO rotations; least-squares translation (and scale)."""
+    R = average_rotations(rots)
+    q = (pos - pos.mean(axis=0)) @ R.T
+    d = vio - vio.mean(axis=0)
+    s = 1.0
+    if not metric:
+        qq = float(np.sum(q * q))
+        s = max(float(np.sum(q * d)) / qq, 0.0) if qq > 0 else 0.0
+    return float(np.sqrt(np.mean(np.sum((s * q - d) ** 2, axis=1))))
