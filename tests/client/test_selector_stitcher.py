@@ -260,3 +260,14 @@ def test_positions_that_contradict_the_orientations_are_quarantined() -> None:
     for k, D in enumerate(vio):
         s2 = sel2.add("sim3", float(k), D, Sim3(X.R, X.t, 2.5).apply_pose(D), 0.97, metric_scale=False)
     assert s2.status == "ok" and s2.pinned_ate_m < 1e-9
+
+
+def test_batched_so3_log_matches_the_scalar_one() -> None:
+    from openflame.client.geometry import so3_log, so3_log_batch
+
+    rng = np.random.default_rng(11)
+    Rs = [random_rotation(rng) for _ in range(50)] + [np.eye(3), so3_exp([1e-9, 0.0, 0.0])]
+    Rs += [so3_exp(np.array([0.0, 0.0, np.pi - 1e-6])), so3_exp(np.array([np.pi, 0.0, 0.0]))]
+    got = so3_log_batch(np.array(Rs))
+    want = np.array([so3_log(R) for R in Rs])
+    np.testing.assert_allclose(got, want, atol=1e-9)

@@ -85,6 +85,21 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     return th / (2.0 * math.sin(th)) * v
 
 
+def so3_log_batch(Rs: np.ndarray) -> np.ndarray:
+    """:func:`so3_log` of (N, 3, 3) rotations at once, (N, 3); the rare ones near pi go through
+    the scalar path."""
+    Rs = np.asarray(Rs, dtype=float)
+    c = np.clip((np.trace(Rs, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    th = np.arccos(c)
+    v = np.stack([Rs[:, 2, 1] - Rs[:, 1, 2], Rs[:, 0, 2] - Rs[:, 2, 0], Rs[:, 1, 0] - Rs[:, 0, 1]], axis=1)
+    small = th < 1e-7
+    k = np.where(small, 0.5, th / (2.0 * np.sin(np.where(small, 1.0, th))))
+    out = v * k[:, None]
+    for i in np.flatnonzero(th > math.pi - 1e-4):
+        out[i] = so3_log(Rs[i])
+    return out
+
+
 def rotation_angle_deg(R: np.ndarray) -> float:
     """Angle of a rotation matrix, in degrees."""
     return math.degrees(float(np.linalg.norm(so3_log(R))))
@@ -138,7 +153,7 @@ def average_rotations(
     if not robust or len(Rs) < 3:
         return R
     for _ in range(iters):
-        vs = np.array([so3_log(Ri @ R.T) for Ri in Rs])
+        vs = so3_log_batch(Rs @ R.T)
         norms = np.linalg.norm(vs, axis=1)
         ww = w / np.maximum(norms, 1e-9)
         step = (ww[:, None] * vs).sum(axis=0) / ww.sum()
