@@ -173,28 +173,33 @@ def test_registration_settings_are_checked():
         NodeSettings(registration={"registry_url": "http://127.0.0.1:1"})
 
 
-def test_unreachable_registry_backs_off_without_blocking(sacre_map, tmp_path):
-    """No registry at all: the node starts, serves, and retries with growing waits."""
-    from openflame.node.bundle import MapBundle
+def _lab_settings(sacre_map, tmp_path, registry_url: str, **registration):
+    """Node settings for service "lab" under cmu.edu with a fresh node key in ``tmp_path``."""
     from openflame.node.config import NodeSettings
-    from openflame.node.registration import Registrar, service_spec
-    from openflame.protocol.manifest import PrivacyPolicy
 
     key = SigningKey.generate()
     key.save(tmp_path / "k.pem")
-    s = NodeSettings(
+    return NodeSettings(
         map=sacre_map,
         service_id="lab",
         registration={
-            "registry_url": f"http://127.0.0.1:{_free_port()}",
+            "registry_url": registry_url,
             "apex": "vps.test.openflame.example",
             "key_file": str(tmp_path / "k.pem"),
             "endpoint_url": "https://vps.cmu.edu/",
             "coverage": spec("lab", "cmu.edu")["coverage"],
-            "backoff_initial_s": 0.5,
-            "backoff_max_s": 4.0,
+            **registration,
         },
     )
+
+
+def test_unreachable_registry_backs_off_without_blocking(sacre_map, tmp_path):
+    """No registry at all: the node starts, serves, and retries with growing waits."""
+    from openflame.node.bundle import MapBundle
+    from openflame.node.registration import Registrar, service_spec
+    from openflame.protocol.manifest import PrivacyPolicy
+
+    s = _lab_settings(sacre_map, tmp_path, f"http://127.0.0.1:{_free_port()}", backoff_initial_s=0.5, backoff_max_s=4.0)
     r = Registrar(s, service_spec(s, MapBundle(sacre_map).meta, PrivacyPolicy(), ["inlier-logistic"]))
     waits = [r.step() for _ in range(5)]
     assert not r.registered and r.counts["errors"] == 5 and "unreachable" in r.last_error
@@ -206,23 +211,10 @@ def test_unreachable_registry_backs_off_without_blocking(sacre_map, tmp_path):
 def test_a_gravity_aligned_map_declares_its_up_axis(sacre_map, tmp_path):
     """``up`` in the bundle's metadata reaches the service spec (and from it the manifest)."""
     from openflame.node.bundle import MapBundle
-    from openflame.node.config import NodeSettings
     from openflame.node.registration import service_spec
     from openflame.protocol.manifest import PrivacyPolicy
 
-    key = SigningKey.generate()
-    key.save(tmp_path / "k.pem")
-    s = NodeSettings(
-        map=sacre_map,
-        service_id="lab",
-        registration={
-            "registry_url": "http://127.0.0.1:1",
-            "apex": "vps.test.openflame.example",
-            "key_file": str(tmp_path / "k.pem"),
-            "endpoint_url": "https://vps.cmu.edu/",
-            "coverage": spec("lab", "cmu.edu")["coverage"],
-        },
-    )
+    s = _lab_settings(sacre_map, tmp_path, "http://127.0.0.1:1")
     meta = MapBundle(sacre_map).meta
     assert service_spec(s, meta, PrivacyPolicy(), ["inlier-logistic"]).map.up is None
     up_meta = type(meta).model_validate({**meta.model_dump(), "up": {"x": 0.0, "y": -1.0, "z": 0.0}})
