@@ -284,3 +284,15 @@ def test_map_up_axis_declared_or_implied_by_the_geo_anchor():
             MapFrame(frame_id="f", metric_scale=True, up=up)
     with pytest.raises(ValidationError, match="degrees from the up axis the geo_anchor implies"):
         MapFrame(frame_id="f", metric_scale=True, geo_anchor=tilted, up={"x": 0.0, "y": 0.0, "z": 1.0})
+
+
+def test_geo_anchor_quaternion_must_be_unit():
+    """A zero or scaled quaternion has no rotation: refused where it is parsed, with its length."""
+    from pydantic import ValidationError
+
+    from openflame.protocol.manifest import MapFrame
+
+    for q, n in (({"x": 0.0, "y": 0.0, "z": 0.0, "w": 0.0}, "0"), ({"x": 0.0, "y": 0.0, "z": 0.0, "w": 2.0}, "2")):
+        anchor = {"position": {"lat": 1.0, "lon": 2.0, "h": 3.0}, "quaternion": q}
+        with pytest.raises(ValidationError, match=f"unit quaternion, its length is {n}"):
+            MapFrame(frame_id="f", metric_scale=True, geo_anchor=anchor)

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 CameraAxes = Literal["opencv", "opengl"]
 _FLIP_YZ = np.diag([1.0, -1.0, -1.0])
@@ -59,11 +59,23 @@ class GeoPosition(_Wire):
     h: float
 
 
+#: How far a GeoPose quaternion may be from unit length (OGC GeoPose requires a unit quaternion).
+QUATERNION_NORM_TOLERANCE = 1e-3
+
+
 class GeoPose(_Wire):
     """OGC GeoPose 1.0 Basic-Quaternion."""
 
     position: GeoPosition
     quaternion: QuaternionXYZW
+
+    @model_validator(mode="after")
+    def _unit_quaternion(self) -> GeoPose:
+        q = self.quaternion
+        n = math.sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w)
+        if not math.isfinite(n) or abs(n - 1.0) > QUATERNION_NORM_TOLERANCE:
+            raise ValueError(f"GeoPose quaternion must be a unit quaternion, its length is {n:.6g}")
+        return self
 
 
 class MapPose(_Wire):
