@@ -88,7 +88,9 @@ DRIFT_SOURCES = {
 }
 
 
-def _cfg(vps_sigma_t: float, vps_sigma_r: float, drift_name: str = "v102", maps: str = "random", half_life=3.0):
+def _cfg(
+    vps_sigma_t: float, vps_sigma_r: float, drift_name: str = "v102", maps: str = "random", half_life: float = 3.0
+):
     from .evaluation import SimConfig
     from .simulator import DEFAULT_DRIFT, NO_DRIFT, fit_drift_profile
     from .trajectory import read_trajectory

@@ -39,7 +39,8 @@ class SimConfig:
     vps_sigma_r_deg: float = 1.0
     drift: DriftProfile = DEFAULT_DRIFT
     # "random": maps in uniformly random frames, no gravity known (6-DoF stitching);
-    # "gravity": gravity-aligned maps declaring their up axis and a gravity-aligned VIO (4-DoF).
+    # "gravity": gravity-aligned maps with random headings that declare their up axis, so the
+    # stitched transform between two of them turns about up only.
     maps: str = "random"
     half_life: float = 3.0  # the stitcher's recency half-life, in answers (0: no weighting)
 

@@ -109,9 +109,10 @@ class Selector:
             raise ValueError("poses must be finite")
         tr = self._tracks.setdefault(service_id, _Track(metric_scale))
         tr.metric_scale = metric_scale
-        rot = vio_pose[:3, :3] @ map_pose[:3, :3].T
-        items = ((tr.vio, vio_pose[:3, 3]), (tr.pos, map_pose[:3, 3]), (tr.conf, confidence), (tr.stamps, stamp))
-        for q, v in (*items, (tr.rot, rot)):
+        for q, v in (
+            (tr.vio, vio_pose[:3, 3]), (tr.pos, map_pose[:3, 3]), (tr.conf, confidence), (tr.stamps, stamp),
+            (tr.rot, vio_pose[:3, :3] @ map_pose[:3, :3].T),
+        ):  # fmt: skip
             q.append(v)
             if len(q) > self.window:
                 q.popleft()

@@ -17,7 +17,7 @@
   walk per metre walked on top (horizontal and vertical apart), plus jitter.
   :func:`fit_drift_profile` fits these rates to a real SLAM/VIO trajectory against its ground
   truth (relative errors over 0.5-10 s: mean square = 2 jitter^2 + rate^2 * length). On EuRoC
-  V1_02's VIO the heading drifts at 0.75 deg/sqrt(s) and the tilt hardly at all (gravity is
+  V1_02's VIO the heading drifts at 0.74 deg/sqrt(s) and the tilt hardly at all (gravity is
   observed), as visual-inertial odometry should; a visual-only SLAM drifts in all three axes.
 - **VPS noise**: each answer's pose is perturbed by Gaussian position and rotation noise.
 
@@ -32,7 +32,7 @@ from typing import Literal
 
 import numpy as np
 
-from .geometry import Sim3, so3_exp, so3_log, umeyama
+from .geometry import Sim3, so3_exp, so3_log_batch, umeyama
 from .trajectory import Trajectory, associate_trajectories
 
 #: The up axis of the simulated world, of every gravity-aligned map and of the device's VIO frame.
@@ -96,7 +96,7 @@ def fit_drift_profile(
         ok = np.flatnonzero(j < len(st))
         if len(ok) < 5:
             continue
-        w = np.array([so3_log(R_err[j[i]] @ R_err[i].T) for i in ok])
+        w = so3_log_batch(R_err[j[ok]] @ np.transpose(R_err[ok], (0, 2, 1)))
         e = c[j[ok]] - c[ok]
         dist = walked[j[ok]] - walked[ok]
         rows.append(
