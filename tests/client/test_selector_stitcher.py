@@ -29,6 +29,12 @@ def _walk(rng: np.random.Generator, n: int, step: float = 0.7) -> list[np.ndarra
     return out
 
 
+def _add(sel: Selector, sid: str, *args, **kw):
+    """Record one answer and return the service's score after it."""
+    sel.add(sid, *args, **kw)
+    return sel.score(sid)
+
+
 def _noisy(rng, T: np.ndarray, st: float, sr_deg: float) -> np.ndarray:
     out = T.copy()
     out[:3, :3] = T[:3, :3] @ so3_exp(rng.normal(scale=np.radians(sr_deg), size=3))
@@ -42,8 +48,8 @@ def test_selector_ranks_by_ate_after_three_frames_and_says_not_yet_before() -> N
     good, bad = Sim3(random_rotation(rng), rng.normal(size=3) * 5), Sim3(random_rotation(rng), rng.normal(size=3))
     sel = Selector(window=10)
     for k, D in enumerate(vio):
-        s1 = sel.add("good", k, D, _noisy(rng, good.apply_pose(D), 0.03, 1), 0.8)
-        s2 = sel.add("noisy", k, D, _noisy(rng, bad.apply_pose(D), 0.4, 5), 0.3)
+        s1 = _add(sel, "good", k, D, _noisy(rng, good.apply_pose(D), 0.03, 1), 0.8)
+        s2 = _add(sel, "noisy", k, D, _noisy(rng, bad.apply_pose(D), 0.4, 5), 0.3)
         if k < 2:
             assert s1.status == s2.status == "not_yet" and "frames" in s1.reason
             assert sel.best() is None
@@ -58,7 +64,7 @@ def test_too_little_motion_is_not_yet() -> None:
     for k in range(5):
         T = np.eye(4)
         T[:3, 3] = [0.01 * k, 0, 0]
-        s = sel.add("a", k, T, T, 0.9)
+        s = _add(sel, "a", k, T, T, 0.9)
     assert s.status == "not_yet" and "too little motion" in s.reason
     assert sel.best() is None
 
@@ -68,12 +74,12 @@ def test_sim3_selector_for_maps_without_metric_scale() -> None:
     X = Sim3(random_rotation(rng), rng.normal(size=3), 0.31)
     sel = Selector()
     for k, D in enumerate(_walk(rng, 6)):
-        s = sel.add("sfm", k, D, _noisy(rng, X.apply_pose(D), 0.0, 0), 0.9, metric_scale=False)
+        s = _add(sel, "sfm", k, D, _noisy(rng, X.apply_pose(D), 0.0, 0), 0.9, metric_scale=False)
     assert s.status == "ok" and s.ate_m < 1e-9 and abs(s.scale - 0.31) < 1e-9
     # The same answers as if metric: SE(3) cannot explain the scale.
     sel2 = Selector()
     for k, D in enumerate(_walk(np.random.default_rng(2), 6)):
-        s2 = sel2.add("sfm", k, D, X.apply_pose(D), 0.9)
+        s2 = _add(sel2, "sfm", k, D, X.apply_pose(D), 0.9)
     assert s2.ate_m > 0.3
 
 
@@ -86,7 +92,7 @@ def test_malicious_service_is_quarantined_at_the_first_scored_window() -> None:
         T = X.apply_pose(D)
         d = rng.normal(size=3)
         T[:3, 3] += d / np.linalg.norm(d) * rng.uniform(0.5, 2.0)
-        events.append(sel.add("evil", k, D, T, 0.97).status)
+        events.append(_add(sel, "evil", k, D, T, 0.97).status)
     assert events[:3] == ["not_yet", "not_yet", "quarantined"]
     assert "claimed confidence 0.97" in sel.quarantined["evil"]
     assert sel.best() is None
@@ -250,7 +256,7 @@ def test_positions_that_contradict_the_orientations_are_quarantined() -> None:
         liar = honest.copy()
         liar[:3, 3] = X.apply(turn.apply(D[:3, 3]))  # positions moved, orientations honest
         sel.add("honest", float(k), D, honest, 0.9)
-        s = sel.add("liar", float(k), D, liar, 0.97)
+        s = _add(sel, "liar", float(k), D, liar, 0.97)
     assert s.status == "quarantined" and s.ate_m < 1e-6 < 0.25 < s.pinned_ate_m
     assert "with its own orientations" in s.reason
     h = sel.score("honest")
@@ -258,7 +264,7 @@ def test_positions_that_contradict_the_orientations_are_quarantined() -> None:
     # Scale-free maps: the pinned check fits the scale too.
     sel2 = Selector(window=10)
     for k, D in enumerate(vio):
-        s2 = sel2.add("sim3", float(k), D, Sim3(X.R, X.t, 2.5).apply_pose(D), 0.97, metric_scale=False)
+        s2 = _add(sel2, "sim3", float(k), D, Sim3(X.R, X.t, 2.5).apply_pose(D), 0.97, metric_scale=False)
     assert s2.status == "ok" and s2.pinned_ate_m < 1e-9
 
 

@@ -224,3 +224,148 @@ def geometric_median(points: np.ndarray, weights: np.ndarray | None = None, *, i
             return new
         m = new
     return m
+
+
+# ----------------------------------------------------------------------------- batched forms
+#
+# The selector and the stitcher score every service of a cycle at once: these take stacks of
+# windows, (B, N, ...) arrays with per-answer weights (B, N) where 0 marks an empty slot, and do
+# a fixed number of numpy calls however many services there are. Quaternions are [x, y, z, w]
+# (docs/protocol.md §10).
+
+# K = 4 q q^T of a rotation's quaternion is linear in the matrix entries (Shepperd): each entry
+# of K is one of ten combinations of the nine entries plus a constant.
+_K_MAP = np.zeros((9, 10))
+_K_CONST = np.zeros(10)
+for _col, (_terms, _c) in enumerate(
+    [
+        ({0: 1, 4: -1, 8: -1}, 1.0), ({0: -1, 4: 1, 8: -1}, 1.0), ({0: -1, 4: -1, 8: 1}, 1.0),
+        ({0: 1, 4: 1, 8: 1}, 1.0), ({1: 1, 3: 1}, 0.0), ({2: 1, 6: 1}, 0.0), ({5: 1, 7: 1}, 0.0),
+        ({7: 1, 5: -1}, 0.0), ({2: 1, 6: -1}, 0.0), ({3: 1, 1: -1}, 0.0),
+    ]
+):  # fmt: skip
+    for _i, _v in _terms.items():
+        _K_MAP[_i, _col] = _v
+    _K_CONST[_col] = _c
+# rows of K (x, y, z, w): [xx, xy, xz, xw], [xy, yy, yz, yw], [xz, yz, zz, zw], [xw, yw, zw, ww]
+_K_LAYOUT = np.array([[0, 4, 5, 7], [4, 1, 6, 8], [5, 6, 2, 9], [7, 8, 9, 3]])
+
+
+def quat_from_matrix_batch(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotations as (..., 4) unit quaternions [x, y, z, w] with w >= 0: the row of
+    ``K = 4 q q^T`` with the largest diagonal entry, normalised (Shepperd's method)."""
+    R = np.asarray(R, dtype=float)
+    v = R.reshape(*R.shape[:-2], 9) @ _K_MAP + _K_CONST
+    i = np.argmax(v[..., :4], axis=-1)
+    q = np.take_along_axis(v, _K_LAYOUT[i], axis=-1)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., 3:4] < 0, -q, q)
+
+
+def quat_to_matrix_batch(q: np.ndarray) -> np.ndarray:
+    """(..., 4) quaternions [x, y, z, w] (normalised first) as (..., 3, 3) rotations."""
+    q = np.asarray(q, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    xx, yy, zz, xy, xz, yz, wx, wy, wz = x * x, y * y, z * z, x * y, x * z, y * z, w * x, w * y, w * z
+    out = np.stack(
+        [1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy), 2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx),
+         2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy)], -1,
+    )  # fmt: skip
+    return out.reshape(*q.shape[:-1], 3, 3)
+
+
+def project_to_so3_batch(M: np.ndarray) -> np.ndarray:
+    """:func:`project_to_so3` of (B, 3, 3) matrices."""
+    U, _, Vt = np.linalg.svd(M)
+    d = np.where(np.linalg.det(U) * np.linalg.det(Vt) < 0, -1.0, 1.0)
+    return (U * np.stack([np.ones_like(d), np.ones_like(d), d], -1)[:, None, :]) @ Vt
+
+
+def weighted_median(r: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Weighted median of each row of (B, N) values with (B, N) weights, (B,)."""
+    order = np.argsort(r, axis=1)
+    rs, cw = np.take_along_axis(r, order, 1), np.cumsum(np.take_along_axis(w, order, 1), axis=1)
+    k = np.argmax(cw >= 0.5 * cw[:, -1:], axis=1)
+    return rs[np.arange(len(r)), k]
+
+
+def huber_quat_mean(q: np.ndarray, w: np.ndarray, iters: int = 3) -> np.ndarray:
+    """Robust weighted average of (B, N, 4) rotations (quaternions), (B, 4).
+
+    Starts from the weighted medoid (the answer with the least weighted sum of angles to the
+    others: robust to up to half the weight being outliers), then ``iters`` weighted chordal
+    means with Huber weights ``min(1, c / angle)`` on each answer's angle to the current mean,
+    ``c`` twice the weighted median angle to the medoid (about 3 sigma for Gaussian noise):
+    answers in the bulk count fully, an outlier's pull is bounded. Windows of fewer than three
+    answers take the plain weighted chordal mean."""
+    B = len(q)
+    dots = np.minimum(np.abs(q @ np.swapaxes(q, 1, 2)), 1.0)  # (B, N, N) |cos(angle / 2)|
+    ang = 2.0 * np.arccos(dots)
+    cost = np.where(w > 0, (ang @ w[:, :, None])[..., 0], np.inf)
+    m = q[np.arange(B), np.argmin(cost, axis=1)]
+    robust = (np.count_nonzero(w > 0, axis=1) >= 3)[:, None]
+    if not robust.all():
+        m = np.where(robust, m, _quat_wmean(q, w, q[np.arange(B), np.argmax(w, axis=1)]))
+    if not robust.any() or iters <= 0:
+        return m
+    c = np.maximum(2.0 * weighted_median(np.take_along_axis(ang, np.argmin(cost, axis=1)[:, None, None], 1)[:, 0], w),
+                   1e-9)[:, None]  # fmt: skip
+    for _ in range(iters):
+        a = 2.0 * np.arccos(np.minimum(np.abs((q @ m[:, :, None])[..., 0]), 1.0))
+        m = np.where(robust, _quat_wmean(q, w * np.minimum(1.0, c / np.maximum(a, 1e-12)), m), m)
+    return m
+
+
+def _quat_wmean(q: np.ndarray, w: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    sg = np.where((q @ ref[:, :, None])[..., 0] < 0, -w, w)
+    m = (sg[:, None, :] @ q)[:, 0, :]
+    return m / np.linalg.norm(m, axis=-1, keepdims=True)
+
+
+def huber_mean(P: np.ndarray, w: np.ndarray, iters: int = 3) -> np.ndarray:
+    """Robust weighted mean of (B, N, 3) points, (B, 3): as :func:`huber_quat_mean` (weighted
+    medoid, then Huber-weighted means), on distances. Windows of fewer than three points take
+    the weighted mean."""
+    B = len(P)
+    D = np.linalg.norm(P[:, :, None, :] - P[:, None, :, :], axis=-1)  # (B, N, N)
+    cost = np.where(w > 0, (D @ w[:, :, None])[..., 0], np.inf)
+    j = np.argmin(cost, axis=1)
+    m = P[np.arange(B), j]
+    robust = (np.count_nonzero(w > 0, axis=1) >= 3)[:, None]
+    if not robust.all():
+        m = np.where(robust, m, (w[:, None, :] @ P)[:, 0, :] / w.sum(axis=1, keepdims=True))
+    if not robust.any() or iters <= 0:
+        return m
+    c = np.maximum(2.0 * weighted_median(D[np.arange(B), j], w), 1e-12)[:, None]
+    for _ in range(iters):
+        d = np.linalg.norm(P - m[:, None, :], axis=-1)
+        ww = w * np.minimum(1.0, c / np.maximum(d, 1e-15))
+        m = np.where(robust, (ww[:, None, :] @ P)[:, 0, :] / ww.sum(axis=1, keepdims=True), m)
+    return m
+
+
+def umeyama_batch(
+    x: np.ndarray, y: np.ndarray, w: np.ndarray, with_scale: np.ndarray | bool = False
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`umeyama` for (B, N, 3) point sets with 0/1 weights (B, N): ``y ≈ s R x + t``.
+
+    Returns ``R`` (B, 3, 3), ``t`` (B, 3), ``s`` (B,) and ``ok`` (B,): False where the weighted
+    cross-covariance has rank below 2 (the scalar form's :class:`AlignmentError`)."""
+    n = np.maximum(w.sum(axis=1), 1e-300)[:, None]
+    wt = w[:, None, :]
+    mx, my = (wt @ x)[:, 0, :] / n, (wt @ y)[:, 0, :] / n
+    xc, yc = x - mx[:, None, :], y - my[:, None, :]
+    cov = np.swapaxes(yc * w[..., None], 1, 2) @ xc / n[:, :, None]
+    U, d, Vt = np.linalg.svd(cov)
+    ok = np.count_nonzero(d > np.finfo(float).eps, axis=1) >= 2
+    S = np.ones((len(x), 3))
+    S[:, 2] = np.where(np.linalg.det(U) * np.linalg.det(Vt) < 0, -1.0, 1.0)
+    R = (U * S[:, None, :]) @ Vt
+    if np.any(with_scale):
+        var_x = (w * np.sum(xc * xc, axis=-1)).sum(axis=1) / n[:, 0]
+        s = np.where(with_scale, np.sum(d * S, axis=1) / np.where(var_x > 0, var_x, 1.0), 1.0)
+    else:
+        s = np.ones(len(x))
+    t = my - s[:, None] * (R @ mx[:, :, None])[..., 0]
+    return R, t, s, ok

@@ -5,11 +5,12 @@ Every answer of service ``i`` at frame ``k`` gives one estimate of the map-from-
 maps is then paper eq. 4, ``T_12 = C_V1 C_D^-1 C'_D C'_V2^-1 = X_1 X_2^-1``, where each ``X_i``
 is estimated from *all* of service ``i``'s answers in a window jointly:
 
-- rotation: robust single-rotation averaging of ``R_C R_D^T`` (chordal L2 start, then geodesic
-  L1 IRLS, :func:`~openflame.client.geometry.average_rotations`);
+- rotation: robust single-rotation averaging of ``R_C R_D^T`` (weighted medoid start, then
+  Huber-reweighted chordal means, :func:`~openflame.client.geometry.huber_quat_mean`);
 - scale (maps without metric scale): Umeyama Sim(3) of the map positions onto VIO positions;
-- translation: the geometric median (Weiszfeld L1 IRLS) of ``t_C - s R t_D`` given that rotation,
-  so the averaged rotation, not each answer's noisy one, carries the lever arm.
+- translation: the robust (Huber) mean of ``t_C - s R t_D`` given that rotation
+  (:func:`~openflame.client.geometry.huber_mean`), so the averaged rotation, not each answer's
+  noisy one, carries the lever arm.
 
 When both maps are gravity-aligned (their manifests declare ``map.up``, or a geo anchor, which
 implies it), the transform between them can only turn about up: its rotation is projected onto
@@ -27,27 +28,38 @@ new service, and then frozen, while the new service's map-from-VIO keeps absorbi
 
 from __future__ import annotations
 
-from collections import deque
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import AlignmentError, Sim3, average_headings, average_rotations, geometric_median, umeyama
+from .geometry import (
+    Sim3,
+    average_headings,
+    huber_mean,
+    huber_quat_mean,
+    quat_from_matrix_batch,
+    quat_to_matrix_batch,
+    umeyama_batch,
+)
 
 
 @dataclass
 class _Obs:
+    slot: int
     metric_scale: bool
     up: np.ndarray | None = None  # the map's up axis (map coordinates), when gravity-aligned
-    vio: deque = field(default_factory=deque)  # (4, 4) camera-to-VIO
-    maps: deque = field(default_factory=deque)  # (4, 4) camera-to-map
+    head: int = 0
     count: int = 0  # answers ever added
     cached: Sim3 | None = None
     dirty: bool = True
 
 
 class Stitcher:
-    """Per-service map-from-VIO transforms and pairwise map-to-map transforms."""
+    """Per-service map-from-VIO transforms and pairwise map-to-map transforms.
+
+    Answers are recorded by :meth:`add`; the estimates of every service with new answers are
+    computed together, lazily, as stacked arrays: a fixed number of numpy calls per cycle."""
 
     def __init__(self, window: int = 30, *, half_life: float = 3.0, min_scale_spread_m: float = 0.2) -> None:
         if window < 1:
@@ -56,6 +68,21 @@ class Stitcher:
         self.half_life = half_life
         self.min_scale_spread_m = min_scale_spread_m
         self._obs: dict[str, _Obs] = {}
+        self._alloc(4)
+
+    def _alloc(self, cap: int) -> None:
+        W = self.window
+        old = getattr(self, "_RD", None)
+        arrays = {
+            "_RD": np.tile(np.eye(3), (cap, W, 1, 1)), "_tD": np.zeros((cap, W, 3)),
+            "_RC": np.tile(np.eye(3), (cap, W, 1, 1)), "_tC": np.zeros((cap, W, 3)),
+            "_seq": np.zeros((cap, W)), "_valid": np.zeros((cap, W), dtype=bool),
+        }  # fmt: skip
+        for name, arr in arrays.items():
+            if old is not None:
+                prev = getattr(self, name)
+                arr[: len(prev)] = prev
+            setattr(self, name, arr)
 
     def add(
         self, service_id: str, vio_pose: np.ndarray, map_pose: np.ndarray, *, metric_scale: bool = True,
@@ -66,17 +93,22 @@ class Stitcher:
         vio_pose, map_pose = np.asarray(vio_pose, dtype=float), np.asarray(map_pose, dtype=float)
         if vio_pose.shape != (4, 4) or map_pose.shape != (4, 4):
             raise ValueError("poses must be 4x4 matrices")
-        if not (np.all(np.isfinite(vio_pose)) and np.all(np.isfinite(map_pose))):
+        if not math.isfinite(float(vio_pose.sum()) + float(map_pose.sum())):  # NaN and inf propagate
             raise ValueError("poses must be finite")
         up = None if map_up is None else _unit(map_up, "map_up")
-        o = self._obs.setdefault(service_id, _Obs(metric_scale))
+        o = self._obs.get(service_id)
+        if o is None:
+            if len(self._obs) == len(self._RD):
+                self._alloc(2 * len(self._RD))
+            o = self._obs[service_id] = _Obs(len(self._obs), metric_scale)
         o.metric_scale = metric_scale
         o.up = up
-        o.vio.append(vio_pose)
-        o.maps.append(map_pose)
-        if len(o.vio) > self.window:
-            o.vio.popleft()
-            o.maps.popleft()
+        i, h = o.slot, o.head
+        self._RD[i, h], self._tD[i, h] = vio_pose[:3, :3], vio_pose[:3, 3]
+        self._RC[i, h], self._tC[i, h] = map_pose[:3, :3], map_pose[:3, 3]
+        self._seq[i, h] = o.count
+        self._valid[i, h] = True
+        o.head = (h + 1) % self.window
         o.count += 1
         o.dirty = True
 
@@ -94,7 +126,7 @@ class Stitcher:
         if o is None:
             return None
         if o.dirty:
-            o.cached, o.dirty = self._estimate(o), False
+            self._refresh()
         return o.cached
 
     def transform(self, a: str, b: str) -> Sim3 | None:
@@ -103,36 +135,53 @@ class Stitcher:
         Xa, Xb = self.map_from_vio(a), self.map_from_vio(b)
         if Xa is None or Xb is None:
             return None
-        T = Xa @ Xb.inverse()
+        R = Xa.R @ Xb.R.T  # Xa @ Xb^-1, fused
+        sc = Xa.s / Xb.s
+        T = Sim3(R, Xa.t - sc * (R @ Xb.t), sc)
         oa, ob = self._obs[a], self._obs[b]
         if oa.up is None or ob.up is None:
             return T
         # Both maps are gravity-aligned: keep the heading only, pivoting about b's answers.
         R = average_headings(T.R[None], oa.up, ob.up)
-        P = np.array(ob.maps)[:, :3, 3]
-        w = self._weights(len(P))
-        pivot = (w[:, None] * P).sum(axis=0) / w.sum()
+        w = self._weights(ob.slot)
+        pivot = (w[:, None] * self._tC[ob.slot]).sum(axis=0) / w.sum()
         return Sim3(R, T.apply(pivot) - T.s * R @ pivot, T.s)
 
-    def _weights(self, n: int) -> np.ndarray:
-        return 0.5 ** (np.arange(n)[::-1] / self.half_life) if self.half_life > 0 else np.ones(n)
+    def _weights(self, slot: np.ndarray | int) -> np.ndarray:
+        """Recency weights of the window slots (newest 1, halving every ``half_life`` answers;
+        0 for empty slots)."""
+        seq, valid = self._seq[slot], self._valid[slot]
+        newest = seq.max(axis=-1, keepdims=True, initial=0.0, where=valid)
+        if self.half_life > 0:
+            return np.where(valid, 0.5 ** ((newest - seq) / self.half_life), 0.0)
+        return valid.astype(float)
 
-    def _estimate(self, o: _Obs) -> Sim3 | None:
-        D = np.array(o.vio)
-        C = np.array(o.maps)
-        w = self._weights(len(D))
-        R = average_rotations(np.einsum("nij,nkj->nik", C[:, :3, :3], D[:, :3, :3]), w)
-        s = 1.0
-        if not o.metric_scale:
-            spread = np.sqrt(np.mean(np.sum((D[:, :3, 3] - D[:, :3, 3].mean(axis=0)) ** 2, axis=1)))
-            if len(D) < 3 or spread < self.min_scale_spread_m:
-                return None
-            try:
-                s = umeyama(D[:, :3, 3], C[:, :3, 3], with_scale=True).s
-            except AlignmentError:
-                return None
-        t = geometric_median(C[:, :3, 3] - s * D[:, :3, 3] @ R.T, w)
-        return Sim3(R, t, s)
+    def _refresh(self) -> None:
+        """Estimate every dirty service's ``X_i`` at once."""
+        obs = [o for o in self._obs.values() if o.dirty]
+        idx = np.array([o.slot for o in obs])
+        RD, tD, RC, tC = self._RD[idx], self._tD[idx], self._RC[idx], self._tC[idx]
+        valid = self._valid[idx]
+        w = self._weights(idx)
+        q = quat_from_matrix_batch(RC @ np.swapaxes(RD, -1, -2))  # VIO -> map rotation per answer
+        R = quat_to_matrix_batch(huber_quat_mean(q, w))
+        s = np.ones(len(obs))
+        usable = np.ones(len(obs), dtype=bool)
+        sim = np.array([not o.metric_scale for o in obs])
+        if sim.any():
+            vw = valid.astype(float)
+            n = np.maximum(vw.sum(axis=1), 1.0)
+            m = (vw[..., None] * tD).sum(axis=1) / n[:, None]
+            spread = np.sqrt((vw * np.sum((tD - m[:, None]) ** 2, axis=-1)).sum(axis=1) / n)
+            _, _, ss, ok = umeyama_batch(tD, tC, vw, True)
+            enough = (valid.sum(axis=1) >= 3) & (spread >= self.min_scale_spread_m) & ok
+            s = np.where(sim, ss, 1.0)
+            usable = ~sim | enough
+        P = tC - s[:, None, None] * (tD @ np.swapaxes(R, -1, -2))
+        t = huber_mean(P, w)
+        for k, o in enumerate(obs):
+            o.dirty = False
+            o.cached = Sim3(R[k], t[k], float(s[k])) if usable[k] else None
 
 
 def _unit(v: np.ndarray | tuple[float, float, float], what: str) -> np.ndarray:
