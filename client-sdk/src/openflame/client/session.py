@@ -4,13 +4,19 @@ Every ``period_s`` (1 s by default) a cycle:
 
 1. rediscovers when there is no discovery yet or the GPS fix has moved past the radius of the
    last discovery;
-2. keeps sending to the selected service alone while its trust holds (scored, ATE at most
-   ``trust_ate_m``, not quarantined, fewer than ``max_consecutive_failures`` failed answers in a
-   row); otherwise fans out to a policy-chosen subset (privacy budget);
-3. feeds every ``ok`` answer to the selector and the stitcher;
-4. selects the best trusted service, linking it into the frame graph (one continuous app frame);
+2. keeps sending to the selected service alone while it stays *usable*; otherwise fans out to
+   a policy-chosen subset (privacy budget);
+3. feeds every ``ok`` answer to the selector and the stitcher, and moves the selector's clock
+   to the frame's timestamp (answers older than its horizon leave every window);
+4. selects the best *usable* service, linking it into the frame graph (one continuous app frame);
 5. emits the device pose in the app frame, the map pose in the selected service's map, and a
    GeoPose when that map is geo-registered.
+
+A service is usable when it is discovered now, not quarantined (by the selector or the policy),
+has fewer than ``max_consecutive_failures`` failed answers in a row, and has a score that is
+``ok``, fresh (it answered within the selector's ``fresh_s``) and within ``trust_ate_m``. A
+service that fails, leaves the discovery or falls silent therefore never blocks another: the
+best usable one is taken, whatever stale scores others still hold.
 
 Apps subscribe to events with :meth:`Session.on` (``"*"`` for all): ``discovered``, ``answer``,
 ``selected``, ``trust_lost``, ``quarantined``, ``pose``, ``error``.
@@ -125,17 +131,19 @@ class Session:
                 except TimeoutError:
                     pass
 
-    def _trusted(self, sid: str | None) -> bool:
+    def usable(self, sid: str | None) -> bool:
+        """Whether ``sid`` may be selected now (see the module docstring)."""
         if sid is None or sid not in self.services or sid in self.policy.quarantined:
             return False
         if self._failures[sid] >= self.max_consecutive_failures:
             return False
         s = self.selector.score(sid)
-        return s.status == "ok" and s.ate_m is not None and s.ate_m <= self.trust_ate_m
+        return s.status == "ok" and s.fresh and s.ate_m is not None and s.ate_m <= self.trust_ate_m
 
     async def step(self) -> CycleReport:
         self.cycle += 1
         frame = await self.next_frame()
+        self.selector.advance(frame.timestamp)
         rediscovered = False
         fix = frame.gps
         if fix is not None and (
@@ -148,7 +156,7 @@ class Session:
         if not self.services:
             return CycleReport(self.cycle, [], [], None, None, None, None, rediscovered, "no_services")
 
-        if self._trusted(self.selected):
+        if self.usable(self.selected):
             chosen = [self.selected]
         else:
             trust = {s.service_id: s.ate_m for s in self.selector.ranking() if s.status == "ok" and s.ate_m is not None}
@@ -176,15 +184,14 @@ class Session:
                 self._quarantine_seen.add(sid)
                 self._emit("quarantined", service_id=sid, reason=why)
 
-        if self.selected is not None and not self._trusted(self.selected):
+        if self.selected is not None and not self.usable(self.selected):
             self._emit("trust_lost", service_id=self.selected, score=self.selector.score(self.selected))
             self.selected = None
         if self.selected is None:
-            best = self.selector.best()
-            if best is not None and best.service_id in self.services and self._trusted(best.service_id):
-                if self.graph.use(best.service_id):
-                    self.selected = best.service_id
-                    self._emit("selected", service_id=best.service_id, score=best)
+            best = self.selector.best(self.usable)
+            if best is not None and self.graph.use(best.service_id):
+                self.selected = best.service_id
+                self._emit("selected", service_id=best.service_id, score=best)
 
         app_pose = map_pose = geo = None
         if self.selected is not None:
