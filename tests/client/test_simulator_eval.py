@@ -135,3 +135,83 @@ def test_eval_drift_choice_is_fitted_from_the_named_trajectory(tmp_path: Path) -
 def test_sim_config_is_honoured() -> None:
     r = run_stitching(3, seed=1, after=1, cfg=SimConfig(vps_sigma_t=0.0, vps_sigma_r_deg=0.0))
     assert r["config"]["vps_sigma_r_deg"] == 0.0
+
+
+@pytest.mark.skipif(not (TRAJ / "V102.txt").exists(), reason="shared trajectories missing")
+def test_time_offset_auto_recovers_a_50_ms_shift_and_the_stitching_result(tmp_path: Path) -> None:
+    from openflame.client.timing import estimate_time_offset, shift
+    from openflame.client.trajectory import write_tum
+
+    gt, est = read_trajectory(TRAJ / "V102_groundtruth.csv"), read_trajectory(TRAJ / "V102.txt")
+    base = estimate_time_offset(gt, est).offset_s
+    late = tmp_path / "V102_late.txt"
+    write_tum(late, shift(est, -0.05))  # the estimate's clock now runs 50 ms ahead
+    runner = CliRunner()
+
+    def run(path: Path, *extra: str) -> dict:
+        args = ["eval", "real", str(TRAJ / "V102_groundtruth.csv"), str(path), "--seeds", "4", "--after", "3"]
+        res = runner.invoke(app, [*args, "--out", str(tmp_path), "--json", *extra])
+        assert res.exit_code == 0, res.output
+        return json.loads(res.output)
+
+    plain, shifted, fixed = run(TRAJ / "V102.txt"), run(late), run(late, "--time-offset", "auto")
+    assert abs(fixed["time_offset_s"] - base - 0.05) < 0.010
+    assert fixed["time_offset_estimated"]["samples"] > 100
+    np.testing.assert_allclose(fixed["rotation_deg_median"], plain["rotation_deg_median"], atol=0.1)
+    # Uncorrected, the 50 ms shift costs accuracy: the check above is not vacuous.
+    assert np.mean(shifted["rotation_deg_median"]) > np.mean(plain["rotation_deg_median"]) + 0.1
+    # Output named after both inputs, a plot beside it.
+    assert (tmp_path / "real-V102_groundtruth--V102_late.json").exists()
+    png = (tmp_path / "real-V102_groundtruth--V102_late.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_eval_real_without_shared_timestamps_says_so_in_one_line(tmp_path: Path) -> None:
+    t = np.arange(50, dtype=float)
+    poses = np.tile(np.eye(4), (50, 1, 1))
+    poses[:, 0, 3] = t * 0.1
+    from openflame.client.trajectory import write_tum
+
+    write_tum(tmp_path / "a.txt", Trajectory.from_poses(t, poses))
+    write_tum(tmp_path / "b.txt", Trajectory.from_poses(t + 1000.0, poses))
+    res = CliRunner().invoke(app, ["eval", "real", str(tmp_path / "a.txt"), str(tmp_path / "b.txt"), "--seeds", "1"])
+    assert res.exit_code == 2
+    assert "share no timestamps" in res.output and "Traceback" not in res.output
+    assert len(res.output.strip().splitlines()) == 1
+    res = CliRunner().invoke(
+        app, ["eval", "real", str(tmp_path / "a.txt"), str(tmp_path / "b.txt"), "--time-offset", "soon"]
+    )
+    assert res.exit_code == 2 and "--time-offset must be" in res.output
+
+
+def test_eval_prints_a_table_and_takes_a_trajectory_pair_as_drift(tmp_path: Path) -> None:
+    runner = CliRunner()
+    pair = f"{TRAJ / 'fr2_desk_groundtruth.txt'},{TRAJ / 'fr2_desk_ORB.txt'}"
+    res = runner.invoke(app, ["eval", "stitching", "--trials", "2", "--drift", pair, "--out", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    assert "answers in B" in res.output and "deg p50" in res.output  # the table, not JSON
+    drift = json.loads((tmp_path / "stitching.json").read_text())["config"]["drift"]
+    assert drift["source"].endswith("fr2_desk_ORB.txt")
+    res = runner.invoke(app, ["eval", "stitching", "--trials", "2", "--drift", f"{tmp_path}/x.txt,y.txt"])
+    assert res.exit_code == 2 and "cannot read" in res.output
+    res = runner.invoke(app, ["eval", "selector", "--trials", "3", "--case", "classic", "--case", "bad-answer",
+                              "--out", str(tmp_path)])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert "weakest case:" in res.output
+    data = json.loads((tmp_path / "selector.json").read_text())
+    assert set(data["cases"]) == {"classic", "bad-answer"} and data["weakest_case"] in data["cases"]
+    res = runner.invoke(app, ["eval", "selector", "--trials", "2", "--case", "sleepy"])
+    assert res.exit_code == 2 and "--case must be one of" in res.output
+
+
+def test_selector_cases_measure_what_drift_does() -> None:
+    """The evaluation responds to drift: the room's service's ATE (the margin against a liar)
+    grows under the real VIO drift; and the honest service's one bad answer is no lie."""
+    from openflame.client.simulator import NO_DRIFT
+
+    drifting = run_selector(60, seed=500, case="subtle-liar")
+    still = run_selector(60, seed=500, case="subtle-liar", cfg=SimConfig(drift=NO_DRIFT))
+    assert drifting["correct_ate_m"]["p50"] > still["correct_ate_m"]["p50"] + 0.005
+    assert drifting["liar_ate_m"]["p50"] > 3 * drifting["correct_ate_m"]["p50"]
+    r = run_selector(60, seed=600, case="bad-answer")
+    assert r["false_quarantine_fraction"] == 0.0 and r["correct_first_fraction"][-1] >= 0.95

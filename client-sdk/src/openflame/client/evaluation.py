@@ -79,7 +79,23 @@ def stitching_trial(seed: int, *, before: int = 20, after: int = 10, cfg: SimCon
     return np.array(out)
 
 
-def selector_trial(seed: int, *, cycles: int = 10, cfg: SimConfig = SimConfig()) -> dict:
+#: The selector evaluation's cases: what the room's own service and the others do.
+SELECTOR_CASES: dict[str, str] = {
+    "classic": "a malicious service displaces every answer by 0.5-2 m (the paper's experiment)",
+    "subtle-liar": "the malicious service displaces every answer by only 0.3-1 m",
+    "intermittent-liar": "the malicious service lies (0.5-2 m) in 40 % of its answers and is honest otherwise",
+    "consistent-liar": "the malicious service's answers agree with each other: the true path dragged "
+    "at 0.2-0.4 m/s in one direction",
+    "bad-answer": "the room's own service gives one wrong answer (1-3 m off, claimed confidence 0.1-0.4)",
+    "come-and-go": "the room's own service misses 30 % of the cycles; the low-quality one answers in bursts",
+}
+
+
+def selector_trial(seed: int, *, cycles: int = 10, cfg: SimConfig = SimConfig(), case: str = "classic") -> dict:
+    """One device walk in one room with every service answering where it covers; the rank of the
+    room's own service among the services answering now, per cycle (see :data:`SELECTOR_CASES`)."""
+    if case not in SELECTOR_CASES:
+        raise ValueError(f"unknown selector case {case!r}; one of {', '.join(SELECTOR_CASES)}")
     rng = np.random.default_rng(seed)
     fed = _federation(rng, cfg)
     room = int(rng.integers(0, 2))
@@ -87,37 +103,71 @@ def selector_trial(seed: int, *, cycles: int = 10, cfg: SimConfig = SimConfig())
     vio = fed.vio(poses)
     sel = Selector(window=10)
     correct = f"room-{room}"
-    ranks, quarantined_at, first = [], None, []
+    mal = fed.services["malicious"]
+    if case == "subtle-liar":
+        mal.shift_m = (0.3, 1.0)
+    if case == "intermittent-liar":
+        mal.lie_prob = 0.4
+    drag = None
+    if case == "consistent-liar":
+        mal.shift_m = None
+        h = rng.uniform(-math.pi, math.pi)
+        drag = np.array([math.cos(h), math.sin(h), 0.0]) * rng.uniform(0.2, 0.4)
+    bad_at = int(rng.integers(1, cycles + 1)) if case == "bad-answer" else None
+    burst_phase = int(rng.integers(0, 6))
+    ranks, quarantined_at, first, liar_first, honest_ate, liar_ate = [], None, [], [], [], []
     for k, (T, r, D) in enumerate(zip(poses, rooms, vio, strict=True), 1):
-        answered = []
         for svc in fed.services.values():
-            ans = svc.answer(rng, T, r)
-            if ans is not None:
-                sel.add(svc.service_id, float(k), D, ans[0], ans[1], metric_scale=svc.metric_scale)
-                answered.append(svc.service_id)
-        scores = {s.service_id: s for s in sel.ranking() if s.service_id in answered}
+            sid = svc.service_id
+            if case == "come-and-go":
+                if sid == correct and rng.random() < 0.3:
+                    continue
+                if sid == "low-quality" and ((k + burst_phase) // 3) % 2:
+                    continue
+            W = T
+            if drag is not None and sid == "malicious":
+                W = T.copy()
+                W[:3, 3] = T[:3, 3] + drag * (k - 1)
+            ans = svc.answer(rng, W, r)
+            if ans is None:
+                continue
+            C, conf = ans
+            if sid == correct and k == bad_at:
+                d = rng.normal(size=3)
+                C = C.copy()
+                C[:3, 3] += svc.world_from_map.inverse().R @ (d / np.linalg.norm(d) * rng.uniform(1.0, 3.0))
+                conf = float(rng.uniform(0.1, 0.4))
+            sel.add(sid, float(k), D, C, conf, metric_scale=svc.metric_scale)
+        scores = {s.service_id: s for s in sel.ranking() if s.fresh and s.frames > 0}
         me = scores.get(correct)
-        ok_better = sum(
-            1 for s in scores.values() if s.status == "ok" and me and me.status == "ok" and s.ate_m < me.ate_m
-        )
         n_ok = sum(1 for s in scores.values() if s.status == "ok")
         n_wait = sum(1 for s in scores.values() if s.status == "not_yet")
         if me is None:
-            rank = float(len(answered))
+            rank = float(len(scores) + 1)
         elif me.status == "ok":
-            rank = 1.0 + ok_better
+            rank = 1.0 + sum(1 for s in scores.values() if s.status == "ok" and s.ate_m < me.ate_m)
         elif me.status == "not_yet":
             rank = 1.0 + n_ok + (n_wait - 1) / 2.0
         else:
-            rank = float(len(answered))
+            rank = float(len(scores))
         ranks.append(rank)
         first.append(rank == 1.0)
+        if k >= 3 and me is not None and me.ate_m is not None:
+            honest_ate.append(me.ate_m)
+        lie = scores.get("malicious")
+        if k >= 3 and lie is not None and lie.ate_m is not None:
+            liar_ate.append(lie.ate_m)
+        oks = sorted((s.ate_m, s.service_id) for s in scores.values() if s.status == "ok")
+        liar_first.append(bool(oks) and oks[0][1] == "malicious")
         if quarantined_at is None and sel.is_quarantined("malicious"):
             quarantined_at = k
     honest = [s for s in fed.services if s != "malicious"]
     return {
         "ranks": ranks,
         "first": first,
+        "liar_first": liar_first,
+        "honest_ate": honest_ate,
+        "liar_ate": liar_ate,
         "malicious_quarantined_at": quarantined_at,
         "false_quarantines": [s for s in honest if sel.is_quarantined(s)],
         "honest_answering": [s for s in honest if s == correct or s == "low-quality"],
@@ -151,25 +201,35 @@ def run_stitching(trials: int, seed: int = 0, *, after: int = 10, cfg: SimConfig
     }
 
 
-def run_selector(trials: int, seed: int = 0, *, cycles: int = 10, cfg: SimConfig = SimConfig()) -> dict:
-    res = [selector_trial(seed + i, cycles=cycles, cfg=cfg) for i in range(trials)]
+def run_selector(
+    trials: int, seed: int = 0, *, cycles: int = 10, cfg: SimConfig = SimConfig(), case: str = "classic"
+) -> dict:
+    res = [selector_trial(seed + i, cycles=cycles, cfg=cfg, case=case) for i in range(trials)]
     ranks = np.array([r["ranks"] for r in res])
     first = np.array([r["first"] for r in res])
+    liar_first = np.array([r["liar_first"] for r in res])
     q = [r["malicious_quarantined_at"] for r in res]
     within3 = sum(1 for x in q if x is not None and x <= 3)
     honest = sum(len(r["honest_answering"]) for r in res)
     false_q = sum(len(r["false_quarantines"]) for r in res)
     return {
         "experiment": "selector",
+        "case": case,
+        "case_description": SELECTOR_CASES[case],
         "trials": trials,
         "seed": seed,
         "config": _config(cfg),
         "cycles": list(range(1, cycles + 1)),
         "correct_rank": [_pct(ranks[:, c]) for c in range(cycles)],
         "correct_first_fraction": [float(first[:, c].mean()) for c in range(cycles)],
+        "liar_first_fraction": [float(liar_first[:, c].mean()) for c in range(cycles)],
         "malicious_quarantined_within_3_fraction": within3 / trials,
+        "malicious_quarantined_fraction": sum(1 for x in q if x is not None) / trials,
         "malicious_quarantine_cycle": _pct(np.array([x if x is not None else cycles + 1 for x in q], dtype=float)),
         "false_quarantine_fraction": false_q / max(honest, 1),
+        # The margin drift eats into: the room's service's ATE and the liar's, from cycle 3 on.
+        "correct_ate_m": _pct(np.array([a for r in res for a in r["honest_ate"]] or [np.nan])),
+        "liar_ate_m": _pct(np.array([a for r in res for a in r["liar_ate"]] or [np.nan])),
         "_raw": ranks,
     }
 
@@ -186,8 +246,16 @@ def real_stitching(gt: Trajectory, vio: Trajectory, seed: int = 0, *, vps_sigma_
     """
     rng = np.random.default_rng(seed)
     ir, ie = associate_trajectories(gt, vio)
+    if len(ir) == 0:
+        raise ValueError(
+            f"{gt.name} and {vio.name} share no timestamps within 10 ms (ground truth "
+            f"{gt.stamps[0]:.3f}..{gt.stamps[-1]:.3f} s, estimate {vio.stamps[0]:.3f}..{vio.stamps[-1]:.3f} s); "
+            "a constant clock offset can be estimated with --time-offset auto"
+        )
     G, D = gt.subset(ir).poses(), vio.subset(ie).poses()
     idx = np.arange(0, len(G), every)
+    if len(idx) < 4:
+        raise ValueError(f"only {len(idx)} localizations at every {every}th of {len(G)} paired poses: too few to split")
     half = idx[len(idx) // 2]
     rot = random_heading if gravity else random_rotation
     frames = np.random.default_rng([seed, 1])  # frames apart: both modes see the same VPS noise

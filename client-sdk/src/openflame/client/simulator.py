@@ -152,6 +152,7 @@ class ServiceModel:
     sigma_r_deg: float
     confidence: tuple[float, float]
     shift_m: tuple[float, float] | None = None  # malicious: each answer displaced this far
+    lie_prob: float = 1.0  # malicious: the share of answers displaced (the rest are honest)
     metric_scale: bool = True
     up: np.ndarray | None = None  # the map's up axis in map coordinates, when gravity-aligned
 
@@ -160,7 +161,7 @@ class ServiceModel:
         if room is None or (self.rooms is not None and room not in self.rooms):
             return None
         T = _perturb(rng, world_pose, self.sigma_t, math.radians(self.sigma_r_deg))
-        if self.shift_m is not None:
+        if self.shift_m is not None and (self.lie_prob >= 1.0 or rng.random() < self.lie_prob):
             d = rng.normal(size=3)
             T[:3, 3] += d / np.linalg.norm(d) * rng.uniform(*self.shift_m)
         C = self.world_from_map.inverse().apply_pose(T)
