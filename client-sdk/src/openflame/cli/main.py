@@ -22,12 +22,16 @@ app = typer.Typer(
 
 
 @app.callback()
-def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="log at debug level")) -> None:
+def _root(
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="log at debug level, third-party libraries too"),
+) -> None:
+    # Quiet by default: OpenFLAME's own INFO lines, other libraries' warnings and errors only.
     logging.basicConfig(
-        level=logging.DEBUG if verbose else logging.INFO,
+        level=logging.DEBUG if verbose else logging.WARNING,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
+    logging.getLogger("openflame").setLevel(logging.DEBUG if verbose else logging.INFO)
 
 
 def _load_plugins() -> None:

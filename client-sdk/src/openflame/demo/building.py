@@ -247,14 +247,18 @@ def write_kapture(root: Path, images: list[tuple[str, np.ndarray, np.ndarray]]) 
 
 
 def walk(building: Building, step_m: float = 1.0) -> list[np.ndarray]:
-    """The client's scripted path: through each room, out into the corridor, into the next."""
+    """The client's scripted path: into each room, once round it (about 20 m, so the selection
+    settles in every room), out into the corridor and into the next room."""
     pts = []
     for k, r in enumerate(building.rooms):
         c = r.centre
         pts += [
-            np.array([r.door_x, c[1] - 1.0]),
-            np.array([c[0] + 1.5, c[1] + 1.0]),
-            np.array([c[0] - 1.5, c[1] + 1.5]),
+            np.array([r.door_x, r.y0 + 0.8]),
+            np.array([c[0] + 2.5, c[1] - 1.5]),
+            np.array([c[0] + 2.5, c[1] + 1.5]),
+            np.array([c[0] - 2.5, c[1] + 1.5]),
+            np.array([c[0] - 2.5, c[1] - 1.5]),
+            np.array([c[0] + 1.0, c[1] - 0.5]),
             np.array([r.door_x, r.y0 + 0.8]),
         ]
         if k + 1 < len(building.rooms):

@@ -78,7 +78,7 @@ def map_anchor(T_B_M: np.ndarray) -> GeoPose:
 # ----------------------------------------------------------------------------- maps
 
 
-def build_maps(b: bld.Building, cache: Path, conf: str, seed: int) -> dict[str, Path]:
+def build_maps(b: bld.Building, cache: Path, conf: str, seed: int, log_dir: Path | None = None) -> dict[str, Path]:
     from tqdm import tqdm
 
     from openflame.node.build import build_from_kapture
@@ -101,7 +101,10 @@ def build_maps(b: bld.Building, cache: Path, conf: str, seed: int) -> dict[str, 
         tmp = cache / f".{room.name}-{conf}.partial"
         shutil.rmtree(tmp, ignore_errors=True)
         say(f"  map {room.name}: building ({conf}, posed capture, metric)")
-        build_from_kapture(tmp, work / "kapture", conf, work_dir=work / "work", frame_id=f"{room.name}-scan")
+        build_from_kapture(
+            tmp, work / "kapture", conf, work_dir=work / "work", frame_id=f"{room.name}-scan",
+            log_dir=log_dir or work / "logs",
+        )  # fmt: skip
         # The organization geo-registers its scan: it knows where the room is in the building.
         meta_path = tmp / "metadata.json"
         meta = json.loads(meta_path.read_text())
@@ -692,7 +695,8 @@ def run(work: Path, cycles: int | None, seed: int, conf: str, step_m: float, kee
     try:
         say("== 1. building and maps")
         b = bld.Building(seed)
-        maps = build_maps(b, maps_cache(seed), conf, seed)
+        maps = build_maps(b, maps_cache(seed), conf, seed, log_dir=fed.logs)
+        say(f"  COLMAP's log: {fed.logs}/colmap-*")
 
         say("== 2. DNS and registry")
         fed.start()

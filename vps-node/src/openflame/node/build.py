@@ -67,8 +67,11 @@ def build(
     seed: int = 0,
     num_pairs: int = 20,
     masking: dict | None = None,
+    log_dir: Path | None = None,
 ) -> Path:
     """Build a bundle at ``out``. With ``poses`` the poses are kept and points triangulated.
+
+    COLMAP's own log goes to files in ``log_dir`` (default ``<work_dir>/logs``), not the terminal.
 
     ``masking`` (``{"name": "centernet"|"yolo", "conf": {"classes": [...], ...}}``) drops keypoints
     on movable objects; it is recorded in the map's configuration, so queries are masked alike.
@@ -85,6 +88,7 @@ def build(
         if missing:
             raise ValueError(f"images without a pose: {', '.join(missing[:5])}")
     work_dir = Path(work_dir or Path(out).with_name(Path(out).name + ".work"))
+    reconstruction.log_colmap_to(log_dir or work_dir / "logs")
     sfm_dir = Path(sfm_dir or work_dir / "sfm")
     sfm_dir.mkdir(parents=True, exist_ok=True)
     fdir, mpath, pairs = _features_and_matches(image_dir, names, work_dir, conf, num_pairs)

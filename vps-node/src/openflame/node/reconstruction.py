@@ -21,6 +21,21 @@ from .match_features import load_matches
 log = logging.getLogger(__name__)
 
 
+def log_colmap_to(directory: Path) -> Path:
+    """Send COLMAP's own log (glog: hundreds of INFO lines per reconstruction) to files
+    ``colmap-<date>.<pid>`` in ``directory`` instead of the terminal; errors still reach stderr."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    lg = pycolmap.logging
+    lg.alsologtostderr = False
+    lg.logtostderr = False
+    lg.stderrthreshold = 2  # ERROR and FATAL
+    lg.set_log_destination(lg.INFO, str(directory / "colmap-"))
+    for level in (lg.WARNING, lg.ERROR, lg.FATAL):
+        lg.set_log_destination(level, "")  # one file, not one per level
+    return directory
+
+
 def guess_camera(camera_id: int, width: int, height: int) -> pycolmap.Camera:
     """COLMAP's default for photos without EXIF: SIMPLE_RADIAL, focal 1.2 x the long side."""
     cam = pycolmap.Camera(
