@@ -284,64 +284,66 @@ def project_to_so3_batch(M: np.ndarray) -> np.ndarray:
 
 def weighted_median(r: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Weighted median of each row of (B, N) values with (B, N) weights, (B,)."""
+    rows = np.arange(len(r))[:, None]
     order = np.argsort(r, axis=1)
-    rs, cw = np.take_along_axis(r, order, 1), np.cumsum(np.take_along_axis(w, order, 1), axis=1)
-    k = np.argmax(cw >= 0.5 * cw[:, -1:], axis=1)
-    return rs[np.arange(len(r)), k]
+    rs, cw = r[rows, order], np.cumsum(w[rows, order], axis=1)
+    return rs[rows[:, 0], np.argmax(cw >= 0.5 * cw[:, -1:], axis=1)]
 
 
 def huber_quat_mean(q: np.ndarray, w: np.ndarray, iters: int = 3) -> np.ndarray:
     """Robust weighted average of (B, N, 4) rotations (quaternions), (B, 4).
 
     Starts from the weighted medoid (the answer with the least weighted sum of angles to the
-    others: robust to up to half the weight being outliers), then ``iters`` weighted chordal
-    means with Huber weights ``min(1, c / angle)`` on each answer's angle to the current mean,
-    ``c`` twice the weighted median angle to the medoid (about 3 sigma for Gaussian noise):
-    answers in the bulk count fully, an outlier's pull is bounded. Windows of fewer than three
-    answers take the plain weighted chordal mean."""
+    others: robust to up to half the weight being outliers), then up to ``iters`` weighted
+    chordal means with Huber weights ``min(1, c / angle)`` on each answer's angle to the current
+    mean, ``c`` three times the weighted median angle to the medoid: Gaussian noise stays whole
+    (the mean is then the plain weighted mean, and the loop ends at once), an outlier's pull is
+    bounded. Windows of fewer than three answers take the plain weighted chordal mean."""
     B = len(q)
-    dots = np.minimum(np.abs(q @ np.swapaxes(q, 1, 2)), 1.0)  # (B, N, N) |cos(angle / 2)|
-    ang = 2.0 * np.arccos(dots)
-    cost = np.where(w > 0, (ang @ w[:, :, None])[..., 0], np.inf)
-    m = q[np.arange(B), np.argmin(cost, axis=1)]
-    robust = (np.count_nonzero(w > 0, axis=1) >= 3)[:, None]
-    if not robust.all():
-        m = np.where(robust, m, _quat_wmean(q, w, q[np.arange(B), np.argmax(w, axis=1)]))
+    rows = np.arange(B)
+    ang = 2.0 * np.arccos(np.minimum(np.abs(q @ np.swapaxes(q, 1, 2)), 1.0))  # (B, N, N)
+    j = np.argmin(np.where(w > 0, (ang @ w[:, :, None])[..., 0], np.inf), axis=1)
+    robust = np.count_nonzero(w > 0, axis=1) >= 3
+    m = _quat_wmean(q, w, q[rows, j])
     if not robust.any() or iters <= 0:
         return m
-    c = np.maximum(2.0 * weighted_median(np.take_along_axis(ang, np.argmin(cost, axis=1)[:, None, None], 1)[:, 0], w),
-                   1e-9)[:, None]  # fmt: skip
+    c = np.maximum(3.0 * weighted_median(ang[rows, j], w), 1e-9)[:, None]
     for _ in range(iters):
         a = 2.0 * np.arccos(np.minimum(np.abs((q @ m[:, :, None])[..., 0]), 1.0))
-        m = np.where(robust, _quat_wmean(q, w * np.minimum(1.0, c / np.maximum(a, 1e-12)), m), m)
+        far = (a > c) & (w > 0) & robust[:, None]
+        if not far.any():
+            break
+        m = _quat_wmean(q, np.where(far, w * c / np.maximum(a, 1e-12), w), m)
     return m
 
 
 def _quat_wmean(q: np.ndarray, w: np.ndarray, ref: np.ndarray) -> np.ndarray:
     sg = np.where((q @ ref[:, :, None])[..., 0] < 0, -w, w)
     m = (sg[:, None, :] @ q)[:, 0, :]
-    return m / np.linalg.norm(m, axis=-1, keepdims=True)
+    return m / np.sqrt((m * m).sum(axis=-1, keepdims=True))
 
 
 def huber_mean(P: np.ndarray, w: np.ndarray, iters: int = 3) -> np.ndarray:
     """Robust weighted mean of (B, N, 3) points, (B, 3): as :func:`huber_quat_mean` (weighted
-    medoid, then Huber-weighted means), on distances. Windows of fewer than three points take
-    the weighted mean."""
-    B = len(P)
-    D = np.linalg.norm(P[:, :, None, :] - P[:, None, :, :], axis=-1)  # (B, N, N)
-    cost = np.where(w > 0, (D @ w[:, :, None])[..., 0], np.inf)
-    j = np.argmin(cost, axis=1)
-    m = P[np.arange(B), j]
-    robust = (np.count_nonzero(w > 0, axis=1) >= 3)[:, None]
-    if not robust.all():
-        m = np.where(robust, m, (w[:, None, :] @ P)[:, 0, :] / w.sum(axis=1, keepdims=True))
+    medoid for the scale, then Huber-weighted means), on distances. Windows of fewer than three
+    points take the weighted mean."""
+    rows = np.arange(len(P))
+    diff = P[:, :, None, :] - P[:, None, :, :]
+    D = np.sqrt((diff * diff).sum(axis=-1))  # (B, N, N)
+    j = np.argmin(np.where(w > 0, (D @ w[:, :, None])[..., 0], np.inf), axis=1)
+    robust = np.count_nonzero(w > 0, axis=1) >= 3
+    m = (w[:, None, :] @ P)[:, 0, :] / w.sum(axis=1, keepdims=True)
     if not robust.any() or iters <= 0:
         return m
-    c = np.maximum(2.0 * weighted_median(D[np.arange(B), j], w), 1e-12)[:, None]
+    c = np.maximum(3.0 * weighted_median(D[rows, j], w), 1e-12)[:, None]
     for _ in range(iters):
-        d = np.linalg.norm(P - m[:, None, :], axis=-1)
-        ww = w * np.minimum(1.0, c / np.maximum(d, 1e-15))
-        m = np.where(robust, (ww[:, None, :] @ P)[:, 0, :] / ww.sum(axis=1, keepdims=True), m)
+        d = P - m[:, None, :]
+        d = np.sqrt((d * d).sum(axis=-1))
+        far = (d > c) & (w > 0) & robust[:, None]
+        if not far.any():
+            break
+        ww = np.where(far, w * c / np.maximum(d, 1e-15), w)
+        m = (ww[:, None, :] @ P)[:, 0, :] / ww.sum(axis=1, keepdims=True)
     return m
 
 

@@ -680,7 +680,10 @@ DEMO_NODE_ENV = {"OPENFLAME_NODE_RANSAC_MAX_ERROR": "4", "OPENFLAME_NODE_MIN_INL
 
 
 def maps_cache(seed: int) -> Path:
-    root = Path(os.environ.get("OPENFLAME_CACHE", Path.home() / ".cache" / "openflame"))
+    from openflame.dns.coredns import cache_root
+
+    # One cache root for every part: $OPENFLAME_CACHE_DIR ($OPENFLAME_CACHE is the old name).
+    root = Path(os.environ["OPENFLAME_CACHE"]) if os.environ.get("OPENFLAME_CACHE") else cache_root()
     path = root / "demo-maps" / f"v{MAP_VERSION}-seed{seed}"
     path.mkdir(parents=True, exist_ok=True)
     return path
