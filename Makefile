@@ -9,7 +9,7 @@ PYTEST_ARGS ?=
 setup: $(STAMP)
 
 $(STAMP): deploy/dev-setup.sh constraints.txt requirements-dev.txt client-sdk/pyproject.toml \
-          registry/pyproject.toml dns/pyproject.toml vps-node/pyproject.toml
+          registry/pyproject.toml dns/pyproject.toml vps-node/pyproject.toml deploy/testbed/pyproject.toml
 	VENV=$(VENV) bash deploy/dev-setup.sh
 	@touch $(STAMP)
 

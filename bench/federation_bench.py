@@ -23,14 +23,13 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 import httpx
 import numpy as np
 
 from openflame.client.discovery import Discoverer
-from openflame.demo import building as bld
-from openflame.demo.federation import DEMO_NODE_ENV, LocalFederation, Walker, build_maps, geo_of, maps_cache
+from openflame.testbed import building as bld
+from openflame.testbed.demo import Walker
+from openflame.testbed.federation import DEMO_NODE_ENV, LocalFederation, build_maps, geo_of, maps_cache
 
 SEED = 2026
 

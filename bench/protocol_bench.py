@@ -9,17 +9,13 @@ from __future__ import annotations
 
 import json
 import statistics
-import sys
 import time
 from datetime import UTC, datetime
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from openflame.protocol import coverage, covering
 from openflame.protocol.keys import KeySet
 from openflame.protocol.signing import ManifestVerifier, sign_manifest
-from tests.vectors.generate import fixed_key, room, sample_manifest
+from openflame.testbed.samples import fixed_key, room, sample_manifest
 
 
 def median_ms(fn, repeats: int) -> float:

@@ -14,12 +14,9 @@ import argparse
 import json
 import random
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fastapi.testclient import TestClient
 from shapely import wkt
@@ -31,9 +28,9 @@ from openflame.registry.db import migrate
 from openflame.registry.models import Service, ServiceCell
 from openflame.registry.settings import RegistrySettings
 from openflame.registry.store import RegistryStore
-from tests.registry.conftest import PostgisCluster
-from tests.registry.helpers import admin, enroll, make_org, prove_domain_dns, spec
-from tests.registry.servers import TxtDnsServer
+from openflame.testbed.onboarding import admin, enroll, make_org, prove_domain_dns, spec
+from openflame.testbed.peers import TxtDnsServer
+from openflame.testbed.postgis import PostgisCluster
 
 LAT0, LON0 = 40.44, -79.95  # a 10 km x 10 km city
 

@@ -20,8 +20,7 @@ from openflame.protocol.keys import KeySet, SigningKey
 from openflame.protocol.manifest import ServiceManifest
 from openflame.protocol.signing import manifest_digest, sign_manifest
 from openflame.protocol.timefmt import format_time
-
-from .peers import DnsServer, HttpServer
+from openflame.testbed.peers import DnsServer, HttpServer
 
 APEX = "vps.test.openflame.example"
 LAT, LON = 40.44334, -79.94372

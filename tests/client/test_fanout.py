@@ -16,8 +16,7 @@ import pytest
 from openflame.client.fanout import Frame, Target, fan_out
 from openflame.protocol.localization import Intrinsics, LocalizationRequest, LocalizationResponse
 from openflame.protocol.pose import RigidPose
-
-from .peers import HttpServer
+from openflame.testbed.peers import HttpServer
 
 RELEASE = threading.Event()
 

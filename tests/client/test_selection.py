@@ -20,11 +20,11 @@ from openflame.client.geometry import Sim3, so3_exp
 from openflame.client.policy import Policy
 from openflame.client.selector import QuarantineRule, Selector
 from openflame.client.session import Session
-from openflame.client.simulator import Federation as SimFederation
-from openflame.client.simulator import random_rotation
 from openflame.protocol import dnssd
 from openflame.protocol.localization import GpsFix, Intrinsics, LocalizationResponse
 from openflame.protocol.pose import RigidPose
+from openflame.testbed.simulator import Federation as SimFederation
+from openflame.testbed.simulator import random_rotation
 
 from .test_discovery import APEX, LAT, LON, _manifest, _room
 

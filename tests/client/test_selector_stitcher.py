@@ -15,8 +15,8 @@ from openflame.client.geometry import (
     so3_exp,
 )
 from openflame.client.selector import QuarantineRule, Selector
-from openflame.client.simulator import random_rotation
 from openflame.client.stitcher import FrameGraph, Stitcher
+from openflame.testbed.simulator import random_rotation
 
 
 def _walk(rng: np.random.Generator, n: int, step: float = 0.7) -> list[np.ndarray]:

@@ -15,13 +15,13 @@ from openflame.client.discovery import Discoverer
 from openflame.client.fanout import Frame
 from openflame.client.policy import Policy
 from openflame.client.session import Session
-from openflame.client.simulator import Federation as SimFederation
 from openflame.protocol import coverage, covering, dnssd
 from openflame.protocol.localization import GpsFix, Intrinsics, LocalizationResponse
 from openflame.protocol.pose import RigidPose
 from openflame.protocol.signing import manifest_digest, sign_manifest
+from openflame.testbed.peers import DnsServer, HttpServer
+from openflame.testbed.simulator import Federation as SimFederation
 
-from .peers import DnsServer, HttpServer
 from .test_discovery import APEX, LAT, LON, REG, _manifest, _room
 
 

@@ -10,9 +10,9 @@ import pytest
 from typer.testing import CliRunner
 
 from openflame.cli.main import app
-from openflame.client.evaluation import SimConfig, real_stitching, run_selector, run_stitching
-from openflame.client.simulator import DriftProfile, Federation, fit_drift_profile
 from openflame.client.trajectory import Trajectory, read_trajectory
+from openflame.testbed.evaluation import SimConfig, real_stitching, run_selector, run_stitching
+from openflame.testbed.simulator import DriftProfile, Federation, fit_drift_profile
 from tests.conftest import SHARED
 
 TRAJ = SHARED / "data" / "trajectories"
@@ -207,7 +207,7 @@ def test_eval_prints_a_table_and_takes_a_trajectory_pair_as_drift(tmp_path: Path
 def test_selector_cases_measure_what_drift_does() -> None:
     """The evaluation responds to drift: the room's service's ATE (the margin against a liar)
     grows under the real VIO drift; and the honest service's one bad answer is no lie."""
-    from openflame.client.simulator import NO_DRIFT
+    from openflame.testbed.simulator import NO_DRIFT
 
     drifting = run_selector(60, seed=500, case="subtle-liar")
     still = run_selector(60, seed=500, case="subtle-liar", cfg=SimConfig(drift=NO_DRIFT))

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from openflame.client.geometry import Sim3, rotation_angle_deg, so3_exp
-from openflame.client.simulator import random_rotation
 from openflame.client.timing import PoseBuffer, estimate_time_offset, shift
 from openflame.client.trajectory import Trajectory
+from openflame.testbed.simulator import random_rotation
 
 
 def _spinning(stamps: np.ndarray) -> np.ndarray:

@@ -193,7 +193,7 @@ def postgis_url() -> Iterator[str]:
     POSTGRES_DB); returns OPENFLAME_REGISTRY_DATABASE_URL of the example pointed at it."""
     if not glob.glob("/usr/lib/postgresql/*/bin/initdb"):
         pytest.skip("PostgreSQL server binaries missing (make setup installs postgresql-15-postgis-3)")
-    from tests.registry.conftest import PostgisCluster
+    from openflame.testbed.postgis import PostgisCluster
 
     pg = parse_env_file(DEPLOY / "postgis.env.example").active
     cluster = PostgisCluster()

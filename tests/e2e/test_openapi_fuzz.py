@@ -55,9 +55,9 @@ from openflame.registry.api import create_app
 from openflame.registry.db import migrate
 from openflame.registry.settings import RegistrySettings
 from openflame.registry.store import RegistryStore
+from openflame.testbed.onboarding import admin, enroll, make_org, prove_domain_dns, spec
+from openflame.testbed.peers import TxtDnsServer, WellKnownServer
 from tests.e2e.conftest import ThreadedServer
-from tests.registry.helpers import admin, enroll, make_org, prove_domain_dns, spec
-from tests.registry.servers import TxtDnsServer, WellKnownServer
 
 MIN_CASES = 200
 EXAMPLES = int(os.environ.get("OPENFLAME_FUZZ_EXAMPLES", "200"))
@@ -186,7 +186,7 @@ def registry(request, tmp_path_factory) -> Iterator[RegistryWorld]:
     if request.param == "postgis":
         if os.environ.get("OPENFLAME_FUZZ_POSTGIS") == "0":
             pytest.skip("OPENFLAME_FUZZ_POSTGIS=0")
-        from tests.registry.conftest import PostgisCluster
+        from openflame.testbed.postgis import PostgisCluster
 
         cluster = PostgisCluster()
         request.addfinalizer(cluster.stop)

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from openflame.demo import building as bld
-from openflame.demo.federation import DEMO_NODE_ENV, LocalFederation, build_maps, maps_cache
+from openflame.testbed import building as bld
+from openflame.testbed.federation import DEMO_NODE_ENV, LocalFederation, build_maps, maps_cache
 
 SEED = 2026
 

@@ -11,7 +11,7 @@ import numpy as np
 
 from openflame.client.discovery import Discoverer
 from openflame.client.policy import Policy
-from openflame.demo.federation import geo_of
+from openflame.testbed.federation import geo_of
 
 
 def test_discovery_finds_exactly_the_covering_services(federation, building, demo_maps, tmp_path):

@@ -16,7 +16,7 @@ from openflame.client.discovery import Discoverer
 from openflame.client.policy import Policy
 from openflame.client.selector import QuarantineRule, Selector
 from openflame.client.session import Session
-from openflame.demo.federation import Walker
+from openflame.testbed.demo import Walker
 from tests.protocol.test_covering import star_polygon
 
 HERE = Path(__file__).parent

@@ -16,6 +16,8 @@ import cv2
 import numpy as np
 
 from openflame.node.images import read_image
+from openflame.testbed.building import raycast
+from openflame.testbed.building import write_kapture as building_kapture
 
 from .conftest import SACRE, SHARED, need
 
@@ -51,32 +53,12 @@ def billboard(x: float, z: float, yaw: float, width: float, height: float):
 
 
 def render(R_cw: np.ndarray, t_cw: np.ndarray, planes, textures) -> np.ndarray:
-    """Ray-cast: nearest quad hit per pixel, its texture sampled bilinearly."""
-    K_inv = np.linalg.inv(np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1]]))
-    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
-    rays = (R_cw.T @ (K_inv @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)]))).T
-    c = -R_cw.T @ t_cw
-    best = np.full(u.size, np.inf)
-    out = np.zeros((u.size, 3), np.float32)
-    for (o, a, b), tex in zip(planes, textures, strict=True):
-        n = np.cross(a, b)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            lam = ((o - c) @ n) / (rays @ n)
-        p = c + lam[:, None] * rays - o
-        s, t = p @ a / (a @ a), p @ b / (b @ b)
-        hit = (lam > 0) & (lam < best) & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
-        th, tw = tex.shape[:2]
-        x, y = s[hit] * (tw - 1), t[hit] * (th - 1)
-        x0, y0 = np.minimum(x.astype(int), tw - 2), np.minimum(y.astype(int), th - 2)
-        ax, ay = (x - x0)[:, None], (y - y0)[:, None]
-        out[hit] = (
-            tex[y0, x0] * (1 - ax) * (1 - ay)
-            + tex[y0, x0 + 1] * ax * (1 - ay)
-            + tex[y0 + 1, x0] * (1 - ax) * ay
-            + tex[y0 + 1, x0 + 1] * ax * ay
-        )
-        best[hit] = lam[hit]
-    return out.reshape(H, W, 3).clip(0, 255).astype(np.uint8)
+    """The testbed's ray-caster, two-sided; the room's textures run down ``b`` (rows from the
+    quad's origin), the caster's run up, hence the flip."""
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R_cw.T, -R_cw.T @ t_cw
+    quads = [(o, a, b, tex[::-1]) for (o, a, b), tex in zip(planes, textures, strict=True)]
+    return raycast(quads, T, np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1]]), (W, H), one_sided=False)
 
 
 def look_at(centre, target):
@@ -144,16 +126,9 @@ def room_textures():
 
 
 def write_kapture(root, views: list[View]) -> None:
-    import pycolmap
-
-    sensors = root / "sensors"
-    (sensors / "records_data").mkdir(parents=True)
-    (sensors / "sensors.txt").write_text(f"cam, , camera, PINHOLE, {W}, {H}, {F}, {F}, {W / 2}, {H / 2}\n")
-    traj, recs = [], []
-    for i, v in enumerate(views):
-        cv2.imwrite(str(sensors / "records_data" / v.name), cv2.cvtColor(v.image, cv2.COLOR_RGB2BGR))
-        qx, qy, qz, qw = pycolmap.Rotation3d(v.R_cw).quat
-        traj.append(f"{i}, cam, {qw}, {qx}, {qy}, {qz}, {v.t_cw[0]}, {v.t_cw[1]}, {v.t_cw[2]}")
-        recs.append(f"{i}, cam, {v.name}")
-    (sensors / "trajectories.txt").write_text("\n".join(traj) + "\n")
-    (sensors / "records_camera.txt").write_text("\n".join(recs) + "\n")
+    poses = []
+    for v in views:
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = v.R_cw.T, -v.R_cw.T @ v.t_cw
+        poses.append((v.name, v.image, T))
+    building_kapture(root, poses, (W, H, F))

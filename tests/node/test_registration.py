@@ -20,8 +20,8 @@ import httpx
 import pytest
 
 from openflame.protocol.keys import SigningKey
-from tests.registry.helpers import bearer, spec
-from tests.registry.servers import TxtDnsServer
+from openflame.testbed.onboarding import bearer, spec
+from openflame.testbed.peers import TxtDnsServer
 from tests.registry.test_restart import RegistryProcess
 
 from .conftest import SACRE, need

@@ -18,8 +18,8 @@ from openflame.protocol.signing import (
     sign_manifest,
 )
 from openflame.protocol.timefmt import parse_time
+from openflame.testbed.samples import fixed_key, sample_manifest
 from tests.conftest import ROOT, load_vectors
-from tests.vectors.generate import fixed_key, sample_manifest
 
 V = load_vectors("manifest_signatures.json")
 NOW = parse_time(V["now"])

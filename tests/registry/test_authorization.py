@@ -6,7 +6,7 @@ import copy
 
 from openflame.protocol.keys import SigningKey
 from openflame.protocol.registration import ServiceSpec, sign_node_request
-from tests.registry.helpers import admin, bearer, enroll, make_org, node_request, prove_domain_dns, spec
+from openflame.testbed.onboarding import admin, bearer, enroll, make_org, node_request, prove_domain_dns, spec
 
 
 def setup_two_orgs(client, store, dns_server):

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
+from openflame.testbed.onboarding import admin, enroll, make_org, node_request, prove_domain_dns, spec
 from tests.protocol.test_covering import star_polygon
-from tests.registry.helpers import admin, enroll, make_org, node_request, prove_domain_dns, spec
 
 
 @pytest.fixture

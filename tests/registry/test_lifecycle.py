@@ -9,7 +9,7 @@ from datetime import UTC, datetime, timedelta
 from openflame.protocol import covering
 from openflame.protocol.keys import KeySet
 from openflame.protocol.signing import ManifestRejected, ManifestVerifier
-from tests.registry.helpers import admin, enroll, make_org, node_request, prove_domain_dns, spec
+from openflame.testbed.onboarding import admin, enroll, make_org, node_request, prove_domain_dns, spec
 
 
 def published(settings) -> dict:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import jsonschema
 import pytest
 
-from tests.registry.helpers import admin, enroll, make_org, node_request, prove_domain_dns, spec
+from openflame.testbed.onboarding import admin, enroll, make_org, node_request, prove_domain_dns, spec
 
 
 def documented(client, path: str, method: str, status: int) -> dict:

@@ -14,10 +14,10 @@ from pathlib import Path
 import httpx
 import pytest
 
+from openflame.dns.coredns import free_port
 from openflame.protocol.keys import KeySet
 from openflame.protocol.signing import ManifestVerifier
-from tests.registry.conftest import free_port
-from tests.registry.helpers import bearer, spec
+from openflame.testbed.onboarding import bearer, spec
 
 
 class RegistryProcess:

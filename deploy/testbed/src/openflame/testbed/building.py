@@ -167,36 +167,54 @@ class Building:
 
     def render(self, T_B_C: np.ndarray) -> np.ndarray:
         """RGB image seen by a camera with pose ``T_B_C`` (camera-to-building, OpenCV axes)."""
-        R, c = T_B_C[:3, :3], T_B_C[:3, 3]
-        u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
-        rays = (R @ (np.linalg.inv(camera_matrix()) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)]))).T
-        best = np.full(u.size, np.inf)
-        out = np.zeros((u.size, 3), np.float32)
-        for q in self.quads:
-            denom = rays @ q.normal
-            front = denom < -1e-9  # one-sided: only the visible face
-            if not front.any() or np.dot(c - q.origin, q.normal) <= 0:
-                continue
-            lam = np.where(front, ((q.origin - c) @ q.normal) / np.where(front, denom, -1.0), np.inf)
-            with np.errstate(invalid="ignore"):  # rays that miss the plane carry inf; `hit` drops them
-                p = c + lam[:, None] * rays - q.origin
-                s, t = p @ q.a / (q.a @ q.a), p @ q.b / (q.b @ q.b)
-            hit = front & (lam > 0) & (lam < best) & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
-            if not hit.any():
-                continue
-            tex = q.texture
-            th, tw = tex.shape[:2]
-            x, y = s[hit] * (tw - 1), (1 - t[hit]) * (th - 1)
-            x0, y0 = np.minimum(x.astype(int), tw - 2), np.minimum(y.astype(int), th - 2)
-            ax, ay = (x - x0)[:, None], (y - y0)[:, None]
-            out[hit] = (
-                tex[y0, x0] * (1 - ax) * (1 - ay)
-                + tex[y0, x0 + 1] * ax * (1 - ay)
-                + tex[y0 + 1, x0] * (1 - ax) * ay
-                + tex[y0 + 1, x0 + 1] * ax * ay
-            )
-            best[hit] = lam[hit]
-        return out.reshape(H, W, 3).clip(0, 255).astype(np.uint8)
+        return raycast([(q.origin, q.a, q.b, q.texture) for q in self.quads], T_B_C, camera_matrix(), (W, H))
+
+
+def raycast(
+    quads: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+    T_W_C: np.ndarray,
+    K: np.ndarray,
+    size: tuple[int, int],
+    *,
+    one_sided: bool = True,
+) -> np.ndarray:
+    """Ray-cast textured quads: the nearest hit per pixel, its texture sampled bilinearly.
+
+    A quad is ``(origin, a, b, texture)``: the points ``origin + s a + t b`` for s, t in [0, 1],
+    the texture's first row at ``origin + b`` (``b`` points up the image). ``one_sided``: a quad
+    is seen only from the side its normal ``a x b`` faces. ``T_W_C`` is camera-to-world (OpenCV
+    axes), ``K`` the 3x3 intrinsics, ``size`` (width, height). Returns an RGB uint8 image."""
+    w, h = size
+    R, c = T_W_C[:3, :3], T_W_C[:3, 3]
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    rays = (R @ (np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)]))).T
+    best = np.full(u.size, np.inf)
+    out = np.zeros((u.size, 3), np.float32)
+    for o, a, b, tex in quads:
+        n = np.cross(a, b)
+        denom = rays @ n
+        front = denom < -1e-9 if one_sided else np.abs(denom) > 1e-12
+        if not front.any() or (one_sided and np.dot(c - o, n) <= 0):
+            continue
+        lam = np.where(front, ((o - c) @ n) / np.where(front, denom, -1.0), np.inf)
+        with np.errstate(invalid="ignore"):  # rays that miss the plane carry inf; `hit` drops them
+            p = c + lam[:, None] * rays - o
+            s, t = p @ a / (a @ a), p @ b / (b @ b)
+        hit = front & (lam > 0) & (lam < best) & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
+        if not hit.any():
+            continue
+        th, tw = tex.shape[:2]
+        x, y = s[hit] * (tw - 1), (1 - t[hit]) * (th - 1)
+        x0, y0 = np.minimum(x.astype(int), tw - 2), np.minimum(y.astype(int), th - 2)
+        ax, ay = (x - x0)[:, None], (y - y0)[:, None]
+        out[hit] = (
+            tex[y0, x0] * (1 - ax) * (1 - ay)
+            + tex[y0, x0 + 1] * ax * (1 - ay)
+            + tex[y0 + 1, x0] * (1 - ax) * ay
+            + tex[y0 + 1, x0 + 1] * ax * ay
+        )
+        best[hit] = lam[hit]
+    return out.reshape(h, w, 3).clip(0, 255).astype(np.uint8)
 
 
 def camera_pose(position: np.ndarray, yaw: float, pitch: float = 0.0) -> np.ndarray:
@@ -227,17 +245,21 @@ def scan_views(room: Room, n: int, rng: np.random.Generator) -> list[np.ndarray]
     return poses
 
 
-def write_kapture(root: Path, images: list[tuple[str, np.ndarray, np.ndarray]]) -> None:
-    """Posed capture in kapture form: ``images`` are (name, RGB image, camera-to-map pose)."""
+def write_kapture(
+    root: Path, images: list[tuple[str, np.ndarray, np.ndarray]], camera: tuple[int, int, float] = (W, H, FOCAL)
+) -> None:
+    """Posed capture in kapture form: ``images`` are (name, RGB image, camera-to-map pose), all
+    taken with one pinhole ``camera`` (width, height, focal length in pixels)."""
+    from openflame.protocol.pose import matrix_to_quat
+
+    w, h, f = camera
     sensors = root / "sensors"
     (sensors / "records_data").mkdir(parents=True, exist_ok=True)
-    (sensors / "sensors.txt").write_text(f"cam, , camera, PINHOLE, {W}, {H}, {FOCAL}, {FOCAL}, {W / 2}, {H / 2}\n")
+    (sensors / "sensors.txt").write_text(f"cam, , camera, PINHOLE, {w}, {h}, {f}, {f}, {w / 2}, {h / 2}\n")
     traj, recs = [], []
     for i, (name, img, T_M_C) in enumerate(images):
         cv2.imwrite(str(sensors / "records_data" / name), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
         T_C_M = np.linalg.inv(T_M_C)
-        from openflame.protocol.pose import matrix_to_quat
-
         qx, qy, qz, qw = matrix_to_quat(T_C_M[:3, :3])
         t = T_C_M[:3, 3]
         traj.append(f"{i}, cam, {qw}, {qx}, {qy}, {qz}, {t[0]}, {t[1]}, {t[2]}")

@@ -1,15 +1,17 @@
-"""Steps of the registry lifecycle, as an operator, an organization and a node perform them."""
+"""Steps of the registry lifecycle, as an operator, an organization and a node perform them,
+through an HTTP client of the registry API (FastAPI's ``TestClient`` or an ``httpx.Client``)."""
 
 from __future__ import annotations
 
 from typing import Any
 
-from fastapi.testclient import TestClient
+import httpx
 
 from openflame.protocol.keys import SigningKey
 from openflame.protocol.registration import ServiceSpec, sign_node_request
 from openflame.registry.store import RegistryStore
-from tests.protocol.test_covering import star_polygon
+
+from .samples import star_polygon
 
 
 def bearer(token: str) -> dict[str, str]:
@@ -21,7 +23,7 @@ def admin(store: RegistryStore) -> dict[str, str]:
     return bearer(token)
 
 
-def make_org(client: TestClient, admin_h: dict[str, str], slug: str) -> dict[str, str]:
+def make_org(client: httpx.Client, admin_h: dict[str, str], slug: str) -> dict[str, str]:
     r = client.post("/v1/admin/organizations", json={"slug": slug, "name": slug.title()}, headers=admin_h)
     assert r.status_code == 201, r.text
     r = client.post(f"/v1/admin/organizations/{slug}/tokens", json={"scopes": ["read", "write"]}, headers=admin_h)
@@ -29,7 +31,7 @@ def make_org(client: TestClient, admin_h: dict[str, str], slug: str) -> dict[str
     return bearer(r.json()["token"])
 
 
-def prove_domain_dns(client: TestClient, h: dict[str, str], dns_server, domain: str) -> None:
+def prove_domain_dns(client: httpx.Client, h: dict[str, str], dns_server, domain: str) -> None:
     r = client.post("/v1/org/domains", json={"name": domain, "method": "dns-01"}, headers=h)
     assert r.status_code == 201, r.text
     ch = r.json()["challenge"]
@@ -38,7 +40,7 @@ def prove_domain_dns(client: TestClient, h: dict[str, str], dns_server, domain: 
     assert r.status_code == 200 and r.json()["status"] == "verified", r.text
 
 
-def enroll(client: TestClient, h: dict[str, str]) -> SigningKey:
+def enroll(client: httpx.Client, h: dict[str, str]) -> SigningKey:
     key = SigningKey.generate()
     r = client.post("/v1/org/node-keys", json={"public_hex": key.public_key.public_hex, "label": "node"}, headers=h)
     assert r.status_code == 201, r.text
@@ -65,7 +67,7 @@ def spec(
 
 
 def node_request(
-    client: TestClient,
+    client: httpx.Client,
     key: SigningKey,
     apex: str,
     action: str,

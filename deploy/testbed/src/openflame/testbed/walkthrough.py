@@ -1,15 +1,13 @@
-"""``openflame demo``: the local federation (see :mod:`openflame.demo.federation`), or with
-``--protocol-only`` a walkthrough of the wire protocol in one process: three organizations'
-rooms are covered with geohash cells, their DNS-SD records and signed manifests are produced,
-and a client with a GPS fix plans its queries, matches records, verifies manifests against the
-DNS digest and filters by coverage.
+"""``openflame demo --protocol-only``: a walkthrough of the wire protocol in one process:
+three organizations' rooms are covered with geohash cells, their DNS-SD records and signed
+manifests are produced, and a client with a GPS fix plans its queries, matches records,
+verifies manifests against the DNS digest and filters by coverage.
 """
 
 from __future__ import annotations
 
 import json
 from datetime import UTC, datetime, timedelta
-from pathlib import Path
 
 import typer
 
@@ -32,26 +30,6 @@ def _room(lon0: float) -> dict:
     lat0, dlon, dlat = 40.44330, 0.00014, 0.00009
     ring = [[lon0, lat0], [lon0 + dlon, lat0], [lon0 + dlon, lat0 + dlat], [lon0, lat0 + dlat], [lon0, lat0]]
     return {"type": "Polygon", "coordinates": [ring]}
-
-
-def demo(
-    work_dir: Path = typer.Option(Path("out/demo"), help="where logs, zones, the plot and summary.json go"),
-    cycles: int | None = typer.Option(None, help="localization cycles (default: the whole walk)"),
-    seed: int = typer.Option(2026, help="seed of the building, the scans and the walk"),
-    conf: str = typer.Option("sift", help="the nodes' named configuration"),
-    step: float = typer.Option(1.0, help="metres walked per cycle"),
-    keep: bool = typer.Option(False, help="keep the zone files after the run"),
-    protocol_only: bool = typer.Option(False, "--protocol-only", help="only the in-process protocol walkthrough"),
-    lat: float = typer.Option(40.44334, help="--protocol-only: the client's GPS latitude"),
-    lon: float = typer.Option(-79.94372, help="--protocol-only: the client's GPS longitude"),
-    accuracy: float = typer.Option(8.0, help="--protocol-only: the client's GPS accuracy radius, metres"),
-) -> None:
-    """Run a whole federation on this machine: registry, CoreDNS, three nodes and a walking client."""
-    if not protocol_only:
-        from openflame.demo.federation import run
-
-        raise typer.Exit(run(work_dir, cycles, seed, conf, step, keep))
-    walkthrough(lat, lon, accuracy)
 
 
 def walkthrough(lat: float, lon: float, accuracy: float) -> None:

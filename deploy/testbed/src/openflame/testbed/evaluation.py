@@ -21,11 +21,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import Sim3, rotation_angle_deg
-from .selector import Selector
+from openflame.client.geometry import Sim3, rotation_angle_deg
+from openflame.client.selector import Selector
+from openflame.client.stitcher import Stitcher
+from openflame.client.trajectory import Trajectory, associate_trajectories
+
 from .simulator import DEFAULT_DRIFT, UP, DriftProfile, Federation, random_heading, random_rotation
-from .stitcher import Stitcher
-from .trajectory import Trajectory, associate_trajectories
 
 
 def transform_error(est: Sim3, true: Sim3, at: np.ndarray) -> tuple[float, float]:
@@ -285,6 +286,6 @@ def real_stitching(gt: Trajectory, vio: Trajectory, seed: int = 0, *, vps_sigma_
 
 
 def _rot_noise(rng: np.random.Generator, sigma_deg: float) -> np.ndarray:
-    from .geometry import so3_exp
+    from openflame.client.geometry import so3_exp
 
     return so3_exp(rng.normal(scale=math.radians(sigma_deg), size=3))
