@@ -93,7 +93,8 @@ class Federation:
         return (200, "application/json", self.docs[sid]) if sid in self.docs else (404, "text/plain", b"no")
 
     def _discover(self, handler, body):
-        return 200, "application/json", json.dumps({"method": "cells", "services": self.rows}).encode()
+        answer = {"method": "cells", "precision": 7, "query_cells": 1, "truncated": False, "services": self.rows}
+        return 200, "application/json", json.dumps(answer).encode()
 
     def config(self, tmp: Path, *, dns_port: int | None = None) -> ClientConfig:
         ks = KeySet()

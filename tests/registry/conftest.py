@@ -12,6 +12,7 @@ from openflame.registry.api import create_app
 from openflame.registry.db import migrate
 from openflame.registry.settings import RegistrySettings
 from openflame.registry.store import RegistryStore
+from openflame.testbed.clock import FakeClock
 from openflame.testbed.peers import TxtDnsServer, WellKnownServer
 from openflame.testbed.postgis import PostgisCluster
 
@@ -60,8 +61,14 @@ def settings(backend, request, tmp_path: Path, dns_server: TxtDnsServer) -> Regi
 
 
 @pytest.fixture
-def store(settings: RegistrySettings) -> Iterator[RegistryStore]:
-    st = RegistryStore(settings)
+def clock() -> FakeClock:
+    """The registry's clock in these tests: leases and expiries are tested by moving it."""
+    return FakeClock()
+
+
+@pytest.fixture
+def store(settings: RegistrySettings, clock: FakeClock) -> Iterator[RegistryStore]:
+    st = RegistryStore(settings, clock=clock)
     migrate(st.engine)
     yield st
     st.close()

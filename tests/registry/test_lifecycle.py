@@ -31,7 +31,7 @@ def ids(doc: dict) -> set[str]:
     return {s["service_id"] for s in doc["services"]}
 
 
-def test_full_lifecycle(client, store, settings, dns_server):
+def test_full_lifecycle(client, store, settings, dns_server, clock):
     apex = settings.apex
     h = make_org(client, admin(store), "cmu")
     prove_domain_dns(client, h, dns_server, "cs.cmu.edu")
@@ -70,7 +70,7 @@ def test_full_lifecycle(client, store, settings, dns_server):
 
     # Renewal extends the lease.
     before = client.get("/v1/org/services/lab-a", headers=h).json()["lease_expires_at"]
-    time.sleep(0.05)
+    clock.advance(5.0)
     r, _ = node_request(client, key, apex, "renew", "lab-a")
     assert r.status_code == 200 and r.json()["service"]["lease_expires_at"] > before
 
@@ -94,23 +94,22 @@ def test_full_lifecycle(client, store, settings, dns_server):
     assert verifier.verify(client.get("/v1/manifests/lab-a").content).manifest.version == 3
 
 
-def test_lease_lapses_and_leaves_dns(client, store, settings, dns_server):
-    store.settings.lease_seconds = 1  # the running app shares this settings object
+def test_lease_lapses_and_leaves_dns(client, store, settings, dns_server, clock):
     h = make_org(client, admin(store), "museum")
     prove_domain_dns(client, h, dns_server, "museum.example.org")
     key = enroll(client, h)
     r, _ = node_request(client, key, settings.apex, "register", "hall", spec("hall", "museum.example.org"))
     assert r.status_code == 200
     wait_published(settings, lambda d: "hall" in ids(d))
-    time.sleep(1.2)
+    live = client.get("/v1/org/services/hall", headers=h).json()
+    clock.advance(live["lease_expires_at"] - clock() + 1.0)  # one second past the lease
+    client.app.state.worker.notify()
     wait_published(settings, lambda d: "hall" not in ids(d), timeout=5)
     assert client.get("/v1/manifests/hall").status_code == 404
     assert client.get("/v1/org/services/hall", headers=h).json()["live"] is False
     # Renewing after the lapse brings it back.
     r, _ = node_request(client, key, settings.apex, "renew", "hall")
     assert r.status_code == 200
-    store.settings.lease_seconds = 60
-    node_request(client, key, settings.apex, "renew", "hall")
     wait_published(settings, lambda d: "hall" in ids(d))
 
 

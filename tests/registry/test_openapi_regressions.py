@@ -17,8 +17,9 @@ def documented(client, path: str, method: str, status: int) -> dict:
 
 
 def error_schema(client) -> dict:
+    """The documented error body, with the document's components so its references resolve."""
     doc = client.get("/openapi.json").json()
-    return doc["components"]["schemas"]["ErrorOut"]
+    return {"$ref": "#/components/schemas/ErrorOut", "components": doc["components"]}
 
 
 @pytest.mark.parametrize(

@@ -35,8 +35,11 @@ import dns.rcode
 import dns.rdatatype
 import dns.resolver
 import httpx
+from pydantic import ValidationError
 
 from openflame.protocol import covering, dnssd
+from openflame.protocol.api import DiscoveredService as DiscoveryRow
+from openflame.protocol.api import DiscoveryAnswer
 from openflame.protocol.manifest import MAX_MANIFEST_BYTES, ServiceManifest
 from openflame.protocol.signing import ManifestRejected, ManifestVerifier, VersionStore
 from openflame.protocol.timefmt import parse_time
@@ -351,25 +354,25 @@ class Discoverer:
         try:
             resp = await self.http.get(pin.discovery_url, params={"lat": lat, "lon": lon, "radius": r})
             resp.raise_for_status()
-            body = resp.json()
-            rows = body["services"]
-        except (httpx.HTTPError, ValueError, KeyError, TypeError) as e:
-            res.notes.append(f"{pin.apex}: HTTP discovery failed: {e}")
+            body = DiscoveryAnswer.model_validate_json(resp.content)
+        except (httpx.HTTPError, ValidationError) as e:
+            res.notes.append(f"{pin.apex}: HTTP discovery failed: {str(e).splitlines()[0]}")
             return False
-        if body.get("truncated"):
-            res.notes.append(f"{pin.apex}: HTTP discovery listed only the first {len(rows)} services (truncated)")
+        if body.truncated:
+            n = len(body.services)
+            res.notes.append(f"{pin.apex}: HTTP discovery listed only the first {n} services (truncated)")
         entries = []
-        for row in rows:
+        for raw in body.services:  # each row on its own: one bad row drops that service, not the answer
             try:
-                sid = dnssd.validate_service_id(row["service_id"])
-                sha = row.get("manifest_sha256") or row.get("sha256")
-                if not sha:
+                row = DiscoveryRow.model_validate(raw)
+                if not row.manifest_sha256:
                     raise dnssd.RecordError("HTTP discovery row has no manifest_sha256")
-                inst = dnssd.ServiceInstance(
-                    sid, row["host"], int(row["port"]), row["manifest_url"], sha, row.get("manifest_version")
-                )
-            except (KeyError, TypeError, ValueError) as e:
-                res.dropped.append(Dropped(str(row.get("service_id", "?")), pin.apex, "bad_records", str(e)))
+                sid = dnssd.validate_service_id(row.service_id)
+                inst = dnssd.ServiceInstance(sid, row.host, row.port, row.manifest_url, row.manifest_sha256,
+                                             row.manifest_version)  # fmt: skip
+            except (ValidationError, ValueError) as e:
+                name = str(raw.get("service_id", "?")) if isinstance(raw, dict) else "?"
+                res.dropped.append(Dropped(name, pin.apex, "bad_records", str(e).splitlines()[0]))
                 continue
             entries.append((sid, inst))
         res.methods[pin.apex] = "http"

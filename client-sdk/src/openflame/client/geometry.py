@@ -25,11 +25,6 @@ class Sim3:
     t: np.ndarray = field(default_factory=lambda: np.zeros(3))
     s: float = 1.0
 
-    @classmethod
-    def from_matrix(cls, T: np.ndarray) -> Sim3:
-        """From a 4x4 rigid matrix (no scale)."""
-        return cls(np.array(T[:3, :3], dtype=float), np.array(T[:3, 3], dtype=float), 1.0)
-
     def matrix(self) -> np.ndarray:
         T = np.eye(4)
         T[:3, :3] = self.s * self.R

@@ -71,8 +71,6 @@ class Trajectory:
         q = np.array([matrix_to_quat(T.R @ quat_to_matrix(qi)) for qi in self.quats_xyzw]).reshape(-1, 4)
         return Trajectory(self.stamps.copy(), T.apply(self.positions), q, self.stamps_ns, self.name)
 
-    def path_length(self) -> float:
-        return float(np.linalg.norm(np.diff(self.positions, axis=0), axis=1).sum()) if len(self) > 1 else 0.0
 
 
 def _rows(path: Path, delim: str | None) -> list[tuple[int, list[str]]]:

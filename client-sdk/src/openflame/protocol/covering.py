@@ -1,4 +1,4 @@
-"""Publication coverings and discovery query cells (DESIGN.md "Covering").
+"""Publication coverings and discovery query cells (docs/protocol.md §4 and §5).
 
 *Publish*: a service is published at every cell of the publication precision ``P`` that
 meets its coverage polygon; if that takes more than ``max_cells`` cells, at the cells of

@@ -15,7 +15,6 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from . import coverage as _coverage
 from .dnssd import SERVICE_ID_RE
-from .keys import PublicKey
 from .pose import GeoPose, Vector3, quat_to_matrix
 from .timefmt import TIME_RE, parse_time
 
@@ -76,8 +75,6 @@ class NodeKey(_Strict):
     scheme: Literal["ed25519"] = "ed25519"
     keyval: KeyVal
 
-    def to_public_key(self) -> PublicKey:
-        return PublicKey(self.keyval.public, self.keytype, self.scheme)
 
 
 class AltitudeRange(_Strict):

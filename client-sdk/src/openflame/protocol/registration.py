@@ -18,8 +18,8 @@ from urllib.parse import urlsplit
 
 from pydantic import Field, ValidationError, field_validator
 
-from .canonical import CanonicalJSONError, canonical_bytes, strict_loads
 from .dnssd import SERVICE_ID_RE
+from .envelope import EnvelopeError, parse_envelope, sign_envelope
 from .keys import PublicKey, SigningKey
 from .manifest import (
     PLAIN_TEXT_PATTERN,
@@ -115,10 +115,7 @@ def sign_node_request(
         nonce=nonce or secrets.token_urlsafe(18),
         service=service,
     )
-    body = req.to_dict()
-    return canonical_bytes(
-        {"signed": body, "signatures": [{"keyid": key.keyid, "sig": key.sign(canonical_bytes(body)).hex()}]}
-    )
+    return sign_envelope(req.to_dict(), [key])
 
 
 def verify_node_request(
@@ -139,33 +136,17 @@ def verify_node_request(
     if len(document) > MAX_NODE_REQUEST_BYTES:
         raise NodeRequestRejected("too_large", f"{len(document)} bytes exceeds {MAX_NODE_REQUEST_BYTES}")
     try:
-        env = strict_loads(document)
-    except CanonicalJSONError as e:
+        env = parse_envelope(document, max_signatures=1)
+    except EnvelopeError as e:
         raise NodeRequestRejected("malformed", str(e)) from e
-    if (
-        not isinstance(env, dict)
-        or set(env) != {"signed", "signatures"}
-        or not isinstance(env["signed"], dict)
-        or not isinstance(env["signatures"], list)
-        or len(env["signatures"]) != 1
-        or not isinstance(env["signatures"][0], dict)
-        or not isinstance(env["signatures"][0].get("keyid"), str)
-        or not isinstance(env["signatures"][0].get("sig"), str)
-    ):
-        raise NodeRequestRejected("malformed", "expected {'signed': {...}, 'signatures': [{'keyid', 'sig'}]}")
-    keyid, sig = env["signatures"][0]["keyid"], env["signatures"][0]["sig"]
+    (keyid, sig), = env.signatures
     key = lookup_key(keyid)
     if key is None:
         raise NodeRequestRejected("unknown_key", "the signing key is not enrolled with this registry (or revoked)")
-    try:
-        sig_bytes = bytes.fromhex(sig)
-        message = canonical_bytes(env["signed"])
-    except (ValueError, CanonicalJSONError) as e:
-        raise NodeRequestRejected("malformed", f"bad signature encoding: {e}") from e
-    if not key.verify(sig_bytes, message):
+    if not key.verify(sig, env.message):
         raise NodeRequestRejected("bad_signature", "signature does not verify with the enrolled key")
     try:
-        req = NodeRequest.model_validate(env["signed"])
+        req = NodeRequest.model_validate(env.signed)
     except ValidationError as e:
         err = e.errors()[0]
         raise NodeRequestRejected("invalid", f"{'.'.join(map(str, err['loc']))}: {err['msg']}") from e

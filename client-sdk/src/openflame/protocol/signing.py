@@ -17,11 +17,11 @@ import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
-from typing import Any, Protocol
+from typing import Protocol
 
 from pydantic import ValidationError
 
-from .canonical import CanonicalJSONError, canonical_bytes, strict_loads
+from .envelope import EnvelopeError, parse_envelope, sign_envelope
 from .keys import KeySet, SigningKey
 from .manifest import MAX_MANIFEST_BYTES, ServiceManifest
 from .timefmt import parse_time
@@ -46,12 +46,7 @@ def manifest_digest(document: bytes) -> str:
 
 def sign_manifest(manifest: ServiceManifest, keys: list[SigningKey]) -> bytes:
     """The canonical envelope bytes for ``manifest`` signed by every key in ``keys``."""
-    if not keys:
-        raise ValueError("at least one signing key is needed")
-    body = manifest.to_dict()
-    message = canonical_bytes(body)
-    sigs = [{"keyid": k.keyid, "sig": k.sign(message).hex()} for k in keys]
-    return canonical_bytes({"signed": body, "signatures": sigs})
+    return sign_envelope(manifest.to_dict(), keys)
 
 
 class VersionStore(Protocol):
@@ -113,18 +108,13 @@ class ManifestVerifier:
         if expected_sha256 is not None and digest != expected_sha256.lower():
             raise ManifestRejected("digest_mismatch", f"document SHA-256 {digest} differs from DNS {expected_sha256}")
         try:
-            env = strict_loads(document)
-        except CanonicalJSONError as e:
-            raise ManifestRejected("malformed", str(e)) from e
-        signed, sigs = _envelope_parts(env)
-        try:
-            message = canonical_bytes(signed)
-        except CanonicalJSONError as e:
+            env = parse_envelope(document)
+        except EnvelopeError as e:
             raise ManifestRejected("malformed", str(e)) from e
         now = self.clock()
-        good = self._check_signatures(message, sigs, now)
+        good = self._check_signatures(env.message, env.signatures, now)
         try:
-            manifest = ServiceManifest.from_dict(signed)
+            manifest = ServiceManifest.from_dict(env.signed)
         except ValidationError as e:
             raise ManifestRejected("invalid", _first_error(e)) from e
         if expected_service_id is not None and manifest.service_id != expected_service_id:
@@ -149,18 +139,18 @@ class ManifestVerifier:
         self.versions.put(manifest.service_id, manifest.version, digest)
         return VerifiedManifest(manifest, digest, good)
 
-    def _check_signatures(self, message: bytes, sigs: list[dict[str, str]], now: datetime) -> list[str]:
+    def _check_signatures(self, message: bytes, sigs: list[tuple[str, bytes]], now: datetime) -> list[str]:
         good: list[str] = []
         trusted_seen = False
-        for s in sigs:
-            tk = self.trusted.keys.get(s["keyid"])
-            if tk is None or s["keyid"] in good:
+        for keyid, sig in sigs:
+            tk = self.trusted.keys.get(keyid)
+            if tk is None or keyid in good:
                 continue
             if tk.expires is not None and tk.expires <= now:
                 continue
             trusted_seen = True
-            if tk.key.verify(bytes.fromhex(s["sig"]), message):
-                good.append(s["keyid"])
+            if tk.key.verify(sig, message):
+                good.append(keyid)
         if len(good) >= self.trusted.threshold:
             return good
         if not trusted_seen:
@@ -168,34 +158,6 @@ class ManifestVerifier:
         raise ManifestRejected(
             "bad_signature", f"{len(good)} valid signatures from trusted keys, {self.trusted.threshold} needed"
         )
-
-
-def _envelope_parts(env: Any) -> tuple[dict[str, Any], list[dict[str, str]]]:
-    if not isinstance(env, dict) or set(env) != {"signed", "signatures"}:
-        raise ManifestRejected("malformed", "envelope must be an object with exactly 'signed' and 'signatures'")
-    signed, sigs = env["signed"], env["signatures"]
-    if not isinstance(signed, dict):
-        raise ManifestRejected("malformed", "'signed' must be an object")
-    if not isinstance(sigs, list) or not 1 <= len(sigs) <= 16:
-        raise ManifestRejected("malformed", "'signatures' must be a list of 1 to 16 entries")
-    for s in sigs:
-        if (
-            not isinstance(s, dict)
-            or set(s) != {"keyid", "sig"}
-            or not all(isinstance(s[k], str) for k in s)
-            or len(s["sig"]) != 128
-            or not _is_hex(s["sig"])
-        ):
-            raise ManifestRejected("malformed", "each signature is {'keyid': hex, 'sig': 128 hex characters}")
-    return signed, sigs
-
-
-def _is_hex(s: str) -> bool:
-    try:
-        bytes.fromhex(s)
-        return s == s.lower()
-    except ValueError:
-        return False
 
 
 def _first_error(e: ValidationError) -> str:

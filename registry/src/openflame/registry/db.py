@@ -6,7 +6,7 @@ from pathlib import Path
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import Engine, create_engine, event, inspect
+from sqlalchemy import Engine, create_engine, event
 
 MIGRATIONS = Path(__file__).parent / "migrations"
 
@@ -40,5 +40,3 @@ def migrate(engine: Engine) -> None:
         command.upgrade(cfg, "head")
 
 
-def schema_is_current(engine: Engine) -> bool:
-    return "services" in inspect(engine).get_table_names()

@@ -107,7 +107,7 @@ class PublicationWorker:
             self._thread.join(timeout)
 
     def _sweep(self) -> None:
-        now = time.time()
+        now = self.store.clock()
         self._last_sweep = now
         try:
             if self.store.refresh_manifests():
@@ -121,7 +121,7 @@ class PublicationWorker:
     def _run(self) -> None:
         backoff = 0.5
         while not self._stop.is_set():
-            timeout = max(0.05, self.settings.sweep_seconds - (time.time() - self._last_sweep))
+            timeout = max(0.05, self.settings.sweep_seconds - (self.store.clock() - self._last_sweep))
             woke = self._wake.wait(timeout)
             if self._stop.is_set():
                 break

@@ -1,4 +1,9 @@
-"""HTTP request and response bodies of the registry API (separate from the tables)."""
+"""Bodies of the registry's HTTP API (docs/protocol.md §12-§15), and the one error body of every
+OpenFLAME server (registry and node).
+
+Every message that crosses a process boundary is a model here, used by both ends: the registry
+answers with these; the client, the node's registrar and ``openflame org`` read them.
+"""
 
 from __future__ import annotations
 
@@ -6,8 +11,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from openflame.protocol.keys import PublicKey
-from openflame.protocol.manifest import PLAIN_TEXT_PATTERN
+from .keys import PublicKey
+from .manifest import PLAIN_TEXT_PATTERN
 
 
 class _In(BaseModel):
@@ -115,6 +120,17 @@ class DiscoveryOut(BaseModel):
     services: list[DiscoveredService]
 
 
+class DiscoveryAnswer(BaseModel):
+    """:class:`DiscoveryOut` as a client reads it: the rows are checked one by one, so one bad row
+    drops one service, not the whole answer."""
+
+    method: Literal["cells", "spatial"]
+    precision: int
+    query_cells: int
+    truncated: bool = False
+    services: list[Any]
+
+
 class RegistryInfo(BaseModel):
     apex: str
     precision: int
@@ -127,6 +143,40 @@ class RegistryInfo(BaseModel):
     max_coverage_area_m2: float
 
 
+class ErrorDetail(BaseModel):
+    loc: list[str | int] = Field(description="where in the request: body, query, path, then field names")
+    msg: str
+
+
 class ErrorOut(BaseModel):
-    error: str
+    """Every error answer of a registry or a node: a stable machine-readable ``error`` code and a
+    ``message`` that says what was wrong; ``detail`` lists validation errors field by field."""
+
+    error: str = Field(description="stable code, e.g. invalid, unauthorized, not_found, too_large")
     message: str
+    detail: list[ErrorDetail] | None = None
+
+
+#: The error code of a plain HTTP status, where the server has no more specific one.
+STATUS_CODES: dict[int, str] = {
+    400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "not_found", 405: "method_not_allowed",
+    409: "conflict", 413: "too_large", 415: "unsupported_media_type", 422: "invalid", 429: "rate_limited",
+    500: "internal", 503: "unavailable",
+}  # fmt: skip
+
+
+def status_error(status: int, message: str) -> ErrorOut:
+    """The error body of a plain HTTP refusal (an unknown route, a method not allowed, ...)."""
+    return ErrorOut(error=STATUS_CODES.get(status, "http_error"), message=message)
+
+
+def validation_error(errors: list[dict[str, Any]]) -> ErrorOut:
+    """The error body of a request that failed validation: the first error as the message (with
+    where it was, the body prefix dropped), the first 20 as ``detail``."""
+    first = errors[0] if errors else {"loc": (), "msg": "invalid request"}
+    where = ".".join(str(p) for p in first.get("loc", ()) if p != "body")
+    return ErrorOut(
+        error="invalid",
+        message=f"{where}: {first['msg']}" if where else str(first["msg"]),
+        detail=[ErrorDetail(loc=list(x.get("loc", ())), msg=str(x.get("msg", ""))) for x in errors[:20]],
+    )

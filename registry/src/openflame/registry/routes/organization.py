@@ -1,0 +1,85 @@
+"""An organization's own routes: its tokens, its domain proofs and its node keys."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Response
+
+from openflame.protocol.api import (
+    DomainCreate,
+    DomainOut,
+    NodeKeyCreate,
+    NodeKeyOut,
+    TokenCreate,
+    TokenInfo,
+    TokenOut,
+)
+
+from .. import challenges
+from .deps import ERRORS, Reader, Store, Worker, Writer
+
+router = APIRouter(prefix="/v1/org", tags=["organization"], responses=ERRORS)
+
+
+@router.get("/tokens", response_model=list[TokenInfo])
+def list_tokens(p: Reader, st: Store) -> list[TokenInfo]:
+    return [
+        TokenInfo(
+            token_id=t.token_id, scopes=t.scopes.split(), label=t.label, created_at=t.created_at,
+            revoked=t.revoked_at is not None,
+        )
+        for t in st.list_tokens(p.org_id)
+    ]
+
+
+@router.post("/tokens", response_model=TokenOut, status_code=201)
+def create_token(body: TokenCreate, p: Writer, st: Store) -> TokenOut:
+    token, token_id = st.create_token(p.org_id, set(body.scopes), body.label)
+    return TokenOut(token=token, token_id=token_id, scopes=sorted(body.scopes))
+
+
+@router.delete("/tokens/{token_id}", status_code=204)
+def revoke_token(token_id: str, p: Writer, st: Store) -> Response:
+    st.revoke_token(token_id, p.org_id)
+    return Response(status_code=204)
+
+
+def _domain_out(d) -> DomainOut:
+    if d.method == "dns-01":
+        ch = {"type": "TXT", "name": challenges.dns_record_name(d.name), "value": d.token}
+    else:
+        ch = {"type": "http", "url": challenges.http_url(d.name, d.token, {}), "body": d.token}
+    return DomainOut(name=d.name, method=d.method, status=d.status, challenge=ch)
+
+
+@router.post("/domains", response_model=DomainOut, status_code=201)
+def add_domain(body: DomainCreate, p: Writer, st: Store) -> DomainOut:
+    return _domain_out(st.add_domain(p.org_id, body.name, body.method))
+
+
+@router.post("/domains/{name}/verify", response_model=DomainOut)
+def verify_domain(name: str, p: Writer, st: Store, w: Worker) -> DomainOut:
+    d = st.verify_domain(p.org_id, name)
+    w.notify()  # services waiting on this domain may now sign
+    return _domain_out(d)
+
+
+@router.get("/domains", response_model=list[DomainOut])
+def list_domains(p: Reader, st: Store) -> list[DomainOut]:
+    return [_domain_out(d) for d in st.list_domains(p.org_id)]
+
+
+@router.post("/node-keys", response_model=NodeKeyOut, status_code=201)
+def enroll_key(body: NodeKeyCreate, p: Writer, st: Store) -> NodeKeyOut:
+    st.enroll_key(p.org_id, body.public_hex, body.label)
+    return NodeKeyOut.of(body.public_hex.lower(), body.label, False)
+
+
+@router.get("/node-keys", response_model=list[NodeKeyOut])
+def list_keys(p: Reader, st: Store) -> list[NodeKeyOut]:
+    return [NodeKeyOut.of(k.public_hex, k.label, k.revoked_at is not None) for k in st.list_keys(p.org_id)]
+
+
+@router.delete("/node-keys/{keyid}", status_code=204)
+def revoke_key(keyid: str, p: Writer, st: Store) -> Response:
+    st.revoke_key(p.org_id, keyid)
+    return Response(status_code=204)
