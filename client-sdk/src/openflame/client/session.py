@@ -25,7 +25,6 @@ Apps subscribe to events with :meth:`Session.on` (``"*"`` for all): ``discovered
 from __future__ import annotations
 
 import asyncio
-import math
 from collections import defaultdict
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
@@ -34,6 +33,7 @@ from typing import Any
 import httpx
 import numpy as np
 
+from openflame.protocol.geodesy import distance_m
 from openflame.protocol.localization import GpsFix
 from openflame.protocol.pose import GeoPose, RigidPose, map_pose_to_geopose
 
@@ -61,12 +61,6 @@ class CycleReport:
     geopose: GeoPose | None
     rediscovered: bool
     status: str  # ok | not_yet | no_services
-
-
-def _dist_m(a: GpsFix, b: GpsFix) -> float:
-    la1, la2 = math.radians(a.lat), math.radians(b.lat)
-    h = math.sin((la2 - la1) / 2) ** 2 + math.cos(la1) * math.cos(la2) * math.sin(math.radians(b.lon - a.lon) / 2) ** 2
-    return 2 * 6_371_008.8 * math.asin(min(1.0, math.sqrt(h)))
 
 
 @dataclass
@@ -140,6 +134,11 @@ class Session:
         s = self.selector.score(sid)
         return s.status == "ok" and s.fresh and s.ate_m is not None and s.ate_m <= self.trust_ate_m
 
+    def _moved(self, fix: GpsFix) -> bool:
+        """The fix has moved past the last discovery's accuracy radius (at least 1 m)."""
+        assert self._fix is not None
+        return distance_m(fix.lat, fix.lon, self._fix.lat, self._fix.lon) > max(self._fix.accuracy_m, 1.0)
+
     async def step(self) -> CycleReport:
         self.cycle += 1
         frame = await self.next_frame()
@@ -147,7 +146,7 @@ class Session:
         rediscovered = False
         fix = frame.gps
         if fix is not None and (
-            self.discovery is None or self._fix is None or _dist_m(fix, self._fix) > max(self._fix.accuracy_m, 1.0)
+            self.discovery is None or self._fix is None or self._moved(fix)
         ):
             self.discovery = await self.discoverer.discover(fix.lat, fix.lon, fix.accuracy_m, self.policy)
             self.services = {s.service_id: s for s in self.discovery.services}

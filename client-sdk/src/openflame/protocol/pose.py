@@ -24,14 +24,10 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from .geodesy import ecef_from_enu_rotation, ecef_to_geodetic, geodetic_to_ecef
+
 CameraAxes = Literal["opencv", "opengl"]
 _FLIP_YZ = np.diag([1.0, -1.0, -1.0])
-
-# WGS 84
-_A = 6378137.0
-_F = 1.0 / 298.257223563
-_E2 = _F * (2.0 - _F)
-
 
 # ---------------------------------------------------------------- wire models
 
@@ -164,47 +160,6 @@ def from_cam_from_world(R_cw: np.ndarray, t_cw: np.ndarray) -> RigidPose:
     """Camera-to-map pose from COLMAP's world-to-camera (``cam_from_world``) transform."""
     R_cw = np.asarray(R_cw, dtype=float)
     return RigidPose(R_cw.T, -R_cw.T @ np.asarray(t_cw, dtype=float), "opencv")
-
-
-# ---------------------------------------------------------------- geodesy
-
-
-def geodetic_to_ecef(lat: float, lon: float, h: float) -> np.ndarray:
-    la, lo = math.radians(lat), math.radians(lon)
-    n = _A / math.sqrt(1 - _E2 * math.sin(la) ** 2)
-    return np.array(
-        [
-            (n + h) * math.cos(la) * math.cos(lo),
-            (n + h) * math.cos(la) * math.sin(lo),
-            (n * (1 - _E2) + h) * math.sin(la),
-        ]
-    )
-
-
-def ecef_to_geodetic(p: np.ndarray) -> tuple[float, float, float]:
-    """Geodetic (lat, lon degrees; h metres) of an ECEF point (iterated to < 1e-12 rad)."""
-    x, y, z = (float(v) for v in p)
-    lon = math.atan2(y, x)
-    r = math.hypot(x, y)
-    lat = math.atan2(z, r * (1 - _E2))
-    for _ in range(10):
-        n = _A / math.sqrt(1 - _E2 * math.sin(lat) ** 2)
-        h = r / math.cos(lat) - n if abs(lat) < math.radians(89.9) else z / math.sin(lat) - n * (1 - _E2)
-        new = math.atan2(z, r * (1 - _E2 * n / (n + h)))
-        if abs(new - lat) < 1e-13:
-            lat = new
-            break
-        lat = new
-    n = _A / math.sqrt(1 - _E2 * math.sin(lat) ** 2)
-    h = r / math.cos(lat) - n if abs(lat) < math.radians(89.9) else z / math.sin(lat) - n * (1 - _E2)
-    return math.degrees(lat), math.degrees(lon), h
-
-
-def ecef_from_enu_rotation(lat: float, lon: float) -> np.ndarray:
-    """Rotation whose columns are the East, North, Up unit vectors at (lat, lon) in ECEF."""
-    la, lo = math.radians(lat), math.radians(lon)
-    sl, cl, so, co = math.sin(la), math.cos(la), math.sin(lo), math.cos(lo)
-    return np.array([[-so, -sl * co, cl * co], [co, -sl * so, cl * so], [0.0, cl, sl]])
 
 
 def map_pose_to_geopose(pose: RigidPose, anchor: GeoPose, scale: float = 1.0) -> GeoPose:
