@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from openflame.client.fanout import Frame, Target, fan_out
-from openflame.protocol.localization import Intrinsics, LocalizationRequest, LocalizationResponse
+from openflame.protocol.localization import GpsFix, Intrinsics, LocalizationRequest, LocalizationResponse
 from openflame.protocol.pose import RigidPose
 from openflame.testbed.peers import HttpServer
 
@@ -34,13 +34,12 @@ def _answer(service_id: str, status: str = "ok", http: int = 200):
         req = LocalizationRequest.model_validate_json(parts["request"])  # protocol-valid or 500
         assert parts["image"] == b"\xff\xd8fake-jpeg"
         if status == "ok":
-            vio = RigidPose.from_wire(req.vio_prior)
             resp = LocalizationResponse(
                 status="ok",
                 service_id=service_id,
                 request_id=req.request_id,
                 timestamp=req.timestamp,
-                pose=RigidPose(vio.R, vio.t + 1.0).to_wire(f"{service_id}-map"),
+                pose=RigidPose(np.eye(3), np.array([1.0, 2.0, 3.0])).to_wire(f"{service_id}-map"),
                 confidence={"value": 0.9, "method": "inlier-calibrated"},
             )
         else:
@@ -75,9 +74,8 @@ def server():
 def _frame() -> Frame:
     T = np.eye(4)
     T[:3, 3] = [1.0, 2.0, 3.0]
-    return Frame(
-        b"\xff\xd8fake-jpeg", Intrinsics(model="PINHOLE", width=640, height=480, params=[500, 500, 320, 240]), T, 12.5
-    )
+    intr = Intrinsics(model="PINHOLE", width=640, height=480, params=[500, 500, 320, 240])
+    return Frame(b"\xff\xd8fake-jpeg", intr, T, 12.5, gps=GpsFix(lat=40.4433, lon=-79.9436, accuracy_m=8.0))
 
 
 def test_fan_out_answers_within_the_deadline_whatever_a_hanging_service_does(server) -> None:
@@ -97,7 +95,7 @@ def test_fan_out_answers_within_the_deadline_whatever_a_hanging_service_does(ser
     assert [r.service_id for r in replies] == names
     assert by["good"].ok
     pose = RigidPose.from_wire(by["good"].response.pose)
-    np.testing.assert_allclose(pose.t, [2.0, 3.0, 4.0])  # the VIO prior travelled and came back shifted
+    np.testing.assert_allclose(pose.t, [1.0, 2.0, 3.0])  # the pose the node answered, parsed
     assert by["good"].response.request_id.startswith("good-")
     assert by["ooc"].response.status == "out_of_coverage" and not by["ooc"].ok
     assert by["auth"].response.status == "unauthorized"
@@ -131,6 +129,14 @@ def test_request_part_is_protocol_json(server) -> None:
     (r,) = asyncio.run(go())
     assert r.ok
     req = json.loads(got["request"])
-    assert req["intrinsics"]["model"] == "PINHOLE" and req["vio_prior"]["frame_id"] == "device-vio"
-    assert req["timestamp"] == 12.5
+    assert "gps" not in req  # the fix stays on the device unless the app opts in
+
+    async def shared():
+        async with httpx.AsyncClient() as http:
+            return await fan_out(http, _frame(), [Target("cap", f"{server.url}/cap")], share_gps=True)
+
+    assert asyncio.run(shared())[0].ok and json.loads(got["request"])["gps"]["lat"] == 40.4433
+    assert req["intrinsics"]["model"] == "PINHOLE" and req["timestamp"] == 12.5
+    # Only what the node uses leaves the device: no VIO pose, and no GPS fix unless asked.
+    assert "vio_prior" not in req and "gps" not in req
     assert any("/cap/v1/localize" in h for h in server.hits)

@@ -173,3 +173,77 @@ def test_one_wrong_answer_is_left_out_but_a_liar_is_still_caught() -> None:
     h, p = honest.score("h"), plain.score("h")
     assert h.status == "ok" and h.left_out == 4.0 and h.ate_m < 0.05 < p.ate_m
     assert liar.is_quarantined("l")
+
+
+def _session_with(services: dict[str, DiscoveredService], handler, policy: Policy, **kw) -> Session:
+    return Session(
+        _Discoverer(services), httpx.AsyncClient(transport=httpx.MockTransport(handler)), None,  # type: ignore[arg-type]
+        policy=policy, period_s=0.0, **kw,
+    )  # fmt: skip
+
+
+def _service(sid: str, m) -> DiscoveredService:
+    inst = dnssd.ServiceInstance(sid, m.endpoint.host, 443, f"https://reg.example/{sid}", "0" * 64, 1)
+    return DiscoveredService(sid, APEX, inst, m, "0" * 64, "dns")
+
+
+def test_the_nearest_subset_goes_by_distance_to_each_coverage() -> None:
+    # Four rooms 0, 20, 40 and 60 m east of the fix; listed out of order and named against it.
+    names = ["d-room", "b-room", "a-room", "c-room"]
+    services = {
+        sid: _service(sid, _manifest(sid, f"{sid}.example.test", _room(LON + 0.00024 * k, LAT - 0.00004)))
+        for k, sid in zip((2, 0, 3, 1), names, strict=True)
+    }
+    sent: list[str] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        sent.append(request.url.host.split(".")[1])
+        return httpx.Response(200, json={"status": "failed", "message": "no"})
+
+    async def go():
+        s = _session_with(services, handler, Policy(max_services_per_cycle=2, subset="nearest"))
+        s.next_frame = lambda: _frame(0)
+        await s.step()
+        return s
+
+    s = asyncio.run(go())
+    assert sorted(sent) == ["b-room", "c-room"], sent  # the two nearest, not the first two by name
+    assert s._distance["b-room"] == 0.0 < s._distance["c-room"] < s._distance["d-room"] < s._distance["a-room"]
+
+
+async def _frame(k: int) -> Frame:
+    vio = np.eye(4)
+    vio[0, 3] = 0.7 * k
+    return Frame(f"frame-{k}".encode(), INTR, vio, float(k), gps=GpsFix(lat=LAT, lon=LON, accuracy_m=10))
+
+
+def test_an_answer_whose_geopose_contradicts_the_signed_anchor_is_dropped() -> None:
+    from openflame.protocol.pose import GeoPose, map_pose_to_geopose
+
+    anchor = GeoPose.model_validate({"position": {"lat": LAT, "lon": LON, "h": 280.0},
+                                     "quaternion": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}})  # fmt: skip
+    m = _manifest("geo", "geo.example.test", _room(LON - 0.00005, LAT - 0.00004))
+    m = m.model_copy(update={"map": m.map.model_copy(update={"geo_anchor": anchor})})
+    services = {"geo": _service("geo", m)}
+    shift = {"m": 0.0}
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        pose = RigidPose(np.eye(3), np.array([1.0, 2.0, 0.0]))
+        gp = map_pose_to_geopose(pose, anchor)
+        gp = gp.model_copy(update={"position": gp.position.model_copy(update={"h": gp.position.h + shift["m"]})})
+        resp = LocalizationResponse(status="ok", service_id="geo", pose=pose.to_wire("geo-map"), geopose=gp,
+                                    confidence={"value": 0.9, "method": "sim"})  # fmt: skip
+        return httpx.Response(200, content=resp.model_dump_json(exclude_none=True).encode())
+
+    async def go() -> list:
+        s = _session_with(services, handler, Policy())
+        out = []
+        for k, dh in enumerate((0.0, 3.0)):
+            shift["m"] = dh
+            s.next_frame = lambda k=k: _frame(k)
+            out.append((await s.step()).replies[0])
+        return out
+
+    honest, lying = asyncio.run(go())
+    assert honest.ok and honest.error is None
+    assert not lying.ok and "geopose disagrees" in lying.error and "3.00 m" in lying.error

@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import logging
 import sys
-from importlib.metadata import entry_points
 
 import typer
+
+from openflame.protocol import plugins
 
 app = typer.Typer(
     name="openflame",
@@ -35,7 +36,7 @@ def _root(
 
 
 def _load_plugins() -> None:
-    for ep in sorted(entry_points(group="openflame.commands"), key=lambda e: e.name):
+    for ep in plugins.group("openflame.commands"):
         try:
             sub = ep.load()
         except Exception as e:  # a broken part must not take the whole tool down

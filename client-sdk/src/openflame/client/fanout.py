@@ -1,9 +1,11 @@
 """Fan-out: one camera frame to several services at once (docs/protocol.md §11).
 
 ``POST <endpoint>/v1/localize`` as ``multipart/form-data`` with the ``image`` part and the
-``request`` JSON (a :class:`~openflame.protocol.localization.LocalizationRequest`, with the VIO
-pose as ``vio_prior``). Requests run concurrently under a cap; each has its own deadline, so a
-slow or dead service never delays the answer beyond ``timeout_s``.
+``request`` JSON (a :class:`~openflame.protocol.localization.LocalizationRequest`). The request
+carries the intrinsics, the frame's timestamp and an id; the GPS fix only when the caller asks
+(``share_gps``): the VIO pose never leaves the device. Requests run concurrently under a cap;
+each has its own deadline, so a slow or dead service never delays the answer beyond
+``timeout_s``.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from openflame.protocol.localization import GpsFix, Intrinsics, LocalizationRequest, LocalizationResponse
-from openflame.protocol.pose import CameraAxes, RigidPose
+from openflame.protocol.pose import CameraAxes
 
 
 @dataclass(frozen=True)
@@ -49,21 +51,23 @@ class Reply:
         return self.response is not None and self.response.status == "ok"
 
 
-def build_request(frame: Frame, request_id: str, camera_axes: CameraAxes = "opencv") -> LocalizationRequest:
-    vio = RigidPose(frame.vio_pose[:3, :3], frame.vio_pose[:3, 3], "opencv").to_wire("device-vio")
+def build_request(
+    frame: Frame, request_id: str, camera_axes: CameraAxes = "opencv", *, share_gps: bool = False
+) -> LocalizationRequest:
     return LocalizationRequest(
         intrinsics=frame.intrinsics,
-        gps=frame.gps,
-        vio_prior=vio,
+        gps=frame.gps if share_gps else None,
         timestamp=frame.timestamp,
         request_id=request_id,
         camera_axes=camera_axes,
     )
 
 
-async def _one(http: httpx.AsyncClient, frame: Frame, t: Target, sem: asyncio.Semaphore, timeout_s: float) -> Reply:
+async def _one(
+    http: httpx.AsyncClient, frame: Frame, t: Target, sem: asyncio.Semaphore, timeout_s: float, share_gps: bool
+) -> Reply:
     t0 = time.perf_counter()
-    req = build_request(frame, f"{t.service_id}-{frame.timestamp:.6f}")
+    req = build_request(frame, f"{t.service_id}-{frame.timestamp:.6f}", share_gps=share_gps)
     url = t.endpoint.rstrip("/") + "/v1/localize"
     headers = {"Authorization": f"Bearer {t.token}"} if t.token else {}
 
@@ -97,10 +101,18 @@ async def _one(http: httpx.AsyncClient, frame: Frame, t: Target, sem: asyncio.Se
 
 
 async def fan_out(
-    http: httpx.AsyncClient, frame: Frame, targets: list[Target], *, timeout_s: float = 1.0, concurrency: int = 4
+    http: httpx.AsyncClient,
+    frame: Frame,
+    targets: list[Target],
+    *,
+    timeout_s: float = 1.0,
+    concurrency: int = 4,
+    share_gps: bool = False,
 ) -> list[Reply]:
-    """Send ``frame`` to every target; one :class:`Reply` per target, in the targets' order."""
+    """Send ``frame`` to every target; one :class:`Reply` per target, in the targets' order.
+    ``share_gps``: include the frame's GPS fix in the request (the node may then answer
+    ``out_of_coverage`` early); off by default."""
     if concurrency < 1:
         raise ValueError("concurrency must be >= 1")
     sem = asyncio.Semaphore(concurrency)
-    return list(await asyncio.gather(*(_one(http, frame, t, sem, timeout_s) for t in targets)))
+    return list(await asyncio.gather(*(_one(http, frame, t, sem, timeout_s, share_gps) for t in targets)))

@@ -3,8 +3,6 @@
 - ``allowed_tlds`` / ``denied_tlds`` and ``allowed_domains`` / ``denied_domains`` match the
   organization's *verified* domain and the endpoint host (a domain rule matches the name and
   every name under it). Denials win.
-- ``verified_only``: keep only services that came through a verified manifest (always true for
-  DNS and HTTP discovery here; a service added by hand is unverified).
 - ``max_services_per_cycle``: the privacy budget, the most services one image is sent to.
 - ``subset``: which services fill the budget when there are more: ``trusted`` (best trust score
   first, then unscored ones), ``nearest`` (smallest coverage distance first) or ``random``.
@@ -34,7 +32,6 @@ class Policy:
     denied_tlds: set[str] = field(default_factory=set)
     allowed_domains: set[str] | None = None
     denied_domains: set[str] = field(default_factory=set)
-    verified_only: bool = True
     max_services_per_cycle: int = 3
     subset: Literal["trusted", "nearest", "random"] = "trusted"
     quarantined: set[str] = field(default_factory=set)
@@ -47,12 +44,10 @@ class Policy:
         self.allowed_tlds = None if self.allowed_tlds is None else {_norm(t) for t in self.allowed_tlds}
         self.denied_tlds = {_norm(t) for t in self.denied_tlds}
 
-    def check(self, service_id: str, domain: str, host: str, *, verified: bool = True) -> str | None:
+    def check(self, service_id: str, domain: str, host: str) -> str | None:
         """None when the service may be used, else the reason it may not."""
         if service_id in self.quarantined:
             return "policy: quarantined"
-        if self.verified_only and not verified:
-            return "policy: not a verified domain"
         for name in {_norm(domain), _norm(host)}:
             tld = name.rsplit(".", 1)[-1]
             if tld in self.denied_tlds:

@@ -25,6 +25,7 @@ Apps subscribe to events with :meth:`Session.on` (``"*"`` for all): ``discovered
 from __future__ import annotations
 
 import asyncio
+import math
 from collections import defaultdict
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
@@ -33,6 +34,7 @@ from typing import Any
 import httpx
 import numpy as np
 
+from openflame.protocol import covering
 from openflame.protocol.geodesy import distance_m
 from openflame.protocol.localization import GpsFix
 from openflame.protocol.pose import GeoPose, RigidPose, map_pose_to_geopose
@@ -77,6 +79,13 @@ class Session:
     # row (the device walked out of its map, or it is down) drop its trust and fan out again.
     max_consecutive_failures: int = 2
     tokens: dict[str, str] = field(default_factory=dict)
+    # Send the GPS fix with each frame (a node may then refuse out-of-coverage frames early). Off
+    # by default: the image already goes to the node, the fix is more than it needs.
+    share_gps: bool = False
+    # An answer's GeoPose may differ from the one its pose and the manifest's signed geo anchor
+    # give by this much at most; beyond, the answer is dropped (the node and its manifest disagree).
+    geopose_tolerance_m: float = 0.1
+    geopose_tolerance_deg: float = 0.5
     # Where to send a service's frames; default its manifest endpoint (override for a tunnel or proxy).
     endpoint_for: Callable[[DiscoveredService], str] | None = None
     selector: Selector = field(default_factory=Selector)
@@ -93,6 +102,7 @@ class Session:
         self._stop = asyncio.Event()
         self._quarantine_seen: set[str] = set()
         self._failures: dict[str, int] = defaultdict(int)
+        self._distance: dict[str, float] = {}
 
     # ------------------------------------------------------------------ events
 
@@ -134,6 +144,29 @@ class Session:
         s = self.selector.score(sid)
         return s.status == "ok" and s.fresh and s.ate_m is not None and s.ate_m <= self.trust_ate_m
 
+    def _check_geopose(self, rep: Reply) -> Reply:
+        """An ``ok`` answer whose GeoPose disagrees with its own pose and the manifest's geo anchor
+        becomes an error: the node's map and the registry-signed anchor are not the same."""
+        r, svc = rep.response, self.services.get(rep.service_id)
+        if not rep.ok or r is None or r.geopose is None or svc is None:
+            return rep
+        mf = svc.manifest.map
+        if mf.geo_anchor is None or not mf.metric_scale:
+            return rep
+        want = map_pose_to_geopose(RigidPose.from_wire(r.pose), mf.geo_anchor)
+        got = r.geopose
+        d = math.hypot(
+            distance_m(want.position.lat, want.position.lon, got.position.lat, got.position.lon),
+            want.position.h - got.position.h,
+        )
+        qa = np.array([want.quaternion.x, want.quaternion.y, want.quaternion.z, want.quaternion.w])
+        qb = np.array([got.quaternion.x, got.quaternion.y, got.quaternion.z, got.quaternion.w])
+        ang = math.degrees(2.0 * math.acos(min(1.0, abs(float(qa @ qb)))))
+        if d <= self.geopose_tolerance_m and ang <= self.geopose_tolerance_deg:
+            return rep
+        why = f"geopose disagrees with the pose and the manifest's geo anchor by {d:.2f} m, {ang:.1f} deg"
+        return Reply(rep.service_id, None, why, rep.elapsed_ms)
+
     def _moved(self, fix: GpsFix) -> bool:
         """The fix has moved past the last discovery's accuracy radius (at least 1 m)."""
         assert self._fix is not None
@@ -150,6 +183,10 @@ class Session:
         ):
             self.discovery = await self.discoverer.discover(fix.lat, fix.lon, fix.accuracy_m, self.policy)
             self.services = {s.service_id: s for s in self.discovery.services}
+            self._distance = {
+                sid: covering.coverage_distance_m(s.manifest.coverage.shape(), fix.lat, fix.lon)
+                for sid, s in self.services.items()
+            }
             self._fix, rediscovered = fix, True
             self._emit("discovered", result=self.discovery)
         if not self.services:
@@ -160,10 +197,13 @@ class Session:
         else:
             trust = {s.service_id: s.ate_m for s in self.selector.ranking() if s.status == "ok" and s.ate_m is not None}
             cands = [s for s in self.services if not self.selector.is_quarantined(s)]
-            chosen = self.policy.choose(cands, trust=trust)
+            chosen = self.policy.choose(cands, trust=trust, distance_m=self._distance)
         where = self.endpoint_for or (lambda svc: svc.manifest.endpoint.url)
         targets = [Target(s, where(self.services[s]), self.tokens.get(s)) for s in chosen]
-        replies = await fan_out(self.http, frame, targets, timeout_s=self.timeout_s, concurrency=self.concurrency)
+        replies = await fan_out(
+            self.http, frame, targets, timeout_s=self.timeout_s, concurrency=self.concurrency, share_gps=self.share_gps
+        )
+        replies = [self._check_geopose(rep) for rep in replies]
 
         for rep in replies:
             self._emit("answer", reply=rep)

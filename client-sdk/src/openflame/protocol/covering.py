@@ -193,14 +193,10 @@ def query_cells(
     return QueryPlan(precision, tuple(sorted(levels[-1])), ancestors)
 
 
-def coverage_meets_circle(geom: Polygon | MultiPolygon, lat: float, lon: float, radius_m: float) -> bool:
-    """Whether a coverage comes within ``radius_m`` of a fix: the client's local filter.
-
-    The coverage is projected onto a local equirectangular plane at the fix (metres), and
-    the planar distance is compared with the effective radius (the same margin as
-    :func:`query_cells`), so the filter errs toward keeping a service.
-    """
-    shapely.prepare(geom)
+def coverage_distance_m(geom: Polygon | MultiPolygon, lat: float, lon: float) -> float:
+    """Distance in metres from a fix to a coverage (0 inside it), on a local equirectangular
+    plane at the fix: exact enough at the scales discovery works at (well under 1 % within
+    10 km)."""
     kx = math.radians(1.0) * EARTH_RADIUS_M * math.cos(math.radians(lat))
     ky = math.radians(1.0) * EARTH_RADIUS_M
 
@@ -208,5 +204,13 @@ def coverage_meets_circle(geom: Polygon | MultiPolygon, lat: float, lon: float, 
         dlon = (coords[:, 0] - lon + 180.0) % 360.0 - 180.0
         return np.column_stack([dlon * kx, (coords[:, 1] - lat) * ky])
 
-    local = shapely.transform(geom, to_local)
-    return bool(shapely.distance(local, shapely.Point(0.0, 0.0)) <= effective_radius_m(radius_m))
+    return float(shapely.distance(shapely.transform(geom, to_local), shapely.Point(0.0, 0.0)))
+
+
+def coverage_meets_circle(geom: Polygon | MultiPolygon, lat: float, lon: float, radius_m: float) -> bool:
+    """Whether a coverage comes within ``radius_m`` of a fix: the client's local filter.
+
+    The planar distance (:func:`coverage_distance_m`) is compared with the effective radius (the
+    same margin as :func:`query_cells`), so the filter errs toward keeping a service.
+    """
+    return coverage_distance_m(geom, lat, lon) <= effective_radius_m(radius_m)

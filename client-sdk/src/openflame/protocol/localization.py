@@ -58,8 +58,11 @@ class GpsFix(_Wire):
 
 class LocalizationRequest(_Wire):
     intrinsics: Intrinsics
-    gps: GpsFix | None = None
-    vio_prior: MapPose | None = Field(default=None, description="the device's VIO pose of this frame")
+    gps: GpsFix | None = Field(
+        default=None,
+        description="optional fix; a node that knows its coverage answers out_of_coverage at once when the fix's "
+        "error circle does not meet it (clients send it only when the app opts in)",
+    )
     timestamp: float | None = Field(default=None, description="device time of the frame, echoed back")
     request_id: str | None = Field(default=None, max_length=128)
     camera_axes: CameraAxes = Field(default="opencv", description="axes of the camera frame in the answer")

@@ -13,10 +13,10 @@ import json
 import logging
 import threading
 import time
-from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
+from openflame.protocol import plugins
 from openflame.protocol.keys import write_atomic
 from openflame.protocol.publication import PublishedSet, Publisher
 
@@ -65,10 +65,11 @@ def load_publisher(settings: RegistrySettings) -> Publisher:
         return JsonFilePublisher(Path(opts.get("path", settings.data_dir / "published.json")))
     if name == "none":
         return NullPublisher()
-    for ep in entry_points(group="openflame.publishers"):
-        if ep.name == name:
-            return ep.load()(settings, **opts)
-    raise ValueError(f"unknown publisher {name!r}: install the part that provides it (e.g. openflame-dns)")
+    try:
+        factory = plugins.load("publisher", name, {}, "openflame.publishers")
+    except plugins.PluginError as e:
+        raise ValueError(f"{e} (and json, none); install the part that provides it (e.g. openflame-dns)") from e
+    return factory(settings, **opts)
 
 
 class PublicationWorker:
