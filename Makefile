@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.openflame-setup
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test lint bench bench-dns bench-registry bench-client bench-node bench-node-federation bench-federation eval-client vectors schema clean
+.PHONY: docs setup demo test lint bench bench-dns bench-registry bench-client bench-node bench-node-federation bench-federation eval-client vectors schema clean
 
 setup: $(STAMP)
 
@@ -49,6 +49,9 @@ eval-client: setup
 
 vectors: setup
 	$(PY) tests/vectors/generate.py
+
+docs: setup
+	$(PY) -m openflame.testbed.docgen
 
 schema: setup
 	$(VENV)/bin/openflame manifest schema > client-sdk/src/openflame/protocol/schemas/manifest-envelope.schema.json

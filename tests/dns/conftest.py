@@ -15,7 +15,7 @@ import pytest
 
 from openflame.dns.coredns import CoreDnsError, CoreDnsServer, CorefileOptions, build_coredns, free_port
 from openflame.dns.keys import ZoneKey, generate_key
-from openflame.dns.settings import DnsSettings, parse_settings
+from openflame.dns.settings import DnsSettings
 from openflame.dns.zones import ZonePublisher
 from openflame.protocol.publication import PublishedSet
 
@@ -34,7 +34,7 @@ def make_settings(**extra) -> DnsSettings:
         ],
     }
     data.update(extra)
-    return parse_settings(data)
+    return DnsSettings.from_values(data)
 
 
 @pytest.fixture(scope="session")

@@ -1,29 +1,29 @@
 """Settings of the DNS part: the apex, its name servers, SOA timers and delegated prefixes.
 
-Read from a TOML or JSON file (``--config`` or ``$OPENFLAME_DNS_CONFIG``). Every error names
-the field that is wrong, so an operator can fix the file without reading code.
+One style with every server part (:class:`openflame.protocol.settings.PartSettings`): a TOML
+(table ``[dns]``, or the whole file) or JSON file (``--config`` or ``$OPENFLAME_DNS_CONFIG``),
+overridden by ``OPENFLAME_DNS_*`` variables. Every error names the setting that is wrong, so an
+operator can fix the file without reading code. Every setting: docs/dns.md#settings.
 """
 
 from __future__ import annotations
 
 import ipaddress
-import json
 import os
-import tomllib
 from pathlib import Path
+from typing import ClassVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic_settings import SettingsConfigDict
 
 import dns.exception
 import dns.name
 from openflame.protocol import geocell
 from openflame.protocol.dnssd import NEGATIVE_TTL
+from openflame.protocol.settings import PartSettings, SettingsError
 
 CONFIG_ENV = "OPENFLAME_DNS_CONFIG"
-
-
-class SettingsError(ValueError):
-    """The DNS settings are invalid; the message says which field and why."""
+__all__ = ["DnsSettings", "SettingsError", "load_settings"]
 
 
 def _dns_name(value: str, what: str) -> str:
@@ -78,19 +78,29 @@ class Delegation(BaseModel):
             raise ValueError(f"delegated prefix: {e}") from e
 
 
-class DnsSettings(BaseModel):
+class DnsSettings(PartSettings):
     """Everything the zone renderer needs beyond the published set."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
-    apex: str
-    nameservers: tuple[NameServer, ...] = Field(min_length=1)
-    hostmaster: str | None = None  # SOA RNAME as a DNS name; default hostmaster.<apex>
-    soa_ttl: int = Field(NEGATIVE_TTL, ge=0, le=86400)  # RFC 2308: negative TTL = min(SOA TTL, MINIMUM)
-    ns_ttl: int = Field(3600, ge=0, le=172800)
-    refresh: int = Field(300, ge=30)  # secondaries poll this often (seconds)
-    retry: int = Field(60, ge=10)
-    expire: int = Field(604800, ge=3600)
-    delegations: tuple[Delegation, ...] = ()
+    model_config = SettingsConfigDict(
+        env_prefix="OPENFLAME_DNS_", extra="forbid", frozen=True, env_nested_delimiter="__"
+    )
+    file_table: ClassVar[str] = "dns"
+    docs: ClassVar[str] = "docs/dns.md#settings"
+    apex: str = Field(description="the registry's DNS apex")
+    nameservers: tuple[NameServer, ...] = Field(
+        min_length=1, description="the apex's name servers: [{name, addresses (glue, when under the apex)}]"
+    )
+    hostmaster: str | None = Field(None, description="SOA RNAME as a DNS name (default hostmaster.<apex>)")
+    soa_ttl: int = Field(
+        NEGATIVE_TTL, ge=0, le=86400, description="SOA TTL and MINIMUM: the negative TTL (RFC 2308) of empty cells"
+    )
+    ns_ttl: int = Field(3600, ge=0, le=172800, description="TTL of NS and glue records")
+    refresh: int = Field(300, ge=30, description="SOA refresh: how often secondaries poll (seconds)")
+    retry: int = Field(60, ge=10, description="SOA retry (seconds)")
+    expire: int = Field(604800, ge=3600, description="SOA expire (seconds)")
+    delegations: tuple[Delegation, ...] = Field(
+        (), description="cell prefixes served by other registries: [{prefix, nameservers, ds?}]"
+    )
 
     @field_validator("apex")
     @classmethod
@@ -143,29 +153,8 @@ def _under(name: str, apex: str) -> bool:
     return name == apex or name.endswith("." + apex)
 
 
-def parse_settings(data: dict, source: str = "settings") -> DnsSettings:
-    try:
-        return DnsSettings.model_validate(data)
-    except ValidationError as e:
-        problems = "; ".join(f"{'.'.join(str(p) for p in err['loc']) or '(top)'}: {err['msg']}" for err in e.errors())
-        raise SettingsError(f"{source}: {problems}") from None
-
-
 def load_settings(path: str | Path | None = None) -> DnsSettings:
-    """Read settings from ``path`` (TOML if it ends in .toml, else JSON) or ``$OPENFLAME_DNS_CONFIG``."""
-    if path is None:
-        path = os.environ.get(CONFIG_ENV)
-        if not path:
-            raise SettingsError(f"no DNS settings file: pass --config or set ${CONFIG_ENV}")
-    p = Path(path)
-    try:
-        raw = p.read_bytes()
-    except OSError as e:
-        raise SettingsError(f"cannot read DNS settings {p}: {e}") from e
-    try:
-        data = tomllib.loads(raw.decode("utf-8")) if p.suffix == ".toml" else json.loads(raw)
-    except (UnicodeDecodeError, tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
-        raise SettingsError(f"{p}: does not parse: {e}") from e
-    if not isinstance(data, dict):
-        raise SettingsError(f"{p}: the top level must be a table/object")
-    return parse_settings(data, str(p))
+    """The DNS settings from ``path`` (or ``$OPENFLAME_DNS_CONFIG``) and the environment."""
+    if path is None and not os.environ.get(CONFIG_ENV):
+        raise SettingsError(f"no DNS settings file: pass --config or set ${CONFIG_ENV}; see {DnsSettings.docs}")
+    return DnsSettings.load(path)

@@ -21,7 +21,7 @@ app.add_typer(org_app, name="org")
 app.add_typer(token_app, name="token")
 app.add_typer(keys_app, name="keys")
 
-ConfigOpt = typer.Option(None, "--config", "-c", help="TOML file with a [registry] table")
+ConfigOpt = typer.Option(None, "--config", "-c", help=r"settings file: TOML with a \[registry] table, or JSON")
 DataOpt = typer.Option(None, "--data-dir", help="data directory (keys, SQLite file, snapshots)")
 DbOpt = typer.Option(None, "--database-url", help="SQLAlchemy URL (default: SQLite in the data directory)")
 

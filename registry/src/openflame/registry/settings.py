@@ -1,24 +1,28 @@
-"""Registry configuration: one typed object, from a TOML file and OPENFLAME_REGISTRY_* variables.
+"""Registry configuration: one typed object (:class:`openflame.protocol.settings.PartSettings`).
 
-Precedence: explicit arguments > environment > the TOML file (``--config`` or
-``OPENFLAME_REGISTRY_CONFIG``) > defaults. Paths are relative to the working directory.
+Precedence: explicit arguments > ``OPENFLAME_REGISTRY_*`` environment variables > the settings
+file (``--config`` or ``$OPENFLAME_REGISTRY_CONFIG``; TOML table ``[registry]`` or JSON) >
+defaults. Paths are relative to the working directory. Every setting: docs/registry.md#settings.
 """
 
 from __future__ import annotations
 
-import os
-import tomllib
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from pydantic import Field, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import SettingsConfigDict
 
-from openflame.protocol import covering
+from openflame.protocol import covering, plugins
+from openflame.protocol.settings import PartSettings
+
+BUILTIN_PUBLISHERS = ("json", "none")
 
 
-class RegistrySettings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="OPENFLAME_REGISTRY_", extra="forbid")
+class RegistrySettings(PartSettings):
+    model_config = SettingsConfigDict(env_prefix="OPENFLAME_REGISTRY_", extra="forbid", env_nested_delimiter="__")
+    file_table: ClassVar[str] = "registry"
+    docs: ClassVar[str] = "docs/registry.md#settings"
 
     data_dir: Path = Field(Path("registry-data"), description="keys, the SQLite file and published snapshots")
     database_url: str | None = Field(
@@ -26,20 +30,26 @@ class RegistrySettings(BaseSettings):
     )
     apex: str = Field("vps.example.org", description="DNS apex the registry publishes under")
     public_url: str = Field("http://127.0.0.1:8700", description="base URL clients reach this registry at")
-    host: str = "127.0.0.1"
-    port: int = 8700
-    precision: int = Field(covering.DEFAULT_PRECISION, ge=1, le=12)
-    max_publish_cells: int = Field(covering.DEFAULT_MAX_PUBLISH_CELLS, ge=32)
-    max_query_cells: int = Field(covering.DEFAULT_MAX_QUERY_CELLS, ge=1)
+    host: str = Field("127.0.0.1", description="address `registry serve` listens on")
+    port: int = Field(8700, ge=1, le=65535, description="port `registry serve` listens on")
+    precision: int = Field(
+        covering.DEFAULT_PRECISION, ge=1, le=12, description="publication precision P (geohash characters)"
+    )
+    max_publish_cells: int = Field(
+        covering.DEFAULT_MAX_PUBLISH_CELLS, ge=32, description="cap on one service's cells; coarser cells beyond"
+    )
+    max_query_cells: int = Field(covering.DEFAULT_MAX_QUERY_CELLS, ge=1, description="cap on a client's query cells")
     max_coverage_area_m2: float = Field(1_000_000.0, gt=0, description="area cap for one service's coverage")
     lease_seconds: int = Field(300, ge=10, description="how long a registration or renewal keeps a service live")
     manifest_ttl_seconds: int = Field(86_400, ge=60, description="manifest validity (expires - issued)")
     manifest_refresh_seconds: int = Field(3_600, ge=10, description="re-sign manifests this long before expiry")
     key_overlap_seconds: int = Field(7 * 86_400, ge=0, description="a rotated-out key stays trusted this long")
-    clock_skew_seconds: int = Field(300, ge=0)
+    clock_skew_seconds: int = Field(300, ge=0, description="node requests' timestamps may be this far off")
     max_body_bytes: int = Field(1_048_576, ge=1024, description="largest request body accepted")
-    publisher: str = Field("json", description="publisher plug-in: 'json', 'none', or an openflame.publishers entry")
-    publisher_options: dict[str, Any] = Field(default_factory=dict)
+    publisher: str = Field(
+        "json", description="publisher plug-in: 'json', 'none', or an openflame.publishers entry ('dns': openflame-dns)"
+    )
+    publisher_options: dict[str, Any] = Field(default_factory=dict, description="the publisher's own options")
     debounce_seconds: float = Field(0.5, ge=0.0, description="wait this long after a change before publishing")
     sweep_seconds: float = Field(5.0, gt=0.0, description="how often lapsed leases and stale manifests are checked")
     challenge_resolvers: list[str] = Field(
@@ -57,6 +67,14 @@ class RegistrySettings(BaseSettings):
 
         return validate_apex(v)
 
+    @field_validator("publisher")
+    @classmethod
+    def _publisher(cls, v: str) -> str:
+        known = [*BUILTIN_PUBLISHERS, *plugins.names({}, "openflame.publishers")]
+        if v not in known:
+            raise ValueError(f"unknown publisher {v!r}; installed: {', '.join(known)}")
+        return v
+
     @property
     def db_url(self) -> str:
         return self.database_url or f"sqlite:///{(self.data_dir / 'registry.db').resolve()}"
@@ -64,18 +82,3 @@ class RegistrySettings(BaseSettings):
     @property
     def key_dir(self) -> Path:
         return self.data_dir / "keys"
-
-    @classmethod
-    def load(cls, config: Path | None = None, **overrides: Any) -> RegistrySettings:
-        env_config = os.environ.get("OPENFLAME_REGISTRY_CONFIG")
-        path = config or (Path(env_config) if env_config else None)
-        file_values: dict[str, Any] = {}
-        if path is not None:
-            try:
-                file_values = tomllib.loads(path.read_text()).get("registry", {})
-            except (OSError, tomllib.TOMLDecodeError) as e:
-                raise ValueError(f"cannot read registry config {path}: {e}") from e
-        env_keys = {k[len("OPENFLAME_REGISTRY_") :].lower() for k in os.environ if k.startswith("OPENFLAME_REGISTRY_")}
-        merged = {k: v for k, v in file_values.items() if k not in env_keys}
-        merged.update({k: v for k, v in overrides.items() if v is not None})
-        return cls(**merged)
