@@ -33,7 +33,7 @@ import numpy as np
 
 from openflame.client import selector as new_selector
 from openflame.client import stitcher as new_stitcher
-from openflame.client.geometry import Sim3, so3_exp
+from openflame.protocol.geometry import Sim3, so3_exp
 from openflame.testbed.simulator import random_rotation
 
 ROOT = Path(__file__).resolve().parents[1]

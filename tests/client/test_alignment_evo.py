@@ -10,8 +10,8 @@ from evo.core import metrics as evo_metrics
 from evo.core import sync as evo_sync
 from evo.tools import file_interface as evo_fi
 
-from openflame.client.geometry import AlignmentError, Sim3, so3_exp, umeyama
 from openflame.client.trajectory import associate_trajectories, ate, read_euroc, read_tum
+from openflame.protocol.geometry import AlignmentError, Sim3, so3_exp, umeyama
 from tests.conftest import SHARED
 
 TRAJ = SHARED / "data" / "trajectories"

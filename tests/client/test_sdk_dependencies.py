@@ -7,6 +7,7 @@ from __future__ import annotations
 import ast
 import json
 import re
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -81,8 +82,9 @@ def test_the_sdk_alone_installs_and_discovers(tmp_path: Path) -> None:
     env_dir = tmp_path / "app-venv"
     venv.create(env_dir, with_pip=True)
     py = env_dir / "bin" / "python"
-    pip = subprocess.run(
-        [str(py), "-m", "pip", "install", "-q", "-c", str(ROOT / "constraints.txt"), str(SDK)],
+    src = shutil.copytree(SDK, tmp_path / "client-sdk", ignore=shutil.ignore_patterns("build", "*.egg-info"))
+    pip = subprocess.run(  # from a copy: a build writes into the source tree
+        [str(py), "-m", "pip", "install", "-q", "-c", str(ROOT / "constraints.txt"), str(src)],
         capture_output=True, text=True, timeout=900,
     )  # fmt: skip
     assert pip.returncode == 0, pip.stderr[-3000:]

@@ -16,11 +16,11 @@ import numpy as np
 
 from openflame.client.discovery import DiscoveredService, DiscoveryResult, Dropped
 from openflame.client.fanout import Frame
-from openflame.client.geometry import Sim3, so3_exp
 from openflame.client.policy import Policy
 from openflame.client.selector import QuarantineRule, Selector
 from openflame.client.session import Session
 from openflame.protocol import dnssd
+from openflame.protocol.geometry import Sim3, so3_exp
 from openflame.protocol.localization import GpsFix, Intrinsics, LocalizationResponse
 from openflame.protocol.pose import RigidPose
 from openflame.testbed.simulator import Federation as SimFederation

@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from openflame.client.geometry import (
+from openflame.client.selector import QuarantineRule, Selector
+from openflame.client.stitcher import FrameGraph, Stitcher
+from openflame.protocol.geometry import (
     Sim3,
     average_headings,
     average_rotations,
@@ -14,8 +16,6 @@ from openflame.client.geometry import (
     rotation_angle_deg,
     so3_exp,
 )
-from openflame.client.selector import QuarantineRule, Selector
-from openflame.client.stitcher import FrameGraph, Stitcher
 from openflame.testbed.simulator import random_rotation
 
 
@@ -269,7 +269,7 @@ def test_positions_that_contradict_the_orientations_are_quarantined() -> None:
 
 
 def test_batched_so3_log_matches_the_scalar_one() -> None:
-    from openflame.client.geometry import so3_log, so3_log_batch
+    from openflame.protocol.geometry import so3_log, so3_log_batch
 
     rng = np.random.default_rng(11)
     Rs = [random_rotation(rng) for _ in range(50)] + [np.eye(3), so3_exp([1e-9, 0.0, 0.0])]

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from openflame.client.geometry import Sim3, rotation_angle_deg, so3_exp
 from openflame.client.timing import PoseBuffer, estimate_time_offset, shift
 from openflame.client.trajectory import Trajectory
+from openflame.protocol.geometry import Sim3, rotation_angle_deg, so3_exp
 from openflame.testbed.simulator import random_rotation
 
 

@@ -46,7 +46,7 @@ from typing import Literal
 
 import numpy as np
 
-from .geometry import project_to_so3_batch
+from openflame.protocol.geometry import project_to_so3_batch
 
 ScoreStatus = Literal["ok", "not_yet", "quarantined"]
 

@@ -6,15 +6,15 @@ maps is then paper eq. 4, ``T_12 = C_V1 C_D^-1 C'_D C'_V2^-1 = X_1 X_2^-1``, whe
 is estimated from *all* of service ``i``'s answers in a window jointly:
 
 - rotation: robust single-rotation averaging of ``R_C R_D^T`` (weighted medoid start, then
-  Huber-reweighted chordal means, :func:`~openflame.client.geometry.huber_quat_mean`);
+  Huber-reweighted chordal means, :func:`~openflame.protocol.geometry.huber_quat_mean`);
 - scale (maps without metric scale): Umeyama Sim(3) of the map positions onto VIO positions;
 - translation: the robust (Huber) mean of ``t_C - s R t_D`` given that rotation
-  (:func:`~openflame.client.geometry.huber_mean`), so the averaged rotation, not each answer's
+  (:func:`~openflame.protocol.geometry.huber_mean`), so the averaged rotation, not each answer's
   noisy one, carries the lever arm.
 
 When both maps are gravity-aligned (their manifests declare ``map.up``, or a geo anchor, which
 implies it), the transform between them can only turn about up: its rotation is projected onto
-the heading that fits it best (:func:`~openflame.client.geometry.average_headings`), pivoting
+the heading that fits it best (:func:`~openflame.protocol.geometry.average_headings`), pivoting
 about where ``b``'s answers were, so the tilt error of one noisy answer in a new map drops out.
 
 Answers are weighted by recency (half-life in answers) because VIO drifts: the newest answers
@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import (
+from openflame.protocol.geometry import (
     Sim3,
     average_headings,
     huber_mean,

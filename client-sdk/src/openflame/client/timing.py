@@ -19,7 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import quat_to_matrix_batch
+from openflame.protocol.geometry import quat_to_matrix_batch
+
 from .trajectory import Trajectory
 
 

@@ -16,9 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from openflame.protocol.geometry import AlignmentError, Sim3, umeyama
 from openflame.protocol.pose import matrix_to_quat, quat_to_matrix
-
-from .geometry import AlignmentError, Sim3, umeyama
 
 
 class TrajectoryFormatError(ValueError):

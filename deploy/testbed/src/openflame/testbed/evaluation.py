@@ -21,10 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from openflame.client.geometry import Sim3, rotation_angle_deg
 from openflame.client.selector import Selector
 from openflame.client.stitcher import Stitcher
 from openflame.client.trajectory import Trajectory, associate_trajectories
+from openflame.protocol.geometry import Sim3, rotation_angle_deg
 
 from .simulator import DEFAULT_DRIFT, UP, DriftProfile, Federation, random_heading, random_rotation
 
@@ -286,6 +286,6 @@ def real_stitching(gt: Trajectory, vio: Trajectory, seed: int = 0, *, vps_sigma_
 
 
 def _rot_noise(rng: np.random.Generator, sigma_deg: float) -> np.ndarray:
-    from openflame.client.geometry import so3_exp
+    from openflame.protocol.geometry import so3_exp
 
     return so3_exp(rng.normal(scale=math.radians(sigma_deg), size=3))

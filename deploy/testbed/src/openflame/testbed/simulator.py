@@ -32,8 +32,8 @@ from typing import Literal
 
 import numpy as np
 
-from openflame.client.geometry import Sim3, so3_exp, so3_log_batch, umeyama
 from openflame.client.trajectory import Trajectory, associate_trajectories
+from openflame.protocol.geometry import Sim3, so3_exp, so3_log_batch, umeyama
 
 #: The up axis of the simulated world, of every gravity-aligned map and of the device's VIO frame.
 UP = np.array([0.0, 0.0, 1.0])
