@@ -13,7 +13,6 @@ from openflame.protocol.registration import MAX_NODE_REQUEST_BYTES, NodeRequestR
 
 from ..store import RegistryError
 from .deps import ERRORS, Settings, Store, Worker
-from .services import service_out
 
 router = APIRouter(prefix="/v1/nodes", tags=["nodes"], responses=ERRORS)
 _BODY = {
@@ -61,4 +60,4 @@ async def node_request(request: Request, st: Store, cfg: Settings, w: Worker) ->
         st.deregister(nk.org_id, req.service_id)
         v = None
     w.notify()
-    return NodeRequestOut(action=req.action, service=service_out(v) if v else None)
+    return NodeRequestOut(action=req.action, service=v)

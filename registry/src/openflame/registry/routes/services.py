@@ -9,14 +9,10 @@ from fastapi import APIRouter, Query, Response
 from openflame.protocol.api import ServiceOut
 from openflame.protocol.registration import ServiceSpec
 
-from ..store import RegistryError, ServiceView
+from ..store import RegistryError
 from .deps import ERRORS, Reader, Store, Worker, Writer
 
 router = APIRouter(prefix="/v1/org/services", tags=["services"], responses=ERRORS)
-
-
-def service_out(v: ServiceView) -> ServiceOut:
-    return ServiceOut(**v.__dict__)
 
 
 @router.put("/{service_id}", response_model=ServiceOut)
@@ -32,24 +28,24 @@ def put_service(
         raise RegistryError(422, "invalid", "service_id in the path and the body differ")
     v = st.register_service(p.org_id, spec, node_keyid=node_keyid)
     w.notify()
-    return service_out(v)
+    return v
 
 
 @router.get("", response_model=list[ServiceOut])
 def list_services(p: Reader, st: Store) -> list[ServiceOut]:
-    return [service_out(v) for v in st.list_services(p.org_id)]
+    return st.list_services(p.org_id)
 
 
 @router.get("/{service_id}", response_model=ServiceOut)
 def get_service(service_id: str, p: Reader, st: Store) -> ServiceOut:
-    return service_out(st.get_service(p.org_id, service_id))
+    return st.get_service(p.org_id, service_id)
 
 
 @router.post("/{service_id}/renew", response_model=ServiceOut)
 def renew_service(service_id: str, p: Writer, st: Store, w: Worker) -> ServiceOut:
     v = st.renew(p.org_id, service_id)
     w.notify()
-    return service_out(v)
+    return v
 
 
 @router.delete("/{service_id}", status_code=204)

@@ -8,7 +8,7 @@ concern: organizations and tokens, domains, node keys, services, publication, di
 
 from __future__ import annotations
 
-from .base import Principal, RegistryError, ServiceView, StoreBase, hash_secret
+from .base import Principal, RegistryError, StoreBase, hash_secret
 from .discovery import DiscoveryMixin
 from .domains import DomainsMixin
 from .nodekeys import NodeKeysMixin
@@ -21,4 +21,4 @@ class RegistryStore(OrgsMixin, DomainsMixin, NodeKeysMixin, ServicesMixin, Publi
     """The registry's state; see the module docstring."""
 
 
-__all__ = ["Principal", "RegistryError", "RegistryStore", "ServiceView", "hash_secret"]
+__all__ = ["Principal", "RegistryError", "RegistryStore", "hash_secret"]

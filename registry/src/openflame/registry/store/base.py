@@ -40,23 +40,6 @@ class Principal:
         return "admin" in self.scopes
 
 
-@dataclass(frozen=True)
-class ServiceView:
-    service_id: str
-    organization: str
-    version: int
-    live: bool
-    lease_expires_at: float
-    manifest_url: str
-    manifest_sha256: str | None
-    host: str
-    port: int
-    precision: int
-    cells: int
-    area_m2: float
-    spec: dict
-
-
 def hash_secret(secret: str) -> str:
     return hashlib.sha256(secret.encode()).hexdigest()
 

@@ -7,14 +7,15 @@ import math
 from sqlalchemy import func, select, text
 
 from openflame.protocol import covering
+from openflame.protocol.api import ServiceOut
 from openflame.protocol.registration import ServiceSpec
 
 from ..models import Organization, Service, ServiceCell
-from .base import ServiceView, StoreBase
+from .base import StoreBase
 
 
 class DiscoveryMixin(StoreBase):
-    def discover_cells(self, cells: list[str] | tuple[str, ...], limit: int | None = None) -> list[ServiceView]:
+    def discover_cells(self, cells: list[str] | tuple[str, ...], limit: int | None = None) -> list[ServiceOut]:
         """Live services published at any of ``cells``: exactly what DNS answers for them.
 
         With ``limit``, at most ``limit + 1`` are returned (by service id), so the caller can
@@ -36,7 +37,7 @@ class DiscoveryMixin(StoreBase):
             )
             return self._views(s, rows)
 
-    def discover_near(self, lat: float, lon: float, radius_m: float, limit: int | None = None) -> list[ServiceView]:
+    def discover_near(self, lat: float, lon: float, radius_m: float, limit: int | None = None) -> list[ServiceOut]:
         """Live services whose coverage comes within ``radius_m`` (spatial index; any radius).
 
         With ``limit``, at most ``limit + 1`` are returned (by service id)."""

@@ -11,13 +11,14 @@ from sqlalchemy.orm import Session
 
 from openflame.protocol import coverage as cov
 from openflame.protocol import covering, dnssd
+from openflame.protocol.api import ServiceOut
 from openflame.protocol.manifest import ServiceManifest
 from openflame.protocol.registration import ServiceSpec
 from openflame.protocol.signing import manifest_digest, sign_manifest
 from openflame.protocol.timefmt import format_time
 
 from ..models import NodeKey, Organization, Service, ServiceCell
-from .base import RegistryError, ServiceView, StoreBase
+from .base import RegistryError, StoreBase
 
 
 class ServicesMixin(StoreBase):
@@ -90,7 +91,7 @@ class ServicesMixin(StoreBase):
 
     def register_service(
         self, org_id: int, spec: ServiceSpec, node_keyid: str | None = None, via_node_key_id: int | None = None
-    ) -> ServiceView:
+    ) -> ServiceOut:
         """Create or update a service and issue its manifest; the lease starts now."""
         now = self.clock()
         with self._write() as s:
@@ -151,7 +152,7 @@ class ServicesMixin(StoreBase):
             raise RegistryError(403, "forbidden", f"service {service_id!r} belongs to another organization")
         return svc
 
-    def renew(self, org_id: int, service_id: str) -> ServiceView:
+    def renew(self, org_id: int, service_id: str) -> ServiceOut:
         now = self.clock()
         with self._write() as s:
             svc = self._owned(s, org_id, service_id, lock=True)
@@ -167,12 +168,12 @@ class ServicesMixin(StoreBase):
             svc.deregistered_at = svc.updated_at = self.clock()
             s.execute(delete(ServiceCell).where(ServiceCell.service_pk == svc.id))
 
-    def get_service(self, org_id: int, service_id: str) -> ServiceView:
+    def get_service(self, org_id: int, service_id: str) -> ServiceOut:
         with self._read() as s:
             svc = self._owned(s, org_id, service_id)
             return self._view(s, svc, s.get(Organization, org_id))
 
-    def list_services(self, org_id: int) -> list[ServiceView]:
+    def list_services(self, org_id: int) -> list[ServiceOut]:
         with self._read() as s:
             org = s.get(Organization, org_id)
             rows = s.scalars(
@@ -182,7 +183,7 @@ class ServicesMixin(StoreBase):
             )
             return [self._view(s, r, org) for r in rows]
 
-    def _views(self, s: Session, rows: list[Service]) -> list[ServiceView]:
+    def _views(self, s: Session, rows: list[Service]) -> list[ServiceOut]:
         """Views of many services with two extra queries in all (organizations, cell counts)."""
         org_ids = {r.org_id for r in rows}
         orgs = {o.id: o for o in s.scalars(select(Organization).where(Organization.id.in_(org_ids)))}
@@ -197,11 +198,11 @@ class ServicesMixin(StoreBase):
             counts.update({pk: int(n) for pk, n in s.execute(q)})
         return [self._view(s, r, orgs[r.org_id], counts.get(r.id, 0)) for r in rows]
 
-    def _view(self, s: Session, svc: Service, org: Organization, cells: int | None = None) -> ServiceView:
+    def _view(self, s: Session, svc: Service, org: Organization, cells: int | None = None) -> ServiceOut:
         n = cells
         if n is None:
             n = s.scalar(select(func.count()).select_from(ServiceCell).where(ServiceCell.service_pk == svc.id)) or 0
-        return ServiceView(
+        return ServiceOut(
             service_id=svc.service_id,
             organization=org.slug,
             version=svc.version,
