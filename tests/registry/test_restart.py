@@ -4,72 +4,15 @@ a PostGIS restart under a running registry is survived."""
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import httpx
 import pytest
 
-from openflame.dns.coredns import free_port
 from openflame.protocol.keys import KeySet
 from openflame.protocol.signing import ManifestVerifier
 from openflame.testbed.onboarding import bearer, spec
-
-
-class RegistryProcess:
-    def __init__(self, data_dir: Path, db_url: str | None, dns_address: str) -> None:
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.env = {
-            **os.environ,
-            "OPENFLAME_REGISTRY_DATA_DIR": str(data_dir),
-            "OPENFLAME_REGISTRY_APEX": "vps.test.openflame.example",
-            "OPENFLAME_REGISTRY_PUBLIC_URL": self.url,
-            "OPENFLAME_REGISTRY_PORT": str(self.port),
-            "OPENFLAME_REGISTRY_CHALLENGE_RESOLVERS": json.dumps([dns_address]),
-            "OPENFLAME_REGISTRY_DEBOUNCE_SECONDS": "0.05",
-        }
-        if db_url:
-            self.env["OPENFLAME_REGISTRY_DATABASE_URL"] = db_url
-        self.proc: subprocess.Popen | None = None
-
-    def cli(self, *args: str) -> dict:
-        out = subprocess.run(
-            [sys.executable, "-m", "openflame.cli", "registry", *args],
-            env=self.env,
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
-        assert out.returncode == 0, out.stderr
-        return json.loads(out.stdout)
-
-    def start(self) -> None:
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "openflame.cli", "registry", "serve", "--log-level", "warning"], env=self.env
-        )
-        end = time.time() + 60
-        while time.time() < end:
-            try:
-                if httpx.get(f"{self.url}/health", timeout=1).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                time.sleep(0.1)
-        raise AssertionError("registry did not start")
-
-    def kill(self) -> None:
-        assert self.proc is not None
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(10)
-
-    def stop(self) -> None:
-        if self.proc and self.proc.poll() is None:
-            self.proc.terminate()
-            self.proc.wait(10)
+from openflame.testbed.processes import RegistryProcess
 
 
 @pytest.fixture

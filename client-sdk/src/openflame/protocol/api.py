@@ -57,7 +57,15 @@ class DomainCreate(_In):
 class DomainOut(BaseModel):
     name: str
     method: str
-    status: Literal["pending", "verified"]
+    status: Literal["pending", "verified", "lapsing", "lapsed"] = Field(
+        description="lapsing: a recheck failed and the proof lapses at lapses_at; lapsed: services under it "
+        "are no longer signed"
+    )
+    covers: Literal["domain and subdomains", "this host only"] = Field(
+        "domain and subdomains", description="dns-01 proves the domain and names under it; http-01 the host only"
+    )
+    checked_at: float | None = None
+    lapses_at: float | None = None
     challenge: dict[str, str] = Field(description="what to publish to prove control")
 
 

@@ -13,6 +13,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from openflame.protocol.api import ErrorOut, status_error, validation_error
 
 from .publication import PublicationWorker, load_publisher
+from .rechecks import DomainRechecker
 from .routes import ROUTERS
 from .settings import RegistrySettings
 from .store import RegistryError, RegistryStore
@@ -74,13 +75,16 @@ def create_app(
     store = store or RegistryStore(settings)
     store.keys.init()
     worker = worker or PublicationWorker(store, load_publisher(settings), settings)
+    rechecks = DomainRechecker(store, settings, on_lapse=worker.notify)
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI):
         worker.start()
+        rechecks.start()
         try:
             yield
         finally:
+            rechecks.stop()
             worker.stop()
 
     app = FastAPI(
@@ -90,6 +94,7 @@ def create_app(
         lifespan=lifespan,
     )
     app.state.store, app.state.worker, app.state.settings = store, worker, settings
+    app.state.rechecks = rechecks
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
 
     @app.exception_handler(RegistryError)

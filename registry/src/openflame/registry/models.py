@@ -55,6 +55,10 @@ class Domain(Base):
     status: Mapped[str] = mapped_column(String(16))
     created_at: Mapped[float] = mapped_column(Float)
     verified_at: Mapped[float | None] = mapped_column(Float, nullable=True)
+    # Proofs are rechecked (docs/registry.md, "Domain proofs"): last check, and when a failing
+    # proof lapses (status 'lapsing' until then, 'lapsed' after).
+    checked_at: Mapped[float | None] = mapped_column(Float, nullable=True)
+    lapses_at: Mapped[float | None] = mapped_column(Float, nullable=True)
 
 
 class NodeKey(Base):
@@ -91,6 +95,8 @@ class Service(Base):
     manifest_doc: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
     manifest_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
     manifest_expires_at: Mapped[float | None] = mapped_column(Float, nullable=True)
+    # The coverage as validated at registration (shapely WKB): discovery never re-validates it.
+    coverage_wkb: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
 
 
 Index("ix_services_bbox", Service.min_lon, Service.max_lon, Service.min_lat, Service.max_lat)

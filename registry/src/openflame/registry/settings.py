@@ -59,6 +59,12 @@ class RegistrySettings(PartSettings):
         default_factory=dict, description="domain -> base URL for http-01 checks (tests, private networks)"
     )
     admin_token_hash: str | None = Field(None, description="SHA-256 of an operator token given by environment")
+    domain_recheck_seconds: float = Field(
+        7 * 86_400, gt=0, description="proven domains are checked again this often (the proof lapses when it fails)"
+    )
+    domain_grace_seconds: float = Field(
+        3 * 86_400, ge=0, description="a failing proof stays valid this long ('lapsing') before it lapses"
+    )
 
     @field_validator("apex")
     @classmethod

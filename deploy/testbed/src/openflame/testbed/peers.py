@@ -88,20 +88,28 @@ class DnsServer(_UdpDns):
 
 
 class TxtDnsServer(_UdpDns):
-    """TXT records from a dict that tests change as they go (name -> values): a domain's own
-    DNS, where an organization publishes its dns-01 challenge."""
+    """A domain's own DNS, from dicts that tests change as they go: TXT records (``records``,
+    name -> values: where an organization publishes its dns-01 challenge) and addresses
+    (``addresses``, name -> A/AAAA values: where its web server is, or claims to be)."""
 
     def __init__(self) -> None:
         self.records: dict[str, list[str]] = {}
+        self.addresses: dict[str, list[str]] = {}
         super().__init__()
 
     def answer(self, q: dns.message.Message, r: dns.message.Message) -> None:
         question = q.question[0]
-        values = self.records.get(question.name.to_text().rstrip(".").lower())
-        if values is None:
+        name = question.name.to_text().rstrip(".").lower()
+        values, addrs = self.records.get(name), self.addresses.get(name)
+        if values is None and addrs is None:
             r.set_rcode(dns.rcode.NXDOMAIN)
-        elif question.rdtype == dns.rdatatype.TXT:
+        elif question.rdtype == dns.rdatatype.TXT and values:
             r.answer.append(dns.rrset.from_text(question.name, 60, "IN", "TXT", *[f'"{v}"' for v in values]))
+        elif question.rdtype in (dns.rdatatype.A, dns.rdatatype.AAAA) and addrs:
+            v6 = question.rdtype == dns.rdatatype.AAAA
+            want = [a for a in addrs if (":" in a) == v6]
+            if want:
+                r.answer.append(dns.rrset.from_text(question.name, 60, "IN", "AAAA" if v6 else "A", *want))
 
 
 Route = Callable[[BaseHTTPRequestHandler, bytes], tuple[int, str, bytes] | None]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Response
+from starlette.concurrency import run_in_threadpool
 
 from openflame.protocol.api import (
     DomainCreate,
@@ -15,7 +16,8 @@ from openflame.protocol.api import (
 )
 
 from .. import challenges
-from .deps import ERRORS, Reader, Store, Worker, Writer
+from ..store import RegistryError
+from .deps import ERRORS, Reader, Settings, Store, Worker, Writer
 
 router = APIRouter(prefix="/v1/org", tags=["organization"], responses=ERRORS)
 
@@ -48,7 +50,19 @@ def _domain_out(d) -> DomainOut:
         ch = {"type": "TXT", "name": challenges.dns_record_name(d.name), "value": d.token}
     else:
         ch = {"type": "http", "url": challenges.http_url(d.name, d.token, {}), "body": d.token}
-    return DomainOut(name=d.name, method=d.method, status=d.status, challenge=ch)
+    covers = "domain and subdomains" if d.method == "dns-01" else "this host only"
+    return DomainOut(
+        name=d.name, method=d.method, status=d.status, challenge=ch, covers=covers, checked_at=d.checked_at,
+        lapses_at=d.lapses_at,
+    )  # fmt: skip
+
+
+async def check_challenge(d, cfg) -> None:
+    """Run the domain's challenge (bounded: see challenges.py); raises ChallengeFailed."""
+    if d.method == "dns-01":
+        await challenges.check_dns(d.name, d.token, cfg.challenge_resolvers)
+    else:
+        await challenges.check_http(d.name, d.token, cfg.challenge_http_overrides, cfg.challenge_resolvers)
 
 
 @router.post("/domains", response_model=DomainOut, status_code=201)
@@ -57,8 +71,16 @@ def add_domain(body: DomainCreate, p: Writer, st: Store) -> DomainOut:
 
 
 @router.post("/domains/{name}/verify", response_model=DomainOut)
-def verify_domain(name: str, p: Writer, st: Store, w: Worker) -> DomainOut:
-    d = st.verify_domain(p.org_id, name)
+async def verify_domain(name: str, p: Writer, st: Store, cfg: Settings, w: Worker) -> DomainOut:
+    # Async: a slow or hostile domain holds no worker thread while its check runs (bounded).
+    d = await run_in_threadpool(st.domain_challenge, p.org_id, name)
+    if d.status == "verified":
+        return _domain_out(d)
+    try:
+        await check_challenge(d, cfg)
+    except challenges.ChallengeFailed as e:
+        raise RegistryError(409, "challenge_failed", str(e)) from e
+    d = await run_in_threadpool(st.mark_verified, p.org_id, name)
     w.notify()  # services waiting on this domain may now sign
     return _domain_out(d)
 

@@ -7,7 +7,6 @@ import secrets
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from .. import challenges
 from ..models import Domain
 from .base import DOMAIN_RE, RegistryError, StoreBase
 
@@ -36,29 +35,58 @@ class DomainsMixin(StoreBase):
             s.flush()
             return row
 
-    def verify_domain(self, org_id: int, name: str) -> Domain:
+    def domain_challenge(self, org_id: int, name: str) -> Domain:
+        """The organization's challenge for ``name`` (404 when it never added the domain)."""
         name = name.strip().rstrip(".").lower()
         with self._read() as s:
             row = s.scalar(select(Domain).where(Domain.org_id == org_id, Domain.name == name))
         if row is None:
             raise RegistryError(404, "not_found", f"no challenge for {name!r}: add the domain first")
-        if row.status == "verified":
-            return row
-        try:
-            if row.method == "dns-01":
-                challenges.check_dns(name, row.token, self.settings.challenge_resolvers)
-            else:
-                challenges.check_http(name, row.token, self.settings.challenge_http_overrides)
-        except challenges.ChallengeFailed as e:
-            raise RegistryError(409, "challenge_failed", str(e)) from e
+        return row
+
+    def mark_verified(self, org_id: int, name: str) -> Domain:
+        """Record a passed check (first proof or recheck)."""
+        name = name.strip().rstrip(".").lower()
+        now = self.clock()
         with self._write() as s:
+            row = s.scalar(select(Domain).where(Domain.org_id == org_id, Domain.name == name))
+            if row is None:
+                raise RegistryError(404, "not_found", f"no challenge for {name!r}: add the domain first")
             other = s.scalar(
-                select(Domain).where(Domain.name == name, Domain.status == "verified", Domain.org_id != org_id)
+                select(Domain).where(Domain.name == name, Domain.status != "pending", Domain.org_id != org_id)
             )
-            if other is not None:
+            if other is not None and other.status != "lapsed":
                 raise RegistryError(409, "domain_taken", f"{name!r} is verified by another organization")
-            row = s.get(Domain, row.id)
-            row.status, row.verified_at = "verified", self.clock()
+            if row.status != "verified" and row.status != "lapsing":
+                row.verified_at = now
+            row.status, row.checked_at, row.lapses_at = "verified", now, None
+            return row
+
+    def due_rechecks(self, limit: int = 20) -> list[Domain]:
+        """Proven domains whose last check is older than ``domain_recheck_seconds``."""
+        cut = self.clock() - self.settings.domain_recheck_seconds
+        with self._read() as s:
+            q = (
+                select(Domain)
+                .where(Domain.status.in_(("verified", "lapsing")))
+                .where((Domain.checked_at < cut) | Domain.checked_at.is_(None))
+                .order_by(Domain.checked_at)
+                .limit(limit)
+            )
+            return list(s.scalars(q))
+
+    def record_failed_recheck(self, domain_id: int) -> Domain:
+        """A recheck failed: the proof lapses ``domain_grace_seconds`` after the first failure; a
+        lapsed domain's services lose their manifests (they leave DNS at the next publication)."""
+        now = self.clock()
+        with self._write() as s:
+            row = s.get(Domain, domain_id)
+            row.checked_at = now
+            if row.status == "verified":
+                row.status, row.lapses_at = "lapsing", now + self.settings.domain_grace_seconds
+            elif row.status == "lapsing" and row.lapses_at is not None and now >= row.lapses_at:
+                row.status = "lapsed"
+                self._unpublish_unproven(s, row.org_id)
             return row
 
     def list_domains(self, org_id: int) -> list[Domain]:
@@ -67,6 +95,20 @@ class DomainsMixin(StoreBase):
 
     @staticmethod
     def _domain_for_host(s: Session, org_id: int, host: str) -> str | None:
-        names = s.scalars(select(Domain.name).where(Domain.org_id == org_id, Domain.status == "verified"))
-        matches = [d for d in names if host == d or host.endswith("." + d)]
+        """The organization's proven domain the endpoint host lies under, or None. A dns-01
+        proof covers the domain and every name under it; an http-01 proof only the exact host."""
+        rows = s.execute(
+            select(Domain.name, Domain.method).where(
+                Domain.org_id == org_id, Domain.status.in_(("verified", "lapsing"))
+            )
+        ).all()
+        matches = [d for d, m in rows if host == d or (m == "dns-01" and host.endswith("." + d))]
         return max(matches, key=len) if matches else None
+
+    def _unpublish_unproven(self, s: Session, org_id: int) -> None:
+        """Drop the manifests of the organization's services whose host no proven domain covers."""
+        from ..models import Service
+
+        for svc in s.scalars(select(Service).where(Service.org_id == org_id, Service.manifest_doc.is_not(None))):
+            if self._domain_for_host(s, org_id, svc.host) is None:
+                svc.manifest_doc, svc.manifest_sha256 = None, None

@@ -1,0 +1,156 @@
+"""Hostile organizations against the registry (issue 17), each the way an attacker would come:
+real servers on loopback that trickle, never end, redirect, or sit on addresses the registry
+must never reach."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+
+import httpx
+import pytest
+
+from openflame.testbed.onboarding import admin, bearer, enroll, make_org, prove_domain_dns, spec
+from openflame.testbed.processes import RegistryProcess
+
+from . import hostile
+
+
+def _add(client, h, domain: str, method: str = "http-01") -> str:
+    r = client.post("/v1/org/domains", json={"name": domain, "method": method}, headers=h)
+    assert r.status_code == 201, r.text
+    return r.json()["challenge"]["body" if method == "http-01" else "value"]
+
+
+@pytest.mark.parametrize("address", ["127.0.0.1", "169.254.169.254", "10.1.2.3", "::1", "100.64.0.1"])
+def test_http01_never_reaches_a_non_public_address(client, store, settings, dns_server, address):
+    """Finding 17.1: an organization names a domain that resolves to the registry's own network."""
+    bystander = hostile.RawServer(hostile.answer(b"internal"))
+    try:
+        dns_server.addresses["evil.example.org"] = [address]
+        h = make_org(client, admin(store), "mallory")
+        _add(client, h, "evil.example.org")
+        r = client.post("/v1/org/domains/evil.example.org/verify", headers=h)
+        assert r.status_code == 409 and r.json()["error"] == "challenge_failed"
+        msg = r.json()["message"]
+        # Generic words only: nothing that tells open from closed, or which address was tried.
+        assert address not in msg and "refused" not in msg and "HTTP" not in msg and "timed" not in msg
+        assert bystander.connections == 0
+    finally:
+        bystander.close()
+
+
+def test_http01_trickling_server_is_cut_at_one_deadline(client, store, settings):
+    trickler = hostile.RawServer(hostile.trickle(every_s=1.0))
+    try:
+        settings.challenge_http_overrides = {"slow.example.org": trickler.url}
+        h = make_org(client, admin(store), "slow")
+        _add(client, h, "slow.example.org")
+        t0 = time.monotonic()
+        r = client.post("/v1/org/domains/slow.example.org/verify", headers=h)
+        took = time.monotonic() - t0
+        assert r.status_code == 409 and r.json()["error"] == "challenge_failed"
+        assert 4.0 < took < 7.0, took  # the 5 s deadline covers the whole exchange, not each read
+    finally:
+        trickler.close()
+
+
+def test_http01_endless_body_and_redirects_are_refused(client, store, settings):
+    endless, bystander = hostile.RawServer(hostile.endless), hostile.RawServer(hostile.answer(b"x"))
+    redirector = hostile.RawServer(hostile.redirect_to(bystander.url + "/.well-known/openflame-challenge/x"))
+    try:
+        settings.challenge_http_overrides = {"big.example.org": endless.url, "hop.example.org": redirector.url}
+        h = make_org(client, admin(store), "big")
+        for domain in ("big.example.org", "hop.example.org"):
+            _add(client, h, domain)
+            t0 = time.monotonic()
+            r = client.post(f"/v1/org/domains/{domain}/verify", headers=h)
+            assert r.status_code == 409 and time.monotonic() - t0 < 5.0, r.text
+        assert bystander.connections == 0  # the redirect was not followed
+    finally:
+        for s in (endless, bystander, redirector):
+            s.close()
+
+
+def test_http01_proves_the_exact_host_and_dns01_the_subdomains(client, store, settings, dns_server, web_server):
+    settings.challenge_http_overrides = {"lab.example.net": web_server.url}
+    h = make_org(client, admin(store), "lab")
+    web_server.tokens.add(_add(client, h, "lab.example.net"))
+    r = client.post("/v1/org/domains/lab.example.net/verify", headers=h)
+    assert r.status_code == 200 and r.json()["covers"] == "this host only"
+    key = enroll(client, h)
+    sub = spec("sub", "x.lab.example.net")  # endpoint vps.x.lab.example.net: under, not the host
+    r = client.put("/v1/org/services/sub", json=sub, headers=h, params={"node_keyid": key.keyid})
+    assert r.status_code == 403 and r.json()["error"] == "domain_not_verified", r.text
+    exact = spec("exact", "lab.example.net", endpoint_url="https://lab.example.net/")
+    r = client.put("/v1/org/services/exact", json=exact, headers=h, params={"node_keyid": key.keyid})
+    assert r.status_code == 200, r.text
+    # dns-01 on the parent covers the names under it.
+    prove_domain_dns(client, h, dns_server, "example.net")
+    r = client.put("/v1/org/services/sub", json=sub, headers=h, params={"node_keyid": key.keyid})
+    assert r.status_code == 200, r.text
+
+
+def test_forty_trickling_verifications_leave_health_answering(tmp_path, dns_server):
+    """Finding 17.1's load: 40 verify calls against servers that trickle must not starve the
+    registry; /health keeps answering in under a second while they run."""
+    trickler = hostile.RawServer(hostile.trickle(every_s=2.0))
+    domains = [f"d{i}.slow.example.org" for i in range(40)]
+    reg = RegistryProcess(
+        tmp_path / "reg", None, dns_server.address,
+        challenge_http_overrides=json.dumps({d: trickler.url for d in domains}),
+    )  # fmt: skip
+    try:
+        org = reg.cli("org", "create", "slow", "Slow Org")
+        h = bearer(org["token"])
+        reg.start()
+
+        async def go() -> tuple[list[int], list[float]]:
+            async with httpx.AsyncClient(base_url=reg.url, timeout=30) as c:
+                for d in domains:
+                    r = await c.post("/v1/org/domains", json={"name": d, "method": "http-01"}, headers=h)
+                    assert r.status_code == 201, r.text
+                calls = [asyncio.create_task(c.post(f"/v1/org/domains/{d}/verify", headers=h)) for d in domains]
+                await asyncio.sleep(1.0)  # every call is now waiting on the trickler
+                health = []
+                for _ in range(5):
+                    t0 = time.monotonic()
+                    assert (await c.get("/health")).status_code == 200
+                    health.append(time.monotonic() - t0)
+                    await asyncio.sleep(0.3)
+                done = await asyncio.gather(*calls)
+                return [r.status_code for r in done], health
+
+        statuses, health = asyncio.run(go())
+        assert max(health) < 1.0, health
+        assert statuses == [409] * 40
+        assert trickler.connections >= 40
+    finally:
+        reg.stop()
+        trickler.close()
+
+
+def test_the_guarded_fetcher_connects_only_to_the_address_it_checked(dns_server):
+    """The fetcher itself: non-public addresses are refused before any connection, whether named
+    by IP or by a host name that resolves there; allowed, it connects to that address."""
+    from openflame.registry.safefetch import FetchFailed, fetch, is_public
+
+    bystander = hostile.RawServer(hostile.answer(b"secret"))
+    try:
+        dns_server.addresses["rebind.example.org"] = ["127.0.0.1"]
+        for url in (f"http://127.0.0.1:{bystander.port}/", f"http://rebind.example.org:{bystander.port}/"):
+            with pytest.raises(FetchFailed) as e:
+                asyncio.run(fetch(url, resolvers=[dns_server.address]))
+            assert e.value.reason == "refused"
+        assert bystander.connections == 0
+        got = asyncio.run(
+            fetch(f"http://rebind.example.org:{bystander.port}/", resolvers=[dns_server.address], allow_private=True)
+        )
+        assert got.status == 200 and got.body == b"secret" and got.address == "127.0.0.1"
+        assert bystander.connections == 1
+    finally:
+        bystander.close()
+    assert is_public("93.184.216.34") and is_public("2001:4860:4860::8888")
+    assert not any(map(is_public, ["10.0.0.1", "172.16.0.1", "192.168.1.1", "169.254.169.254", "100.64.0.1",
+                                   "::ffff:127.0.0.1", "fc00::1", "fe80::1", "224.0.0.1", "0.0.0.0"]))  # fmt: skip
