@@ -154,3 +154,71 @@ def test_the_guarded_fetcher_connects_only_to_the_address_it_checked(dns_server)
     assert is_public("93.184.216.34") and is_public("2001:4860:4860::8888")
     assert not any(map(is_public, ["10.0.0.1", "172.16.0.1", "192.168.1.1", "169.254.169.254", "100.64.0.1",
                                    "::ffff:127.0.0.1", "fc00::1", "fe80::1", "224.0.0.1", "0.0.0.0"]))  # fmt: skip
+
+
+def _published(settings) -> set[str]:
+    import pathlib
+
+    p = pathlib.Path(settings.data_dir) / "published.json"
+    return {s["service_id"] for s in json.loads(p.read_text())["services"]} if p.exists() else set()
+
+
+def _wait(pred, timeout: float = 10.0) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return
+        time.sleep(0.05)
+    raise AssertionError("condition not reached")
+
+
+def test_a_revoked_node_key_leaves_every_manifest_it_was_in(client, store, settings, dns_server):
+    """Finding 17.5: after revocation, no manifest names the key, and re-signing does not bring it back."""
+    from openflame.testbed.onboarding import node_request
+
+    h = make_org(client, admin(store), "cmu")
+    prove_domain_dns(client, h, dns_server, "cs.cmu.edu")
+    key = enroll(client, h)
+    for i, sid in enumerate(("lab-a", "lab-b")):
+        body = spec(sid, "cs.cmu.edu", lon=-79.9436 + 0.0001 * i)
+        r, _ = node_request(client, key, settings.apex, "register", sid, body)
+        assert r.status_code == 200, r.text
+    _wait(lambda: {"lab-a", "lab-b"} <= _published(settings))
+    assert client.delete(f"/v1/org/node-keys/{key.keyid}", headers=h).status_code == 204
+    assert client.get("/v1/manifests/lab-a").status_code == 404
+    client.app.state.worker.notify()
+    _wait(lambda: not ({"lab-a", "lab-b"} & _published(settings)))
+    assert client.get("/v1/discover", params={"lat": 40.4433, "lon": -79.9436, "radius": 50}).json()["services"] == []
+    # The revoked key can no longer register or renew; a manifest refresh does not re-sign with it.
+    r, _ = node_request(client, key, settings.apex, "register", "lab-a", spec("lab-a", "cs.cmu.edu"))
+    assert r.status_code == 401 and r.json()["error"] == "unknown_key"
+    store.refresh_manifests(all_services=True)
+    assert client.get("/v1/manifests/lab-a").status_code == 404
+    # A new key brings the service back, at a higher version, naming the new key only.
+    new = enroll(client, h)
+    r, _ = node_request(client, new, settings.apex, "register", "lab-a", spec("lab-a", "cs.cmu.edu"))
+    assert r.status_code == 200 and r.json()["service"]["version"] >= 2
+    doc = json.loads(client.get("/v1/manifests/lab-a").content)
+    assert doc["signed"]["node_key"]["keyval"]["public"] == new.public_key.public_hex
+
+
+def test_a_manifest_no_client_accepts_is_never_signed(client, store, settings, dns_server):
+    """Finding 17.7: 4,095 vertices gave a 161 KB manifest over the clients' 64 KiB cap."""
+    from openflame.testbed.samples import star_polygon
+
+    h = make_org(client, admin(store), "big")
+    prove_domain_dns(client, h, dns_server, "big.example.org")
+    key = enroll(client, h)
+    poly = star_polygon(40.4433, -79.9436, [20.0 + (i % 7) for i in range(4095)], 0.0)
+    body = spec("huge", "big.example.org")
+    body["coverage"]["geometry"] = {"type": "Polygon", "coordinates": [[list(p) for p in poly.exterior.coords]]}
+    r = client.put("/v1/org/services/huge", json=body, headers=h, params={"node_keyid": key.keyid})
+    assert r.status_code == 422 and r.json()["error"] == "manifest_too_large", r.text[:300]
+    assert client.get("/v1/org/services/huge", headers=h).status_code == 404  # nothing half-written
+
+
+def test_deeply_nested_json_is_a_clean_refusal(client):
+    """Finding 17.8: '[' * 50000 to the unauthenticated node endpoint was a 500 with a traceback."""
+    for body in (b"[" * 50000, b'{"signed": ' * 10000):
+        r = client.post("/v1/nodes/requests", content=body, headers={"Content-Type": "application/json"})
+        assert r.status_code == 422 and r.json()["error"] == "malformed", r.text[:200]

@@ -50,3 +50,5 @@ def strict_loads(raw: bytes | str) -> Any:
         return json.loads(raw, object_pairs_hook=_no_duplicates, parse_constant=_no_constants)
     except json.JSONDecodeError as e:
         raise CanonicalJSONError(f"not JSON: {e}") from e
+    except RecursionError:  # '[' * 50000: deeper than the parser's stack, never a real document
+        raise CanonicalJSONError("not JSON: nested too deeply") from None

@@ -30,7 +30,8 @@ class DiscoveryMixin(StoreBase):
             rows = list(
                 s.scalars(
                     select(Service)
-                    .where(Service.id.in_(pks), Service.deregistered_at.is_(None), Service.lease_expires_at > now)
+                    .where(Service.id.in_(pks), Service.deregistered_at.is_(None), Service.lease_expires_at > now,
+                           Service.manifest_sha256.is_not(None))
                     .order_by(Service.service_id)
                     .limit(None if limit is None else limit + 1)
                 )
@@ -92,7 +93,8 @@ class DiscoveryMixin(StoreBase):
                 "services_live": s.scalar(
                     select(func.count())
                     .select_from(Service)
-                    .where(Service.deregistered_at.is_(None), Service.lease_expires_at > now)
+                    .where(Service.deregistered_at.is_(None), Service.lease_expires_at > now,
+                           Service.manifest_sha256.is_not(None))
                 )
                 or 0,
             }

@@ -34,12 +34,20 @@ class NodeKeysMixin(StoreBase):
             raise RegistryError(409, "exists", f"key {key.keyid} is already enrolled") from e
         return key.keyid
 
-    def revoke_key(self, org_id: int, keyid: str) -> None:
+    def revoke_key(self, org_id: int, keyid: str) -> int:
+        """Revoke a node key. Every service bound to it loses its manifest in the same transaction
+        (it leaves DNS at the next publication) until a new key is bound. Returns how many."""
+        from ..models import Service
+
         with self._write() as s:
             row = s.scalar(select(NodeKey).where(NodeKey.keyid == keyid, NodeKey.org_id == org_id))
             if row is None:
                 raise RegistryError(404, "not_found", f"no node key {keyid!r} in this organization")
             row.revoked_at = row.revoked_at or self.clock()
+            bound = list(s.scalars(select(Service).where(Service.node_key_id == row.id)))
+            for svc in bound:
+                svc.manifest_doc, svc.manifest_sha256 = None, None
+            return len(bound)
 
     def list_keys(self, org_id: int) -> list[NodeKey]:
         with self._read() as s:

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import logging
+
 from sqlalchemy import select
 
 from openflame.protocol import dnssd
 from openflame.protocol.publication import PublishedService, PublishedSet
 
 from ..models import Organization, RegistryState, Service, ServiceCell
-from .base import StoreBase
+from .base import RegistryError, StoreBase
+
+log = logging.getLogger("openflame.registry")
 
 
 class PublicationMixin(StoreBase):
@@ -27,12 +31,17 @@ class PublicationMixin(StoreBase):
         limit = now + self.settings.manifest_refresh_seconds
         count = 0
         with self._write() as s:
-            q = select(Service).where(Service.deregistered_at.is_(None))
+            q = select(Service).where(Service.deregistered_at.is_(None), Service.manifest_doc.is_not(None))
             if not all_services:
                 q = q.where(Service.manifest_expires_at < limit)
             for svc in s.scalars(q.with_for_update()):
-                self._sign(s, svc, s.get(Organization, svc.org_id), now)
-                count += 1
+                try:
+                    with s.begin_nested():  # one service that can no longer be signed blocks no other
+                        self._sign(s, svc, s.get(Organization, svc.org_id), now)
+                    count += 1
+                except RegistryError as e:
+                    log.warning("service %s is no longer signed: %s", svc.service_id, e.message)
+                    svc.manifest_doc, svc.manifest_sha256 = None, None
         return count
 
     def next_generation(self) -> int:
@@ -60,6 +69,7 @@ class PublicationMixin(StoreBase):
                     Service.lease_expires_at,
                 )
                 .where(Service.deregistered_at.is_(None), Service.lease_expires_at > now)
+                .where(Service.manifest_sha256.is_not(None))  # unsigned (revoked key, lapsed domain): not published
                 .order_by(Service.service_id)
             ).all()
             cells: dict[int, list[str]] = {}

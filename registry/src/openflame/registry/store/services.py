@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session
 from openflame.protocol import coverage as cov
 from openflame.protocol import covering, dnssd
 from openflame.protocol.api import ServiceOut
-from openflame.protocol.manifest import ServiceManifest
+from openflame.protocol.manifest import MAX_MANIFEST_BYTES, ServiceManifest
 from openflame.protocol.registration import ServiceSpec
 from openflame.protocol.signing import manifest_digest, sign_manifest
 from openflame.protocol.timefmt import format_time
@@ -59,12 +59,12 @@ class ServicesMixin(StoreBase):
                 "domain_not_verified",
                 f"endpoint host {spec.host!r} is not under a verified domain of {org.slug!r}",
             )
-        node_hex = None
-        if svc.node_key_id is not None:
-            nk = s.get(NodeKey, svc.node_key_id)
-            node_hex = nk.public_hex if nk is not None else None
-        if node_hex is None:
+        nk = s.get(NodeKey, svc.node_key_id) if svc.node_key_id is not None else None
+        if nk is None:
             raise RegistryError(422, "no_node_key", "the service has no node key: enroll one and name it")
+        if nk.revoked_at is not None:
+            raise RegistryError(422, "node_key_revoked", f"node key {nk.keyid} is revoked: bind a new one")
+        node_hex = nk.public_hex
         svc.version += 1
         manifest = ServiceManifest.from_dict(
             {
@@ -86,6 +86,12 @@ class ServicesMixin(StoreBase):
             }
         )
         doc = sign_manifest(manifest, [self.keys.current()])
+        if len(doc) > MAX_MANIFEST_BYTES:  # never sign what no client accepts
+            raise RegistryError(
+                422, "manifest_too_large",
+                f"the manifest would be {len(doc):,} bytes; clients accept at most {MAX_MANIFEST_BYTES:,} "
+                "(a simpler coverage polygon, fewer vertices, makes it smaller)",
+            )  # fmt: skip
         svc.manifest_doc, svc.manifest_sha256 = doc, manifest_digest(doc)
         svc.manifest_expires_at = now + self.settings.manifest_ttl_seconds
 
