@@ -29,11 +29,15 @@ def snapshot(client, h):
 def test_other_org_cannot_read_or_modify(client, store, dns_server):
     ha, hb, _, _ = setup_two_orgs(client, store, dns_server)
     before = snapshot(client, ha)
-    assert client.get("/v1/org/services/room-a", headers=hb).status_code == 403
+    # Another organization's service answers as a missing one (finding 17.10: 403 told it exists).
+    missing = client.get("/v1/org/services/no-such-room", headers=hb)
+    other = client.get("/v1/org/services/room-a", headers=hb)
+    assert other.status_code == missing.status_code == 404
+    assert other.json()["message"].replace("room-a", "X") == missing.json()["message"].replace("no-such-room", "X")
     moved = spec("room-a", "b.example.org")
-    assert client.put("/v1/org/services/room-a", json=moved, headers=hb).status_code == 403
-    assert client.delete("/v1/org/services/room-a", headers=hb).status_code == 403
-    assert client.post("/v1/org/services/room-a/renew", headers=hb).status_code == 403
+    assert client.put("/v1/org/services/room-a", json=moved, headers=hb).status_code == 409
+    assert client.delete("/v1/org/services/room-a", headers=hb).status_code == 404
+    assert client.post("/v1/org/services/room-a/renew", headers=hb).status_code == 404
     assert [s["service_id"] for s in client.get("/v1/org/services", headers=hb).json()] == []
     assert snapshot(client, ha) == before
 
@@ -67,9 +71,9 @@ def test_node_key_of_another_org_refused(client, store, settings, dns_server):
     before = snapshot(client, ha)
     body = spec("room-a", "a.example.org")
     r, _ = node_request(client, kb, settings.apex, "register", "room-a", body)
-    assert r.status_code == 403 and r.json()["error"] == "forbidden"
+    assert r.status_code == 409 and r.json()["error"] == "unavailable"  # taken, and no more is said
     r, _ = node_request(client, kb, settings.apex, "deregister", "room-a")
-    assert r.status_code == 403
+    assert r.status_code == 404 and r.json()["error"] == "not_found"  # as if it did not exist
     # Binding org B's key through org A's API is refused too.
     r = client.put("/v1/org/services/room-a", json=body, headers=ha, params={"node_keyid": kb.keyid})
     assert r.status_code == 403 and r.json()["error"] == "bad_node_key"

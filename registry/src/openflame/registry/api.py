@@ -2,6 +2,7 @@
 are in :mod:`.routes`, one router per resource; the work is in :mod:`.store`."""
 
 import logging
+import math
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
@@ -13,6 +14,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from openflame.protocol.api import ErrorOut, status_error, validation_error
 
 from .publication import PublicationWorker, load_publisher
+from .ratelimit import Buckets, PerAddressLimit, RateLimited
 from .rechecks import DomainRechecker
 from .routes import ROUTERS
 from .settings import RegistrySettings
@@ -96,11 +98,23 @@ def create_app(
     app.state.store, app.state.worker, app.state.settings = store, worker, settings
     app.state.rechecks = rechecks
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.state.org_buckets = Buckets(settings.rate_per_org, settings.burst_per_org)
+    app.add_middleware(
+        PerAddressLimit,
+        buckets=Buckets(settings.rate_per_address, settings.burst_per_address),
+        trusted_proxies=frozenset(settings.trusted_proxies),
+    )
 
     @app.exception_handler(RegistryError)
     async def _registry_error(_r: Request, e: RegistryError) -> JSONResponse:
         body = ErrorOut(error=e.code, message=e.message).model_dump(exclude_none=True)
         return JSONResponse(body, status_code=e.status)
+
+    @app.exception_handler(RateLimited)
+    async def _rate_limited(_r: Request, e: RateLimited) -> JSONResponse:
+        body = ErrorOut(error="rate_limited", message=f"too many requests from {e.what}; retry later")
+        headers = {"Retry-After": str(max(1, math.ceil(e.retry_after_s)))}
+        return JSONResponse(body.model_dump(exclude_none=True), status_code=429, headers=headers)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(_r: Request, e: StarletteHTTPException) -> JSONResponse:

@@ -59,6 +59,16 @@ class RegistrySettings(PartSettings):
         default_factory=dict, description="domain -> base URL for http-01 checks (tests, private networks)"
     )
     admin_token_hash: str | None = Field(None, description="SHA-256 of an operator token given by environment")
+    rate_per_address: float = Field(
+        20.0, ge=0, description="requests a second one client address may make (0: no limit); HTTP 429 beyond"
+    )
+    burst_per_address: float = Field(60.0, ge=1, description="requests one address may make at once")
+    rate_per_org: float = Field(10.0, ge=0, description="authenticated requests a second per organization (0: none)")
+    burst_per_org: float = Field(30.0, ge=1, description="authenticated requests one organization may make at once")
+    trusted_proxies: list[str] = Field(
+        default_factory=list, description="peers whose X-Forwarded-For names the client (a reverse proxy)"
+    )
+    max_services_per_org: int = Field(1000, ge=1, description="services one organization may register")
     domain_recheck_seconds: float = Field(
         7 * 86_400, gt=0, description="proven domains are checked again this often (the proof lapses when it fails)"
     )

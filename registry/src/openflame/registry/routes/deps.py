@@ -3,6 +3,7 @@ principal (bearer token) and its authorization, and the error responses of the O
 
 from __future__ import annotations
 
+import hmac
 from typing import Annotated
 
 from fastapi import Depends, Header, Request
@@ -10,6 +11,7 @@ from fastapi import Depends, Header, Request
 from openflame.protocol.api import ErrorOut
 
 from ..publication import PublicationWorker
+from ..ratelimit import RateLimited
 from ..settings import RegistrySettings
 from ..store import Principal, RegistryError, RegistryStore, hash_secret
 
@@ -34,15 +36,21 @@ Settings = Annotated[RegistrySettings, Depends(settings)]
 Worker = Annotated[PublicationWorker, Depends(worker)]
 
 
-def principal(st: Store, cfg: Settings, authorization: Annotated[str | None, Header()] = None) -> Principal:
+def principal(
+    request: Request, st: Store, cfg: Settings, authorization: Annotated[str | None, Header()] = None
+) -> Principal:
     if not authorization or not authorization.startswith("Bearer "):
         raise RegistryError(401, "unauthorized", "send 'Authorization: Bearer <token>'")
     token = authorization[7:].strip()
     p = st.authenticate(token)
-    if p is None and cfg.admin_token_hash and hash_secret(token) == cfg.admin_token_hash:
+    if p is None and cfg.admin_token_hash and hmac.compare_digest(hash_secret(token), cfg.admin_token_hash):
         p = Principal("env", None, frozenset({"admin"}))
     if p is None:
         raise RegistryError(401, "unauthorized", "unknown or revoked token")
+    if p.org_id is not None:  # one organization's burst cannot slow the others down
+        wait = request.app.state.org_buckets.take(f"org:{p.org_id}")
+        if wait > 0:
+            raise RateLimited(wait, "this organization")
     return p
 
 

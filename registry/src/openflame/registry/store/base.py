@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import hashlib
+import os
 import re
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 
 from sqlalchemy import Engine, event
 from sqlalchemy.orm import Session
@@ -40,6 +42,20 @@ class Principal:
         return "admin" in self.scopes
 
 
+def private_dir(path: Path) -> None:
+    """Create ``path`` (and parents) readable by the owner only (0700)."""
+    path.mkdir(parents=True, exist_ok=True)
+    path.chmod(0o700)
+
+
+def private_file(path: Path) -> None:
+    """Create ``path`` empty, owner-only (0600), if it does not exist; tighten it if it does.
+    SQLite gives its -wal and -shm files the database file's permissions."""
+    fd = os.open(path, os.O_CREAT | os.O_WRONLY, 0o600)
+    os.close(fd)
+    path.chmod(0o600)
+
+
 def hash_secret(secret: str) -> str:
     return hashlib.sha256(secret.encode()).hexdigest()
 
@@ -54,7 +70,9 @@ class StoreBase:
     ) -> None:
         self.settings = settings
         self.clock = clock
-        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        private_dir(settings.data_dir)
+        if settings.db_url.startswith("sqlite:///"):
+            private_file(Path(settings.db_url[len("sqlite:///") :]))
         self.engine: Engine = make_engine(settings.db_url)
         self.postgis = is_postgis(self.engine)
         if not self.postgis:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import shapely
 from sqlalchemy import func, select, text
 
 from openflame.protocol import covering
@@ -78,7 +79,12 @@ class DiscoveryMixin(StoreBase):
                     q = q.where(Service.min_lon <= lon + dlon, Service.max_lon >= lon - dlon)
                 rows = []
                 for r in s.scalars(q.order_by(Service.service_id)):
-                    shape = ServiceSpec.model_validate_json(r.spec_json).coverage.shape()
+                    # The coverage as validated at registration: never parsed or validated again.
+                    shape = (
+                        shapely.from_wkb(r.coverage_wkb)
+                        if r.coverage_wkb is not None
+                        else ServiceSpec.model_validate_json(r.spec_json).coverage.shape()
+                    )
                     if covering.coverage_meets_circle(shape, lat, lon, radius_m):
                         rows.append(r)
                         if limit is not None and len(rows) > limit:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from datetime import UTC, datetime
 
+import shapely
 from shapely.geometry import MultiPolygon, Polygon
 from sqlalchemy import delete, func, select, text
 from sqlalchemy.orm import Session
@@ -124,10 +125,21 @@ class ServicesMixin(StoreBase):
                     )
                 key_pk = nk.id
             svc = s.scalar(select(Service).where(Service.service_id == spec.service_id).with_for_update())
-            if svc is not None and svc.org_id != org_id:
-                raise RegistryError(403, "forbidden", f"service {spec.service_id!r} belongs to another organization")
+            if svc is not None and svc.org_id != org_id:  # service ids are global; say no more than that
+                raise RegistryError(409, "unavailable", f"service id {spec.service_id!r} is not available")
             minx, miny, maxx, maxy = mp.bounds
             if svc is None:
+                n = s.scalar(
+                    select(func.count()).select_from(Service).where(
+                        Service.org_id == org_id, Service.deregistered_at.is_(None)
+                    )
+                )
+                if (n or 0) >= self.settings.max_services_per_org:
+                    raise RegistryError(
+                        409, "too_many_services",
+                        f"this organization has {n} services, the most this registry allows "
+                        f"(max_services_per_org = {self.settings.max_services_per_org})",
+                    )  # fmt: skip
                 svc = Service(service_id=spec.service_id, org_id=org_id, version=0, created_at=now)
                 s.add(svc)
             svc.node_key_id = key_pk if key_pk is not None else svc.node_key_id
@@ -135,6 +147,7 @@ class ServicesMixin(StoreBase):
             svc.host, svc.port = spec.host, spec.port
             svc.min_lon, svc.min_lat, svc.max_lon, svc.max_lat = minx, miny, maxx, maxy
             svc.area_m2, svc.precision_used = area, covered.precision
+            svc.coverage_wkb = shapely.to_wkb(mp)
             svc.lease_expires_at = now + self.settings.lease_seconds
             svc.updated_at, svc.deregistered_at = now, None
             s.flush()
@@ -152,10 +165,9 @@ class ServicesMixin(StoreBase):
     def _owned(self, s: Session, org_id: int, service_id: str, lock: bool = False) -> Service:
         q = select(Service).where(Service.service_id == service_id)
         svc = s.scalar(q.with_for_update() if lock else q)
-        if svc is None or svc.deregistered_at is not None:
+        # Another organization's service answers exactly as a missing one: its existence is not told.
+        if svc is None or svc.deregistered_at is not None or svc.org_id != org_id:
             raise RegistryError(404, "not_found", f"no service {service_id!r}")
-        if svc.org_id != org_id:
-            raise RegistryError(403, "forbidden", f"service {service_id!r} belongs to another organization")
         return svc
 
     def renew(self, org_id: int, service_id: str) -> ServiceOut:
