@@ -123,9 +123,7 @@ def test_forty_trickling_verifications_leave_health_answering(tmp_path, dns_serv
                 return [r.status_code for r in done], health
 
         statuses, health = asyncio.run(go())
-        # Every probe under a second (before the fix the first took 45 s); the median is the
-        # claim, one slow probe on a machine busy with other jobs is not starvation.
-        assert sorted(health)[len(health) // 2] < 1.0 and max(health) < 3.0, health
+        assert max(health) < 1.0, health  # before the fix, the first probe took 45 s
         assert statuses == [409] * 40
         assert trickler.connections >= 40
     finally:
