@@ -215,6 +215,8 @@ def test_discover_cli_prints_json_and_refuses_bad_config(fed, tmp_path) -> None:
     args = ["discover", "--lat", str(LAT), "--lon", str(LON), "--radius", "10", "--apex", APEX, "--keys", str(keys),
             "--nameserver", "127.0.0.1", "--port", str(fed.dns.port), "--state-dir", str(tmp_path / "st")]  # fmt: skip
     r = CliRunner().invoke(app, args)
+    assert r.exit_code == 2 and "registries[0].url" in r.output  # where may manifests come from?
+    r = CliRunner().invoke(app, [*args, "--registry-url", fed.http.url])
     assert r.exit_code == 0, r.output
     out = json.loads(r.stdout)
     assert sorted(s["service_id"] for s in out["services"]) == ["lab-a", "museum-b"]

@@ -113,8 +113,8 @@ def test_the_sdk_alone_installs_and_discovers(tmp_path: Path) -> None:
     try:
         out = subprocess.run(
             [str(env_dir / "bin" / "openflame"), "discover", "--lat", str(LAT), "--lon", str(LON), "--radius", "20",
-             "--apex", APEX, "--keys", str(tmp_path / "keys.json"), "--nameserver", "127.0.0.1",
-             "--port", str(dns_server.port), "--state-dir", str(tmp_path / "state")],
+             "--apex", APEX, "--keys", str(tmp_path / "keys.json"), "--registry-url", http.url,
+             "--nameserver", "127.0.0.1", "--port", str(dns_server.port), "--state-dir", str(tmp_path / "state")],
             capture_output=True, text=True, timeout=120,
         )  # fmt: skip
     finally:

@@ -38,11 +38,11 @@ def test_discovery_finds_exactly_the_covering_services(federation, building, dem
         assert s.manifest.organization.domain.endswith(".test")
         assert s.manifest.map.geo_anchor is not None
     # Policy: a denied domain is dropped with a reason the app can read.
-    res = asyncio.run(go(lat, lon, 30.0, Policy(denied_domains={"city-museum.test"}), state="p"))
+    res = asyncio.run(go(lat, lon, 30.0, Policy(denied_domains={"city-museum.test"}, https_only=False), state="p"))
     assert sorted(s.service_id for s in res.services) == sorted([sids[0], sids[2]])
     dropped = {d.name: d.reason for d in res.dropped}
     assert dropped[sids[1]].startswith("policy")
-    res = asyncio.run(go(lat, lon, 30.0, Policy(allowed_tlds={"edu"}), state="q"))
+    res = asyncio.run(go(lat, lon, 30.0, Policy(allowed_tlds={"edu"}, https_only=False), state="q"))
     assert res.services == [] and len(res.dropped) >= 3
 
 

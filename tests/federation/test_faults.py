@@ -138,7 +138,7 @@ def test_malicious_node_is_quarantined(federation, building, demo_maps, tmp_path
                 d,
                 http,
                 lab_walker(building),
-                policy=Policy(max_services_per_cycle=3),
+                policy=Policy(max_services_per_cycle=3, https_only=False),
                 selector=Selector(quarantine=QuarantineRule()),
             )
             await steps(s, 5)
@@ -176,7 +176,7 @@ def test_huge_coverage_refused_and_privacy_budget(federation, building, demo_map
 
     async def go() -> list:
         async with httpx.AsyncClient() as http, Discoverer(fed.client_config(tmp_path / "c"), http=http) as d:
-            s = session(fed, d, http, lab_walker(building), policy=Policy(max_services_per_cycle=1))
+            s = session(fed, d, http, lab_walker(building), policy=Policy(max_services_per_cycle=1, https_only=False))
             reps = await steps(s, 4)
             assert len(s.services) == 2
             return reps

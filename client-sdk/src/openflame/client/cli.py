@@ -27,8 +27,12 @@ def discover(
     keys: Path = typer.Option(None, help="pinned key set JSON of the registry (with --apex)"),
     nameserver: list[str] = typer.Option([], help="DNS server IP (repeatable); default: the system's"),
     port: int = typer.Option(53, help="DNS server port"),
+    registry_url: str = typer.Option(
+        None, help="the registry's public base URL (with --apex): manifests are fetched only from under it"
+    ),
     discovery_url: str = typer.Option(None, help="registry HTTP discovery URL (fallback)"),
     allow_tld: list[str] = typer.Option([], help="only organizations under these TLDs (repeatable)"),
+    allow_http: bool = typer.Option(False, help="keep services with plain-http endpoints (a local test federation)"),
     deny_domain: list[str] = typer.Option([], help="never these domains (repeatable)"),
     state_dir: Path = typer.Option(None, help="where accepted manifest versions are kept"),
 ) -> None:
@@ -41,7 +45,8 @@ def discover(
         elif apex and keys:
             raw = {
                 "registries": [
-                    {"apex": apex, "keys": json.loads(keys.read_text(encoding="utf-8")), "discovery_url": discovery_url}
+                    {"apex": apex, "keys": json.loads(keys.read_text(encoding="utf-8")), "url": registry_url,
+                     "discovery_url": discovery_url}
                 ],
                 "resolver": {"nameservers": nameserver, "port": port},
             }
@@ -51,7 +56,7 @@ def discover(
         else:
             _fail("give --config, or --apex with --keys")
             return
-        policy = Policy(allowed_tlds=set(allow_tld) or None, denied_domains=set(deny_domain))
+        policy = Policy(allowed_tlds=set(allow_tld) or None, denied_domains=set(deny_domain), https_only=not allow_http)
     except (ConfigError, OSError, ValueError) as e:
         _fail(str(e))
         return

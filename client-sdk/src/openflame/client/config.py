@@ -4,7 +4,8 @@ the persistent store of manifest versions it has accepted (rollback protection a
 JSON file::
 
     {"registries": [{"apex": "vps.example.org", "keys": {<key set, §7>}, "precision": 7,
-                     "max_query_cells": 256, "discovery_url": "https://registry.example.org/v1/discover"}],
+                     "max_query_cells": 256, "url": "https://registry.example.org",
+                     "discovery_url": "https://registry.example.org/v1/discover"}],
      "resolver": {"nameservers": ["127.0.0.1"], "port": 53, "timeout_s": 2.0},
      "state_dir": "~/.local/state/openflame"}
 """
@@ -17,6 +18,7 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 from openflame.protocol import covering, geocell
 from openflame.protocol.keys import KeyFormatError, KeySet, write_atomic
@@ -28,11 +30,33 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class RegistryPin:
+    """What a client pins per registry (docs/protocol.md §12). ``url`` is the registry's public
+    base URL: manifests are fetched only from under ``<url>/v1/manifests/`` (a DNS answer cannot
+    send the device anywhere else); without it, the base of ``discovery_url`` is used."""
+
     apex: str
     keys: KeySet
     precision: int = covering.DEFAULT_PRECISION
     max_query_cells: int = covering.DEFAULT_MAX_QUERY_CELLS
     discovery_url: str | None = None
+    url: str | None = None
+
+    @property
+    def base_url(self) -> str | None:
+        if self.url:
+            return self.url.rstrip("/")
+        if self.discovery_url and self.discovery_url.rstrip("/").endswith("/v1/discover"):
+            return self.discovery_url.rstrip("/")[: -len("/v1/discover")]
+        return None
+
+    def manifest_url_ok(self, manifest_url: str) -> bool:
+        """Whether a TXT ``url=`` lies under this registry's ``/v1/manifests/``."""
+        base = self.base_url
+        if base is None:
+            return False
+        b, m = urlsplit(base), urlsplit(manifest_url)
+        same_origin = (b.scheme, b.hostname, b.port) == (m.scheme, m.hostname, m.port)
+        return same_origin and m.path.startswith(b.path.rstrip("/") + "/v1/manifests/") and not m.query
 
 
 @dataclass(frozen=True)
@@ -82,10 +106,18 @@ def config_from_dict(raw: Any, base: Path | None = None) -> ClientConfig:
             raise ConfigError(f"{where}.precision must be an integer 1..{geocell.MAX_PRECISION}")
         if not isinstance(m, int) or m < 1:
             raise ConfigError(f"{where}.max_query_cells must be a positive integer")
-        url = r.get("discovery_url")
-        if url is not None and (not isinstance(url, str) or not url.startswith(("http://", "https://"))):
-            raise ConfigError(f"{where}.discovery_url must be an http(s) URL")
-        pins.append(RegistryPin(apex, keys, p, m, url))
+        urls = {}
+        for name in ("discovery_url", "url"):
+            u = r.get(name)
+            if u is not None and (not isinstance(u, str) or not u.startswith(("http://", "https://"))):
+                raise ConfigError(f"{where}.{name} must be an http(s) URL")
+            urls[name] = u
+        pin = RegistryPin(apex, keys, p, m, urls["discovery_url"], urls["url"])
+        if pin.base_url is None:
+            raise ConfigError(
+                f"{where}.url: the registry's public base URL is needed (manifests are fetched only from under it)"
+            )
+        pins.append(pin)
     res = raw.get("resolver", {}) or {}
     if not isinstance(res, dict):
         raise ConfigError("resolver must be an object")

@@ -3,6 +3,8 @@
 - ``allowed_tlds`` / ``denied_tlds`` and ``allowed_domains`` / ``denied_domains`` match the
   organization's *verified* domain and the endpoint host (a domain rule matches the name and
   every name under it). Denials win.
+- ``https_only``: drop services whose endpoint is plain ``http://`` (default on), except on
+  loopback (``localhost``, 127.0.0.0/8, ``::1``), where a local test federation runs.
 - ``max_services_per_cycle``: the privacy budget, the most services one image is sent to.
 - ``subset``: which services fill the budget when there are more: ``trusted`` (best trust score
   first, then unscored ones), ``nearest`` (smallest coverage distance first) or ``random``.
@@ -11,6 +13,7 @@
 
 from __future__ import annotations
 
+import ipaddress
 import random
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -19,6 +22,16 @@ from typing import Literal
 
 def _norm(d: str) -> str:
     return d.strip().strip(".").lower()
+
+
+def _loopback(host: str) -> bool:
+    h = _norm(host).strip("[]")
+    if h == "localhost" or h.endswith(".localhost"):
+        return True
+    try:
+        return ipaddress.ip_address(h).is_loopback
+    except ValueError:
+        return False
 
 
 def _under(name: str, domain: str) -> bool:
@@ -32,6 +45,7 @@ class Policy:
     denied_tlds: set[str] = field(default_factory=set)
     allowed_domains: set[str] | None = None
     denied_domains: set[str] = field(default_factory=set)
+    https_only: bool = True
     max_services_per_cycle: int = 3
     subset: Literal["trusted", "nearest", "random"] = "trusted"
     quarantined: set[str] = field(default_factory=set)
@@ -44,10 +58,12 @@ class Policy:
         self.allowed_tlds = None if self.allowed_tlds is None else {_norm(t) for t in self.allowed_tlds}
         self.denied_tlds = {_norm(t) for t in self.denied_tlds}
 
-    def check(self, service_id: str, domain: str, host: str) -> str | None:
+    def check(self, service_id: str, domain: str, host: str, scheme: str = "https") -> str | None:
         """None when the service may be used, else the reason it may not."""
         if service_id in self.quarantined:
             return "policy: quarantined"
+        if self.https_only and scheme != "https" and not _loopback(host):
+            return "policy: plain-http endpoint (set https_only=False to allow)"
         for name in {_norm(domain), _norm(host)}:
             tld = name.rsplit(".", 1)[-1]
             if tld in self.denied_tlds:

@@ -449,7 +449,7 @@ class LocalFederation:
         from openflame.client.session import Session
 
         kw: dict[str, Any] = {
-            "policy": Policy(max_services_per_cycle=3),
+            "policy": Policy(max_services_per_cycle=3, https_only=False),  # the nodes speak plain http on loopback
             "period_s": 0.0,
             "timeout_s": 20.0,
             "concurrency": 3,
