@@ -163,9 +163,29 @@ class NodeSettings(BaseModel):
     )
     pnp_threads: int = Field(default=1, ge=1)
     workers_threads: int = Field(default=8, ge=1, description="requests processed at once")
+    # The hot path (issue 20; docs/node-guide.md "Hot path"). Each request runs on one core, so
+    # concurrent requests use the others; the values of before are BASELINE_HOT_PATH.
+    query_max_keypoints: int | None = Field(
+        default=2048, ge=64, description="local features kept per query, best first (None: the configuration's)"
+    )
+    query_options: dict[str, dict[str, Any]] = Field(
+        default_factory=lambda: {"sift": {"first_octave": 0}},
+        description="per extractor, options merged over the map configuration's query options",
+    )
+    library_threads: int = Field(
+        default=1, ge=0, description="threads of numpy's BLAS and OpenCV, process-wide (0: theirs, one per core)"
+    )
     access: AccessSettings = AccessSettings()
     privacy: PrivacySettings = PrivacySettings()
     registration: RegistrationSettings = RegistrationSettings()
+
+
+#: The hot-path settings of before issue 20 (bench/node_bench.py runs them beside the defaults).
+BASELINE_HOT_PATH: dict[str, Any] = {
+    "query_max_keypoints": None,
+    "query_options": {},
+    "library_threads": 0,
+}
 
 
 def load_settings(path: Path | None = None, overrides: dict[str, Any] | None = None) -> NodeSettings:

@@ -17,7 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .confidence import encode_thumb
-from .extractors import Features, load_extractor
+from .extractors import KEYPOINT_OPTION, Features, extractor_class, load_extractor
 from .files import atomic_save_npz, atomic_write_text, feature_path
 from .images import read_image, resize_max, to_gray
 from .masking import Detections, load_masker, points_in_boxes
@@ -33,13 +33,28 @@ class QueryFeaturizer:
     dropped here, so map building and localization mask alike.
     """
 
-    def __init__(self, conf: dict[str, Any], *, query: bool = False) -> None:
+    def __init__(
+        self,
+        conf: dict[str, Any],
+        *,
+        query: bool = False,
+        max_keypoints: int | None = None,
+        options: dict[str, dict[str, Any]] | None = None,
+    ) -> None:
         self.conf = conf
         fc, rc = conf["features"], conf["retrieval"]
         # A configuration may extract queries more cheaply than map images (``query_conf``
         # overrides ``conf`` and ``query_resize_max`` overrides ``resize_max`` for queries):
         # map keypoints want accuracy, queries want speed.
-        econf = {**(fc.get("conf") or {}), **(fc.get("query_conf") or {})} if query else fc.get("conf")
+        econf = {**(fc.get("conf") or {}), **(fc.get("query_conf") or {})} if query else dict(fc.get("conf") or {})
+        # The server's own query options per extractor (NodeSettings.query_options), then its keypoint cap.
+        econf.update((options or {}).get(fc["name"], {}))
+        if max_keypoints is not None:
+            # The server's cap on query keypoints (NodeSettings.query_max_keypoints), never above the configuration's.
+            key = KEYPOINT_OPTION.get(fc["name"])
+            if key is not None:
+                have = econf.get(key, extractor_class(fc["name"]).default_conf[key])
+                econf[key] = min(int(have), int(max_keypoints))
         self.extractor = load_extractor(fc["name"], econf)
         self.retrieval = load_retrieval(rc["name"], rc.get("conf"))
         self.masker = load_masker(conf.get("masking"))

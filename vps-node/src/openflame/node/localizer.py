@@ -25,6 +25,7 @@ from .config import NodeSettings
 from .extract_features import QueryFeaturizer
 from .gate import PlaceGate
 from .matching import match_mutual_nn
+from .threads import use_library_threads
 
 #: The uncalibrated heuristic (maps without confidence.json).
 CONFIDENCE_METHOD = "inlier-logistic"
@@ -71,8 +72,13 @@ class Localizer:
     def __init__(self, bundle: MapBundle, settings: NodeSettings, featurizer: QueryFeaturizer | None = None) -> None:
         self.bundle = bundle
         self.settings = settings
-        self.featurizer = featurizer or QueryFeaturizer(bundle.meta.conf, query=True)
+        self.featurizer = featurizer or QueryFeaturizer(
+            bundle.meta.conf, query=True, max_keypoints=settings.query_max_keypoints, options=settings.query_options
+        )
         self.match_conf = self.featurizer.extractor.match_conf
+        # Per map image, the rows of its points in ``bundle.xyz`` (looked up once, not per request).
+        self._rows = [bundle.rows(m.point3D_ids) for m in bundle.images]
+        use_library_threads(settings.library_threads)
         retrieval = self.featurizer.retrieval
         has_gate = bundle.globals is not None and retrieval is not None
         self.gate = PlaceGate.load(bundle.path, bundle.globals) if has_gate else None
@@ -128,6 +134,7 @@ class Localizer:
         self, rgb: np.ndarray, req: LocalizationRequest, timings: dict[str, float] | None = None
     ) -> LocalizationResponse:
         s, b = self.settings, self.bundle
+        use_library_threads(s.library_threads)  # a no-op unless another Localizer in this process changed it
         timings = dict(timings or {})
         t_all = time.perf_counter()
         h, w = rgb.shape[:2]
@@ -187,15 +194,16 @@ class Localizer:
         timings["features"] = (time.perf_counter() - t) * 1e3
 
         t = time.perf_counter()
-        q_idx, p_rows = [], []
+        keys = []
+        n_points = max(len(b.xyz), 1)
         for ci in candidates:
-            m = b.images[ci]
-            mm = match_mutual_nn(f.descriptors, m.descriptors, **self.match_conf)
+            mm = match_mutual_nn(f.descriptors, b.images[ci].descriptors, **self.match_conf)
             if len(mm):
-                q_idx.append(mm[:, 0].astype(np.int64))
-                p_rows.append(b.rows(m.point3D_ids[mm[:, 1]]))
-        if q_idx:
-            pairs = np.unique(np.stack([np.concatenate(q_idx), np.concatenate(p_rows)], axis=1), axis=0)
+                # One int64 key per (query keypoint, 3D point): np.unique on it sorts like the pairs would.
+                keys.append(mm[:, 0].astype(np.int64) * n_points + self._rows[ci][mm[:, 1]])
+        if keys:
+            k = np.unique(np.concatenate(keys))
+            pairs = np.stack([k // n_points, k % n_points], axis=1)
         else:
             pairs = np.zeros((0, 2), np.int64)
         timings["matching"] = (time.perf_counter() - t) * 1e3

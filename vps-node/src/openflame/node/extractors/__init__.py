@@ -37,6 +37,10 @@ _PLUGINS = {
 }
 
 
+#: each plugin's option that caps its number of keypoints
+KEYPOINT_OPTION = {"sift": "max_num_features", "xfeat": "top_k"}
+
+
 def available() -> list[str]:
     return sorted(_PLUGINS)
 
@@ -45,8 +49,14 @@ def load_extractor(name: str, conf: dict[str, Any] | None = None) -> Extractor:
     """The extractor plugin ``name`` configured with ``conf`` over its ``default_conf``."""
     if name not in _PLUGINS:
         raise ValueError(f"unknown feature extractor {name!r}; known: {', '.join(available())}")
+    return extractor_class(name)(conf or {})
+
+
+def extractor_class(name: str) -> type:
+    if name not in _PLUGINS:
+        raise ValueError(f"unknown feature extractor {name!r}; known: {', '.join(available())}")
     module, cls = _PLUGINS[name].split(":")
-    return getattr(importlib.import_module(module), cls)(conf or {})
+    return getattr(importlib.import_module(module), cls)
 
 
 def l2_normalise(x: np.ndarray) -> np.ndarray:

@@ -13,7 +13,13 @@ from . import Features, l2_normalise
 
 class SiftExtractor:
     name = "sift"
-    default_conf: ClassVar[dict[str, Any]] = {"max_num_features": 4096, "peak_threshold": 0.0066667, "num_threads": 1}
+    default_conf: ClassVar[dict[str, Any]] = {
+        "max_num_features": 4096,
+        "peak_threshold": 0.0066667,
+        "num_threads": 1,
+        # COLMAP's default -1 first doubles the image: 4x the pixels for the finest octave.
+        "first_octave": -1,
+    }
     match_conf: ClassVar[dict[str, Any]] = {"ratio": 0.8, "min_similarity": 0.0}
 
     def __init__(self, conf: dict[str, Any]) -> None:
@@ -29,6 +35,7 @@ class SiftExtractor:
             opts.max_image_size = 100_000  # the caller resizes; never let COLMAP resize silently
             opts.sift.max_num_features = int(self.conf["max_num_features"])
             opts.sift.peak_threshold = float(self.conf["peak_threshold"])
+            opts.sift.first_octave = int(self.conf["first_octave"])
             sift = self._local.sift = pycolmap.Sift(opts, device=pycolmap.Device.cpu)
         return sift
 
