@@ -173,6 +173,8 @@ def main() -> None:
     ap.add_argument("--confs", default="sift,xfeat")
     ap.add_argument("--clients", default="1,2,4")
     ap.add_argument("--requests-per-client", type=int, default=10)
+    ap.add_argument("--throughput-confs", default="xfeat,sift")
+    ap.add_argument("--gap-s", type=float, default=0.25, help="pause before each timed request (idle BLAS threads)")
     ap.add_argument("--no-http", action="store_true", help="skip the HTTP server part")
     ap.add_argument("--latency-only", action="store_true", help="skip throughput, HTTP and reload parts")
     ap.add_argument(
@@ -231,6 +233,9 @@ def main() -> None:
                 for i, rgb in enumerate(imgs):
                     order = PIPELINES if (r + i) % 2 == 0 else PIPELINES[::-1]
                     for p in order:
+                        # The baseline's idle BLAS threads spin for a while after each product:
+                        # let them stop, so they do not slow the request that follows.
+                        time.sleep(args.gap_s)
                         c0 = time.process_time()
                         resp = locs[conf][p].localize(rgb, request(rgb))
                         # CPU time of the whole process (all its threads): robust to other jobs' load.
@@ -254,46 +259,49 @@ def main() -> None:
         print(f"summary: {latency_summary(out)}")
         return
 
-    # Throughput: xfeat at 800 px, N clients sending back to back.
-    tconf = "xfeat" if "xfeat" in locs else next(iter(locs))
+    # Throughput at 800 px: N clients sending back to back. Threads share one Localizer (what the
+    # server does); worker processes are forked after loading, each runs whole requests, the map
+    # and the models shared copy-on-write.
     imgs800 = [sized(q, 800) for q in queries]
     per = args.requests_per_client
-    tp: dict[str, dict[str, float]] = {"baseline-threads": {}, "new-threads": {}, "new-processes": {}}
-    for clients in clients_list:
+    out["throughput_rps"], out["memory_mb"] = {}, {}
+    for conf in [c for c in args.throughput_confs.split(",") if c in locs]:
+        tp: dict[str, dict[str, float]] = {"baseline-threads": {}, "new-threads": {}, "new-processes": {}}
         for p in PIPELINES:
-            loc = locs[tconf][p]
-            work = [imgs800[k % len(imgs800)] for k in range(per * clients)]
-            t = time.perf_counter()
-            with ThreadPoolExecutor(clients) as ex:
-                list(ex.map(lambda im, loc=loc: loc.localize(im, request(im)), work))
-            tp[f"{p}-threads"][str(clients)] = round(len(work) / (time.perf_counter() - t), 2)
-    # Worker processes forked after loading: each runs whole requests, the map and models shared
-    # copy-on-write.
-    _WORKER.update(loc=locs[tconf]["new"], imgs=imgs800, request=request)
-    proc_mem: dict[str, Any] = {}
-    ctx = mp.get_context("fork")
-    for clients in clients_list:
-        pool = ctx.Pool(clients)
-        try:
-            pool.map(_worker_localize, range(clients), chunksize=1)  # warm-up
-            t = time.perf_counter()
-            pool.map(_worker_localize, range(per * clients), chunksize=1)
-            tp["new-processes"][str(clients)] = round(per * clients / (time.perf_counter() - t), 2)
-            mems = dict(pool.map(_worker_mem, range(clients), chunksize=1))
-            proc_mem[str(clients)] = {
-                "workers": len(mems),
-                "pss_total_mb": round(sum(m["pss"] for m in mems.values()) + mem_mb()["pss"], 1),
-                "rss_sum_mb": round(sum(m["rss"] for m in mems.values()) + mem_mb()["rss"], 1),
-            }
-        finally:
-            pool.close()  # not terminate(): SIGTERM makes glog print a stack trace per worker
-            pool.join()
-    for v in tp.values():
-        if "1" in v and "2" in v:
-            v["2_over_1"] = round(v["2"] / v["1"], 2)
-    out["throughput_rps"] = tp
-    out["memory_mb"] = {"bench_process": mem_mb(), "processes_mode_incl_parent": proc_mem}
+            for clients in clients_list:
+                loc = locs[conf][p]
+                work = [imgs800[k % len(imgs800)] for k in range(per * clients)]
+                time.sleep(args.gap_s)
+                t = time.perf_counter()
+                with ThreadPoolExecutor(clients) as ex:
+                    list(ex.map(lambda im, loc=loc: loc.localize(im, request(im)), work))
+                tp[f"{p}-threads"][str(clients)] = round(len(work) / (time.perf_counter() - t), 2)
+        _WORKER.update(loc=locs[conf]["new"], imgs=imgs800, request=request)
+        proc_mem: dict[str, Any] = {"parent_alone_pss_mb": mem_mb()["pss"]}
+        ctx = mp.get_context("fork")
+        for clients in clients_list:
+            pool = ctx.Pool(clients)
+            try:
+                pool.map(_worker_localize, range(clients), chunksize=1)  # warm-up
+                t = time.perf_counter()
+                pool.map(_worker_localize, range(per * clients), chunksize=1)
+                tp["new-processes"][str(clients)] = round(per * clients / (time.perf_counter() - t), 2)
+                mems = dict(pool.map(_worker_mem, range(clients), chunksize=1))
+                # PSS counts a page shared by k processes as 1/k in each: the sum is their joint memory.
+                proc_mem[f"{clients}_workers_pss_total_mb"] = round(
+                    sum(m["pss"] for m in mems.values()) + mem_mb()["pss"], 1
+                )
+            finally:
+                pool.close()  # not terminate(): SIGTERM makes glog print a stack trace per worker
+                pool.join()
+        for v in tp.values():
+            if "1" in v and "2" in v:
+                v["2_over_1"] = round(v["2"] / v["1"], 2)
+        out["throughput_rps"][f"{conf}@800"] = tp
+        out["memory_mb"][f"{conf}_processes_mode"] = proc_mem
+    out["memory_mb"]["bench_process"] = mem_mb()
 
+    tconf = "xfeat" if "xfeat" in locs else next(iter(locs))
     if not args.no_http:
         jpegs = []
         for rgb in imgs800:
@@ -330,9 +338,13 @@ def main() -> None:
     out["machine"] += f", {os.getloadavg()[0]:.2f} at end"
     print(json.dumps(out, indent=2))
 
-    t = tp["new-threads"]
-    tail = f"2 clients / 1: new threads {t.get('2_over_1')}x, processes {tp['new-processes'].get('2_over_1')}x"
-    tail += f", baseline threads {tp['baseline-threads'].get('2_over_1')}x"
+    tails = []
+    for key, tp in out["throughput_rps"].items():
+        tails.append(
+            f"{key} new threads {tp['new-threads'].get('2_over_1')}x, processes "
+            f"{tp['new-processes'].get('2_over_1')}x, baseline threads {tp['baseline-threads'].get('2_over_1')}x"
+        )
+    tail = "2 clients / 1: " + "; ".join(tails)
     if "http" in out:
         h = out["http"]["new"]
         tail += f"; HTTP new {h['rps'].get('2_over_1')}x, node RSS {h['memory_mb']['end']['rss']} MiB"

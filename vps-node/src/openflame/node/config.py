@@ -172,6 +172,11 @@ class NodeSettings(BaseModel):
         default_factory=lambda: {"sift": {"first_octave": 0}},
         description="per extractor, options merged over the map configuration's query options",
     )
+    point_matching: list[str] = Field(
+        default_factory=lambda: ["xfeat"],
+        description="extractors whose queries are matched against one mean descriptor per 3D point of the "
+        "retrieved images, not against each retrieved image's descriptors",
+    )
     library_threads: int = Field(
         default=1, ge=0, description="threads of numpy's BLAS and OpenCV, process-wide (0: theirs, one per core)"
     )
@@ -184,6 +189,7 @@ class NodeSettings(BaseModel):
 BASELINE_HOT_PATH: dict[str, Any] = {
     "query_max_keypoints": None,
     "query_options": {},
+    "point_matching": [],
     "library_threads": 0,
 }
 

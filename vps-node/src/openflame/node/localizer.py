@@ -23,6 +23,7 @@ from .bundle import MapBundle
 from .confidence import RenderCompare, count_inliers, inlier_features, load_calibration
 from .config import NodeSettings
 from .extract_features import QueryFeaturizer
+from .extractors import l2_normalise
 from .gate import PlaceGate
 from .matching import match_mutual_nn
 from .threads import use_library_threads
@@ -55,6 +56,14 @@ def camera_from_request(req: LocalizationRequest, width: int, height: int) -> py
     return cam
 
 
+def mean_point_descriptors(bundle: MapBundle, rows: list[np.ndarray]) -> np.ndarray:
+    """One descriptor per 3D point [n_points, d]: the L2-normalised mean of its observations' descriptors."""
+    acc = np.zeros((len(bundle.xyz), bundle.images[0].descriptors.shape[1]), np.float64)
+    for m, r in zip(bundle.images, rows, strict=True):
+        np.add.at(acc, r, m.descriptors)
+    return l2_normalise(acc)
+
+
 @dataclass
 class Estimate:
     """What one PnP run produced: the pose (cam_from_world), its support, and the matches behind it."""
@@ -78,6 +87,9 @@ class Localizer:
         self.match_conf = self.featurizer.extractor.match_conf
         # Per map image, the rows of its points in ``bundle.xyz`` (looked up once, not per request).
         self._rows = [bundle.rows(m.point3D_ids) for m in bundle.images]
+        self.point_descriptors: np.ndarray | None = None
+        if self.featurizer.extractor.name in settings.point_matching and bundle.images:
+            self.point_descriptors = mean_point_descriptors(bundle, self._rows)
         use_library_threads(settings.library_threads)
         retrieval = self.featurizer.retrieval
         has_gate = bundle.globals is not None and retrieval is not None
@@ -196,6 +208,13 @@ class Localizer:
         t = time.perf_counter()
         keys = []
         n_points = max(len(b.xyz), 1)
+        if self.point_descriptors is not None:
+            # Against the 3D points the retrieved images see, one mean descriptor each: one similarity
+            # matrix of (query keypoints x points) instead of one per image over each image's observations.
+            rows = np.unique(np.concatenate([self._rows[ci] for ci in candidates]))
+            mm = match_mutual_nn(f.descriptors, self.point_descriptors[rows], **self.match_conf)
+            pairs = np.stack([mm[:, 0].astype(np.int64), rows[mm[:, 1]]], axis=1)
+            candidates = []
         for ci in candidates:
             mm = match_mutual_nn(f.descriptors, b.images[ci].descriptors, **self.match_conf)
             if len(mm):
@@ -204,7 +223,7 @@ class Localizer:
         if keys:
             k = np.unique(np.concatenate(keys))
             pairs = np.stack([k // n_points, k % n_points], axis=1)
-        else:
+        elif self.point_descriptors is None:
             pairs = np.zeros((0, 2), np.int64)
         timings["matching"] = (time.perf_counter() - t) * 1e3
         num_matches = len(pairs)
