@@ -130,7 +130,7 @@ def http_run(map_path: Path, overrides: dict, jpegs: list[tuple[bytes, dict]], c
                 for k in range(2):
                     post(c, k)
             loaded = mem_mb(proc.pid)
-            out: dict[str, Any] = {"rps": {}, "stages_ms_1_client": {}, "ok": {}}
+            out: dict[str, Any] = {"rps": {}, "stages_ms": {}, "ok": {}}
             for clients in clients_list:
 
                 def client_loop(cid: int, clients: int = clients) -> list[dict]:
@@ -142,11 +142,11 @@ def http_run(map_path: Path, overrides: dict, jpegs: list[tuple[bytes, dict]], c
                     answers = [a for lst in ex.map(client_loop, range(clients)) for a in lst]
                 out["rps"][str(clients)] = round(len(answers) / (time.perf_counter() - t), 2)
                 out["ok"][str(clients)] = f"{sum(a.get('status') == 'ok' for a in answers)}/{len(answers)}"
-                if clients == 1:
-                    for st in ("decode", *STAGES):
-                        vals = [a["timings_ms"][st] for a in answers if st in a.get("timings_ms", {})]
-                        if vals:
-                            out["stages_ms_1_client"][st] = pct(vals)
+                stages = out["stages_ms"].setdefault(str(clients), {})
+                for st in ("decode", *STAGES):
+                    vals = [a["timings_ms"][st] for a in answers if st in a.get("timings_ms", {})]
+                    if vals:
+                        stages[st] = pct(vals)
             out["memory_mb"] = {"after_warmup": loaded, "end": mem_mb(proc.pid)}
             return out
         finally:

@@ -169,7 +169,7 @@ class NodeSettings(BaseModel):
         default=2048, ge=64, description="local features kept per query, best first (None: the configuration's)"
     )
     query_options: dict[str, dict[str, Any]] = Field(
-        default_factory=lambda: {"sift": {"first_octave": 0}},
+        default_factory=lambda: {"sift": {"first_octave": 0, "processes": min(4, os.cpu_count() or 1)}},
         description="per extractor, options merged over the map configuration's query options",
     )
     point_matching: list[str] = Field(

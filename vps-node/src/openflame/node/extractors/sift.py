@@ -1,14 +1,51 @@
-"""SIFT through pycolmap (COLMAP's CPU SIFT): the default, needs no model files."""
+"""SIFT through pycolmap (COLMAP's CPU SIFT): the default, needs no model files.
+
+pycolmap's SIFT holds the GIL while it extracts (measured: two threads extract no faster than
+one), so on a server two concurrent SIFT requests would take turns. With ``processes`` > 0 the
+extraction runs in a small pool of worker processes (shared by every extractor with the same
+options in this process); the workers hold only pycolmap's SIFT, not the map or the models, and
+the request's thread waits without the GIL. Map building keeps ``processes`` 0 (in-thread).
+"""
 
 from __future__ import annotations
 
+import json
+import multiprocessing
+import os
 import threading
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any, ClassVar
 
 import numpy as np
 import pycolmap
 
 from . import Features, l2_normalise
+
+#: (pid that made it, pool) per option set; a forked child never uses its parent's pool
+_POOLS: dict[str, tuple[int, ProcessPoolExecutor]] = {}
+_POOLS_LOCK = threading.Lock()
+#: inside a worker process: one pycolmap.Sift per option set
+_WORKER_SIFT: dict[str, pycolmap.Sift] = {}
+
+
+def _make_sift(conf: dict[str, Any]) -> pycolmap.Sift:
+    opts = pycolmap.FeatureExtractionOptions()
+    opts.num_threads = int(conf["num_threads"])
+    opts.max_image_size = 100_000  # the caller resizes; never let COLMAP resize silently
+    opts.sift.max_num_features = int(conf["max_num_features"])
+    opts.sift.peak_threshold = float(conf["peak_threshold"])
+    opts.sift.first_octave = int(conf["first_octave"])
+    return pycolmap.Sift(opts, device=pycolmap.Device.cpu)
+
+
+def _worker_extract(key: str, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Runs in a worker process: (keypoints [n, 4], descriptors [n, 128]) of ``gray``."""
+    sift = _WORKER_SIFT.get(key)
+    if sift is None:
+        sift = _WORKER_SIFT[key] = _make_sift(json.loads(key))
+    kps, desc = sift.extract(gray)
+    return np.asarray(kps, dtype=np.float32), np.asarray(desc)
 
 
 class SiftExtractor:
@@ -19,6 +56,8 @@ class SiftExtractor:
         "num_threads": 1,
         # COLMAP's default -1 first doubles the image: 4x the pixels for the finest octave.
         "first_octave": -1,
+        # worker processes for extraction (0: in the calling thread)
+        "processes": 0,
     }
     match_conf: ClassVar[dict[str, Any]] = {"ratio": 0.8, "min_similarity": 0.0}
 
@@ -26,21 +65,41 @@ class SiftExtractor:
         self.conf = {**self.default_conf, **conf}
         # pycolmap.Sift keeps scratch buffers: one instance per thread, so requests share no lock.
         self._local = threading.local()
+        self._key = json.dumps({k: v for k, v in self.conf.items() if k != "processes"}, sort_keys=True)
 
     def _sift(self) -> pycolmap.Sift:
         sift = getattr(self._local, "sift", None)
         if sift is None:
-            opts = pycolmap.FeatureExtractionOptions()
-            opts.num_threads = int(self.conf["num_threads"])
-            opts.max_image_size = 100_000  # the caller resizes; never let COLMAP resize silently
-            opts.sift.max_num_features = int(self.conf["max_num_features"])
-            opts.sift.peak_threshold = float(self.conf["peak_threshold"])
-            opts.sift.first_octave = int(self.conf["first_octave"])
-            sift = self._local.sift = pycolmap.Sift(opts, device=pycolmap.Device.cpu)
+            sift = self._local.sift = _make_sift(self.conf)
         return sift
 
+    def _pool(self) -> ProcessPoolExecutor | None:
+        n = int(self.conf["processes"])
+        if n <= 0:
+            return None
+        key = f"{n}:{self._key}"
+        with _POOLS_LOCK:
+            pid, pool = _POOLS.get(key, (None, None))
+            if pid is None:
+                # spawn, not fork: the server process runs threads (ORT, uvicorn) that fork would not copy sanely
+                pool = ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"))
+                _POOLS[key] = (os.getpid(), pool)
+            elif pid != os.getpid():
+                return None  # a forked worker process: it is the parallelism already, extract in-thread
+            return pool
+
     def extract(self, gray: np.ndarray) -> Features:
-        kps, desc = self._sift().extract(np.ascontiguousarray(gray, dtype=np.uint8))
+        gray = np.ascontiguousarray(gray, dtype=np.uint8)
+        pool = self._pool()
+        if pool is None:
+            kps, desc = self._sift().extract(gray)
+        else:
+            try:
+                kps, desc = pool.submit(_worker_extract, self._key, gray).result()
+            except BrokenProcessPool:  # a worker died: forget the pool (the next request starts one), extract here
+                with _POOLS_LOCK:
+                    _POOLS.pop(f"{int(self.conf['processes'])}:{self._key}", None)
+                kps, desc = self._sift().extract(gray)
         # pycolmap returns (x, y, scale, orientation) in COLMAP's pixel convention already.
         kps = np.asarray(kps, dtype=np.float32)
         return Features(kps[:, :2].copy(), l2_normalise(desc), kps[:, 2].astype(np.float32))
