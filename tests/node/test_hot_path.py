@@ -25,7 +25,9 @@ def _blas_threads() -> int:
 
 
 def test_library_threads_one_then_back_to_the_default() -> None:
+    use_library_threads(0)  # an earlier Localizer in this process may have set 1
     default_blas, default_cv = _blas_threads(), cv2.getNumThreads()
+    assert default_blas >= 1 and default_cv >= 1
     try:
         use_library_threads(1)
         assert _blas_threads() == 1
@@ -113,3 +115,35 @@ def test_sift_in_worker_processes_gives_the_same_features() -> None:
     pooled = SiftExtractor({"first_octave": 0, "processes": 1}).extract(gray)
     assert len(here.keypoints) > 200
     assert np.array_equal(here.keypoints, pooled.keypoints) and np.array_equal(here.descriptors, pooled.descriptors)
+
+
+def test_a_weak_fast_query_is_extracted_again_the_configuration_s_way() -> None:
+    from openflame.node.localizer import Localizer
+
+    conf = get_conf("sift")
+    fast = QueryFeaturizer(conf, query=True, max_keypoints=2048, options={"sift": {"first_octave": 0, "processes": 1}})
+    full = fast.variant(options={"sift": {"processes": 1}})
+    assert full is not fast and full.retrieval is fast.retrieval
+    assert full.extractor.conf["first_octave"] == -1 and full.extractor.conf["max_num_features"] == 4096
+    assert full.extractor.conf["processes"] == 1
+    assert fast.variant(max_keypoints=2048, options={"sift": {"first_octave": 0, "processes": 1}}) is fast
+    # A Localizer keeps the configuration's extraction for its retries only where the fast one differs.
+    bundle = SimpleNamespace(meta=SimpleNamespace(conf=conf), images=[], xyz=np.zeros((0, 3)), globals=None, path=None)
+    bundle.rows = lambda ids: np.zeros(0, np.int64)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr("openflame.node.localizer.load_calibration", lambda path: None)
+        assert Localizer(bundle, NodeSettings()).retry_featurizer is not None
+        assert Localizer(bundle, NodeSettings(**BASELINE_HOT_PATH)).retry_featurizer is None
+        assert Localizer(bundle, NodeSettings(query_retry=False)).retry_featurizer is None
+
+
+def test_small_images_keep_the_doubled_first_octave() -> None:
+    from openflame.node.extractors.sift import SiftExtractor
+
+    gray = cv2.cvtColor(read_image(sorted(need(SACRE / "mapping").iterdir())[2]), cv2.COLOR_RGB2GRAY)
+    small = cv2.resize(gray, (640, round(gray.shape[0] * 640 / gray.shape[1])), interpolation=cv2.INTER_AREA)
+    large = cv2.resize(gray, (900, round(gray.shape[0] * 900 / gray.shape[1])), interpolation=cv2.INTER_AREA)
+    full, fast = SiftExtractor({}), SiftExtractor({"first_octave": 0, "upsample_below": 800})
+    # Below 800 px the fast options extract exactly what COLMAP's defaults do; above, fewer features.
+    assert np.array_equal(full.extract(small).keypoints, fast.extract(small).keypoints)
+    assert len(fast.extract(large).keypoints) < len(full.extract(large).keypoints)

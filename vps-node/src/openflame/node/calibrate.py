@@ -123,7 +123,12 @@ def calibrate_map(bundle_path: Path, image_dir: Path, negatives: list[Path], hea
     bundle_path = Path(bundle_path)
     bundle = MapBundle(bundle_path)
     negatives = list_images(negatives)
-    settings = NodeSettings(place_gate=-1.0, min_inliers=6)
+    # Samples are localized with the map configuration's own query extraction, not the server's
+    # faster query options (issue 20): the calibration then does not move with serving speed-ups,
+    # and answers from the faster extraction (fewer inliers) score conservatively.
+    settings = NodeSettings(
+        place_gate=-1.0, min_inliers=6, query_options={}, query_max_keypoints=None, query_retry=False
+    )
     loc = Localizer(bundle, settings)
     summary: dict = {"map": str(bundle_path)}
     if head:

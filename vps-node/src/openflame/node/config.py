@@ -169,8 +169,15 @@ class NodeSettings(BaseModel):
         default=2048, ge=64, description="local features kept per query, best first (None: the configuration's)"
     )
     query_options: dict[str, dict[str, Any]] = Field(
-        default_factory=lambda: {"sift": {"first_octave": 0, "processes": min(4, os.cpu_count() or 1)}},
+        default_factory=lambda: {
+            "sift": {"first_octave": 0, "upsample_below": 800, "processes": min(4, os.cpu_count() or 1)}
+        },
         description="per extractor, options merged over the map configuration's query options",
+    )
+    query_retry: bool = Field(
+        default=True,
+        description="a query the fast extraction leaves without a pose or under 2 x min_inliers inliers is "
+        "extracted again with the map configuration's own query options",
     )
     point_matching: list[str] = Field(
         default_factory=lambda: ["xfeat"],
@@ -190,6 +197,7 @@ BASELINE_HOT_PATH: dict[str, Any] = {
     "query_max_keypoints": None,
     "query_options": {},
     "point_matching": [],
+    "query_retry": False,
     "library_threads": 0,
 }
 

@@ -26,6 +26,19 @@ from .retrieval import load_retrieval
 log = logging.getLogger(__name__)
 
 
+def _extractor_conf(
+    name: str, base: dict[str, Any], max_keypoints: int | None, options: dict[str, dict[str, Any]] | None
+) -> dict[str, Any]:
+    """``base`` with the server's own query options for extractor ``name`` (NodeSettings.query_options)
+    merged over it, then its keypoint cap (NodeSettings.query_max_keypoints, never above ``base``'s)."""
+    econf = {**base, **(options or {}).get(name, {})}
+    key = KEYPOINT_OPTION.get(name)
+    if max_keypoints is not None and key is not None:
+        have = econf.get(key, extractor_class(name).default_conf[key])
+        econf[key] = min(int(have), int(max_keypoints))
+    return econf
+
+
 class QueryFeaturizer:
     """Models loaded once; turns an RGB image into local features and a global descriptor.
 
@@ -46,19 +59,28 @@ class QueryFeaturizer:
         # A configuration may extract queries more cheaply than map images (``query_conf``
         # overrides ``conf`` and ``query_resize_max`` overrides ``resize_max`` for queries):
         # map keypoints want accuracy, queries want speed.
-        econf = {**(fc.get("conf") or {}), **(fc.get("query_conf") or {})} if query else dict(fc.get("conf") or {})
-        # The server's own query options per extractor (NodeSettings.query_options), then its keypoint cap.
-        econf.update((options or {}).get(fc["name"], {}))
-        if max_keypoints is not None:
-            # The server's cap on query keypoints (NodeSettings.query_max_keypoints), never above the configuration's.
-            key = KEYPOINT_OPTION.get(fc["name"])
-            if key is not None:
-                have = econf.get(key, extractor_class(fc["name"]).default_conf[key])
-                econf[key] = min(int(have), int(max_keypoints))
+        base = {**(fc.get("conf") or {}), **(fc.get("query_conf") or {})} if query else dict(fc.get("conf") or {})
+        econf = _extractor_conf(fc["name"], base, max_keypoints, options)
+        self._query = query
+        self._econf = econf
         self.extractor = load_extractor(fc["name"], econf)
         self.retrieval = load_retrieval(rc["name"], rc.get("conf"))
         self.masker = load_masker(conf.get("masking"))
         self.resize_max = fc.get("query_resize_max", fc.get("resize_max")) if query else fc.get("resize_max")
+
+    def variant(self, max_keypoints: int | None = None, options: dict[str, dict[str, Any]] | None = None):
+        """This featurizer with another extractor configuration (the same retrieval and masking
+        models, not loaded again); itself when the extractor's options would be the same."""
+        other = QueryFeaturizer.__new__(QueryFeaturizer)
+        other.__dict__.update(self.__dict__)
+        fc = self.conf["features"]
+        base = {**(fc.get("conf") or {}), **(fc.get("query_conf") or {})} if self._query else dict(fc.get("conf") or {})
+        econf = _extractor_conf(fc["name"], base, max_keypoints, options)
+        if econf == self._econf:
+            return self
+        other._econf = econf
+        other.extractor = load_extractor(fc["name"], econf)
+        return other
 
     def local_masked(self, rgb: np.ndarray) -> tuple[Features, np.ndarray, Detections | None]:
         """Kept features, the dropped keypoints [m, 2] and the detections (None without masking)."""

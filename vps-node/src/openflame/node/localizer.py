@@ -85,6 +85,14 @@ class Localizer:
             bundle.meta.conf, query=True, max_keypoints=settings.query_max_keypoints, options=settings.query_options
         )
         self.match_conf = self.featurizer.extractor.match_conf
+        # The configuration's own query extraction, for queries the fast one leaves weak (see estimate).
+        self.retry_featurizer: QueryFeaturizer | None = None
+        if settings.query_retry:
+            name = self.featurizer.conf["features"]["name"]
+            # How the extraction runs (worker processes, threads) carries over; what it extracts does not.
+            run = {k: v for k, v in settings.query_options.get(name, {}).items() if k in ("processes", "num_threads")}
+            full = self.featurizer.variant(options={name: run})
+            self.retry_featurizer = None if full is self.featurizer else full
         # Per map image, the rows of its points in ``bundle.xyz`` (looked up once, not per request).
         self._rows = [bundle.rows(m.point3D_ids) for m in bundle.images]
         self.point_descriptors: np.ndarray | None = None
@@ -199,32 +207,57 @@ class Localizer:
     def estimate(
         self, rgb: np.ndarray, camera: pycolmap.Camera, candidates: list[int], timings: dict[str, float]
     ) -> tuple[Estimate | None, str, int, int]:
-        """(estimate or None, why not, inliers, matches): masked features, 2D-3D matches, PnP."""
+        """(estimate or None, why not, inliers, matches): masked features, 2D-3D matches, PnP.
+
+        A query extracted the fast way (the server's ``query_options`` and keypoint cap) that gives
+        no pose or fewer than 2 x ``min_inliers`` inliers (where the inlier heuristic's confidence
+        falls below 0.5) is extracted again with the map configuration's own query options, and
+        the pose with more inliers is kept (``query_retry``); the timings then add both attempts.
+        """
+        first = self._estimate_with(self.featurizer, rgb, camera, candidates, timings)
+        if self.retry_featurizer is None or (first[0] is not None and first[2] >= 2 * self.settings.min_inliers):
+            return first
+        again: dict[str, float] = {}
+        second = self._estimate_with(self.retry_featurizer, rgb, camera, candidates, again)
+        for k, v in again.items():
+            timings[k] = timings.get(k, 0.0) + v
+        if second[0] is not None and (first[0] is None or second[2] > first[2]):
+            return second
+        return first
+
+    def _estimate_with(
+        self,
+        featurizer: QueryFeaturizer,
+        rgb: np.ndarray,
+        camera: pycolmap.Camera,
+        candidates: list[int],
+        timings: dict[str, float],
+    ) -> tuple[Estimate | None, str, int, int]:
         s, b = self.settings, self.bundle
         t = time.perf_counter()
-        f = self.featurizer.local(rgb)
+        f = featurizer.local(rgb)
         timings["features"] = (time.perf_counter() - t) * 1e3
 
         t = time.perf_counter()
-        keys = []
-        n_points = max(len(b.xyz), 1)
         if self.point_descriptors is not None:
             # Against the 3D points the retrieved images see, one mean descriptor each: one similarity
             # matrix of (query keypoints x points) instead of one per image over each image's observations.
             rows = np.unique(np.concatenate([self._rows[ci] for ci in candidates]))
             mm = match_mutual_nn(f.descriptors, self.point_descriptors[rows], **self.match_conf)
             pairs = np.stack([mm[:, 0].astype(np.int64), rows[mm[:, 1]]], axis=1)
-            candidates = []
-        for ci in candidates:
-            mm = match_mutual_nn(f.descriptors, b.images[ci].descriptors, **self.match_conf)
-            if len(mm):
-                # One int64 key per (query keypoint, 3D point): np.unique on it sorts like the pairs would.
-                keys.append(mm[:, 0].astype(np.int64) * n_points + self._rows[ci][mm[:, 1]])
-        if keys:
-            k = np.unique(np.concatenate(keys))
-            pairs = np.stack([k // n_points, k % n_points], axis=1)
-        elif self.point_descriptors is None:
-            pairs = np.zeros((0, 2), np.int64)
+        else:
+            keys = []
+            n_points = max(len(b.xyz), 1)
+            for ci in candidates:
+                mm = match_mutual_nn(f.descriptors, b.images[ci].descriptors, **self.match_conf)
+                if len(mm):
+                    # One int64 key per (query keypoint, 3D point): np.unique on it sorts like the pairs would.
+                    keys.append(mm[:, 0].astype(np.int64) * n_points + self._rows[ci][mm[:, 1]])
+            if keys:
+                k = np.unique(np.concatenate(keys))
+                pairs = np.stack([k // n_points, k % n_points], axis=1)
+            else:
+                pairs = np.zeros((0, 2), np.int64)
         timings["matching"] = (time.perf_counter() - t) * 1e3
         num_matches = len(pairs)
         if num_matches < s.min_inliers:

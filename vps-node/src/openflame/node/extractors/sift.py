@@ -56,6 +56,8 @@ class SiftExtractor:
         "num_threads": 1,
         # COLMAP's default -1 first doubles the image: 4x the pixels for the finest octave.
         "first_octave": -1,
+        # images whose long side is below this keep COLMAP's -1 whatever first_octave says (0: none)
+        "upsample_below": 0,
         # worker processes for extraction (0: in the calling thread)
         "processes": 0,
     }
@@ -65,23 +67,34 @@ class SiftExtractor:
         self.conf = {**self.default_conf, **conf}
         # pycolmap.Sift keeps scratch buffers: one instance per thread, so requests share no lock.
         self._local = threading.local()
-        self._key = json.dumps({k: v for k, v in self.conf.items() if k != "processes"}, sort_keys=True)
 
-    def _sift(self) -> pycolmap.Sift:
-        sift = getattr(self._local, "sift", None)
-        if sift is None:
-            sift = self._local.sift = _make_sift(self.conf)
-        return sift
+    def _conf_for(self, gray: np.ndarray) -> dict[str, Any]:
+        if max(gray.shape[:2]) < int(self.conf["upsample_below"]):
+            return {**self.conf, "first_octave": -1}
+        return self.conf
+
+    def _sift(self, conf: dict[str, Any]) -> pycolmap.Sift:
+        cache = getattr(self._local, "sift", None)
+        if cache is None:
+            cache = self._local.sift = {}
+        fo = int(conf["first_octave"])
+        if fo not in cache:
+            cache[fo] = _make_sift(conf)
+        return cache[fo]
+
+    def _pool_key(self) -> str:
+        """Extractors with the same options share a pool (the workers keep one pycolmap.Sift per option set)."""
+        return json.dumps(self.conf, sort_keys=True)
 
     def _pool(self) -> ProcessPoolExecutor | None:
-        n = int(self.conf["processes"])
-        if n <= 0:
+        if int(self.conf["processes"]) <= 0:
             return None
-        key = f"{n}:{self._key}"
+        key = self._pool_key()
         with _POOLS_LOCK:
             pid, pool = _POOLS.get(key, (None, None))
             if pid is None:
                 # spawn, not fork: the server process runs threads (ORT, uvicorn) that fork would not copy sanely
+                n = int(self.conf["processes"])
                 pool = ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"))
                 _POOLS[key] = (os.getpid(), pool)
             elif pid != os.getpid():
@@ -90,16 +103,20 @@ class SiftExtractor:
 
     def extract(self, gray: np.ndarray) -> Features:
         gray = np.ascontiguousarray(gray, dtype=np.uint8)
+        conf = self._conf_for(gray)
         pool = self._pool()
         if pool is None:
-            kps, desc = self._sift().extract(gray)
+            kps, desc = self._sift(conf).extract(gray)
         else:
+            key = json.dumps(
+                {k: v for k, v in conf.items() if k not in ("processes", "upsample_below")}, sort_keys=True
+            )
             try:
-                kps, desc = pool.submit(_worker_extract, self._key, gray).result()
+                kps, desc = pool.submit(_worker_extract, key, gray).result()
             except BrokenProcessPool:  # a worker died: forget the pool (the next request starts one), extract here
                 with _POOLS_LOCK:
-                    _POOLS.pop(f"{int(self.conf['processes'])}:{self._key}", None)
-                kps, desc = self._sift().extract(gray)
+                    _POOLS.pop(self._pool_key(), None)
+                kps, desc = self._sift(conf).extract(gray)
         # pycolmap returns (x, y, scale, orientation) in COLMAP's pixel convention already.
         kps = np.asarray(kps, dtype=np.float32)
         return Features(kps[:, :2].copy(), l2_normalise(desc), kps[:, 2].astype(np.float32))
