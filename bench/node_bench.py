@@ -75,6 +75,20 @@ def mem_mb(pid: int | str = "self") -> dict[str, float]:
     return {"rss": out.get("VmRSS", 0.0), "peak_rss": out.get("VmHWM", 0.0), "pss": out.get("Pss", 0.0)}
 
 
+def cpu_s() -> float:
+    """CPU seconds of this process and its live child processes (the SIFT extraction workers)."""
+    total = time.process_time()
+    tick = os.sysconf("SC_CLK_TCK")
+    for children in Path("/proc/self/task").glob("*/children"):
+        for pid in children.read_text().split():
+            try:
+                fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            total += (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+    return total
+
+
 def _worker_localize(i: int) -> str:
     loc, imgs, request = _WORKER["loc"], _WORKER["imgs"], _WORKER["request"]
     rgb = imgs[i % len(imgs)]
@@ -236,10 +250,11 @@ def main() -> None:
                         # The baseline's idle BLAS threads spin for a while after each product:
                         # let them stop, so they do not slow the request that follows.
                         time.sleep(args.gap_s)
-                        c0 = time.process_time()
+                        c0 = cpu_s()
                         resp = locs[conf][p].localize(rgb, request(rgb))
-                        # CPU time of the whole process (all its threads): robust to other jobs' load.
-                        samples[p]["cpu"].append((time.process_time() - c0) * 1e3)
+                        # CPU time of the process (all its threads) and its SIFT workers: robust to
+                        # other jobs' load (the workers' share is counted in 10 ms clock ticks).
+                        samples[p]["cpu"].append((cpu_s() - c0) * 1e3)
                         ok[p] += resp.status == "ok"
                         for s in STAGES:
                             samples[p][s].append(resp.timings_ms.get(s, 0.0))
