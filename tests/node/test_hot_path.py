@@ -147,3 +147,40 @@ def test_small_images_keep_the_doubled_first_octave() -> None:
     # Below 800 px the fast options extract exactly what COLMAP's defaults do; above, fewer features.
     assert np.array_equal(full.extract(small).keypoints, fast.extract(small).keypoints)
     assert len(fast.extract(large).keypoints) < len(full.extract(large).keypoints)
+
+
+def test_sift_workers_exit_when_the_server_is_killed(tmp_path) -> None:
+    """uvicorn re-raises SIGTERM after its shutdown, so no exit handler stops the pool: the workers
+    watch their parent and exit on their own."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "server.py"
+    script.write_text(
+        "import os, signal, numpy as np\n"
+        "from openflame.node.extractors.sift import SiftExtractor, _POOLS\n"
+        "if __name__ == '__main__':\n"
+        "    ex = SiftExtractor({'first_octave': 0, 'processes': 1})\n"
+        "    ex.extract(np.random.default_rng(0).integers(0, 255, (240, 320)).astype(np.uint8))\n"
+        "    print(*next(iter(_POOLS.values()))[1]._processes, flush=True)\n"
+        "    signal.signal(signal.SIGTERM, signal.SIG_DFL)\n"
+        "    os.kill(os.getpid(), signal.SIGTERM)\n"
+    )
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == -15
+    workers = [int(p) for p in out.stdout.split()]
+    assert workers
+
+    def alive(pid: int) -> bool:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        return True
+
+    deadline = time.monotonic() + 10
+    while any(alive(p) for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(alive(p) for p in workers)

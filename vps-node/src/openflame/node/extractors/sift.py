@@ -13,6 +13,7 @@ import json
 import multiprocessing
 import os
 import threading
+import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, ClassVar
@@ -37,6 +38,18 @@ def _make_sift(conf: dict[str, Any]) -> pycolmap.Sift:
     opts.sift.peak_threshold = float(conf["peak_threshold"])
     opts.sift.first_octave = int(conf["first_octave"])
     return pycolmap.Sift(opts, device=pycolmap.Device.cpu)
+
+
+def _exit_with_parent(parent: int) -> None:
+    """Worker initializer: exit when the parent is gone. A server killed by a signal (uvicorn
+    re-raises SIGTERM after its shutdown) runs no exit handlers, so the pool never stops its workers."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="sift-worker-parent-watch", daemon=True).start()
 
 
 def _worker_extract(key: str, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -95,7 +108,12 @@ class SiftExtractor:
             if pid is None:
                 # spawn, not fork: the server process runs threads (ORT, uvicorn) that fork would not copy sanely
                 n = int(self.conf["processes"])
-                pool = ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"))
+                pool = ProcessPoolExecutor(
+                    max_workers=n,
+                    mp_context=multiprocessing.get_context("spawn"),
+                    initializer=_exit_with_parent,
+                    initargs=(os.getpid(),),
+                )
                 _POOLS[key] = (os.getpid(), pool)
             elif pid != os.getpid():
                 return None  # a forked worker process: it is the parallelism already, extract in-thread
