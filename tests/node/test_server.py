@@ -17,7 +17,7 @@ from PIL import Image
 
 from openflame.node.config import NodeSettings
 from openflame.node.server import create_app
-from openflame.protocol.localization import LocalizationResponse
+from openflame.protocol.localization import LocalizationRequest, LocalizationResponse
 
 from .conftest import SACRE, SHARED, guess_intrinsics, need
 
@@ -98,32 +98,32 @@ def test_bad_input_gets_a_clear_answer_and_the_server_keeps_serving(server, case
     data = need(QUERY).read_bytes()
     if case == "not_an_image":
         r = post(server, b"this is not an image at all", good_request(data))
-        assert r.status_code == 422 and "not a JPEG or PNG" in r.json()["detail"]
+        assert r.status_code == 422 and "not a JPEG or PNG" in r.json()["message"]
     elif case == "truncated_jpeg":
         r = post(server, data[: len(data) // 2], good_request(data))
-        assert r.status_code == 422 and "cannot be decoded" in r.json()["detail"]
+        assert r.status_code == 422 and "cannot be decoded" in r.json()["message"]
     elif case == "huge_image":
         buf = io.BytesIO()
         Image.fromarray(np.zeros((10_000, 10_000), np.uint8)).save(buf, "JPEG", quality=50)
         big = buf.getvalue()
         r = post(server, big, {"intrinsics": guess_intrinsics(10_000, 10_000)})
-        assert r.status_code == 413 and "100000000 pixels" in r.json()["detail"]
+        assert r.status_code == 413 and "100000000 pixels" in r.json()["message"]
     elif case == "wrong_size_intrinsics":
         req = good_request(data)
         req["intrinsics"]["width"] += 100
         r = post(server, data, req)
-        assert r.status_code == 422 and "request.intrinsics" in r.json()["detail"]
+        assert r.status_code == 422 and "request.intrinsics" in r.json()["message"]
     elif case == "bad_param_count":
         req = good_request(data)
         req["intrinsics"]["params"] = [500.0]
         r = post(server, data, req)
-        assert r.status_code == 422 and "intrinsics" in r.json()["detail"]
+        assert r.status_code == 422 and "intrinsics" in r.json()["message"]
     elif case == "bad_json":
         r = post(server, data, "{not json")
-        assert r.status_code == 422 and "request" in r.json()["detail"]
+        assert r.status_code == 422 and "request" in r.json()["message"]
     elif case == "missing_request":
         r = httpx.post(server + "/v1/localize", files={"image": ("q.jpg", data, "image/jpeg")}, timeout=60)
-        assert r.status_code == 422 and "request" in r.json()["detail"]
+        assert r.status_code == 422 and "request" in r.json()["message"]
     elif case == "other_place":
         other = need(SHARED / "data" / "image_pair" / "DSC_0410.JPG").read_bytes()
         r = post(server, other, good_request(other))
@@ -144,7 +144,66 @@ def test_oversize_upload_is_refused_before_reading(sacre_map):
         "/v1/localize",
         files={"image": ("q.jpg", data, "image/jpeg"), "request": (None, json.dumps(good_request(data)))},
     )
-    assert r.status_code == 413 and "exceeds the limit" in r.json()["detail"]
+    assert r.status_code == 413 and "exceeds the limit" in r.json()["message"]
+    assert r.json()["error"] == "too_large"
+
+
+def test_chunked_upload_over_the_limit_is_cut_before_it_is_spooled(sacre_map):
+    """No Content-Length (chunked transfer): the attacker's way round a length check. The body is
+    refused once the bytes received pass the limit, and the rest of the stream is never read."""
+    from fastapi.testclient import TestClient
+
+    app = create_app(NodeSettings(map=sacre_map, max_image_bytes=100_000))
+    sent = 0
+    boundary = "x" * 16
+
+    def body():
+        nonlocal sent
+        head = f'--{boundary}\r\nContent-Disposition: form-data; name="image"; filename="q.jpg"\r\n\r\n'
+        yield head.encode()
+        for _ in range(2000):  # 2000 x 64 KiB = 125 MiB if it were all read
+            sent += 65536
+            yield b"\xff" * 65536
+
+    r = TestClient(app).post(
+        "/v1/localize", content=body(), headers={"content-type": f"multipart/form-data; boundary={boundary}"}
+    )
+    assert r.status_code == 413 and r.json()["error"] == "too_large", r.text
+    assert "100000" in r.json()["message"] or "165536" in r.json()["message"]
+    metrics = TestClient(app).get("/metrics").text
+    assert "openflame_pipeline_runs_total 0.0" in metrics
+
+
+def test_errors_have_the_registry_shape_and_the_openapi_says_so(sacre_map, tmp_path):
+    """One error type for both servers: ErrorOut, in the answers and in the OpenAPI documents."""
+    from fastapi.testclient import TestClient
+
+    from openflame.protocol.api import ErrorOut
+    from openflame.registry.api import create_app as create_registry
+    from openflame.registry.settings import RegistrySettings
+
+    client = TestClient(create_app(NodeSettings(map=sacre_map)))
+    for r in (client.get("/no/such/route"), client.get("/v1/localize"), client.post("/v1/localize", content=b"x")):
+        assert r.status_code in (400, 404, 405, 422), r.text
+        ErrorOut.model_validate(r.json())
+    doc = client.get("/openapi.json").json()
+    registry = TestClient(
+        create_registry(RegistrySettings(data_dir=tmp_path / "registry", apex="vps.test.openflame.example"))
+    )
+    registry_doc = registry.get("/openapi.json").json()
+    assert doc["components"]["schemas"]["ErrorOut"] == registry_doc["components"]["schemas"]["ErrorOut"]
+    assert set(doc["components"]["schemas"]["ErrorOut"]["properties"]) == set(ErrorOut.model_fields)
+    ErrorOut.model_validate(registry.get("/no/such/route").json())
+    for path, ops in registry_doc["paths"].items():
+        for method, op in ops.items():
+            for code, answer in op["responses"].items():
+                if code[0] in "45":
+                    schema = answer["content"]["application/json"]["schema"]
+                    assert schema == {"$ref": "#/components/schemas/ErrorOut"}, (method, path, code)
+    post = doc["paths"]["/v1/localize"]["post"]["responses"]
+    for code in ("400", "413", "422"):
+        assert post[code]["content"]["application/json"]["schema"] == {"$ref": "#/components/schemas/ErrorOut"}
+    assert "HTTPValidationError" not in doc["components"]["schemas"]
 
 
 def test_concurrent_requests_and_metrics(server):
@@ -157,3 +216,60 @@ def test_concurrent_requests_and_metrics(server):
     assert all(np.allclose(list(p.values()), list(poses[0].values())) for p in poses)
     m = httpx.get(server + "/metrics").text
     assert 'openflame_localize_requests_total{status="ok"}' in m and "openflame_localize_seconds_bucket" in m
+
+
+def test_a_gps_fix_far_from_the_coverage_is_answered_before_any_image_work(sacre_map, tmp_path):
+    """The request's optional fix has one use at the node: a request from elsewhere gets
+    out_of_coverage at once (no decode, no pipeline run); a fix near the coverage, or none,
+    is localized as before."""
+    from fastapi.testclient import TestClient
+
+    square = [[[2.3430, 48.8860], [2.3440, 48.8860], [2.3440, 48.8870], [2.3430, 48.8870], [2.3430, 48.8860]]]
+    coverage = {"geometry": {"type": "Polygon", "coordinates": square}}
+    app = create_app(NodeSettings(map=sacre_map, service_id="test-node", registration={"coverage": coverage}))
+    client = TestClient(app)
+    data = need(QUERY).read_bytes()
+
+    def localize(gps):
+        req = good_request(data, **({"gps": gps} if gps else {}))
+        files = {"image": ("q.jpg", data, "image/jpeg"), "request": (None, json.dumps(req))}
+        return LocalizationResponse.model_validate(client.post("/v1/localize", files=files).json())
+
+    far_fix = {"lat": 48.8566, "lon": 2.3522, "accuracy_m": 30}
+    far = localize(far_fix)  # 3.4 km south, a 115 m circle
+    assert far.status == "out_of_coverage" and far.message.startswith("gps: the fix is")
+    assert "decode" not in (far.timings_ms or {}) and far.request_id == "r1"
+    runs = [ln for ln in client.get("/metrics").text.splitlines() if ln.startswith("openflame_pipeline_runs_total")]
+    assert runs == ["openflame_pipeline_runs_total 0.0"]
+    # 60 m east of the square with a 20 m accuracy: inside 3 x 20 + 25 m, so the image is tried.
+    near = localize({"lat": 48.8865, "lon": 2.3448, "accuracy_m": 20})
+    assert near.status == "ok", near.message
+    assert localize(None).status == "ok"
+    # The check is the node's to turn off.
+    off = create_app(NodeSettings(map=sacre_map, registration={"coverage": coverage}, gps_check=False))
+    assert off.state.localizer.gps_outside(LocalizationRequest.model_validate(good_request(data, gps=far_fix))) is None
+
+
+def test_the_pixel_cap_counts_bit_depth_and_channels(sacre_map):
+    """A small 16-bit PNG whose pixel count passes a plain cap decodes to twice the bytes of an
+    8-bit one: the cap counts it as such, read from the header, before decoding."""
+    import cv2
+    from fastapi.testclient import TestClient
+
+    client = TestClient(create_app(NodeSettings(map=sacre_map, max_pixels=1_000_000)))
+    w, h = 1000, 800  # 0.8 Mpx: under the cap at 8 bits, over it (1.6 M 8-bit RGB pixels) at 16
+
+    def send(arr):
+        data = cv2.imencode(".png", arr)[1].tobytes()
+        req = {"intrinsics": guess_intrinsics(w, h)}
+        files = {"image": ("q.png", data, "image/png"), "request": (None, json.dumps(req))}
+        return len(data), client.post("/v1/localize", files=files)
+
+    size16, deep = send(np.full((h, w, 3), 40000, np.uint16))
+    assert size16 < 50_000  # what the attacker uploads is small
+    assert deep.status_code == 413 and deep.json()["error"] == "too_large"
+    assert "3 x 16 bits" in deep.json()["message"] and "500000 at this depth" in deep.json()["message"]
+    _, rgba = send(np.full((h, w, 4), 200, np.uint8))  # 4 bytes a pixel: 1.07 M, over
+    assert rgba.status_code == 413
+    _, plain = send(np.full((h, w, 3), 200, np.uint8))  # the same size at 8 bits is decoded
+    assert plain.status_code == 200 and plain.json()["status"] in ("out_of_coverage", "failed")

@@ -6,12 +6,10 @@ import math
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
-from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from openflame.protocol.api import ErrorOut, status_error, validation_error
+from openflame.protocol.api import ErrorOut
+from openflame.protocol.asgi import BodyLimit, install_error_handlers
 
 from .publication import PublicationWorker, load_publisher
 from .ratelimit import Buckets, PerAddressLimit, RateLimited
@@ -21,54 +19,6 @@ from .settings import RegistrySettings
 from .store import RegistryError, RegistryStore
 
 log = logging.getLogger("openflame.registry")
-
-
-class BodyLimit:
-    """Refuse request bodies over the limit with 413, whether or not Content-Length is sent."""
-
-    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
-        self.app, self.max_bytes = app, max_bytes
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
-        for k, v in scope.get("headers", []):
-            if k == b"content-length" and v.isdigit() and int(v) > self.max_bytes:
-                await _too_large(send, self.max_bytes)
-                return
-        seen = 0
-
-        async def limited() -> Message:
-            nonlocal seen
-            msg = await receive()
-            if msg["type"] == "http.request":
-                seen += len(msg.get("body", b""))
-                if seen > self.max_bytes:
-                    raise _BodyTooLarge
-            return msg
-
-        try:
-            await self.app(scope, limited, send)
-        except _BodyTooLarge:
-            await _too_large(send, self.max_bytes)
-
-
-class _BodyTooLarge(Exception):
-    pass
-
-
-async def _too_large(send: Send, limit: int) -> None:
-    body = ErrorOut(error="too_large", message=f"request body exceeds {limit} bytes").model_dump_json(exclude_none=True)
-    body = body.encode()
-    await send(
-        {
-            "type": "http.response.start",
-            "status": 413,
-            "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())],
-        }
-    )
-    await send({"type": "http.response.body", "body": body})
 
 
 def create_app(
@@ -116,16 +66,7 @@ def create_app(
         headers = {"Retry-After": str(max(1, math.ceil(e.retry_after_s)))}
         return JSONResponse(body.model_dump(exclude_none=True), status_code=429, headers=headers)
 
-    @app.exception_handler(StarletteHTTPException)
-    async def _http_error(_r: Request, e: StarletteHTTPException) -> JSONResponse:
-        # Starlette's own refusals (a JSON body that is not UTF-8, an unknown route or method) in the same
-        # ErrorOut shape as every other error, not FastAPI's default {"detail": ...}.
-        body = status_error(e.status_code, str(e.detail)).model_dump(exclude_none=True)
-        return JSONResponse(body, status_code=e.status_code, headers=e.headers)
-
-    @app.exception_handler(RequestValidationError)
-    async def _validation(_r: Request, e: RequestValidationError) -> JSONResponse:
-        return JSONResponse(validation_error(list(e.errors())).model_dump(exclude_none=True), status_code=422)
+    install_error_handlers(app)
 
     for router in ROUTERS:
         app.include_router(router)

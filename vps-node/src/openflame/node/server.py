@@ -26,6 +26,8 @@ from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, H
 from pydantic import ValidationError
 
 from openflame.protocol.access import AccessDenied, bearer_token, verify_token
+from openflame.protocol.api import ErrorOut, status_error
+from openflame.protocol.asgi import BodyLimit, BodyTooLarge, error_response, install_error_handlers
 from openflame.protocol.keys import PublicKey
 from openflame.protocol.localization import LocalizationRequest, LocalizationResponse
 
@@ -37,9 +39,13 @@ from .privacy import QueryStore, manifest_policy
 
 log = logging.getLogger(__name__)
 
+#: What a request may carry beyond the image: the request JSON part and the multipart framing.
+_FRAMING_BYTES = 65536
+
 
 def _error(status: int, message: str) -> JSONResponse:
-    return JSONResponse({"detail": message}, status_code=status)
+    """A refused input: the ErrorOut body every registry and node error has (protocol section 11)."""
+    return error_response(status, status_error(status, message))
 
 
 def _unauthorized(e: AccessDenied, service_id: str | None) -> JSONResponse:
@@ -86,6 +92,10 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
                 await anyio.to_thread.run_sync(registrar.stop)
 
     app = FastAPI(title="OpenFLAME VPS node", version="0.1.0", lifespan=lifespan)
+    # The whole body: the image, the request JSON and the multipart framing. A chunked upload is cut
+    # as soon as it passes this, before it is spooled.
+    app.add_middleware(BodyLimit, max_bytes=settings.max_image_bytes + _FRAMING_BYTES)
+    install_error_handlers(app)
     registry = CollectorRegistry()
     requests = Counter("openflame_localize_requests", "localization requests by outcome", ["status"], registry=registry)
     pipeline_runs = Counter(
@@ -139,7 +149,9 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
     def metrics() -> Response:
         return Response(generate_latest(registry), media_type=CONTENT_TYPE_LATEST)
 
-    @app.post("/v1/localize")
+    refused = {s: {"model": ErrorOut, "description": "refused input"} for s in (400, 413, 422)}
+
+    @app.post("/v1/localize", responses=refused)
     async def localize(request: Request):
         if access.mode == "token":
             # Before reading the body: an unauthorized caller costs a header parse and a signature check.
@@ -150,16 +162,16 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
                     audience=settings.service_id,
                     issuer=access.issuer,
                     leeway_s=access.leeway_s,
+                    max_lifetime_s=access.max_token_lifetime_s,
                 )
             except AccessDenied as e:
                 requests.labels("unauthorized").inc()
                 return _unauthorized(e, settings.service_id)
-        length = request.headers.get("content-length")
-        if length is not None and length.isdigit() and int(length) > settings.max_image_bytes + 65536:
-            requests.labels("rejected").inc()
-            return _error(413, f"request body of {length} bytes exceeds the limit of {settings.max_image_bytes} bytes")
         try:
-            form = await request.form(max_files=1, max_fields=4, max_part_size=65536)
+            form = await request.form(max_files=1, max_fields=4, max_part_size=_FRAMING_BYTES)
+        except BodyTooLarge:
+            requests.labels("rejected").inc()
+            raise
         except Exception as e:  # starlette raises on oversize parts and broken multipart bodies
             requests.labels("rejected").inc()
             return _error(413 if "exceed" in str(e).lower() else 400, f"multipart body: {e}")
@@ -185,6 +197,14 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
 
     def _work(data: bytes, req: LocalizationRequest):
         t0 = time.perf_counter()
+        outside = localizer.gps_outside(req)
+        if outside is not None:  # before decoding: a request from elsewhere costs no image work
+            requests.labels("out_of_coverage").inc()
+            resp = LocalizationResponse(
+                status="out_of_coverage", service_id=settings.service_id, request_id=req.request_id,
+                timestamp=req.timestamp, message=outside,
+            )  # fmt: skip
+            return JSONResponse(resp.model_dump(mode="json", exclude_none=True))
         try:
             rgb = decode_upload(data, settings.max_pixels)
         except ImageError as e:
