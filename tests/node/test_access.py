@@ -77,6 +77,11 @@ OTHER_KEY = SigningKey.generate()
         ("missing", None, "missing"),
         ("expired", lambda: "Bearer " + issue_token(ORG_KEY, "lab", issuer=ISSUER, now=time.time() - 7200), "expired"),
         ("other_service", lambda: "Bearer " + issue_token(ORG_KEY, "kitchen", issuer=ISSUER), "wrong_audience"),
+        (
+            "a_century_token",
+            lambda: "Bearer " + issue_token(ORG_KEY, "lab", issuer=ISSUER, ttl_s=100 * 365 * 86400),
+            "too_long",
+        ),
         ("wrong_issuer_key", lambda: "Bearer " + issue_token(OTHER_KEY, "lab", issuer=ISSUER), "unknown_key"),
         (
             "wrong_key_no_kid",

@@ -385,12 +385,14 @@ def access_token_vectors() -> dict:
     tampered_payload = base64.urlsafe_b64encode(
         base64.urlsafe_b64decode(payload + "=" * (-len(payload) % 4)).replace(b"lab-a", b"lab-b")
     ).rstrip(b"=")
+    century = issue_token(issuer, "lab-a", issuer=iss, ttl_s=100 * 365 * 86400, now=now)
+    century_no_iat = _jwt_without_iat(issuer, {"aud": "lab-a", "exp": now + 100 * 365 * 86400, "iss": iss})
     unsigned = base64.urlsafe_b64encode(b'{"alg":"none","typ":"JWT"}').rstrip(b"=").decode() + "." + payload + "."
     claims = {"aud": "lab-a", "exp": now + 3600, "iat": now, "iss": iss, "sub": "device-1"}
     base = {"audience": "lab-a", "issuer": iss, "now": now + 60}
     return {
         "description": "EdDSA access tokens by 'openflame test token issuer 1'; verify with its public key, "
-        "30 s leeway; expect 'ok' (with the claims) or the AccessDenied reason",
+        "30 s leeway, at most 86400 s of lifetime; expect 'ok' (with the claims) or the AccessDenied reason",
         "issuer_public_hex": issuer.public_key.public_hex,
         "issuer_keyid": issuer.keyid,
         "cases": [
@@ -415,8 +417,17 @@ def access_token_vectors() -> dict:
             },
             {"name": "tampered", "token": f"{h}.{tampered_payload.decode()}.{sig}", "expect": "bad_signature", **base},
             {"name": "alg_none", "token": unsigned, "expect": "malformed", **base},
+            # Signed by the right key for the right service, but for a century: over the 1-day maximum.
+            {"name": "century", "token": century, "expect": "too_long", **base},
+            {"name": "century_no_iat", "token": century_no_iat, "expect": "too_long", **base},
         ],
     }
+
+
+def _jwt_without_iat(key, claims: dict) -> str:
+    import jwt
+
+    return jwt.encode(claims, key._key, algorithm="EdDSA", headers={"kid": key.keyid})
 
 
 def parse_vector_time(s: str):

@@ -23,11 +23,13 @@ ALGORITHM = "EdDSA"
 #: Longest accepted token, in bytes (a token is a header field; this bounds the work per request).
 MAX_TOKEN_BYTES = 8192
 DEFAULT_LEEWAY_S = 30
+#: The longest a token may live (``exp`` − ``iat``, or ``exp`` − now without ``iat``): a day.
+DEFAULT_MAX_LIFETIME_S = 86400
 
 
 class AccessDenied(Exception):
     """A request without a valid token. ``reason`` is one of: missing, malformed, bad_signature,
-    unknown_key, expired, not_yet_valid, wrong_audience, wrong_issuer."""
+    unknown_key, expired, too_long, not_yet_valid, wrong_audience, wrong_issuer."""
 
     def __init__(self, reason: str, message: str) -> None:
         super().__init__(f"{reason}: {message}")
@@ -91,8 +93,12 @@ def verify_token(
     issuer: str | None = None,
     now: datetime | float | None = None,
     leeway_s: float = DEFAULT_LEEWAY_S,
+    max_lifetime_s: float | None = DEFAULT_MAX_LIFETIME_S,
 ) -> dict[str, Any]:
     """The token's claims when it is valid for ``audience``; :class:`AccessDenied` otherwise.
+
+    A token that lives longer than ``max_lifetime_s`` (from its ``iat``, or from now when it has
+    none) is refused as ``too_long``: a leaked 100-year token must not stay a key for a century.
 
     Only ``EdDSA`` is accepted (never ``none`` or an HMAC with a public key as secret); with a
     ``kid`` only the key of that id is tried, else each configured key.
@@ -134,6 +140,13 @@ def verify_token(
         raise AccessDenied("malformed", "the token has no numeric 'exp' claim")
     if t > exp + leeway_s:
         raise AccessDenied("expired", f"the token expired at {int(exp)} (now {int(t)})")
+    if max_lifetime_s is not None:
+        iat = claims.get("iat")
+        start = float(iat) if isinstance(iat, int | float) and not isinstance(iat, bool) else t
+        lifetime = exp - min(start, t)
+        if lifetime > max_lifetime_s + leeway_s:
+            limit = int(max_lifetime_s)
+            raise AccessDenied("too_long", f"the token lives {int(lifetime)} s, more than this service's {limit} s")
     nbf = claims.get("nbf")
     if isinstance(nbf, int | float) and t < nbf - leeway_s:
         raise AccessDenied("not_yet_valid", f"the token is valid from {int(nbf)}")
