@@ -167,11 +167,18 @@ def _anchor_up(anchor: GeoPose | None) -> tuple[float, float, float] | None:
     return (float(R[2, 0]), float(R[2, 1]), float(R[2, 2]))
 
 
+#: The upload limits a service has unless its manifest says otherwise; the reference node's defaults
+#: too, so an unconfigured node accepts what its manifest promises and no more. ``max_pixels``
+#: counts 8-bit RGB pixels: deeper or wider pixels count for more (docs/protocol.md section 11).
+DEFAULT_MAX_IMAGE_BYTES = 8 * 1024 * 1024
+DEFAULT_MAX_PIXELS = 12_000_000
+
+
 class Capabilities(_Strict):
     apis: list[Literal["openflame-localize/1", "oscp-geopose/2", "openflame-legacy/1"]] = Field(min_length=1)
     image_formats: list[Literal["image/jpeg", "image/png"]] = ["image/jpeg"]
-    max_image_bytes: int = Field(default=8 * 1024 * 1024, ge=1, le=MAX_SAFE_INTEGER)
-    max_pixels: int = Field(default=12_000_000, ge=1, le=MAX_SAFE_INTEGER)
+    max_image_bytes: int = Field(default=DEFAULT_MAX_IMAGE_BYTES, ge=1, le=MAX_SAFE_INTEGER)
+    max_pixels: int = Field(default=DEFAULT_MAX_PIXELS, ge=1, le=MAX_SAFE_INTEGER)
     confidence_methods: list[str] = []
 
 

@@ -12,8 +12,39 @@ from PIL import Image, UnidentifiedImageError
 Image.MAX_IMAGE_PIXELS = None  # we apply our own, configurable limit before decoding
 
 
+#: The photo files map building reads.
+IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png"})
+
+
+def list_images(image_dir: Path) -> list[str]:
+    """The photos under ``image_dir`` (any depth), as sorted names relative to it."""
+    names = sorted(str(p.relative_to(image_dir)) for p in image_dir.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not names:
+        raise ValueError(f"{image_dir}: no JPEG or PNG images")
+    return names
+
+
+def image_paths(paths: list[Path]) -> list[Path]:
+    """Files as given, folders expanded to the photos under them (sorted)."""
+    out: list[Path] = []
+    for p in map(Path, paths):
+        out += [p / n for n in list_images(p)] if p.is_dir() else [p]
+    return out
+
+
 class ImageError(ValueError):
     """An upload that is not a usable image; the message says why."""
+
+
+def sample_bytes(im: Image.Image) -> int:
+    """Bytes per channel sample as stored in the file (2 for 16-bit PNGs, which Pillow may present
+    as 8-bit modes), read from the header: no decoding."""
+    raw = " ".join(str(t.args if hasattr(t, "args") else t[-1]) for t in im.tile)
+    if ";16" in raw or im.mode.startswith("I;16"):
+        return 2
+    if im.mode in ("I", "F") or ";32" in raw:
+        return 4
+    return 1
 
 
 def decode_upload(data: bytes, max_pixels: int) -> np.ndarray:
@@ -27,6 +58,13 @@ def decode_upload(data: bytes, max_pixels: int) -> np.ndarray:
     w, h = im.size
     if w * h > max_pixels:
         raise ImageError(f"image has {w}x{h} = {w * h} pixels, more than the limit of {max_pixels}")
+    depth, channels = sample_bytes(im), len(im.getbands())
+    if w * h * max(3, depth * channels) > 3 * max_pixels:
+        # A 16-bit or an RGBA image decodes to more bytes per pixel: the limit is in 8-bit RGB pixels.
+        raise ImageError(
+            f"image has {w}x{h} pixels of {channels} x {8 * depth} bits, more than the limit of "
+            f"{max_pixels} 8-bit RGB pixels ({3 * max_pixels // (depth * channels)} at this depth)"
+        )
     try:
         im.load()  # raises on truncated or corrupt data (LOAD_TRUNCATED_IMAGES stays off)
         rgb = np.asarray(im.convert("RGB"))
