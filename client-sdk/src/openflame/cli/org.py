@@ -30,7 +30,8 @@ import typer
 from pydantic import ValidationError
 
 from openflame.protocol.api import DomainOut, ErrorOut, NodeKeyOut, ServiceOut
-from openflame.protocol.keys import KeyFormatError, PublicKey, SigningKey, write_atomic
+from openflame.protocol.files import write_atomic
+from openflame.protocol.keys import KeyFormatError, PublicKey, SigningKey
 from openflame.protocol.registration import ServiceSpec
 
 org_app = typer.Typer(

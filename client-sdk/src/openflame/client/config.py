@@ -21,7 +21,8 @@ from typing import Any
 from urllib.parse import urlsplit
 
 from openflame.protocol import covering, geocell
-from openflame.protocol.keys import KeyFormatError, KeySet, write_atomic
+from openflame.protocol.files import write_atomic
+from openflame.protocol.keys import KeyFormatError, KeySet
 
 
 class ConfigError(ValueError):

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import typer
 
-from openflame.protocol.keys import write_atomic
+from openflame.protocol.files import write_atomic
 from openflame.protocol.publication import PublishedSet
 
 from .coredns import CoreDnsError, CorefileOptions, build_coredns, render_corefile, served_origins

@@ -29,7 +29,7 @@ import dns.exception
 import dns.message
 import dns.query
 import dns.rdatatype
-from openflame.protocol.keys import write_atomic
+from openflame.protocol.files import write_atomic
 
 from .keys import ZoneKey
 from .zones import ZONE_MARKER, zone_file_name

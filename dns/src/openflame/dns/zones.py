@@ -34,7 +34,7 @@ import dns.rdataclass
 import dns.rdatatype
 from openflame.protocol import geocell
 from openflame.protocol.dnssd import NEGATIVE_TTL, SERVICE_TYPE, records_for_service
-from openflame.protocol.keys import write_atomic
+from openflame.protocol.files import write_atomic
 from openflame.protocol.publication import PublishedService, PublishedSet
 
 from .keys import ZoneKey

@@ -16,7 +16,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from openflame.protocol.keys import KeySet, PublicKey, SigningKey, write_atomic
+from openflame.protocol.files import write_atomic
+from openflame.protocol.keys import KeySet, PublicKey, SigningKey
 
 
 class KeyStoreError(RuntimeError):

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from openflame.protocol import plugins
-from openflame.protocol.keys import write_atomic
+from openflame.protocol.files import write_atomic
 from openflame.protocol.publication import PublishedSet, Publisher
 
 from .settings import RegistrySettings

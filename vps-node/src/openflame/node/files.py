@@ -1,12 +1,14 @@
-"""Small file helpers: atomic writes, and the file of an image's features (keyed by image name)."""
+"""Node file helpers: the file of an image's features (keyed by image name) and atomic writes of
+arrays and text, on the one :func:`openflame.protocol.files.write_atomic`."""
 
 from __future__ import annotations
 
-import os
-import tempfile
+import io
 from pathlib import Path
 
 import numpy as np
+
+from openflame.protocol.files import write_atomic, write_atomic_text
 
 
 def feature_path(out_dir: Path, name: str) -> Path:
@@ -15,24 +17,10 @@ def feature_path(out_dir: Path, name: str) -> Path:
 
 
 def atomic_save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.npz")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    write_atomic(path, buf.getvalue())
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+def atomic_write_text(path: Path, text: str, mode: int = 0o644) -> None:
+    write_atomic_text(path, text, mode)

@@ -10,16 +10,15 @@ publishes is what it does.
 from __future__ import annotations
 
 import logging
-import os
 import threading
 import time
 import uuid
 from pathlib import Path
 
+from openflame.protocol.files import write_atomic, write_atomic_text
 from openflame.protocol.manifest import PrivacyPolicy
 
 from .config import PrivacySettings
-from .files import atomic_write_text
 
 log = logging.getLogger(__name__)
 _EXT = {b"\xff\xd8": ".jpg", b"\x89P": ".png"}
@@ -38,7 +37,8 @@ class QueryStore:
         self._last_sweep = 0.0
         self._lock = threading.Lock()
         if self.enabled:
-            self.dir.mkdir(parents=True, exist_ok=True)
+            self.dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+            self.dir.chmod(0o700)
             self.sweep()
 
     def store(self, data: bytes, request_id: str | None = None) -> Path | None:
@@ -49,12 +49,11 @@ class QueryStore:
         day = time.strftime("%Y-%m-%d", time.gmtime(now))
         # Never trust the client's request id in a path: the file name is ours.
         path = self.dir / day / f"{int(now * 1000)}-{uuid.uuid4().hex}{_EXT.get(data[:2], '.bin')}"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
+        # Kept photos are people's photos: only the node's user may read them (files 0600, folders 0700).
+        path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+        write_atomic(path, data, mode=0o600)
         if request_id:
-            atomic_write_text(path.with_suffix(".request_id"), request_id[:128])
+            write_atomic_text(path.with_suffix(".request_id"), request_id[:128], mode=0o600)
         if now - self._last_sweep > self._sweep_every:
             self.sweep()
         return path
