@@ -11,8 +11,9 @@ from importlib.metadata import EntryPoint, entry_points
 from typing import Any
 
 
-class PluginError(LookupError):
-    """No plug-in of that name; the message lists the known ones."""
+class PluginError(LookupError, ValueError):
+    """No plug-in of that name; the message lists the known ones. A ValueError too, so a settings
+    validator that looks a plug-in up reports it as a bad value."""
 
 
 def group(name: str) -> list[EntryPoint]:

@@ -8,11 +8,12 @@ the pixels of the image passed in; the step that resized the image scales them b
 
 from __future__ import annotations
 
-import importlib
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
+
+from openflame.protocol import plugins
 
 
 @dataclass(frozen=True)
@@ -41,22 +42,21 @@ _PLUGINS = {
 KEYPOINT_OPTION = {"sift": "max_num_features", "xfeat": "top_k"}
 
 
+#: The entry-point group where other distributions add extractors (``name = "module:Class"``).
+GROUP = "openflame.extractors"
+
+
 def available() -> list[str]:
-    return sorted(_PLUGINS)
+    return plugins.names(_PLUGINS, GROUP)
 
 
 def load_extractor(name: str, conf: dict[str, Any] | None = None) -> Extractor:
     """The extractor plugin ``name`` configured with ``conf`` over its ``default_conf``."""
-    if name not in _PLUGINS:
-        raise ValueError(f"unknown feature extractor {name!r}; known: {', '.join(available())}")
     return extractor_class(name)(conf or {})
 
 
 def extractor_class(name: str) -> type:
-    if name not in _PLUGINS:
-        raise ValueError(f"unknown feature extractor {name!r}; known: {', '.join(available())}")
-    module, cls = _PLUGINS[name].split(":")
-    return getattr(importlib.import_module(module), cls)
+    return plugins.load("feature extractor", name, _PLUGINS, GROUP)
 
 
 def l2_normalise(x: np.ndarray) -> np.ndarray:

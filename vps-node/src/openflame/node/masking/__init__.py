@@ -10,11 +10,12 @@ configuration records it), so map and query agree on what is masked.
 
 from __future__ import annotations
 
-import importlib
 from dataclasses import dataclass
 from typing import Any, ClassVar, Protocol
 
 import numpy as np
+
+from openflame.protocol import plugins
 
 COCO_CLASSES: tuple[str, ...] = (
     "person", "bicycle", "car", "motorcycle", "airplane", "bus", "train", "truck", "boat", "traffic light",
@@ -58,8 +59,12 @@ _PLUGINS = {
 }
 
 
+#: The entry-point group where other distributions add object detectors.
+GROUP = "openflame.detectors"
+
+
 def available() -> list[str]:
-    return sorted(_PLUGINS)
+    return plugins.names(_PLUGINS, GROUP)
 
 
 def class_ids(classes: list[str] | tuple[str, ...]) -> set[int]:
@@ -91,14 +96,11 @@ class ObjectMasker:
 
     def __init__(self, name: str, conf: dict[str, Any] | None = None) -> None:
         conf = {**self.default_conf, **(conf or {})}
-        if name not in _PLUGINS:
-            raise ValueError(f"unknown detector {name!r}; known: {', '.join(available())}")
         self.name = name
         self.conf = conf
         self.classes = class_ids(conf["classes"])
-        module, cls = _PLUGINS[name].split(":")
         det_conf = {k: v for k, v in conf.items() if k not in self.default_conf}
-        self.detector: Detector = getattr(importlib.import_module(module), cls)(det_conf)
+        self.detector: Detector = plugins.load("detector", name, _PLUGINS, GROUP)(det_conf)
 
     def detections(self, rgb: np.ndarray) -> Detections:
         d = self.detector.detect(rgb)

@@ -6,10 +6,11 @@ or is ``none``: then every map image is a retrieval candidate and there is no pl
 
 from __future__ import annotations
 
-import importlib
 from typing import Any, Protocol
 
 import numpy as np
+
+from openflame.protocol import plugins
 
 
 class GlobalDescriptor(Protocol):
@@ -22,14 +23,15 @@ class GlobalDescriptor(Protocol):
 _PLUGINS = {"gem": "openflame.node.retrieval.gem:MobileNetGeM"}
 
 
+#: The entry-point group where other distributions add global descriptors.
+GROUP = "openflame.retrieval"
+
+
 def available() -> list[str]:
-    return ["none", *sorted(_PLUGINS)]
+    return ["none", *plugins.names(_PLUGINS, GROUP)]
 
 
 def load_retrieval(name: str, conf: dict[str, Any] | None = None) -> GlobalDescriptor | None:
     if name == "none":
         return None
-    if name not in _PLUGINS:
-        raise ValueError(f"unknown retrieval {name!r}; known: {', '.join(available())}")
-    module, cls = _PLUGINS[name].split(":")
-    return getattr(importlib.import_module(module), cls)(conf or {})
+    return plugins.load("retrieval", name, _PLUGINS, GROUP)(conf or {})
