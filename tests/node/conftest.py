@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from openflame.node.georegister import umeyama
+from openflame.protocol.geometry import umeyama
 from tests.conftest import SHARED
 
 SACRE = SHARED / "data" / "sacre_coeur"
@@ -25,7 +25,8 @@ def rotation_error_deg(R1: np.ndarray, R2: np.ndarray) -> float:
 
 def align_sim3(src: np.ndarray, dst: np.ndarray):
     """(s, R, t) taking src points onto dst (Umeyama with scale)."""
-    return umeyama(np.asarray(src, float), np.asarray(dst, float), with_scale=True)
+    fit = umeyama(np.asarray(src, float), np.asarray(dst, float), with_scale=True)
+    return fit.s, fit.R, fit.t
 
 
 def guess_intrinsics(w: int, h: int) -> dict:

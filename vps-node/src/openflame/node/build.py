@@ -19,19 +19,10 @@ from . import extract_features, gate, match_features, reconstruction
 from .bundle import MapMetadata, write_bundle
 from .config import get_conf
 from .georegister import geo_register
+from .images import list_images
 from .kapture import read_colmap_model, read_kapture
 
 log = logging.getLogger(__name__)
-IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png"}
-
-
-def list_images(image_dir: Path) -> list[str]:
-    names = sorted(str(p.relative_to(image_dir)) for p in image_dir.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
-    if not names:
-        raise ValueError(f"{image_dir}: no JPEG or PNG images")
-    return names
-
-
 def _features_and_matches(
     image_dir: Path, names: list[str], work_dir: Path, conf: dict, num_pairs: int
 ) -> tuple[Path, Path, list[tuple[str, str]]]:

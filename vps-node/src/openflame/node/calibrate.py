@@ -25,12 +25,12 @@ import pycolmap
 from . import confidence, gate
 from .bundle import MapBundle
 from .config import NodeSettings
-from .images import read_image
+from .images import image_paths, read_image
 from .localizer import Localizer
+from .reconstruction import guess_camera
 
 log = logging.getLogger(__name__)
 RULE = "right: rotation error < 5 deg and position error < 0.25 x median camera spacing; other places: wrong"
-IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png"}
 
 
 def crop_view(rgb: np.ndarray, cam: pycolmap.Camera, box: tuple[float, float, float, float], scale: float):
@@ -55,18 +55,6 @@ def crop_view(rgb: np.ndarray, cam: pycolmap.Camera, box: tuple[float, float, fl
 
 
 CROPS = (((0.1, 0.1, 0.9, 0.9), 0.75), ((0.0, 0.05, 0.75, 0.95), 0.6))
-
-
-def guess_camera(w: int, h: int) -> pycolmap.Camera:
-    return pycolmap.Camera(model="SIMPLE_RADIAL", width=w, height=h, params=[1.2 * max(w, h), w / 2, h / 2, 0.0])
-
-
-def list_images(paths: list[Path]) -> list[Path]:
-    out = []
-    for p in paths:
-        p = Path(p)
-        out += sorted(q for q in p.rglob("*") if q.suffix.lower() in IMAGE_SUFFIXES) if p.is_dir() else [p]
-    return out
 
 
 def pose_error(R: np.ndarray, t: np.ndarray, R_true: np.ndarray, t_true: np.ndarray) -> tuple[float, float]:
@@ -114,7 +102,7 @@ def collect_samples(
     for p in negatives:
         rgb = read_image(p)
         stats["negatives"] += 1
-        stats["negatives_posed"] += add(rgb, guess_camera(rgb.shape[1], rgb.shape[0]), None) is not None
+        stats["negatives_posed"] += add(rgb, guess_camera(1, rgb.shape[1], rgb.shape[0]), None) is not None
     return samples, stats
 
 
@@ -122,7 +110,7 @@ def calibrate_map(bundle_path: Path, image_dir: Path, negatives: list[Path], hea
     """Calibrate ``bundle_path`` in place; returns a summary (what was fitted, on how many samples)."""
     bundle_path = Path(bundle_path)
     bundle = MapBundle(bundle_path)
-    negatives = list_images(negatives)
+    negatives = image_paths(negatives)
     # Samples are localized with the map configuration's own query extraction, not the server's
     # faster query options (issue 20): the calibration then does not move with serving speed-ups,
     # and answers from the faster extraction (fewer inliers) score conservatively.

@@ -12,6 +12,7 @@ import logging
 import numpy as np
 import pycolmap
 
+from openflame.protocol.geometry import umeyama
 from openflame.protocol.pose import (
     GeoPose,
     GeoPosition,
@@ -23,19 +24,6 @@ from openflame.protocol.pose import (
 )
 
 log = logging.getLogger(__name__)
-
-
-def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool) -> tuple[float, np.ndarray, np.ndarray]:
-    """(s, R, t) minimising ||dst - (s R src + t)||^2 over corresponding rows."""
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    xs, xd = src - mu_s, dst - mu_d
-    U, S, Vt = np.linalg.svd(xd.T @ xs / len(src))
-    D = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        D[2, 2] = -1
-    R = U @ D @ Vt
-    s = float(np.trace(np.diag(S) @ D) / xs.var(0).sum()) if with_scale else 1.0
-    return s, R, mu_d - s * R @ mu_s
 
 
 def geo_register(
@@ -56,7 +44,8 @@ def geo_register(
     if sv[1] / np.sqrt(len(names)) < min_spread_m:
         return None, metric, f"geo-registration skipped: GNSS fixes span less than {min_spread_m} m in two directions"
     centres = np.array([by_name[n].projection_center() for n in names])
-    s, R, t = umeyama(centres, enu, with_scale=not metric)
+    fit = umeyama(centres, enu, with_scale=not metric)
+    s, R, t = fit.s, fit.R, fit.t
     if not metric:
         # Move the map into metric ENU at ref: then the anchor is ref with the identity rotation.
         rec.transform(pycolmap.Sim3d(s, pycolmap.Rotation3d(R), t))
