@@ -22,6 +22,8 @@ def test_discovery_finds_exactly_the_covering_services(federation, building, dem
     lab = building.rooms[0]
 
     async def go(lat: float, lon: float, r: float, policy: Policy | None = None, state: str = "c"):
+        # The demo's nodes serve plain http under .test names: allowed explicitly (https_only is the default).
+        policy = policy or Policy(https_only=False)
         async with httpx.AsyncClient() as http, Discoverer(fed.client_config(tmp_path / state), http=http) as d:
             return await d.discover(lat, lon, r, policy)
 

@@ -45,7 +45,10 @@ def test_baseline_hot_path_is_a_valid_settings_override() -> None:
     new = NodeSettings()
     assert new.query_max_keypoints == 2048 and new.library_threads == 1
     assert new.point_matching == ["xfeat"] and new.query_options["sift"]["first_octave"] == 0
-    assert new.query_options["sift"]["processes"] >= 1
+    assert new.query_options["sift"]["processes"] == "auto"  # one worker per core, at most 4
+    from openflame.node.extractors.sift import SiftExtractor
+
+    assert 1 <= SiftExtractor(new.query_options["sift"])._workers() <= 4
 
 
 def test_hot_path_settings_from_a_file(tmp_path) -> None:

@@ -10,12 +10,15 @@ from __future__ import annotations
 
 import copy
 import json
-import os
-import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic_settings import SettingsConfigDict
+
+from openflame.protocol.access import DEFAULT_MAX_LIFETIME_S
+from openflame.protocol.manifest import DEFAULT_MAX_IMAGE_BYTES, DEFAULT_MAX_PIXELS
+from openflame.protocol.settings import PartSettings, SettingsError
 
 CONFS: dict[str, dict[str, Any]] = {
     # The default: COLMAP SIFT, no model files; retrieval ranks every map image (small maps).
@@ -70,12 +73,19 @@ class AccessSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    mode: Literal["public", "token"] = "public"
+    mode: Literal["public", "token"] = Field(
+        default="public", description="public: anyone may localize; token: a JWT from the issuer"
+    )
     issuer_keys: list[str] = Field(
         default_factory=list, description="Ed25519 public keys (64 hex) of the token issuer; several during rotation"
     )
     issuer: str | None = Field(default=None, description="expected 'iss' claim, and the manifest's token_issuer")
     leeway_s: float = Field(default=30.0, ge=0, le=600, description="clock skew tolerated on exp/nbf")
+    max_token_lifetime_s: float = Field(
+        default=DEFAULT_MAX_LIFETIME_S,
+        ge=60,
+        description="tokens living longer (exp - iat, or exp - now without iat) are refused as too_long",
+    )
 
     @model_validator(mode="after")
     def _keys(self) -> AccessSettings:
@@ -118,9 +128,9 @@ class RegistrationSettings(BaseModel):
     capabilities: dict[str, Any] = Field(default_factory=dict, description="merged over what the node derives")
     renew_fraction: float = Field(default=0.5, gt=0.05, lt=0.95, description="renew after this part of the lease")
     lease_s: float = Field(default=300.0, ge=10, description="assumed lease when the registry does not say")
-    backoff_initial_s: float = Field(default=1.0, gt=0)
-    backoff_max_s: float = Field(default=60.0, gt=0)
-    timeout_s: float = Field(default=10.0, gt=0)
+    backoff_initial_s: float = Field(default=1.0, gt=0, description="first retry delay while the registry is away")
+    backoff_max_s: float = Field(default=60.0, gt=0, description="longest retry delay (doubling from the first)")
+    timeout_s: float = Field(default=10.0, gt=0, description="deadline of one request to the registry")
 
     @model_validator(mode="after")
     def _complete(self) -> RegistrationSettings:
@@ -133,17 +143,29 @@ class RegistrationSettings(BaseModel):
         return self
 
 
-class NodeSettings(BaseModel):
-    """The localization server's settings (one typed object, FastAPI-template style)."""
+class NodeSettings(PartSettings):
+    """The localization server's settings (:class:`openflame.protocol.settings.PartSettings`):
+    ``--config`` or ``$OPENFLAME_NODE_CONFIG`` (TOML table ``[node]``, or JSON), then
+    ``OPENFLAME_NODE_*`` variables (a section as JSON, or ``OPENFLAME_NODE_ACCESS__MODE``), then
+    flags. Every setting: docs/node-guide.md#settings."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = SettingsConfigDict(env_prefix="OPENFLAME_NODE_", extra="forbid", env_nested_delimiter="__")
+    file_table: ClassVar[str] = "node"
+    docs: ClassVar[str] = "docs/node-guide.md#settings"
 
     map: Path | None = Field(default=None, description="map bundle directory")
     service_id: str | None = Field(default=None, description="echoed in answers")
-    host: str = "127.0.0.1"
-    port: int = Field(default=8080, ge=1, le=65535)
-    max_image_bytes: int = Field(default=10 * 2**20, ge=1024, description="largest accepted upload")
-    max_pixels: int = Field(default=24_000_000, ge=1024, description="largest accepted width x height")
+    host: str = Field(default="127.0.0.1", description="address `node serve` listens on")
+    port: int = Field(default=8080, ge=1, le=65535, description="port `node serve` listens on")
+    max_image_bytes: int = Field(
+        default=DEFAULT_MAX_IMAGE_BYTES, ge=1024, description="largest accepted upload (the manifest's default)"
+    )
+    max_pixels: int = Field(
+        default=DEFAULT_MAX_PIXELS,
+        ge=1024,
+        description="largest accepted width x height in 8-bit RGB pixels: a pixel stored in more than 3 bytes "
+        "counts as bytes / 3 (16-bit RGB: 2, 8-bit RGBA: 4/3); the manifest's default",
+    )
     top_k: int = Field(default=5, ge=1, description="map images retrieved per query")
     place_gate: float | None = Field(
         default=None,
@@ -155,13 +177,20 @@ class NodeSettings(BaseModel):
     confidence_method: Literal["auto", "inlier", "render"] = Field(
         default="auto", description="auto: render-compare when the map is calibrated for it, else inlier"
     )
+    gps_check: bool = Field(
+        default=True,
+        description="a request whose GPS error circle (gps_sigmas x accuracy_m + gps_margin_m) misses the "
+        "registered coverage gets out_of_coverage before its image is decoded",
+    )
+    gps_sigmas: float = Field(default=3.0, ge=1.0, description="multiples of the fix's accuracy_m the check allows")
+    gps_margin_m: float = Field(default=25.0, ge=0.0, description="metres the check adds (indoor fixes wander)")
     min_inliers: int = Field(default=30, ge=4, description="fewer PnP inliers give status failed")
     ransac_max_error: float = Field(default=12.0, gt=0, description="PnP inlier threshold in pixels")
     ransac_seed: int = Field(default=0, description="fixed seed: the same request gives the same pose")
     estimate_focal_length: bool = Field(
         default=False, description="treat the request's focal length as a guess and estimate it (uncalibrated photos)"
     )
-    pnp_threads: int = Field(default=1, ge=1)
+    pnp_threads: int = Field(default=1, ge=1, description="threads of one PnP RANSAC")
     workers_threads: int = Field(default=8, ge=1, description="requests processed at once")
     # The hot path (issue 20; docs/node-guide.md "Hot path"). Each request runs on one core, so
     # concurrent requests use the others; the values of before are BASELINE_HOT_PATH.
@@ -170,7 +199,7 @@ class NodeSettings(BaseModel):
     )
     query_options: dict[str, dict[str, Any]] = Field(
         default_factory=lambda: {
-            "sift": {"first_octave": 0, "upsample_below": 800, "processes": min(4, os.cpu_count() or 1)}
+            "sift": {"first_octave": 0, "upsample_below": 800, "processes": "auto"}
         },
         description="per extractor, options merged over the map configuration's query options",
     )
@@ -192,6 +221,17 @@ class NodeSettings(BaseModel):
     registration: RegistrationSettings = RegistrationSettings()
 
 
+def configured_coverage(settings: NodeSettings) -> dict[str, Any] | None:
+    """The coverage the node registers (``registration.coverage`` or the file it names), or None."""
+    r = settings.registration
+    if r.coverage is None and r.coverage_file is not None:
+        try:
+            return json.loads(Path(r.coverage_file).read_text(encoding="utf-8"))
+        except (OSError, ValueError) as e:
+            raise SettingsError(f"registration.coverage_file: {r.coverage_file}: {e}") from None
+    return r.coverage
+
+
 #: The hot-path settings of before issue 20 (bench/node_bench.py runs them beside the defaults).
 BASELINE_HOT_PATH: dict[str, Any] = {
     "query_max_keypoints": None,
@@ -203,20 +243,6 @@ BASELINE_HOT_PATH: dict[str, Any] = {
 
 
 def load_settings(path: Path | None = None, overrides: dict[str, Any] | None = None) -> NodeSettings:
-    """Settings from defaults, then ``path`` (.toml or .json), then the environment, then ``overrides``."""
-    values: dict[str, Any] = {}
-    if path is not None:
-        text = Path(path).read_text(encoding="utf-8")
-        data = tomllib.loads(text) if str(path).endswith(".toml") else json.loads(text)
-        values.update(data.get("node", data))
-    fields = NodeSettings.model_fields
-    for name in fields:
-        env = os.environ.get(f"OPENFLAME_NODE_{name.upper()}")
-        if env is not None:
-            # Nested sections (access, privacy, registration) come as JSON objects.
-            values[name] = json.loads(env) if env.lstrip().startswith("{") else env
-    values.update({k: v for k, v in (overrides or {}).items() if v is not None})
-    try:
-        return NodeSettings.model_validate(values)
-    except ValidationError as e:
-        raise ValueError(f"invalid node settings: {e}") from e
+    """Settings from defaults, then ``path`` (.toml or .json), then the environment, then ``overrides``;
+    a wrong one raises :class:`~openflame.protocol.settings.SettingsError` in one line."""
+    return NodeSettings.load(path, **(overrides or {}))

@@ -16,12 +16,15 @@ from typing import Any
 import numpy as np
 import pycolmap
 
+from openflame.protocol.coverage import parse_coverage
+from openflame.protocol.covering import coverage_distance_m
 from openflame.protocol.localization import Confidence, Inliers, LocalizationRequest, LocalizationResponse
+from openflame.protocol.manifest import Coverage
 from openflame.protocol.pose import from_cam_from_world, map_pose_to_geopose
 
 from .bundle import MapBundle
 from .confidence import RenderCompare, count_inliers, inlier_features, load_calibration
-from .config import NodeSettings
+from .config import NodeSettings, configured_coverage
 from .extract_features import QueryFeaturizer
 from .extractors import l2_normalise
 from .gate import PlaceGate
@@ -105,6 +108,21 @@ class Localizer:
         self.calibration = load_calibration(bundle.path)
         has_thumbs = any(m.thumb is not None for m in bundle.images)
         self.renderer = RenderCompare(bundle, retrieval.describe) if retrieval is not None and has_thumbs else None
+        cov = configured_coverage(settings)
+        self.coverage = parse_coverage(Coverage.model_validate(cov).geometry) if cov is not None else None
+
+    def gps_outside(self, req: LocalizationRequest) -> str | None:
+        """Why a request's GPS fix rules this node out (its error circle misses the registered
+        coverage), or None: no fix, no coverage configured, the check off, or the circle meets it."""
+        fix = req.gps
+        if fix is None or self.coverage is None or not self.settings.gps_check:
+            return None
+        s = self.settings
+        radius = s.gps_sigmas * fix.accuracy_m + s.gps_margin_m
+        d = coverage_distance_m(self.coverage, fix.lat, fix.lon)
+        if d <= radius:
+            return None
+        return f"gps: the fix is {d:.0f} m from this node's coverage, beyond its error circle of {radius:.0f} m"
 
     def gate_threshold(self) -> float | None:
         return None if self.gate is None else self.gate.threshold(self.settings.place_gate)
@@ -167,6 +185,9 @@ class Localizer:
                 status=status, timings_ms={k: round(v, 3) for k, v in timings.items()}, **base, **kw
             )
 
+        outside = self.gps_outside(req)
+        if outside is not None:
+            return done("out_of_coverage", message=outside)
         # Place gate: a global descriptor against the map's, before any local features.
         candidates = list(range(len(b.images)))
         if self.gate is not None:

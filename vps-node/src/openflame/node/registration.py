@@ -14,21 +14,21 @@ A background thread runs the loop, so localization is served whatever the regist
 
 from __future__ import annotations
 
-import json
 import logging
 import random
 import threading
 import time
-from pathlib import Path
 from typing import Any
 
 import httpx
+from pydantic import ValidationError
 
+from openflame.protocol.api import NodeRequestOut
 from openflame.protocol.keys import SigningKey
 from openflame.protocol.manifest import AccessPolicy, PrivacyPolicy
 from openflame.protocol.registration import ServiceSpec, sign_node_request
 
-from .config import NodeSettings
+from .config import NodeSettings, configured_coverage
 
 log = logging.getLogger(__name__)
 
@@ -38,9 +38,7 @@ def service_spec(settings: NodeSettings, map_meta: Any, privacy: PrivacyPolicy, 
     r = settings.registration
     if not settings.service_id:
         raise ValueError("registration needs service_id")
-    coverage = r.coverage
-    if coverage is None and r.coverage_file is not None:
-        coverage = json.loads(Path(r.coverage_file).read_text(encoding="utf-8"))
+    coverage = configured_coverage(settings)
     a = settings.access
     caps = {
         "apis": ["openflame-localize/1"],
@@ -104,10 +102,16 @@ class Registrar:
         return self._client.post(self.url, content=doc, headers={"Content-Type": "application/json"})
 
     def _lease_from(self, resp: httpx.Response) -> float:
+        """The lease end the registry granted (its NodeRequestOut answer); the requested lease
+        from now when the answer does not parse or names none."""
         try:
-            return float(resp.json()["service"]["lease_expires_at"])
-        except (ValueError, KeyError, TypeError):
+            service = NodeRequestOut.model_validate_json(resp.content).service
+        except ValidationError:
+            service = None
+        if service is None:
+            log.warning("registration: the registry's answer names no lease; assuming %.0f s", self.r.lease_s)
             return time.time() + self.r.lease_s
+        return float(service.lease_expires_at)
 
     def step(self) -> float:
         """One action of the loop; returns the seconds to wait before the next."""

@@ -19,6 +19,7 @@ ROOT = Path(__file__).resolve().parents[5]
 TABLES = {
     "registry": ("docs/registry.md", "openflame.registry.settings:RegistrySettings"),
     "dns": ("docs/dns.md", "openflame.dns.settings:DnsSettings"),
+    "node": ("docs/node-guide.md", "openflame.node.config:NodeSettings"),
 }
 
 

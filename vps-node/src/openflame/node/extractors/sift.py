@@ -71,7 +71,7 @@ class SiftExtractor:
         "first_octave": -1,
         # images whose long side is below this keep COLMAP's -1 whatever first_octave says (0: none)
         "upsample_below": 0,
-        # worker processes for extraction (0: in the calling thread)
+        # worker processes for extraction (0: in the calling thread; "auto": one per core, at most 4)
         "processes": 0,
     }
     match_conf: ClassVar[dict[str, Any]] = {"ratio": 0.8, "min_similarity": 0.0}
@@ -99,15 +99,20 @@ class SiftExtractor:
         """Extractors with the same options share a pool (the workers keep one pycolmap.Sift per option set)."""
         return json.dumps(self.conf, sort_keys=True)
 
+    def _workers(self) -> int:
+        """``processes``: a count, or "auto" (one per core, at most 4)."""
+        p = self.conf["processes"]
+        return min(4, os.cpu_count() or 1) if p == "auto" else int(p)
+
     def _pool(self) -> ProcessPoolExecutor | None:
-        if int(self.conf["processes"]) <= 0:
+        if self._workers() <= 0:
             return None
         key = self._pool_key()
         with _POOLS_LOCK:
             pid, pool = _POOLS.get(key, (None, None))
             if pid is None:
                 # spawn, not fork: the server process runs threads (ORT, uvicorn) that fork would not copy sanely
-                n = int(self.conf["processes"])
+                n = self._workers()
                 pool = ProcessPoolExecutor(
                     max_workers=n,
                     mp_context=multiprocessing.get_context("spawn"),
