@@ -1,0 +1,12 @@
+export * from "./errors.js";
+export * as geocell from "./geocell.js";
+export * as covering from "./covering.js";
+export * as coverage from "./coverage.js";
+export * as dnssd from "./dnssd.js";
+export * as canonical from "./canonical.js";
+export * as keys from "./keys.js";
+export * as manifest from "./manifest.js";
+export * as pose from "./pose.js";
+export * as geometry from "./geometry.js";
+export * from "./verify.js";
+export { toHex, fromHex, sha256Hex } from "./bytes.js";

@@ -1,0 +1,194 @@
+/**
+ * Every client-side protocol vector of tests/vectors, checked with the same result as the Python
+ * reference. The last test fails when a vector file gains a case no test here checked, or a new
+ * vector file appears that is neither checked nor listed as not client-side.
+ */
+import assert from "node:assert/strict";
+import { test } from "node:test";
+import { canonicalString, strictParse } from "../src/protocol/canonical.js";
+import * as coverage from "../src/protocol/coverage.js";
+import * as covering from "../src/protocol/covering.js";
+import * as dnssd from "../src/protocol/dnssd.js";
+import * as geocell from "../src/protocol/geocell.js";
+import { ed25519Verify, keyId, keySetFromDict, publicKey, setWebCryptoEd25519 } from "../src/protocol/keys.js";
+import * as pose from "../src/protocol/pose.js";
+import { ManifestRejected, ManifestVerifier, MemoryVersionStore } from "../src/protocol/verify.js";
+import { parseTime } from "../src/protocol/timefmt.js";
+import { sha256Hex } from "../src/protocol/bytes.js";
+import { assertAllChecked, bytes, close, closeArr, hex, mark, vector } from "./helpers.js";
+
+test("independent vectors: RFC 8785, RFC 8032, geohash", async () => {
+  const V = vector("independent.json");
+  V.rfc8785.forEach((c: { input: string; canonical: string }, i: number) => {
+    assert.equal(canonicalString(strictParse(c.input)), c.canonical);
+    mark("independent.json", "rfc8785", i);
+  });
+  for (const [i, c] of V.rfc8032_ed25519.entries()) {
+    for (const web of [undefined, false]) {
+      setWebCryptoEd25519(web);
+      assert.equal(await ed25519Verify(c.public_hex, hex(c.signature_hex), hex(c.message_hex)), true);
+      const bad = hex(c.signature_hex);
+      bad[0]! ^= 1;
+      assert.equal(await ed25519Verify(c.public_hex, bad, hex(c.message_hex)), false);
+    }
+    setWebCryptoEd25519(undefined);
+    mark("independent.json", "rfc8032_ed25519", i);
+  }
+  V.geohash.forEach((c: { lat: number; lon: number; cell: string }, i: number) => {
+    assert.equal(geocell.encode(c.lat, c.lon, c.cell.length), c.cell);
+    mark("independent.json", "geohash", i);
+  });
+});
+
+test("geocell names and bounds", () => {
+  const V = vector("geocell_names.json");
+  V.cells.forEach((c: any, i: number) => {
+    assert.equal(geocell.encode(c.lat, c.lon, c.precision), c.cell);
+    assert.equal(geocell.cellToName(c.cell, c.apex), c.name);
+    assert.equal(geocell.nameToCell(c.name.toUpperCase() + ".", c.apex), c.cell);
+    const b = geocell.bounds(c.cell);
+    assert.deepEqual([b.minLat, b.minLon, b.maxLat, b.maxLon], c.bounds);
+    mark("geocell_names.json", "cells", i);
+  });
+  V.bad_names.forEach((c: any, i: number) => {
+    assert.throws(() => geocell.nameToCell(c.name, c.apex), (e: Error) => e.message.includes(c.error));
+    mark("geocell_names.json", "bad_names", i);
+  });
+});
+
+test("query cells and the discovery bound", () => {
+  const V = vector("query_cells.json");
+  assert.equal(V.effective_radius.relative_margin, covering.RADIUS_MARGIN_REL);
+  assert.equal(V.effective_radius.absolute_margin_m, covering.RADIUS_MARGIN_ABS_M);
+  assert.equal(V.effective_radius.earth_radius_m, covering.EARTH_RADIUS_M);
+  mark("query_cells.json", "effective_radius", 0);
+  V.cases.forEach((c: any, i: number) => {
+    const plan = covering.queryCells(c.lat, c.lon, c.radius_m, c.precision, c.max_cells);
+    assert.deepEqual(plan.cells, c.cells, `case ${i}`);
+    assert.deepEqual(plan.ancestors, c.ancestors, `case ${i}`);
+    mark("query_cells.json", "cases", i);
+  });
+  V.errors.forEach((c: any, i: number) => {
+    assert.throws(() => covering.queryCells(c.lat, c.lon, c.radius_m, c.precision, c.max_cells), (e: Error) => e.name === c.error);
+    mark("query_cells.json", "errors", i);
+  });
+});
+
+test("coverings and invalid coverages", () => {
+  const V = vector("coverings.json");
+  V.cases.forEach((c: any, i: number) => {
+    const shape = coverage.parseCoverage(c.geometry);
+    const cov = covering.coverPolygon(shape, coverage.shapeMeetsBox, c.precision, c.max_cells);
+    assert.equal(cov.precision, c.result_precision, c.name);
+    assert.deepEqual(cov.cells, c.cells, c.name);
+    mark("coverings.json", "cases", i);
+  });
+  V.invalid.forEach((c: any, i: number) => {
+    assert.throws(() => coverage.parseCoverage(c.geometry), (e: Error) => e.message.toLowerCase().includes(c.error.toLowerCase()), c.name);
+    mark("coverings.json", "invalid", i);
+  });
+});
+
+test("DNS-SD records and TXT parsing", () => {
+  const V = vector("dnssd_records.json");
+  assert.deepEqual([V.ttl.cell_ptr, V.ttl.instance, V.ttl.negative], [dnssd.CELL_TTL, dnssd.INSTANCE_TTL, dnssd.NEGATIVE_TTL]);
+  mark("dnssd_records.json", "ttl", 0);
+  const s = V.service;
+  mark("dnssd_records.json", "service", 0);
+  const inst = dnssd.makeInstance(s.service_id, s.host, s.port, s.manifest_url, s.manifest_sha256, s.manifest_version);
+  const name = dnssd.instanceName(s.service_id, s.apex);
+  const want = [
+    ...s.cells.map((c: string) => ({ name: dnssd.browseName(c, s.apex), ttl: dnssd.CELL_TTL, type: "PTR", rdata: name + "." })),
+    { name, ttl: dnssd.INSTANCE_TTL, type: "SRV", rdata: dnssd.srvText(inst) },
+    { name, ttl: dnssd.INSTANCE_TTL, type: "TXT", rdata: dnssd.txtText(inst) },
+  ];
+  V.records.forEach((r: any, i: number) => {
+    assert.deepEqual(r, want[i]);
+    mark("dnssd_records.json", "records", i);
+  });
+  // the records parse back into the instance
+  const srv = V.records.find((r: any) => r.type === "SRV").rdata;
+  const txt = [...V.records.find((r: any) => r.type === "TXT").rdata.matchAll(/"([^"]*)"/g)].map((m: any) => m[1]);
+  assert.equal(dnssd.serviceIdFromInstance(V.records[0].rdata, s.apex), s.service_id);
+  assert.deepEqual(dnssd.parseInstance(s.service_id, srv, txt), inst);
+  V.txt_cases.forEach((c: any, i: number) => {
+    if (c.ok) {
+      const p = dnssd.parseTxt(c.strings);
+      assert.equal(p["txtvers"], "1");
+      assert.match(p["sha256"]!, /^[0-9a-f]{64}$/);
+      assert.equal(p["url"], c.strings.find((x: string) => x.toLowerCase().startsWith("url=")).slice(4));
+    } else {
+      assert.throws(() => dnssd.parseTxt(c.strings), (e: Error) => e.message.includes(c.error), JSON.stringify(c));
+      assert.throws(() => dnssd.parseTxt(c.strings.map(bytes)), (e: Error) => e.message.includes(c.error));
+    }
+    mark("dnssd_records.json", "txt_cases", i);
+  });
+});
+
+test("manifest canonical bytes, signatures and the attack matrix", async () => {
+  const V = vector("manifest_signatures.json");
+  const now = parseTime(V.now);
+  for (const [i, [name, k]] of Object.entries(V.test_keys as Record<string, any>).entries()) {
+    assert.equal(await sha256Hex(bytes(name)), k.seed_hex);
+    assert.equal(await keyId(publicKey(k.public_hex)), k.keyid);
+    mark("manifest_signatures.json", "test_keys", i);
+  }
+  const keys = await keySetFromDict(V.keyset);
+  mark("manifest_signatures.json", "keyset", 0);
+  assert.equal(canonicalString(V.valid.signed), V.valid.canonical_signed);
+  const env = strictParse(V.valid.document) as any;
+  assert.equal(canonicalString(env), V.valid.document);
+  assert.equal(env.signatures[0].sig, V.valid.signature);
+  assert.equal(await sha256Hex(bytes(V.valid.document)), V.valid.sha256);
+  const key1 = V.keyset.keys.find((k: any) => k.keyid === env.signatures[0].keyid);
+  assert.ok(await ed25519Verify(key1.keyval.public, hex(V.valid.signature), bytes(V.valid.canonical_signed)));
+  const fresh = () => new ManifestVerifier(keys, { registry: "vps.example.org", clock: () => now });
+  const ok = await fresh().verify(bytes(V.valid.document), { sha256: V.valid.sha256, serviceId: V.valid.signed.service_id });
+  assert.equal(ok.manifest.version, V.valid.signed.version);
+  assert.equal(ok.digest, V.valid.sha256);
+  mark("manifest_signatures.json", "valid", 0);
+  for (const [i, a] of (V.attacks as any[]).entries()) {
+    let v = fresh();
+    if (a.reason === "rollback") {
+      const store = new MemoryVersionStore();
+      store.put(V.valid.signed.service_id, V.valid.signed.version, V.valid.sha256);
+      v = new ManifestVerifier(keys, { registry: "vps.example.org", clock: () => now, versions: store });
+    }
+    await assert.rejects(
+      v.verify(bytes(a.document), { sha256: a.expected_sha256 }),
+      (e: unknown) => e instanceof ManifestRejected && e.reason === a.reason,
+      a.name,
+    );
+    mark("manifest_signatures.json", "attacks", i);
+  }
+});
+
+test("pose conversions and GeoPose", () => {
+  const V = vector("pose_conversions.json");
+  V.conversions.forEach((c: any, i: number) => {
+    const R = pose.quatToMatrix(c.cam_from_world.quaternion_xyzw);
+    const p = pose.fromCamFromWorld(R, c.cam_from_world.translation);
+    closeArr(pose.matrixToQuat(p.R), c.camera_to_map_opencv.quaternion_xyzw, 1e-12, "opencv q");
+    closeArr(p.t, c.camera_to_map_opencv.position, 1e-12, "opencv t");
+    const gl = pose.withCameraAxes(p, "opengl");
+    closeArr(pose.matrixToQuat(gl.R), c.camera_to_map_opengl.quaternion_xyzw, 1e-12, "opengl q");
+    closeArr(gl.t, c.camera_to_map_opengl.position, 1e-12, "opengl t");
+    mark("pose_conversions.json", "conversions", i);
+  });
+  V.geopose.forEach((c: any, i: number) => {
+    const g = pose.mapPoseToGeoPose(
+      { R: pose.quatToMatrix(c.camera_to_map_quaternion_xyzw), t: c.camera_to_map_position, cameraAxes: "opencv" }, V.anchor,
+    );
+    close(g.position.lat, c.geopose.position.lat, 1e-11, "lat");
+    close(g.position.lon, c.geopose.position.lon, 1e-11, "lon");
+    close(g.position.h, c.geopose.position.h, 1e-6, "h");
+    const q = c.geopose.quaternion;
+    closeArr([g.quaternion.x, g.quaternion.y, g.quaternion.z, g.quaternion.w], [q.x, q.y, q.z, q.w], 1e-9, "q");
+    mark("pose_conversions.json", "geopose", i);
+  });
+  mark("pose_conversions.json", "anchor", 0);
+});
+
+test("every case of every client-side vector file is checked here (runs last)", () => {
+  assertAllChecked("vectors.test.js");
+});
