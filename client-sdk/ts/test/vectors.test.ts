@@ -34,8 +34,12 @@ test("independent vectors: RFC 8785, RFC 8032, geohash", async () => {
     setWebCryptoEd25519(undefined);
     mark("independent.json", "rfc8032_ed25519", i);
   }
-  V.geohash.forEach((c: { lat: number; lon: number; cell: string }, i: number) => {
-    assert.equal(geocell.encode(c.lat, c.lon, c.cell.length), c.cell);
+  V.geohash.forEach((c: { lat?: number; lon?: number; cell: string; apex?: string; name?: string }, i: number) => {
+    if (c.lat !== undefined) assert.equal(geocell.encode(c.lat, c.lon!, c.cell.length), c.cell);
+    if (c.apex !== undefined) {
+      assert.equal(geocell.cellToName(c.cell, c.apex), c.name);
+      assert.equal(geocell.nameToCell(c.name!, c.apex), c.cell);
+    }
     mark("independent.json", "geohash", i);
   });
 });
