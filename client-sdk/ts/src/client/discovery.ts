@@ -1,0 +1,324 @@
+/**
+ * Discovery (docs/protocol.md §5, §6, §9, §12), as openflame.client.discovery: for each pinned
+ * registry the query cells' PTRs over DoH (a concurrency cap bounds the burst), each instance's
+ * SRV and TXT, each manifest fetched (65 536-byte cap, no redirects) and verified against the
+ * pinned keys, the TXT digest and the rollback store, the coverage checked against the circle,
+ * then the app's policy. Beyond the DNS bound (QueryTooLarge) or when DoH is unreachable, the
+ * registry's HTTP discovery is used, each row checked on its own; if that fails too, the radius
+ * is clamped to the bound and the result marked partial. Every service left out is reported with
+ * a stable reason.
+ */
+import { coverageDistanceM, coverageMeetsCircle } from "../protocol/coverage.js";
+import * as covering from "../protocol/covering.js";
+import * as dnssd from "../protocol/dnssd.js";
+import { QueryTooLarge, RecordError, ValidationError } from "../protocol/errors.js";
+import { strictParse } from "../protocol/canonical.js";
+import type { KeySet } from "../protocol/keys.js";
+import { parseDiscoveryAnswer, parseDiscoveryRow } from "../protocol/localization.js";
+import { coverageShape, endpointHost, MAX_MANIFEST_BYTES, type ServiceManifest } from "../protocol/manifest.js";
+import { parseTime } from "../protocol/timefmt.js";
+import { ManifestRejected, ManifestVerifier, MemoryVersionStore, type VersionStore } from "../protocol/verify.js";
+import { DnsUnavailable, DohClient, type DnsAnswer } from "./doh.js";
+import { fetchWithDeadline, HttpError, readLimited, Semaphore, type FetchLike } from "./http.js";
+import type { Policy } from "./policy.js";
+
+export interface RegistryPin {
+  apex: string;
+  keys: KeySet;
+  precision: number;
+  maxQueryCells: number;
+  discoveryUrl: string | null;
+}
+
+export interface DiscoveredService {
+  serviceId: string;
+  registry: string;
+  instance: dnssd.ServiceInstance;
+  manifest: ServiceManifest;
+  digest: string;
+  via: "dns" | "http";
+}
+
+export interface Dropped {
+  name: string;
+  registry: string;
+  reason: string; // a verifier reason, or bad_records, out_of_range, endpoint_mismatch, fetch_failed, dns_failed, policy: ...
+  message: string;
+}
+
+export interface DiscoveryResult {
+  services: DiscoveredService[];
+  dropped: Dropped[];
+  partial: boolean;
+  methods: Record<string, "dns" | "http" | "dns-clamped" | "failed">;
+  namesQueried: number;
+  dnsSent: number;
+  elapsedMs: number;
+  notes: string[];
+}
+
+export function serviceSummary(s: DiscoveredService): Record<string, unknown> {
+  const m = s.manifest;
+  return {
+    service_id: s.serviceId, registry: s.registry, organization: m.organization.domain, endpoint: m.endpoint.url,
+    host: s.instance.host, port: s.instance.port, version: m.version, sha256: s.digest, frame_id: m.map.frame_id,
+    metric_scale: m.map.metric_scale, geo_registered: !!m.map.geo_anchor, expires: m.expires, via: s.via,
+  };
+}
+
+export interface DiscovererOptions {
+  registries: RegistryPin[];
+  dns: DohClient;
+  /** The rollback store of one registry (IndexedDB in a browser, a file in Node). */
+  versionStore?: (apex: string) => VersionStore;
+  fetch?: FetchLike;
+  concurrency?: number;
+  httpTimeoutS?: number;
+  clock?: () => Date;
+}
+
+const MAX_DISCOVERY_BYTES = 4 * 1024 * 1024;
+
+export class Discoverer {
+  readonly registries: RegistryPin[];
+  readonly dns: DohClient;
+  readonly httpTimeoutS: number;
+  private sem: Semaphore;
+  private fetchFn: FetchLike;
+  private verifiers = new Map<string, ManifestVerifier>();
+  private manifests = new Map<string, [string, ServiceManifest]>();
+  private storeFor: (apex: string) => VersionStore;
+  private clock: () => Date;
+
+  constructor(o: DiscovererOptions) {
+    this.registries = o.registries;
+    this.dns = o.dns;
+    this.httpTimeoutS = o.httpTimeoutS ?? 5.0;
+    this.sem = new Semaphore(o.concurrency ?? 32);
+    this.fetchFn = o.fetch ?? globalThis.fetch.bind(globalThis);
+    this.storeFor = o.versionStore ?? (() => new MemoryVersionStore());
+    this.clock = o.clock ?? (() => new Date());
+  }
+
+  verifier(pin: RegistryPin): ManifestVerifier {
+    let v = this.verifiers.get(pin.apex);
+    if (!v) {
+      v = new ManifestVerifier(pin.keys, { registry: pin.apex, versions: this.storeFor(pin.apex), clock: this.clock });
+      this.verifiers.set(pin.apex, v);
+    }
+    return v;
+  }
+
+  async discover(lat: number, lon: number, radiusM: number, policy?: Policy): Promise<DiscoveryResult> {
+    const t0 = performance.now();
+    const sent0 = this.dns.sent;
+    const res: DiscoveryResult = { services: [], dropped: [], partial: false, methods: {}, namesQueried: 0, dnsSent: 0, elapsedMs: 0, notes: [] };
+    for (const pin of this.registries) await this.discoverOne(pin, lat, lon, radiusM, res);
+    if (policy) {
+      const keep: DiscoveredService[] = [];
+      for (const s of res.services) {
+        const why = policy.check(s.serviceId, s.manifest.organization.domain, endpointHost(s.manifest));
+        if (why) res.dropped.push({ name: s.serviceId, registry: s.registry, reason: why, message: why });
+        else keep.push(s);
+      }
+      res.services = keep;
+    }
+    res.dnsSent = this.dns.sent - sent0;
+    res.elapsedMs = performance.now() - t0;
+    return res;
+  }
+
+  private async discoverOne(pin: RegistryPin, lat: number, lon: number, r: number, res: DiscoveryResult): Promise<void> {
+    let plan: covering.QueryPlan;
+    try {
+      plan = covering.queryCells(lat, lon, r, pin.precision, pin.maxQueryCells);
+    } catch (e) {
+      if (!(e instanceof QueryTooLarge)) throw e;
+      res.notes.push(`${pin.apex}: ${e.message}`);
+      if (await this.httpDiscovery(pin, lat, lon, r, res)) return;
+      plan = this.clampedPlan(pin, lat, lon, r);
+      res.partial = true;
+      res.methods[pin.apex] = "dns-clamped";
+      res.notes.push(`${pin.apex}: HTTP discovery unavailable; DNS radius clamped, results are partial`);
+    }
+    try {
+      await this.dnsDiscovery(pin, plan, lat, lon, r, res);
+      if (!(pin.apex in res.methods)) res.methods[pin.apex] = "dns";
+    } catch (e) {
+      if (!(e instanceof DnsUnavailable)) throw e;
+      res.notes.push(`${pin.apex}: DNS unavailable (${e.message})`);
+      if (!(await this.httpDiscovery(pin, lat, lon, r, res))) {
+        res.partial = true;
+        res.methods[pin.apex] = "failed";
+      }
+    }
+  }
+
+  private clampedPlan(pin: RegistryPin, lat: number, lon: number, r: number): covering.QueryPlan {
+    let lo = 0, hi = Math.min(r, covering.MAX_QUERY_RADIUS_M);
+    let best = covering.queryCells(lat, lon, 0, pin.precision, pin.maxQueryCells);
+    for (let i = 0; i < 20; i++) {
+      const mid = (lo + hi) / 2;
+      try {
+        best = covering.queryCells(lat, lon, mid, pin.precision, pin.maxQueryCells);
+        lo = mid;
+      } catch (e) {
+        if (!(e instanceof QueryTooLarge)) throw e;
+        hi = mid;
+      }
+    }
+    return best;
+  }
+
+  private q(name: string, type: "PTR" | "SRV" | "TXT"): Promise<DnsAnswer> {
+    return this.sem.with(() => this.dns.query(name, type));
+  }
+
+  private async dnsDiscovery(pin: RegistryPin, plan: covering.QueryPlan, lat: number, lon: number, r: number, res: DiscoveryResult): Promise<void> {
+    const names = plan.allCells.map((c) => dnssd.browseName(c, pin.apex));
+    res.namesQueried += names.length;
+    const answers = await Promise.allSettled(names.map((n) => this.q(n, "PTR")));
+    const failed = answers.filter((a): a is PromiseRejectedResult => a.status === "rejected");
+    for (const f of failed) if (!(f.reason instanceof DnsUnavailable)) throw f.reason;
+    if (failed.length && failed.length === answers.length) throw failed[0]!.reason;
+    if (failed.length) {
+      res.partial = true;
+      res.notes.push(`${pin.apex}: ${failed.length} of ${names.length} PTR queries failed; results are partial`);
+    }
+    const sids = new Set<string>();
+    for (const a of answers) {
+      if (a.status !== "fulfilled") continue;
+      for (const rd of a.value.records) {
+        const target = rd.ptr!;
+        try {
+          sids.add(dnssd.serviceIdFromInstance(target, pin.apex));
+        } catch (e) {
+          if (!(e instanceof RecordError)) throw e;
+          res.dropped.push({ name: target, registry: pin.apex, reason: "bad_records", message: e.message });
+        }
+      }
+    }
+    const ids = [...sids];
+    const found = await Promise.all(ids.map((sid) => this.instance(pin, sid, res)));
+    const entries: [string, dnssd.ServiceInstance][] = [];
+    ids.forEach((sid, i) => {
+      if (found[i]) entries.push([sid, found[i]!]);
+    });
+    await this.verifyAll(pin, entries, lat, lon, r, "dns", res);
+  }
+
+  private async instance(pin: RegistryPin, sid: string, res: DiscoveryResult): Promise<dnssd.ServiceInstance | null> {
+    const name = dnssd.instanceName(sid, pin.apex);
+    res.namesQueried += 2;
+    let srv: DnsAnswer, txt: DnsAnswer;
+    try {
+      [srv, txt] = await Promise.all([this.q(name, "SRV"), this.q(name, "TXT")]);
+    } catch (e) {
+      if (!(e instanceof DnsUnavailable)) throw e;
+      res.dropped.push({ name: sid, registry: pin.apex, reason: "dns_failed", message: e.message });
+      res.partial = true;
+      return null;
+    }
+    if (!srv.records.length || !txt.records.length) {
+      res.dropped.push({ name: sid, registry: pin.apex, reason: "bad_records", message: `${name} has no ${!srv.records.length ? "SRV" : "TXT"}` });
+      return null;
+    }
+    try {
+      return dnssd.parseInstance(sid, srv.records[0]!.srv!, txt.records[0]!.txt!);
+    } catch (e) {
+      if (!(e instanceof RecordError)) throw e;
+      res.dropped.push({ name: sid, registry: pin.apex, reason: "bad_records", message: e.message });
+      return null;
+    }
+  }
+
+  private async httpDiscovery(pin: RegistryPin, lat: number, lon: number, r: number, res: DiscoveryResult): Promise<boolean> {
+    if (!pin.discoveryUrl) return false;
+    let body;
+    try {
+      const u = new URL(pin.discoveryUrl);
+      u.searchParams.set("lat", String(lat));
+      u.searchParams.set("lon", String(lon));
+      u.searchParams.set("radius", String(r));
+      const raw = await fetchWithDeadline(this.fetchFn, u.toString(), { redirect: "error" }, this.httpTimeoutS, async (resp) => {
+        if (!resp.ok) throw new HttpError(`HTTP ${resp.status}`, resp.status);
+        const b = await readLimited(resp, MAX_DISCOVERY_BYTES);
+        if (b.length > MAX_DISCOVERY_BYTES) throw new HttpError(`answer is larger than ${MAX_DISCOVERY_BYTES} bytes`);
+        return b;
+      });
+      body = parseDiscoveryAnswer(strictParse(raw));
+    } catch (e) {
+      res.notes.push(`${pin.apex}: HTTP discovery failed: ${(e as Error).message.split("\n")[0]}`);
+      return false;
+    }
+    if (body.truncated) res.notes.push(`${pin.apex}: HTTP discovery listed only the first ${body.services.length} services (truncated)`);
+    const entries: [string, dnssd.ServiceInstance][] = [];
+    for (const raw of body.services) {
+      try {
+        const row = parseDiscoveryRow(raw);
+        if (!row.manifest_sha256) throw new RecordError("HTTP discovery row has no manifest_sha256");
+        const sid = dnssd.validateServiceId(row.service_id);
+        entries.push([sid, dnssd.makeInstance(sid, row.host, row.port, row.manifest_url, row.manifest_sha256, row.manifest_version)]);
+      } catch (e) {
+        if (!(e instanceof ValidationError) && !(e instanceof RecordError)) throw e;
+        const name = typeof raw === "object" && raw !== null && "service_id" in raw ? String((raw as Record<string, unknown>)["service_id"]) : "?";
+        res.dropped.push({ name, registry: pin.apex, reason: "bad_records", message: e.message.split("\n")[0]! });
+      }
+    }
+    res.methods[pin.apex] = "http";
+    await this.verifyAll(pin, entries, lat, lon, r, "http", res);
+    return true;
+  }
+
+  private async verifyAll(pin: RegistryPin, entries: [string, dnssd.ServiceInstance][], lat: number, lon: number, r: number, via: "dns" | "http", res: DiscoveryResult): Promise<void> {
+    const out = await Promise.all(entries.map(([sid, inst]) => this.verify(pin, sid, inst, lat, lon, r, via)));
+    for (const item of out) ("manifest" in item ? res.services : res.dropped).push(item as never);
+  }
+
+  private fetchManifest(url: string): Promise<Uint8Array> {
+    return this.sem.with(() =>
+      fetchWithDeadline(this.fetchFn, url, { redirect: "error" }, this.httpTimeoutS, async (resp) => {
+        if (!resp.ok) throw new HttpError(`HTTP ${resp.status}`, resp.status);
+        return readLimited(resp, MAX_MANIFEST_BYTES); // the verifier reports too_large
+      }),
+    );
+  }
+
+  private async verify(pin: RegistryPin, sid: string, inst: dnssd.ServiceInstance, lat: number, lon: number, r: number, via: "dns" | "http"): Promise<DiscoveredService | Dropped> {
+    const key = `${pin.apex}|${sid}`;
+    const cached = this.manifests.get(key);
+    let manifest: ServiceManifest | null = null;
+    if (cached && cached[0] === inst.manifestSha256) {
+      // the same digest as the last verified document: the same bytes, so no fetch; expiry still counts
+      const ver = this.verifier(pin);
+      if (parseTime(cached[1].expires).getTime() > ver.clock().getTime() - ver.clockSkewS * 1000) manifest = cached[1];
+    }
+    if (!manifest) {
+      let doc: Uint8Array;
+      try {
+        doc = await this.fetchManifest(inst.manifestUrl);
+      } catch (e) {
+        return { name: sid, registry: pin.apex, reason: "fetch_failed", message: `${inst.manifestUrl}: ${(e as Error).message}` };
+      }
+      try {
+        const v = await this.verifier(pin).verify(doc, { sha256: inst.manifestSha256, serviceId: sid });
+        manifest = v.manifest;
+        this.manifests.set(key, [v.digest, manifest]);
+      } catch (e) {
+        if (e instanceof ManifestRejected) return { name: sid, registry: pin.apex, reason: e.reason, message: e.detail };
+        throw e;
+      }
+    }
+    if (endpointHost(manifest) !== inst.host.toLowerCase()) {
+      return { name: sid, registry: pin.apex, reason: "endpoint_mismatch", message: `SRV host ${inst.host} is not the manifest's endpoint` };
+    }
+    if (!coverageMeetsCircle(coverageShape(manifest), lat, lon, r)) {
+      return { name: sid, registry: pin.apex, reason: "out_of_range", message: "coverage does not meet the error circle" };
+    }
+    return { serviceId: sid, registry: pin.apex, instance: inst, manifest, digest: inst.manifestSha256, via };
+  }
+}
+
+export function coverageDistance(s: DiscoveredService, lat: number, lon: number): number {
+  return coverageDistanceM(coverageShape(s.manifest), lat, lon);
+}
