@@ -443,6 +443,9 @@ def render(data: dict) -> str:
 
 
 if __name__ == "__main__":
-    for name, data in build_all().items():
+    sys.path.insert(0, str(HERE.parent.parent))
+    from tests.vectors.generate_client import build_client  # client-side vectors, compared with a tolerance
+
+    for name, data in {**build_all(), **build_client()}.items():
         (HERE / name).write_text(render(data), encoding="utf-8")
         print(f"wrote {name}", file=sys.stderr)

@@ -48,7 +48,7 @@ class Policy:
         """None when the service may be used, else the reason it may not."""
         if service_id in self.quarantined:
             return "policy: quarantined"
-        for name in {_norm(domain), _norm(host)}:
+        for name in dict.fromkeys((_norm(domain), _norm(host))):  # domain first: a stable message
             tld = name.rsplit(".", 1)[-1]
             if tld in self.denied_tlds:
                 return f"policy: TLD .{tld} is denied"
