@@ -14,7 +14,15 @@ import typer
 from openflame.protocol.keys import write_atomic
 from openflame.protocol.publication import PublishedSet
 
-from .coredns import CoreDnsError, CorefileOptions, build_coredns, render_corefile, served_origins
+from .coredns import (
+    CoreDnsError,
+    CorefileOptions,
+    DohOptions,
+    build_coredns,
+    cache_root,
+    render_corefile,
+    served_origins,
+)
 from .keys import KeyFileError, find_keys, generate_key
 from .settings import SettingsError, load_settings
 from .zones import RenderError, ZonePublisher
@@ -72,6 +80,18 @@ def init(
     typer.echo(f"wrote {len(result.written)} zones into {zones}")
 
 
+@dns_app.command("local-cert")
+def local_cert(
+    out: Path | None = typer.Option(None, "--out", help="directory (default: <cache>/doh, as --doh-local-cert uses)"),
+) -> None:
+    """Make (once) the self-signed certificate for a local DoH front; prints its paths and the
+    SPKI hash that Chromium's --ignore-certificate-errors-spki-list takes."""
+    from .tlscert import ensure_local_cert, spki_sha256_b64
+
+    cert, key = ensure_local_cert(out or cache_root() / "doh")
+    typer.echo(f"cert {cert}\nkey {key}\nspki-sha256 {spki_sha256_b64(cert)}")
+
+
 @dns_app.command()
 def serve(
     zones: Path = typer.Option(..., "--zones", help="the registry's zone directory"),
@@ -83,6 +103,21 @@ def serve(
     ready_port: int | None = typer.Option(None, help="serve CoreDNS's /ready on this port"),
     log_queries: bool = typer.Option(False, "--log", help="log every query"),
     print_corefile: bool = typer.Option(False, "--print-corefile", help="print the Corefile and exit"),
+    doh_port: int | None = typer.Option(
+        None, "--doh-port", min=1, max=65535, help="also serve DNS over HTTPS (RFC 8484, with CORS) on this port"
+    ),
+    doh_bind: str | None = typer.Option(None, "--doh-bind", help="address of the DoH front (default: --bind)"),
+    doh_cert: Path | None = typer.Option(None, "--doh-cert", help="TLS certificate (PEM) of the DoH front"),
+    doh_key: Path | None = typer.Option(None, "--doh-key", help="its private key (PEM)"),
+    doh_local_cert: bool = typer.Option(
+        False, "--doh-local-cert", help="use the set-up's self-signed certificate for localhost (development)"
+    ),
+    doh_plain_http: bool = typer.Option(
+        False, "--doh-plain-http", help="serve DoH without TLS (behind a TLS proxy, or on loopback only)"
+    ),
+    doh_origins: list[str] = typer.Option(
+        [], "--doh-origin", help="browser origin allowed to read DoH answers (repeat; default any: '*')"
+    ),
 ) -> None:
     """Run CoreDNS on the zone directory (foreground; Ctrl-C stops it)."""
     if not zones.is_dir():
@@ -90,6 +125,25 @@ def serve(
     origins = served_origins(zones)
     if not origins:
         _fail(f"{zones} holds no openflame zone files (db.*); run `openflame dns init` or the registry first")
+    doh = None
+    if doh_port is not None:
+        if doh_local_cert:
+            if doh_cert or doh_key:
+                _fail("--doh-local-cert and --doh-cert/--doh-key exclude each other")
+            from .tlscert import ensure_local_cert
+
+            doh_cert, doh_key = ensure_local_cert(cache_root() / "doh")
+        if (doh_cert is None or doh_key is None) and not doh_plain_http:
+            _fail("DoH needs --doh-cert and --doh-key (or --doh-local-cert, or --doh-plain-http behind a TLS proxy)")
+        for f in (doh_cert, doh_key):
+            if f is not None and not f.is_file():
+                _fail(f"{f} is not a file")
+        try:
+            doh = DohOptions(f"{doh_bind or bind}:{doh_port}", doh_cert, doh_key, tuple(doh_origins) or ("*",))
+        except CoreDnsError as e:
+            _fail(str(e))
+    elif doh_cert or doh_key or doh_local_cert or doh_origins or doh_plain_http:
+        _fail("the --doh-* options need --doh-port")
     try:
         opts = CorefileOptions(
             zone_dir=zones,
@@ -101,6 +155,7 @@ def serve(
             transfer_to=transfer_to,
             keys=find_keys(keys) if keys else (),
             log_queries=log_queries,
+            doh=doh,
         )
         text = render_corefile(opts)
         if print_corefile:
@@ -115,6 +170,8 @@ def serve(
     typer.echo(
         f"serving {len(origins)} zones of {min(origins, key=len)} on {bind}:{port} (Corefile {corefile})", err=True
     )
+    if doh is not None:
+        typer.echo(f"DNS over HTTPS for browsers at {doh.url}", err=True)
     proc = subprocess.Popen([str(binary), "-conf", str(corefile)], cwd=workdir)
     try:
         rc = proc.wait()

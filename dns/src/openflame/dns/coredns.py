@@ -54,7 +54,7 @@ def cache_root() -> Path:
 def build_key() -> str:
     """CoreDNS version plus a hash of the Go module, so editing main.go rebuilds."""
     h = hashlib.sha256()
-    for name in ("go.mod", "go.sum", "main.go"):
+    for name in ("go.mod", "go.sum", *sorted(p.name for p in GOBUILD_DIR.glob("*.go"))):
         h.update(name.encode() + b"\0" + (GOBUILD_DIR / name).read_bytes())
     return f"{COREDNS_VERSION}-{h.hexdigest()[:12]}"
 
@@ -100,6 +100,32 @@ def build_coredns(force: bool = False, log=print) -> Path:
     return target
 
 
+@dataclass(frozen=True)
+class DohOptions:
+    """The DoH front (``dohfront`` in the slim build, gobuild/dohfront.go): RFC 8484 on
+    ``https://<listen>/dns-query`` with CORS, forwarding to the DNS listener. Without ``cert`` and
+    ``key`` it serves plain HTTP (behind a TLS proxy, or on loopback)."""
+
+    listen: str  # host:port
+    cert: Path | None = None
+    key: Path | None = None
+    origins: Sequence[str] = ("*",)  # allowed browser origins; "*" = any (the zones are public data)
+
+    def __post_init__(self) -> None:
+        if (self.cert is None) != (self.key is None):
+            raise CoreDnsError("the DoH front needs both a certificate and its key, or neither")
+        host, _, port = self.listen.rpartition(":")
+        if not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+            raise CoreDnsError(f"DoH listen address {self.listen!r} must be host:port")
+        for o in self.origins:
+            if o != "*" and not o.startswith(("https://", "http://")):
+                raise CoreDnsError(f"DoH origin {o!r} must be * or an http(s) origin such as https://app.example")
+
+    @property
+    def url(self) -> str:
+        return f"{'https' if self.cert else 'http'}://{self.listen}/dns-query"
+
+
 @dataclass
 class CorefileOptions:
     zone_dir: Path
@@ -112,6 +138,7 @@ class CorefileOptions:
     keys: Sequence[ZoneKey] = ()  # DNSSEC: sign answers online with these
     log_queries: bool = False
     extra: dict[str, str] = field(default_factory=dict)
+    doh: DohOptions | None = None  # a DoH front for browsers, in the apex block
 
 
 def render_corefile(opts: CorefileOptions) -> str:
@@ -131,6 +158,8 @@ def render_corefile(opts: CorefileOptions) -> str:
         out.append("    import openflame")
         if origin == apex and opts.ready_port:
             out.append(f"    ready {opts.bind}:{opts.ready_port}")
+        if origin == apex and opts.doh is not None:
+            out.append(_doh_block(opts))
         if opts.keys:
             files = " ".join(str(Path(k.base).resolve()) for k in opts.keys)
             out.append(f"    dnssec {origin} {{\n        key file {files}\n    }}")
@@ -139,6 +168,18 @@ def render_corefile(opts: CorefileOptions) -> str:
         out.append(f"    file {path} {origin} {{\n        reload {opts.reload}\n    }}")
         out.append("}")
     return "\n".join(out) + "\n"
+
+
+def _doh_block(opts: CorefileOptions) -> str:
+    d = opts.doh
+    assert d is not None
+    upstream = "127.0.0.1" if opts.bind in ("0.0.0.0", "::", "") else opts.bind
+    lines = ["    dohfront {", f"        listen {d.listen}", f"        upstream {upstream}:{opts.port}"]
+    if d.cert is not None and d.key is not None:
+        lines.append(f"        tls {Path(d.cert).resolve()} {Path(d.key).resolve()}")
+    lines.append(f"        origins {' '.join(d.origins)}")
+    lines.append("    }")
+    return "\n".join(lines)
 
 
 def served_origins(zone_dir: Path) -> list[str]:
@@ -193,7 +234,7 @@ class CoreDnsServer:
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise CoreDnsError(f"CoreDNS exited with {self.proc.returncode}:\n{self.log_text()[-3000:]}")
-            if self._answers() and self._ready():
+            if self._answers() and self._ready() and self._doh_ready():
                 return self
             time.sleep(0.05)
         self.stop()
@@ -213,6 +254,16 @@ class CoreDnsServer:
         try:
             with urllib.request.urlopen(f"http://{self.opts.bind}:{self.opts.ready_port}/ready", timeout=0.5) as r:
                 return r.status == 200
+        except OSError:
+            return False
+
+    def _doh_ready(self) -> bool:
+        if self.opts.doh is None:
+            return True
+        host, _, port = self.opts.doh.listen.rpartition(":")
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=0.3):
+                return True
         except OSError:
             return False
 

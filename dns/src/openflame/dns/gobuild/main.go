@@ -36,6 +36,7 @@ var directives = []string{
 	"transfer",
 	"file",
 	"auto",
+	"dohfront", // setup only (a DoH front beside the listener, dohfront.go); never in the query chain
 }
 
 func init() {
