@@ -8,6 +8,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.middleware.cors import CORSMiddleware
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from openflame.protocol.api import ErrorOut, status_error, validation_error
@@ -68,6 +69,45 @@ async def _too_large(send: Send, limit: int) -> None:
     await send({"type": "http.response.body", "body": body})
 
 
+#: What a browser may read from any configured public origin: the data a client needs (§12, §15).
+PUBLIC_READ_PREFIXES = ("/v1/manifests/", "/v1/discover", "/.well-known/openflame/")
+
+
+class RegistryCORS:
+    """CORS by route: the public reads (manifests, HTTP discovery, /.well-known) answer the
+    ``cors_public_origins`` (default any), GET and HEAD only; every other route (writes, the
+    organization and operator API) answers ``cors_write_origins`` (default none: a browser on
+    another origin can neither read nor preflight them). Preflights are answered here."""
+
+    def __init__(self, app: ASGIApp, public_origins: list[str], write_origins: list[str]) -> None:
+        self.app = app
+        self.public = CORSMiddleware(
+            app, allow_origins=public_origins, allow_methods=["GET", "HEAD"], allow_headers=["accept", "if-none-match"],
+            expose_headers=["etag", "cache-control"], max_age=86400,
+        ) if public_origins else None  # fmt: skip
+        self.write = CORSMiddleware(
+            app, allow_origins=write_origins, allow_methods=["GET", "POST", "PUT", "DELETE"],
+            allow_headers=["authorization", "content-type"], max_age=600,
+        ) if write_origins else None  # fmt: skip
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        public = scope["path"].startswith(PUBLIC_READ_PREFIXES)
+        handler = self.public if public else self.write
+        if handler is not None:
+            await handler(scope, receive, send)
+        elif scope["method"] == "OPTIONS" and any(k == b"origin" for k, _ in scope.get("headers", [])):
+            # A preflight no origin may pass: refused, with no CORS headers.
+            body = ErrorOut(error="forbidden", message="no browser origin may call this route").model_dump_json()
+            headers = [(b"content-type", b"application/json")]
+            await send({"type": "http.response.start", "status": 403, "headers": headers})
+            await send({"type": "http.response.body", "body": body.encode()})
+        else:
+            await self.app(scope, receive, send)
+
+
 def create_app(
     settings: RegistrySettings, store: RegistryStore | None = None, worker: PublicationWorker | None = None
 ) -> FastAPI:
@@ -91,6 +131,9 @@ def create_app(
     )
     app.state.store, app.state.worker, app.state.settings = store, worker, settings
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(
+        RegistryCORS, public_origins=settings.cors_public_origins, write_origins=settings.cors_write_origins
+    )
 
     @app.exception_handler(RegistryError)
     async def _registry_error(_r: Request, e: RegistryError) -> JSONResponse:

@@ -59,6 +59,14 @@ class RegistrySettings(PartSettings):
         default_factory=dict, description="domain -> base URL for http-01 checks (tests, private networks)"
     )
     admin_token_hash: str | None = Field(None, description="SHA-256 of an operator token given by environment")
+    cors_public_origins: list[str] = Field(
+        default_factory=lambda: ["*"],
+        description="browser origins that may read manifests, discovery and /.well-known ('*' = any; [] = none)",
+    )
+    cors_write_origins: list[str] = Field(
+        default_factory=list,
+        description="browser origins that may call the rest of the API (writes, org and admin routes); default none",
+    )
 
     @field_validator("apex")
     @classmethod
@@ -66,6 +74,14 @@ class RegistrySettings(PartSettings):
         from openflame.protocol.geocell import validate_apex
 
         return validate_apex(v)
+
+    @field_validator("cors_public_origins", "cors_write_origins")
+    @classmethod
+    def _origins(cls, v: list[str]) -> list[str]:
+        for o in v:
+            if o != "*" and (not o.startswith(("https://", "http://")) or o.rstrip("/").count("/") != 2):
+                raise ValueError(f"origin {o!r} must be '*' or scheme://host[:port], e.g. https://app.example")
+        return [o.rstrip("/") for o in v]
 
     @field_validator("publisher")
     @classmethod

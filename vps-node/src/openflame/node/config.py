@@ -15,7 +15,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 CONFS: dict[str, dict[str, Any]] = {
     # The default: COLMAP SIFT, no model files; retrieval ranks every map image (small maps).
@@ -166,6 +166,27 @@ class NodeSettings(BaseModel):
     access: AccessSettings = AccessSettings()
     privacy: PrivacySettings = PrivacySettings()
     registration: RegistrationSettings = RegistrationSettings()
+    cors_origins: list[str] | None = Field(
+        default=None,
+        description="browser origins that may call /v1/localize ('*' = any); default: any for a public map, "
+        "none for a token map",
+    )
+
+    @field_validator("cors_origins", mode="before")
+    @classmethod
+    def _origins(cls, v: Any) -> Any:
+        if isinstance(v, str):  # from the environment: JSON list or comma-separated
+            v = json.loads(v) if v.lstrip().startswith("[") else [o.strip() for o in v.split(",") if o.strip()]
+        for o in v or []:
+            if o != "*" and (not str(o).startswith(("https://", "http://")) or str(o).rstrip("/").count("/") != 2):
+                raise ValueError(f"origin {o!r} must be '*' or scheme://host[:port], e.g. https://app.example")
+        return None if v is None else [str(o).rstrip("/") for o in v]
+
+    def browser_origins(self) -> list[str]:
+        """The origins /v1/localize answers (see ``cors_origins``)."""
+        if self.cors_origins is not None:
+            return self.cors_origins
+        return ["*"] if self.access.mode == "public" else []
 
 
 def load_settings(path: Path | None = None, overrides: dict[str, Any] | None = None) -> NodeSettings:

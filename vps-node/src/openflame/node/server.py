@@ -24,6 +24,8 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Histogram, generate_latest
 from pydantic import ValidationError
+from starlette.middleware.cors import CORSMiddleware
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 from openflame.protocol.access import AccessDenied, bearer_token, verify_token
 from openflame.protocol.keys import PublicKey
@@ -86,6 +88,7 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
                 await anyio.to_thread.run_sync(registrar.stop)
 
     app = FastAPI(title="OpenFLAME VPS node", version="0.1.0", lifespan=lifespan)
+    app.add_middleware(LocalizeCORS, origins=settings.browser_origins())
     registry = CollectorRegistry()
     requests = Counter("openflame_localize_requests", "localization requests by outcome", ["status"], registry=registry)
     pipeline_runs = Counter(
@@ -211,3 +214,21 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
         return JSONResponse(resp.model_dump(mode="json", exclude_none=True))
 
     return app
+
+
+class LocalizeCORS:
+    """CORS for browsers on ``/v1/localize`` only (settings ``cors_origins``; default any origin for a
+    public map, none for a token map), preflight included; every other route sends no CORS header."""
+
+    def __init__(self, app: ASGIApp, origins: list[str]) -> None:
+        self.app = app
+        self.cors = CORSMiddleware(
+            app, allow_origins=origins, allow_methods=["POST"], allow_headers=["authorization", "content-type"],
+            expose_headers=["www-authenticate"], max_age=86400,
+        ) if origins else None  # fmt: skip
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if self.cors is not None and scope["type"] == "http" and scope["path"] == "/v1/localize":
+            await self.cors(scope, receive, send)
+        else:
+            await self.app(scope, receive, send)
