@@ -29,7 +29,13 @@ from openflame.protocol.canonical import canonical_bytes
 from openflame.protocol.dnssd import ServiceInstance, validate_service_id
 from openflame.protocol.keys import KeySet
 from openflame.protocol.localization import LocalizationResponse
-from openflame.protocol.signing import ManifestRejected, ManifestVerifier, MemoryVersionStore, manifest_digest, sign_manifest
+from openflame.protocol.signing import (
+    ManifestRejected,
+    ManifestVerifier,
+    MemoryVersionStore,
+    manifest_digest,
+    sign_manifest,
+)
 from openflame.protocol.timefmt import parse_time
 from openflame.testbed.samples import fixed_key, room, sample_manifest
 
@@ -42,7 +48,7 @@ def _rot(rng: np.random.Generator, max_angle: float = math.pi) -> np.ndarray:
     return geometry.so3_exp(axis * rng.uniform(0, max_angle))
 
 
-def _T(R: np.ndarray, t: np.ndarray) -> list[float]:
+def _mat(R: np.ndarray, t: np.ndarray) -> list[float]:
     M = np.eye(4)
     M[:3, :3], M[:3, 3] = R, t
     return M.reshape(-1).tolist()
@@ -58,8 +64,12 @@ def _sim3(T: geometry.Sim3 | None) -> dict | None:
 def geometry_vectors() -> dict:
     rng = np.random.default_rng(20261216)
     ume = []
-    for name, scale, noise, planar in [("rigid", 1.0, 0.0, False), ("similarity", 2.5, 0.0, False),
-                                       ("noisy", 1.0, 0.05, False), ("planar", 0.7, 0.01, True)]:  # fmt: skip
+    for name, scale, noise, planar in [
+        ("rigid", 1.0, 0.0, False),
+        ("similarity", 2.5, 0.0, False),
+        ("noisy", 1.0, 0.05, False),
+        ("planar", 0.7, 0.01, True),
+    ]:
         x = rng.normal(size=(10, 3)) * 2
         if planar:
             x[:, 2] = 0.0
@@ -73,10 +83,22 @@ def geometry_vectors() -> dict:
         geometry.umeyama(same, rng.normal(size=(6, 3)))
         raise AssertionError("coincident points must not align")
     except geometry.AlignmentError as e:
-        ume.append({"name": "coincident", "x": same.tolist(), "y": rng.normal(size=(6, 3)).tolist(), "with_scale": False,
-                    "error": str(e).split(":")[0]})  # fmt: skip
+        ume.append(
+            {
+                "name": "coincident",
+                "x": same.tolist(),
+                "y": rng.normal(size=(6, 3)).tolist(),
+                "with_scale": False,
+                "error": str(e).split(":")[0],
+            }
+        )
     quat = []
-    for name, n, outliers, zeros in [("clean", 10, 0, 0), ("outliers", 12, 3, 2), ("two", 2, 0, 0), ("sparse", 8, 1, 5)]:
+    for name, n, outliers, zeros in [
+        ("clean", 10, 0, 0),
+        ("outliers", 12, 3, 2),
+        ("two", 2, 0, 0),
+        ("sparse", 8, 1, 5),
+    ]:
         R0 = _rot(rng)
         Rs = np.array([_rot(rng, 0.03) @ R0 for _ in range(n)])
         for k in range(outliers):
@@ -84,7 +106,7 @@ def geometry_vectors() -> dict:
         q = geometry.quat_from_matrix_batch(Rs)
         q[1::2] *= -1  # both signs of the same rotations
         w = rng.uniform(0.2, 1.0, size=n)
-        w[n - zeros:] = 0.0
+        w[n - zeros :] = 0.0
         m = geometry.huber_quat_mean(q[None], w[None])[0]
         quat.append({"name": name, "q": q.tolist(), "w": w.tolist(), "mean": m.tolist()})
     pts = []
@@ -92,7 +114,9 @@ def geometry_vectors() -> dict:
         P = rng.normal(size=(n, 3)) * 0.05 + rng.normal(size=3)
         P[:outliers] += rng.normal(size=(outliers, 3)) * 5
         w = rng.uniform(0.2, 1.0, size=n)
-        pts.append({"name": name, "P": P.tolist(), "w": w.tolist(), "mean": geometry.huber_mean(P[None], w[None])[0].tolist()})
+        pts.append(
+            {"name": name, "P": P.tolist(), "w": w.tolist(), "mean": geometry.huber_mean(P[None], w[None])[0].tolist()}
+        )
     med = []
     for r, w in [([3.0, 1.0, 2.0, 5.0], [1.0, 1.0, 1.0, 1.0]), ([0.5, 0.1, 0.9, 0.3, 0.7], [0.0, 2.0, 1.0, 0.5, 0.0])]:
         med.append({"r": r, "w": w, "median": float(geometry.weighted_median(np.array([r]), np.array([w]))[0])})
@@ -106,8 +130,16 @@ def geometry_vectors() -> dict:
         if n > 3:
             Rs[0] = Qt @ geometry.rot_z(2.5) @ Qs.T
         w = rng.uniform(0.5, 1.0, size=n)
-        heads.append({"name": name, "Rs": Rs.reshape(n, 9).tolist(), "up_target": ut.tolist(), "up_source": us.tolist(),
-                      "w": w.tolist(), "R": geometry.average_headings(Rs, ut, us, w).reshape(-1).tolist()})  # fmt: skip
+        heads.append(
+            {
+                "name": name,
+                "Rs": Rs.reshape(n, 9).tolist(),
+                "up_target": ut.tolist(),
+                "up_source": us.tolist(),
+                "w": w.tolist(),
+                "R": geometry.average_headings(Rs, ut, us, w).reshape(-1).tolist(),
+            }
+        )
     proj = []
     for _ in range(3):
         M = _rot(rng) + rng.normal(size=(3, 3)) * 0.3
@@ -119,9 +151,14 @@ def geometry_vectors() -> dict:
         "description": "geometry of the client (openflame.protocol.geometry): Umeyama (y = s R x + t; R row-major), "
         "robust rotation (quaternions [x, y, z, w]) and point averages with weights, weighted median, heading "
         "averages between gravity-aligned frames, nearest rotation, quaternion of a matrix",
-        "umeyama": ume, "huber_quat_mean": quat, "huber_mean": pts, "weighted_median": med,
-        "average_headings": heads, "project_to_so3": proj, "quat_from_matrix": quats,
-    }  # fmt: skip
+        "umeyama": ume,
+        "huber_quat_mean": quat,
+        "huber_mean": pts,
+        "weighted_median": med,
+        "average_headings": heads,
+        "project_to_so3": proj,
+        "quat_from_matrix": quats,
+    }
 
 
 # ----------------------------------------------------------------------------- selector and stitcher
@@ -129,10 +166,18 @@ def geometry_vectors() -> dict:
 
 def _score(s) -> dict:
     return {
-        "service_id": s.service_id, "status": s.status, "ate_m": s.ate_m, "pinned_ate_m": s.pinned_ate_m,
-        "frames": s.frames, "scale": s.scale, "mean_confidence": s.mean_confidence, "fresh": s.fresh,
-        "last_stamp": s.last_stamp, "left_out": s.left_out, "reason": s.reason,
-    }  # fmt: skip
+        "service_id": s.service_id,
+        "status": s.status,
+        "ate_m": s.ate_m,
+        "pinned_ate_m": s.pinned_ate_m,
+        "frames": s.frames,
+        "scale": s.scale,
+        "mean_confidence": s.mean_confidence,
+        "fresh": s.fresh,
+        "last_stamp": s.last_stamp,
+        "left_out": s.left_out,
+        "reason": s.reason,
+    }
 
 
 def _walk(rng: np.random.Generator, n: int, speed: float = 0.6) -> list[np.ndarray]:
@@ -142,7 +187,7 @@ def _walk(rng: np.random.Generator, n: int, speed: float = 0.6) -> list[np.ndarr
         yaw += rng.normal() * 0.15
         p = p + speed * np.array([math.cos(yaw), math.sin(yaw), rng.normal() * 0.05])
         R = geometry.rot_z(yaw) @ np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-        out.append(_T(R, p))
+        out.append(_mat(R, p))
     return [np.array(T).reshape(4, 4) for T in out]
 
 
@@ -176,8 +221,17 @@ def selector_vectors() -> dict:
             conf = 0.95 if sid == "liar" else 0.8
             metric = sid != "scalefree"
             sel.add(sid, st, D, C, conf, metric_scale=metric)
-            ev.append({"op": "add", "service_id": sid, "stamp": st, "vio": D.reshape(-1).tolist(),
-                       "map": C.reshape(-1).tolist(), "confidence": conf, "metric_scale": metric})  # fmt: skip
+            ev.append(
+                {
+                    "op": "add",
+                    "service_id": sid,
+                    "stamp": st,
+                    "vio": D.reshape(-1).tolist(),
+                    "map": C.reshape(-1).tolist(),
+                    "confidence": conf,
+                    "metric_scale": metric,
+                }
+            )
         ev.append({"op": "check", "ranking": [_score(s) for s in sel.ranking()], "quarantined": sel.quarantined})
     scenarios.append({"name": "honest_liar_scalefree", "options": {}, "events": ev})
     # 2: one wrong first answer (low confidence) is left out; then the service goes silent (stale, horizon)
@@ -191,8 +245,17 @@ def selector_vectors() -> dict:
         C = _answer(rng, D, X, 0.02, 0.005, np.array([1.5, -1.0, 0.3]) if k == 0 else None)
         conf = 0.2 if k == 0 else 0.9
         sel.add("door", st, D, C, conf)
-        ev.append({"op": "add", "service_id": "door", "stamp": st, "vio": D.reshape(-1).tolist(),
-                   "map": C.reshape(-1).tolist(), "confidence": conf, "metric_scale": True})  # fmt: skip
+        ev.append(
+            {
+                "op": "add",
+                "service_id": "door",
+                "stamp": st,
+                "vio": D.reshape(-1).tolist(),
+                "map": C.reshape(-1).tolist(),
+                "confidence": conf,
+                "metric_scale": True,
+            }
+        )
         ev.append({"op": "check", "ranking": [_score(s) for s in sel.ranking()], "quarantined": sel.quarantined})
     for now in (21.0, 40.0, 60.0):
         sel.advance(now)
@@ -208,8 +271,17 @@ def selector_vectors() -> dict:
         D[:3, 3] += rng.normal(size=3) * 0.005
         C = _answer(rng, D, X, 0.01, 0.002)
         sel.add("still", st, D, C, 0.7)
-        ev.append({"op": "add", "service_id": "still", "stamp": st, "vio": D.reshape(-1).tolist(),
-                   "map": C.reshape(-1).tolist(), "confidence": 0.7, "metric_scale": True})  # fmt: skip
+        ev.append(
+            {
+                "op": "add",
+                "service_id": "still",
+                "stamp": st,
+                "vio": D.reshape(-1).tolist(),
+                "map": C.reshape(-1).tolist(),
+                "confidence": 0.7,
+                "metric_scale": True,
+            }
+        )
         ev.append({"op": "check", "ranking": [_score(s) for s in sel.ranking()], "quarantined": sel.quarantined})
     scenarios.append({"name": "standing_still", "options": {"window": 5, "trim": False}, "events": ev})
     return {
@@ -238,20 +310,33 @@ def stitcher_vectors() -> dict:
                 continue  # b comes later
             C = _answer(rng, D, X, 0.02, 0.004, np.array([0.0, 3.0, 0.0]) if (sid == "a" and k == 7) else None)
             st.add(sid, D, C, metric_scale=metric, map_up=up)
-            ev.append({"op": "add", "service_id": sid, "vio": D.reshape(-1).tolist(), "map": C.reshape(-1).tolist(),
-                       "metric_scale": metric, "map_up": None if up is None else up.tolist()})  # fmt: skip
+            ev.append(
+                {
+                    "op": "add",
+                    "service_id": sid,
+                    "vio": D.reshape(-1).tolist(),
+                    "map": C.reshape(-1).tolist(),
+                    "metric_scale": metric,
+                    "map_up": None if up is None else up.tolist(),
+                }
+            )
         use = "a" if k < 9 else "b"
         linked = graph.use(use)
         app = graph.app_pose(D)
-        ev.append({
-            "op": "check",
-            "map_from_vio": {s: _sim3(st.map_from_vio(s)) for s in maps},
-            "transform": {"a<-b": _sim3(st.transform("a", "b")), "a<-c": _sim3(st.transform("a", "c"))},
-            "use": use, "linked": linked, "app_pose": None if app is None else app.reshape(-1).tolist(),
-        })  # fmt: skip
+        ev.append(
+            {
+                "op": "check",
+                "map_from_vio": {s: _sim3(st.map_from_vio(s)) for s in maps},
+                "transform": {"a<-b": _sim3(st.transform("a", "b")), "a<-c": _sim3(st.transform("a", "c"))},
+                "use": use,
+                "linked": linked,
+                "app_pose": None if app is None else app.reshape(-1).tolist(),
+            }
+        )
     return {
-        "description": "the stitcher and frame graph replayed (openflame.client.stitcher defaults: window 30, half-life 3): "
-        "'add' one answer (4x4 row-major poses; map_up when gravity-aligned), 'check' each service's map-from-VIO "
+        "description": "the stitcher and frame graph replayed (openflame.client.stitcher defaults: window 30, "
+        "half-life 3): 'add' one answer (4x4 row-major poses; map_up when gravity-aligned), 'check' each "
+        "service's map-from-VIO "
         "(R row-major, t, s; null while unknown), the transforms a<-b (both gravity-aligned: heading only) and a<-c "
         "(Sim(3)), and the frame graph's app pose after use(service)",
         "events": ev,
@@ -274,7 +359,9 @@ def manifest_matrix() -> list[dict]:
 
     def doc_of(signed: dict, signers=(reg1,)) -> str:
         msg = canonical_bytes(signed)
-        return canonical_bytes({"signed": signed, "signatures": [{"keyid": k.keyid, "sig": k.sign(msg).hex()} for k in signers]}).decode()
+        return canonical_bytes(
+            {"signed": signed, "signatures": [{"keyid": k.keyid, "sig": k.sign(msg).hex()} for k in signers]}
+        ).decode()
 
     def variant(**changes) -> dict:
         d = json.loads(json.dumps(body))
@@ -296,33 +383,63 @@ def manifest_matrix() -> list[dict]:
     expiring.add(reg1.public_key, expires=parse_time("2026-06-01T00:00:00Z"))
     cases: list[dict[str, Any]] = [
         {"name": "valid", "document": good.decode()},
-        {"name": "valid_two_signatures_threshold_two", "document": sign_manifest(base, [reg1, reg2]).decode(), "keyset": two.to_dict()},
+        {
+            "name": "valid_two_signatures_threshold_two",
+            "document": sign_manifest(base, [reg1, reg2]).decode(),
+            "keyset": two.to_dict(),
+        },
         {"name": "threshold_two_one_signature", "document": good.decode(), "keyset": two.to_dict()},
         {"name": "signing_key_expired", "document": good.decode(), "keyset": expiring.to_dict()},
         {"name": "rogue_key", "document": sign_manifest(base, [rogue]).decode()},
         {"name": "rogue_and_good", "document": sign_manifest(base, [rogue, reg1]).decode()},
-        {"name": "tampered", "document": doc_of(variant(organization__name="Evil"), ()).replace('"signatures":[]', '"signatures":' + json.dumps(json.loads(good)["signatures"], separators=(",", ":")))},
+        {
+            "name": "tampered",
+            "document": doc_of(variant(organization__name="Evil"), ()).replace(
+                '"signatures":[]', '"signatures":' + json.dumps(json.loads(good)["signatures"], separators=(",", ":"))
+            ),
+        },
         {"name": "oversize", "document": doc_of({**body, "extensions": {"pad.example": "x" * 70000}})},
         {"name": "digest_mismatch", "document": good.decode(), "expected_sha256": "0" * 64},
         {"name": "digest_upper_case_dns", "document": good.decode(), "expected_sha256": manifest_digest(good).upper()},
-        {"name": "not_json", "document": "{\"signed\": "},
+        {"name": "not_json", "document": '{"signed": '},
         {"name": "duplicate_key", "document": good.decode().replace('{"signatures":', '{"signed":{},"signatures":', 1)},
         {"name": "nan", "document": good.decode().replace('"version":7', '"version":NaN')},
-        {"name": "huge_integer", "document": good.decode().replace('"version":7', '"version":123456789012345678901234567890')},
+        {
+            "name": "huge_integer",
+            "document": good.decode().replace('"version":7', '"version":123456789012345678901234567890'),
+        },
         {"name": "overflowing_float", "document": good.decode().replace('"version":7', '"version":1e400')},
         {"name": "extra_envelope_field", "document": good.decode()[:-1] + ',"x":1}'},
         {"name": "no_signatures", "document": canonical_bytes({"signed": body, "signatures": []}).decode()},
-        {"name": "signature_upper_hex", "document": good.decode().replace(json.loads(good)["signatures"][0]["sig"], json.loads(good)["signatures"][0]["sig"].upper())},
+        {
+            "name": "signature_upper_hex",
+            "document": good.decode().replace(
+                json.loads(good)["signatures"][0]["sig"], json.loads(good)["signatures"][0]["sig"].upper()
+            ),
+        },
         {"name": "not_utf8", "document_hex": (good[:-2] + b"\xff" + good[-2:]).hex()},
         {"name": "unknown_field", "document": doc_of(variant(color="red"))},
         {"name": "endpoint_outside_domain", "document": doc_of(variant(endpoint__url="https://vps.evil.org/"))},
-        {"name": "bad_coverage", "document": doc_of(variant(coverage__geometry={"type": "Polygon", "coordinates": [[[0, 0], [0.001, 0.001], [0.001, 0], [0, 0.001], [0, 0]]]}))},
+        {
+            "name": "bad_coverage",
+            "document": doc_of(
+                variant(
+                    coverage__geometry={
+                        "type": "Polygon",
+                        "coordinates": [[[0, 0], [0.001, 0.001], [0.001, 0], [0, 0.001], [0, 0]]],
+                    }
+                )
+            ),
+        },
         {"name": "expires_before_issued", "document": doc_of(variant(expires="2026-05-01T00:00:00Z"))},
         {"name": "privacy_inconsistent", "document": doc_of(variant(privacy__retention_days=30))},
         {"name": "up_not_unit", "document": doc_of(variant(map__up={"x": 0.0, "y": 0.0, "z": 2.0}))},
         {"name": "up_against_anchor", "document": doc_of(variant(map__up={"x": 1.0, "y": 0.0, "z": 0.0}))},
         {"name": "up_agrees_with_anchor", "document": doc_of(variant(map__up={"x": 0.0, "y": 0.0, "z": 1.0}))},
-        {"name": "geo_anchor_zero_quaternion", "document": doc_of(variant(map__geo_anchor__quaternion={"x": 0.0, "y": 0.0, "z": 0.0, "w": 0.0}))},
+        {
+            "name": "geo_anchor_zero_quaternion",
+            "document": doc_of(variant(map__geo_anchor__quaternion={"x": 0.0, "y": 0.0, "z": 0.0, "w": 0.0})),
+        },
         {"name": "token_without_issuer", "document": doc_of(variant(access={"mode": "token"}))},
         {"name": "control_character_in_name", "document": doc_of(variant(organization__name="Lab\u0007A"))},
         {"name": "no_type_field", "document": doc_of(variant(_type=_DELETE))},
@@ -336,7 +453,7 @@ def manifest_matrix() -> list[dict]:
         {"name": "rollback_same_version_other_content", "document": good.decode(), "stored": [7, "b" * 64]},
         {"name": "same_version_same_content", "document": good.decode(), "stored": [7, manifest_digest(good)]},
         {"name": "newer_version", "document": good.decode(), "stored": [6, "c" * 64]},
-    ]  # fmt: skip
+    ]
     for c in cases:
         raw = bytes.fromhex(c["document_hex"]) if "document_hex" in c else c["document"].encode()
         store = MemoryVersionStore()
@@ -364,25 +481,44 @@ _DELETE = _Delete()
 
 
 def discovery_answers() -> list[dict]:
-    row = {"service_id": "lab-a", "organization": "cmu.edu", "manifest_url": "https://r.example.org/v1/manifests/lab-a",
-           "manifest_sha256": "ab" * 32, "manifest_version": 3, "host": "vps.cmu.edu", "port": 443}  # fmt: skip
+    row = {
+        "service_id": "lab-a",
+        "organization": "cmu.edu",
+        "manifest_url": "https://r.example.org/v1/manifests/lab-a",
+        "manifest_sha256": "ab" * 32,
+        "manifest_version": 3,
+        "host": "vps.cmu.edu",
+        "port": 443,
+    }
     bodies = {
         "ok": {"method": "cells", "precision": 7, "query_cells": 12, "truncated": False, "services": [row]},
-        "rows_each_on_their_own": {"method": "spatial", "precision": 7, "query_cells": 0, "truncated": True, "services": [
-            row, {**row, "service_id": "Bad_Id"}, {**row, "service_id": "lab-b", "manifest_sha256": None},
-            {**row, "service_id": "lab-c", "port": 0}, {**row, "service_id": "lab-d", "manifest_url": "ftp://x/y"},
-            {**row, "service_id": "lab-e", "host": "localhost"}, "not an object", {**row, "service_id": "lab-f", "extra": 1},
-            {k: v for k, v in row.items() if k != "host"}]},
+        "rows_each_on_their_own": {
+            "method": "spatial",
+            "precision": 7,
+            "query_cells": 0,
+            "truncated": True,
+            "services": [
+                row,
+                {**row, "service_id": "Bad_Id"},
+                {**row, "service_id": "lab-b", "manifest_sha256": None},
+                {**row, "service_id": "lab-c", "port": 0},
+                {**row, "service_id": "lab-d", "manifest_url": "ftp://x/y"},
+                {**row, "service_id": "lab-e", "host": "localhost"},
+                "not an object",
+                {**row, "service_id": "lab-f", "extra": 1},
+                {k: v for k, v in row.items() if k != "host"},
+            ],
+        },
         "bad_method": {"method": "guess", "precision": 7, "query_cells": 1, "services": []},
         "services_not_a_list": {"method": "cells", "precision": 7, "query_cells": 1, "services": {}},
-    }  # fmt: skip
+    }
     out = []
     for name, body in bodies.items():
         raw = json.dumps(body)
         case: dict[str, Any] = {"name": name, "body": raw}
         try:
             ans = DiscoveryAnswer.model_validate_json(raw)
-        except Exception:  # noqa: BLE001 - the client notes any failure and falls back
+        except Exception:
             case["answer"] = "refused"
             out.append(case)
             continue
@@ -398,33 +534,65 @@ def discovery_answers() -> list[dict]:
                 ServiceInstance(d.service_id, d.host, d.port, d.manifest_url, d.manifest_sha256, d.manifest_version)
                 rows.append({"kept": d.service_id})
             except ValueError:
-                rows.append({"dropped": str(r.get("service_id", "?")) if isinstance(r, dict) else "?", "reason": "bad_records"})
+                rows.append(
+                    {"dropped": str(r.get("service_id", "?")) if isinstance(r, dict) else "?", "reason": "bad_records"}
+                )
         case["rows"] = rows
         out.append(case)
     return out
 
 
 def localization_answers() -> list[dict]:
-    pose_w = {"frame_id": "m", "convention": "camera_to_map", "camera_axes": "opencv",
-              "position": {"x": 1.0, "y": 2.0, "z": 3.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}  # fmt: skip
-    ok = {"status": "ok", "service_id": "lab-a", "request_id": "r", "timestamp": 1.5, "pose": pose_w,
-          "confidence": {"value": 0.9, "method": "inlier-calibrated"}, "inliers": {"num_inliers": 300, "num_matches": 500},
-          "timings_ms": {"total": 40.0}}  # fmt: skip
+    pose_w = {
+        "frame_id": "m",
+        "convention": "camera_to_map",
+        "camera_axes": "opencv",
+        "position": {"x": 1.0, "y": 2.0, "z": 3.0},
+        "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+    }
+    ok = {
+        "status": "ok",
+        "service_id": "lab-a",
+        "request_id": "r",
+        "timestamp": 1.5,
+        "pose": pose_w,
+        "confidence": {"value": 0.9, "method": "inlier-calibrated"},
+        "inliers": {"num_inliers": 300, "num_matches": 500},
+        "timings_ms": {"total": 40.0},
+    }
     bodies = {
         "ok": ok,
-        "ok_with_geopose": {**ok, "geopose": {"position": {"lat": 40.0, "lon": -79.0, "h": 1.0}, "quaternion": {"x": 0, "y": 0, "z": 0, "w": 1}}},
+        "ok_with_geopose": {
+            **ok,
+            "geopose": {
+                "position": {"lat": 40.0, "lon": -79.0, "h": 1.0},
+                "quaternion": {"x": 0, "y": 0, "z": 0, "w": 1},
+            },
+        },
         "failed": {"status": "failed", "message": "no pose"},
         "ok_without_pose": {k: v for k, v in ok.items() if k != "pose"},
         "failed_with_pose": {"status": "failed", "pose": pose_w},
         "unknown_field": {**ok, "vio_prior": {}},
         "confidence_above_one": {**ok, "confidence": {"value": 1.5, "method": "x"}},
         "bad_status": {**ok, "status": "great"},
-        "zero_geopose_quaternion": {**ok, "geopose": {"position": {"lat": 40.0, "lon": -79.0, "h": 1.0}, "quaternion": {"x": 0, "y": 0, "z": 0, "w": 0}}},
-        "latitude_out_of_range": {**ok, "geopose": {"position": {"lat": 91.0, "lon": -79.0, "h": 1.0}, "quaternion": {"x": 0, "y": 0, "z": 0, "w": 1}}},
+        "zero_geopose_quaternion": {
+            **ok,
+            "geopose": {
+                "position": {"lat": 40.0, "lon": -79.0, "h": 1.0},
+                "quaternion": {"x": 0, "y": 0, "z": 0, "w": 0},
+            },
+        },
+        "latitude_out_of_range": {
+            **ok,
+            "geopose": {
+                "position": {"lat": 91.0, "lon": -79.0, "h": 1.0},
+                "quaternion": {"x": 0, "y": 0, "z": 0, "w": 1},
+            },
+        },
         "opengl_axes": {**ok, "pose": {**pose_w, "camera_axes": "opengl"}},
         "unknown_axes": {**ok, "pose": {**pose_w, "camera_axes": "unity"}},
         "negative_inliers": {**ok, "inliers": {"num_inliers": -1, "num_matches": 5}},
-    }  # fmt: skip
+    }
     out = []
     for name, b in bodies.items():
         try:
@@ -440,32 +608,93 @@ def geopose_checks() -> list[dict]:
     rng = np.random.default_rng(20261219)
     anchor = pose.GeoPose.model_validate(sample_manifest().map.geo_anchor.model_dump())
     out = []
-    for name, dt, dang in [("agrees", 0.0, 0.0), ("within", 0.06, 0.3), ("position_off", 0.3, 0.0), ("rotation_off", 0.0, 1.0)]:
+    for name, dt, dang in [
+        ("agrees", 0.0, 0.0),
+        ("within", 0.06, 0.3),
+        ("position_off", 0.3, 0.0),
+        ("rotation_off", 0.0, 1.0),
+    ]:
         R, t = _rot(rng), rng.normal(size=3) * 5
         p = pose.RigidPose(R, t, "opencv")
-        g = pose.map_pose_to_geopose(pose.RigidPose(geometry.so3_exp(np.array([0.0, 0.0, math.radians(dang)])) @ R, t + np.array([dt, 0.0, 0.0])), anchor)
+        g = pose.map_pose_to_geopose(
+            pose.RigidPose(
+                geometry.so3_exp(np.array([0.0, 0.0, math.radians(dang)])) @ R, t + np.array([dt, 0.0, 0.0])
+            ),
+            anchor,
+        )
         wire = p.to_wire("m").model_dump()
-        resp = LocalizationResponse.model_validate({"status": "ok", "pose": wire, "confidence": {"value": 0.9, "method": "x"}, "geopose": g.model_dump()})
+        resp = LocalizationResponse.model_validate(
+            {"status": "ok", "pose": wire, "confidence": {"value": 0.9, "method": "x"}, "geopose": g.model_dump()}
+        )
         svc = SimpleNamespace(manifest=sample_manifest())
         fake = SimpleNamespace(services={"cmu-lab-a": svc}, geopose_tolerance_m=0.1, geopose_tolerance_deg=0.5)
         rep = Session._check_geopose(fake, Reply("cmu-lab-a", resp, None, 1.0))  # type: ignore[arg-type]
-        out.append({"name": name, "anchor": anchor.model_dump(), "pose": wire, "geopose": g.model_dump(), "kept": rep.ok,
-                    "error": rep.error})  # fmt: skip
+        out.append(
+            {
+                "name": name,
+                "anchor": anchor.model_dump(),
+                "pose": wire,
+                "geopose": g.model_dump(),
+                "kept": rep.ok,
+                "error": rep.error,
+            }
+        )
     return out
 
 
 def coverage_distances() -> list[dict]:
     shapes = {
         "room": room(-79.94360, 40.44330, 12, 10),
-        "with_hole": {"type": "Polygon", "coordinates": [
-            [[-79.9450, 40.4420], [-79.9420, 40.4420], [-79.9420, 40.4440], [-79.9450, 40.4440], [-79.9450, 40.4420]],
-            [[-79.9440, 40.4425], [-79.9430, 40.4425], [-79.9430, 40.4435], [-79.9440, 40.4435], [-79.9440, 40.4425]]]},
-        "antimeridian": {"type": "MultiPolygon", "coordinates": [
-            [[[179.9990, -16.5000], [180.0, -16.5000], [180.0, -16.4990], [179.9990, -16.4990], [179.9990, -16.5000]]],
-            [[[-180.0, -16.5000], [-179.9990, -16.5000], [-179.9990, -16.4990], [-180.0, -16.4990], [-180.0, -16.5000]]]]},
-    }  # fmt: skip
+        "with_hole": {
+            "type": "Polygon",
+            "coordinates": [
+                [
+                    [-79.9450, 40.4420],
+                    [-79.9420, 40.4420],
+                    [-79.9420, 40.4440],
+                    [-79.9450, 40.4440],
+                    [-79.9450, 40.4420],
+                ],
+                [
+                    [-79.9440, 40.4425],
+                    [-79.9430, 40.4425],
+                    [-79.9430, 40.4435],
+                    [-79.9440, 40.4435],
+                    [-79.9440, 40.4425],
+                ],
+            ],
+        },
+        "antimeridian": {
+            "type": "MultiPolygon",
+            "coordinates": [
+                [
+                    [
+                        [179.9990, -16.5000],
+                        [180.0, -16.5000],
+                        [180.0, -16.4990],
+                        [179.9990, -16.4990],
+                        [179.9990, -16.5000],
+                    ]
+                ],
+                [
+                    [
+                        [-180.0, -16.5000],
+                        [-179.9990, -16.5000],
+                        [-179.9990, -16.4990],
+                        [-180.0, -16.4990],
+                        [-180.0, -16.5000],
+                    ]
+                ],
+            ],
+        },
+    }
     points = {
-        "room": [(40.44335, -79.94355, 5.0), (40.4434, -79.9434, 5.0), (40.4450, -79.9436, 100.0), (40.4450, -79.9436, 200.0)],
+        "room": [
+            (40.44335, -79.94355, 5.0),
+            (40.4434, -79.9434, 5.0),
+            (40.4450, -79.9436, 100.0),
+            (40.4450, -79.9436, 200.0),
+        ],
         "with_hole": [(40.4430, -79.9435, 1.0), (40.4430, -79.9445, 1.0), (40.4410, -79.9435, 30.0)],
         "antimeridian": [(-16.4995, 179.9995, 1.0), (-16.4995, -179.9995, 1.0), (-16.4995, 179.9980, 100.0)],
     }
@@ -473,28 +702,53 @@ def coverage_distances() -> list[dict]:
     for name, g in shapes.items():
         geom = coverage.parse_coverage(g)
         for lat, lon, r in points[name]:
-            out.append({"name": name, "geometry": g, "lat": lat, "lon": lon, "radius_m": r,
-                        "distance_m": covering.coverage_distance_m(geom, lat, lon),
-                        "meets": covering.coverage_meets_circle(geom, lat, lon, r)})  # fmt: skip
+            out.append(
+                {
+                    "name": name,
+                    "geometry": g,
+                    "lat": lat,
+                    "lon": lon,
+                    "radius_m": r,
+                    "distance_m": covering.coverage_distance_m(geom, lat, lon),
+                    "meets": covering.coverage_meets_circle(geom, lat, lon, r),
+                }
+            )
     return out
 
 
 def policy_cases() -> list[dict]:
     cands = ["lab-a", "lab-b", "lab-c", "lab-d", "lab-e"]
     out = []
-    for opts in [{}, {"allowed_tlds": ["edu"]}, {"denied_tlds": ["org"]}, {"denied_domains": ["evil.edu"]},
-                 {"allowed_domains": ["cmu.edu"], "quarantined": ["lab-b"]}, {"max_services_per_cycle": 2, "subset": "nearest"},
-                 {"max_services_per_cycle": 4}]:  # fmt: skip
+    for opts in [
+        {},
+        {"allowed_tlds": ["edu"]},
+        {"denied_tlds": ["org"]},
+        {"denied_domains": ["evil.edu"]},
+        {"allowed_domains": ["cmu.edu"], "quarantined": ["lab-b"]},
+        {"max_services_per_cycle": 2, "subset": "nearest"},
+        {"max_services_per_cycle": 4},
+    ]:
         p = Policy(**{k: (set(v) if isinstance(v, list) else v) for k, v in opts.items()})
         checks = []
-        for sid, dom, host in [("lab-a", "cmu.edu", "vps.cs.cmu.edu"), ("lab-b", "cmu.edu", "vps.cmu.edu"),
-                               ("lab-c", "evil.edu", "x.evil.edu"), ("lab-d", "example.org", "vps.example.org"),
-                               ("lab-e", "cmu.edu", "vps.evil.org")]:  # fmt: skip
+        for sid, dom, host in [
+            ("lab-a", "cmu.edu", "vps.cs.cmu.edu"),
+            ("lab-b", "cmu.edu", "vps.cmu.edu"),
+            ("lab-c", "evil.edu", "x.evil.edu"),
+            ("lab-d", "example.org", "vps.example.org"),
+            ("lab-e", "cmu.edu", "vps.evil.org"),
+        ]:
             checks.append({"service_id": sid, "domain": dom, "host": host, "result": p.check(sid, dom, host)})
         trust = {"lab-c": 0.2, "lab-a": 0.05, "lab-e": 0.4}
         dist = {"lab-a": 30.0, "lab-b": 3.0, "lab-d": 12.0}
-        out.append({"options": opts, "checks": checks, "trust": trust, "distance_m": dist,
-                    "chosen": p.choose(cands, trust=trust, distance_m=dist)})  # fmt: skip
+        out.append(
+            {
+                "options": opts,
+                "checks": checks,
+                "trust": trust,
+                "distance_m": dist,
+                "chosen": p.choose(cands, trust=trust, distance_m=dist),
+            }
+        )
     return out
 
 
