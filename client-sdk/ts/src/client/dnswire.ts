@@ -33,6 +33,7 @@ export interface RR {
   srv?: { priority: number; weight: number; port: number; target: string };
   txt?: Uint8Array[];
   soa?: Soa;
+  address?: string; // A and AAAA
 }
 
 export interface DnsMessage {
@@ -140,6 +141,11 @@ function readRR(r: Reader): RR {
       rr.txt.push(r.b.slice(r.off, r.off + l));
       r.off += l;
     }
+  } else if (type === "A" && rdlen === 4) {
+    rr.address = Array.from(r.b.subarray(r.off, r.off + 4)).join(".");
+  } else if (type === "AAAA" && rdlen === 16) {
+    const b = r.b.subarray(r.off, r.off + 16);
+    rr.address = Array.from({ length: 8 }, (_, i) => ((b[2 * i]! << 8) | b[2 * i + 1]!).toString(16)).join(":");
   } else if (type === "SOA") {
     rr.soa = { mname: r.name(), rname: r.name(), serial: r.u32(), refresh: r.u32(), retry: r.u32(), expire: r.u32(), minimum: r.u32() };
   }

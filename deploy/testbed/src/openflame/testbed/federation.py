@@ -197,8 +197,15 @@ class LocalFederation:
     (kill the registry, restart CoreDNS, stop a node) that the demo uses.
     """
 
-    def __init__(self, work: Path, node_env: dict[str, str] | None = None, extra_domains: tuple[str, ...] = ()) -> None:
+    def __init__(
+        self, work: Path, node_env: dict[str, str] | None = None, extra_domains: tuple[str, ...] = (), doh: bool = False
+    ) -> None:
         self.work = work.resolve()
+        # doh: CoreDNS also serves DNS over HTTPS (with CORS, for browsers) at self.doh_url, with a
+        # self-signed certificate for 127.0.0.1 (self.doh_cert).
+        self.doh = doh
+        self.doh_url: str | None = None
+        self.doh_cert: Path | None = None
         self.logs = self.work / "logs"
         self.zone_dir = self.work / "zones"
         self.dns_cfg = self.work / "dns.toml"
@@ -257,8 +264,17 @@ class LocalFederation:
 
         binary = build_coredns(log=say)
         origins = [o for o in served_origins(self.zone_dir) if o not in self.extra_domains] + self.extra_domains
+        doh = None
+        if self.doh:
+            from openflame.dns.coredns import DohOptions
+            from openflame.dns.tlscert import ensure_local_cert
+
+            self.doh_cert, key = ensure_local_cert(self.work / "tls")
+            if self.doh_url is None:
+                self.doh_url = f"https://127.0.0.1:{free_port()}/dns-query"
+            doh = DohOptions(self.doh_url.split("/")[2], self.doh_cert, key)
         self.coredns = CoreDnsServer(
-            CorefileOptions(self.zone_dir, origins, self.dns_port, reload="1s"), binary, self.work / "coredns"
+            CorefileOptions(self.zone_dir, origins, self.dns_port, reload="1s", doh=doh), binary, self.work / "coredns"
         ).start()
 
     def stop_dns(self) -> None:
