@@ -142,7 +142,8 @@ def test_browser_discovers_verifies_and_localizes(tmp_path, building, demo_maps)
         assert err_m < 0.05 and err_deg < 1.0, (err_m, err_deg)
         print(
             f"browser {out['browser']}: webcrypto ed25519 {res['webcrypto_ed25519']}, "
-            f"discovery {res['discovery_ms']:.1f} ms cold / {res['warm_discovery_ms']:.1f} ms warm, pose error {err_m * 100:.2f} cm / {err_deg:.3f} deg, "
+            f"discovery {res['discovery_ms']:.1f} ms cold / {res['warm_discovery_ms']:.1f} ms warm, "
+            f"pose error {err_m * 100:.2f} cm / {err_deg:.3f} deg, "
             f"dropped {dropped}, events {res['events']}"
         )
         # The registry and the node answered the page's cross-origin requests (CORS), DoH too.
