@@ -4,12 +4,13 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.openflame-setup
 PYTEST_ARGS ?=
 
-.PHONY: docs setup demo test lint bench bench-dns bench-registry bench-client bench-node bench-node-federation bench-federation eval-client vectors schema clean
+.PHONY: docs setup demo test test-ts lint bench bench-dns bench-registry bench-client bench-ts bench-node bench-node-federation bench-federation eval-client vectors schema web clean
 
 setup: $(STAMP)
 
 $(STAMP): deploy/dev-setup.sh constraints.txt requirements-dev.txt client-sdk/pyproject.toml \
-          registry/pyproject.toml dns/pyproject.toml vps-node/pyproject.toml deploy/testbed/pyproject.toml
+          registry/pyproject.toml dns/pyproject.toml vps-node/pyproject.toml deploy/testbed/pyproject.toml \
+          client-sdk/ts/package-lock.json
 	VENV=$(VENV) bash deploy/dev-setup.sh
 	@touch $(STAMP)
 
@@ -18,6 +19,10 @@ demo: setup
 
 test: setup
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+# The TypeScript SDK's suite alone (make test runs it too, through tests/client/test_ts_sdk.py).
+test-ts: setup
+	cd client-sdk/ts && npm test
 
 lint: setup
 	$(VENV)/bin/ruff check .
@@ -42,6 +47,12 @@ bench-dns: setup
 
 bench-client: setup
 	$(PY) bench/client_bench.py
+
+bench-ts: setup
+	$(PY) bench/ts_bench.py
+
+web: setup
+	$(VENV)/bin/openflame web
 
 eval-client: setup
 	$(VENV)/bin/openflame eval stitching --out out/eval

@@ -8,7 +8,8 @@ PYTHON=${PYTHON:-python3}
 VENV=${VENV:-.venv}
 # Debian packages the test suite needs: PostgreSQL + PostGIS (the registry's production backend,
 # which the tests start as a throwaway cluster on a spare loopback port).
-APT_PACKAGES=(postgresql-15 postgresql-15-postgis-3)
+# Debian's Chromium: the TypeScript SDK's browser tests drive it headless (playwright-core).
+APT_PACKAGES=(postgresql-15 postgresql-15-postgis-3 chromium)
 
 log() { printf '[setup] %s\n' "$*" >&2; }
 
@@ -42,3 +43,14 @@ log "installing Python packages (pinned by constraints.txt)"
 log "done: $("$VENV/bin/openflame" --help >/dev/null && echo 'openflame command ready')"
 # DNS part: the slim CoreDNS, built once per machine into ~/.cache/openflame (needs Go >= 1.26).
 "$VENV/bin/openflame" dns build >/dev/null || log "CoreDNS build failed (see above): the DNS tests will fail"
+# DNS over HTTPS for browsers on this machine: a self-signed certificate for localhost, made once
+# (openflame dns serve --doh-local-cert uses it; production uses the operator's own, docs/dns.md).
+"$VENV/bin/openflame" dns local-cert >/dev/null || log "could not make the local DoH certificate"
+# The TypeScript SDK (client-sdk/ts): its Node packages, exactly as the lockfile says.
+if ! command -v npm >/dev/null; then
+  log "npm (Node 20) is missing: the TypeScript SDK's tests will fail (install Node 20 and npm)"
+elif [[ ! -f client-sdk/ts/node_modules/.package-lock.json ||
+  client-sdk/ts/package-lock.json -nt client-sdk/ts/node_modules/.package-lock.json ]]; then
+  log "installing the TypeScript SDK's Node packages (npm ci)"
+  (cd client-sdk/ts && npm ci --no-audit --no-fund --loglevel=error)
+fi

@@ -1,0 +1,129 @@
+"""``openflame web``: serve the TypeScript SDK's WebXR example app (client-sdk/ts/examples/webxr)
+with the SDK's bundle from this machine (no CDN), and its ``config.json``: a client configuration
+given with ``--config``, or, with ``--federation``, the demo federation started here (registry,
+CoreDNS with its DoH front, three nodes) and pinned for the app."""
+
+from __future__ import annotations
+
+import functools
+import json
+import shutil
+import subprocess
+import tempfile
+from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from typing import ClassVar
+
+import typer
+
+REPO = Path(__file__).resolve().parents[5]
+TS = REPO / "client-sdk" / "ts"
+
+
+class _Handler(SimpleHTTPRequestHandler):
+    extensions_map: ClassVar[dict[str, str]] = {
+        **SimpleHTTPRequestHandler.extensions_map, ".js": "text/javascript", ".json": "application/json",
+    }
+
+    def end_headers(self) -> None:
+        self.send_header("Cache-Control", "no-store")
+        super().end_headers()
+
+    def log_message(self, *args) -> None:
+        pass
+
+
+def bundle(ts_dir: Path = TS) -> Path:
+    """The SDK's browser bundle, built (npm run build) when it is missing."""
+    out = ts_dir / "dist" / "openflame.min.js"
+    if not out.is_file():
+        npm = shutil.which("npm")
+        if npm is None or not (ts_dir / "node_modules").is_dir():
+            raise RuntimeError(f"{out} is not built: run `npm ci && npm run build` in {ts_dir} (needs Node 20)")
+        subprocess.run([npm, "run", "--silent", "build"], cwd=ts_dir, check=True)
+    return out
+
+
+def site(root: Path, config: dict, ts_dir: Path = TS) -> Path:
+    """Lay out the app, the bundle and config.json in ``root``."""
+    app = ts_dir / "examples" / "webxr"
+    root.mkdir(parents=True, exist_ok=True)
+    for f in app.iterdir():
+        shutil.copy(f, root / f.name)
+    shutil.copy(bundle(ts_dir), root / "openflame.min.js")
+    (root / "config.json").write_text(json.dumps(config, indent=1))
+    return root
+
+
+def federation_config(fed) -> dict:
+    """The app's config.json for a running LocalFederation (with doh=True): the pinned registry,
+    its DoH endpoint, and each node's loopback URL (the demo's node hosts resolve to 127.0.0.1
+    only through the federation's own DNS, which a browser's fetch does not use)."""
+    from urllib.parse import urlsplit
+
+    from openflame.testbed.federation import APEX, dns_query
+
+    endpoints = {}
+    for sid, n in fed.nodes.items():
+        url = n["spec"].endpoint_url
+        host = urlsplit(url).hostname
+        r = dns_query(fed.dns_port, f"{host}.", "A")
+        addr = next(rr.address for rrset in r.answer for rr in rrset)
+        endpoints[sid] = url.replace(f"//{host}", f"//{addr}", 1)
+    return {
+        "client": {
+            "registries": [{"apex": APEX, "keys": fed.keyset, "discovery_url": f"{fed.registry_url}/v1/discover"}],
+            "resolver": {"doh": [fed.doh_url]},
+        },
+        "endpoints": endpoints,
+    }
+
+
+def web(
+    port: int = typer.Option(8090, help="port to serve the app on"),
+    host: str = typer.Option("127.0.0.1", help="address to listen on"),
+    config: Path | None = typer.Option(None, help="client configuration (JSON, as the SDK's configFromDict reads)"),
+    federation: bool = typer.Option(False, "--federation", help="start the demo federation here and pin it"),
+    work_dir: Path = typer.Option(Path("out/web"), help="--federation: logs, zones and the site"),
+) -> None:
+    """Serve the WebXR example app and the SDK bundle (no CDN)."""
+    if (config is None) == (not federation):
+        typer.echo("openflame web: give --config FILE or --federation (not both)", err=True)
+        raise typer.Exit(2)
+    fed = None
+    try:
+        if federation:
+            from openflame.testbed import building as bld
+            from openflame.testbed.federation import DEMO_NODE_ENV, LocalFederation, build_maps, maps_cache
+
+            b = bld.Building(2026)
+            maps = build_maps(b, maps_cache(2026), "sift", 2026)
+            fed = LocalFederation(work_dir.resolve() / "federation", DEMO_NODE_ENV, doh=True).start()
+            for room in b.rooms:
+                fed.wait_published(fed.add_room(room, maps[room.name]), room)
+            cfg = federation_config(fed)
+        else:
+            assert config is not None
+            cfg = json.loads(config.read_text(encoding="utf-8"))
+            if "client" not in cfg:
+                cfg = {"client": cfg}
+        root = site(Path(tempfile.mkdtemp(prefix="openflame-web-")), cfg)
+        httpd = ThreadingHTTPServer((host, port), functools.partial(_Handler, directory=str(root)))
+        typer.echo(f"openflame web: the WebXR example at http://{host}:{port}/ (Ctrl-C stops)")
+        if fed is not None:
+            from openflame.dns.tlscert import spki_sha256_b64
+
+            typer.echo(
+                f"  DoH {fed.doh_url} has a self-signed certificate: start Chromium with "
+                f"--ignore-certificate-errors-spki-list={spki_sha256_b64(fed.doh_cert)}"
+            )
+        try:
+            httpd.serve_forever()
+        except KeyboardInterrupt:
+            pass
+        finally:
+            httpd.server_close()
+            shutil.rmtree(root, ignore_errors=True)
+    finally:
+        if fed is not None:
+            fed.stop()
