@@ -14,6 +14,11 @@ await build({
   legalComments: "eof",
   logLevel: "warning",
 });
+// The benchmark's browser side (bench/ts_bench.py): not part of the SDK, not counted in its size.
+await build({
+  entryPoints: ["bench/core.ts"], bundle: true, minify: true, format: "esm", platform: "browser",
+  target: ["es2022"], outfile: "dist/bench.min.js", logLevel: "warning",
+});
 const raw = readFileSync("dist/openflame.min.js");
 const gz = gzipSync(raw, { level: 9 }).length;
 writeFileSync("dist/bundle-size.json", JSON.stringify({ minified_bytes: raw.length, gzip_bytes: gz }) + "\n");
