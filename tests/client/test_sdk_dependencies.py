@@ -82,7 +82,7 @@ def test_the_sdk_alone_installs_and_discovers(tmp_path: Path) -> None:
     env_dir = tmp_path / "app-venv"
     venv.create(env_dir, with_pip=True)
     py = env_dir / "bin" / "python"
-    src = shutil.copytree(SDK, tmp_path / "client-sdk", ignore=shutil.ignore_patterns("build", "*.egg-info"))
+    src = shutil.copytree(SDK, tmp_path / "client-sdk", ignore=shutil.ignore_patterns("build", "*.egg-info", "ts"))
     pip = subprocess.run(  # from a copy: a build writes into the source tree
         [str(py), "-m", "pip", "install", "-q", "-c", str(ROOT / "constraints.txt"), str(src)],
         capture_output=True, text=True, timeout=900,
