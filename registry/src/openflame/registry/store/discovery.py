@@ -4,17 +4,19 @@ from __future__ import annotations
 
 import math
 
+import shapely
 from sqlalchemy import func, select, text
 
 from openflame.protocol import covering
+from openflame.protocol.api import ServiceOut
 from openflame.protocol.registration import ServiceSpec
 
 from ..models import Organization, Service, ServiceCell
-from .base import ServiceView, StoreBase
+from .base import StoreBase
 
 
 class DiscoveryMixin(StoreBase):
-    def discover_cells(self, cells: list[str] | tuple[str, ...], limit: int | None = None) -> list[ServiceView]:
+    def discover_cells(self, cells: list[str] | tuple[str, ...], limit: int | None = None) -> list[ServiceOut]:
         """Live services published at any of ``cells``: exactly what DNS answers for them.
 
         With ``limit``, at most ``limit + 1`` are returned (by service id), so the caller can
@@ -29,14 +31,15 @@ class DiscoveryMixin(StoreBase):
             rows = list(
                 s.scalars(
                     select(Service)
-                    .where(Service.id.in_(pks), Service.deregistered_at.is_(None), Service.lease_expires_at > now)
+                    .where(Service.id.in_(pks), Service.deregistered_at.is_(None), Service.lease_expires_at > now,
+                           Service.manifest_sha256.is_not(None))
                     .order_by(Service.service_id)
                     .limit(None if limit is None else limit + 1)
                 )
             )
             return self._views(s, rows)
 
-    def discover_near(self, lat: float, lon: float, radius_m: float, limit: int | None = None) -> list[ServiceView]:
+    def discover_near(self, lat: float, lon: float, radius_m: float, limit: int | None = None) -> list[ServiceOut]:
         """Live services whose coverage comes within ``radius_m`` (spatial index; any radius).
 
         With ``limit``, at most ``limit + 1`` are returned (by service id)."""
@@ -76,7 +79,12 @@ class DiscoveryMixin(StoreBase):
                     q = q.where(Service.min_lon <= lon + dlon, Service.max_lon >= lon - dlon)
                 rows = []
                 for r in s.scalars(q.order_by(Service.service_id)):
-                    shape = ServiceSpec.model_validate_json(r.spec_json).coverage.shape()
+                    # The coverage as validated at registration: never parsed or validated again.
+                    shape = (
+                        shapely.from_wkb(r.coverage_wkb)
+                        if r.coverage_wkb is not None
+                        else ServiceSpec.model_validate_json(r.spec_json).coverage.shape()
+                    )
                     if covering.coverage_meets_circle(shape, lat, lon, radius_m):
                         rows.append(r)
                         if limit is not None and len(rows) > limit:
@@ -91,7 +99,8 @@ class DiscoveryMixin(StoreBase):
                 "services_live": s.scalar(
                     select(func.count())
                     .select_from(Service)
-                    .where(Service.deregistered_at.is_(None), Service.lease_expires_at > now)
+                    .where(Service.deregistered_at.is_(None), Service.lease_expires_at > now,
+                           Service.manifest_sha256.is_not(None))
                 )
                 or 0,
             }
