@@ -103,6 +103,7 @@ def federation_discovery(work: Path):
         "lon": lon,
         "radius_m": 30.0,
         "repeats": 7,
+        "https_only": False,
     }
     return fed, job
 

@@ -24,7 +24,7 @@ def test_openflame_web_serves_the_example_without_a_cdn(tmp_path: Path):
     ts_sdk.build()
     keyset = json.loads((VECTORS / "manifest_signatures.json").read_text())["keyset"]
     cfg = tmp_path / "client.json"
-    cfg.write_text(json.dumps({"registries": [{"apex": "vps.example.org", "keys": keyset}],
+    cfg.write_text(json.dumps({"registries": [{"apex": "vps.example.org", "keys": keyset, "url": "https://r.example"}],
                                "resolver": {"doh": ["https://127.0.0.1:9/dns-query"]}}))  # fmt: skip
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

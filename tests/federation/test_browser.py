@@ -2,8 +2,9 @@
 against the demo federation: the page loads the bundled SDK, discovers the services through the
 local DoH endpoint (TLS, the set-up's self-signed certificate pinned by its SPKI hash), verifies
 their manifests (rollback store in IndexedDB), drops a manifest tampered with in the zone with
-its reason, and sends a rendered frame to a real node: the pose is within 5 cm / 1° of ground
-truth, and the console shows no error."""
+its reason, gives the Python SDK's verdict on every case of the manifest rejection matrix, and
+sends a rendered frame to a real node: the pose is within 5 cm / 1° of ground truth, and the
+console shows no error."""
 
 from __future__ import annotations
 
@@ -31,6 +32,7 @@ from openflame.protocol.canonical import canonical_bytes
 from openflame.testbed import building as bld
 from openflame.testbed.federation import APEX, DEMO_NODE_ENV, LocalFederation, dns_query, geo_of
 from tests import ts_sdk
+from tests.conftest import VECTORS
 
 CHROMIUM = Path("/usr/bin/chromium")
 
@@ -46,36 +48,41 @@ def serve_dir(root: Path) -> tuple[ThreadingHTTPServer, str]:
     return httpd, f"http://127.0.0.1:{httpd.server_address[1]}"
 
 
-def tamper_in_zone(fed: LocalFederation, sid: str, web: Path, base_url: str) -> None:
-    """Point ``sid``'s TXT at a copy of its manifest whose signed body was changed (the signature
-    kept), with the copy's own digest: what an attacker who controls the zone could publish."""
-    doc = fed.api.get(f"/v1/manifests/{sid}").content
-    env = json.loads(doc)
-    env["signed"]["organization"]["name"] = "Mallory's copy"
-    bad = canonical_bytes(env)
-    (web / "tampered.json").write_bytes(bad)
-    digest = hashlib.sha256(bad).hexdigest()
+def tamper_in_zone(fed: LocalFederation, changes: dict[str, tuple[str | None, str]]) -> None:
+    """Rewrite services' TXT records in the zone, as an attacker who controls it: ``sid -> (url,
+    sha256)``, ``url`` None to keep the registry's."""
     path = fed.zone_dir / f"db.{dnssd.SERVICE_TYPE}.{APEX}"
     text = path.read_text()
     serial = int(re.search(r"^; serial: (\d+)$", text, re.M).group(1))
     lines = []
     for line in text.splitlines():
-        if line.startswith(f"{sid}.") and " TXT " in line:
-            line = re.sub(r'"url=[^"]*"', f'"url={base_url}/tampered.json"', line)
+        sid = line.split(".", 1)[0]
+        if sid in changes and " TXT " in line:
+            url, digest = changes[sid]
+            if url is not None:
+                line = re.sub(r'"url=[^"]*"', f'"url={url}"', line)
             line = re.sub(r'"sha256=[0-9a-f]{64}"', f'"sha256={digest}"', line)
         elif " SOA " in line:
             line = line.replace(f" {serial} ", f" {serial + 1} ", 1)
         lines.append(line)
-    text = "\n".join(lines).replace(f"; serial: {serial}", f"; serial: {serial + 1}") + "\n"
-    path.write_text(text)
-    name = dnssd.instance_name(sid, APEX) + "."
+    path.write_text("\n".join(lines).replace(f"; serial: {serial}", f"; serial: {serial + 1}") + "\n")
     end = time.time() + 15
     while time.time() < end:  # CoreDNS checks the serial every second
-        r = dns_query(fed.dns_port, name, "TXT")
-        if any(f"sha256={digest}".encode() in s for rrset in r.answer for rr in rrset for s in rr.strings):
+        seen = []
+        for sid, (_, digest) in changes.items():
+            r = dns_query(fed.dns_port, dnssd.instance_name(sid, APEX) + ".", "TXT")
+            seen.append(any(f"sha256={digest}".encode() in x for rrset in r.answer for rr in rrset for x in rr.strings))
+        if all(seen):
             return
         time.sleep(0.1)
-    raise AssertionError("the tampered TXT did not reach DNS")
+    raise AssertionError("the tampered TXT records did not reach DNS")
+
+
+def tampered_copy(fed: LocalFederation, sid: str) -> bytes:
+    """The registry's manifest of ``sid`` with its signed body changed (the signature kept)."""
+    env = json.loads(fed.api.get(f"/v1/manifests/{sid}").content)
+    env["signed"]["organization"]["name"] = "Mallory's copy"
+    return canonical_bytes(env)
 
 
 def test_browser_discovers_verifies_and_localizes(tmp_path, building, demo_maps):
@@ -88,13 +95,20 @@ def test_browser_discovers_verifies_and_localizes(tmp_path, building, demo_maps)
         sids = [fed.add_room(room, demo_maps[room.name]) for room in building.rooms]
         for sid, room in zip(sids, building.rooms, strict=True):
             fed.wait_published(sid, room)
-        lab, museum = building.rooms[0], sids[1]
+        lab, museum, office = building.rooms[0], sids[1], sids[2]
         web = tmp_path / "web"
         web.mkdir()
         shutil.copy(dist / "openflame.min.js", web)
         shutil.copy(ts_sdk.TS / "browser" / "e2e.html", web)
         httpd, base = serve_dir(web)
-        tamper_in_zone(fed, museum, web, base)
+        # Two attacks on the zone: the museum's TXT points at a tampered copy elsewhere (with its
+        # digest), the office's TXT vouches for a tampered copy's digest at the registry's URL.
+        bad = {sid: tampered_copy(fed, sid) for sid in (museum, office)}
+        (web / "tampered.json").write_bytes(bad[museum])
+        tamper_in_zone(fed, {
+            museum: (f"{base}/tampered.json", hashlib.sha256(bad[museum]).hexdigest()),
+            office: (None, hashlib.sha256(bad[office]).hexdigest()),
+        })  # fmt: skip
         # A rendered frame in the lab and its ground truth in the lab's map (camera-to-map, OpenCV axes).
         T_B_C = bld.camera_pose(np.array([*lab.centre, 1.5]), 0.3)
         gt = np.linalg.inv(lab.T_B_M) @ T_B_C
@@ -103,7 +117,8 @@ def test_browser_discovers_verifies_and_localizes(tmp_path, building, demo_maps)
         lat, lon = geo_of(np.array([15.0, 1.25, 0.0]))  # the corridor: a 30 m fix meets all three rooms
         scenario = {
             "config": {
-                "registries": [{"apex": APEX, "keys": fed.keyset, "discovery_url": f"{fed.registry_url}/v1/discover"}],
+                "registries": [{"apex": APEX, "keys": fed.keyset, "url": fed.registry_url,
+                                "discovery_url": f"{fed.registry_url}/v1/discover"}],
                 "resolver": {"doh": [fed.doh_url], "timeout_s": 5.0},
             },
             "lat": lat, "lon": lon, "radius_m": 30.0,
@@ -114,6 +129,8 @@ def test_browser_discovers_verifies_and_localizes(tmp_path, building, demo_maps)
                 "vio_pose": np.eye(4).reshape(-1).tolist(),
             },
         }  # fmt: skip
+        checks = json.loads((VECTORS / "client_checks.json").read_text())
+        scenario["matrix"] = {"now": checks["now"], "cases": checks["manifests"]}
         (web / "scenario.json").write_text(json.dumps(scenario))
         run = subprocess.run(
             ["node", "scripts/browser.mjs", "--url", f"{base}/e2e.html", "--spki", spki_sha256_b64(fed.doh_cert),
@@ -126,14 +143,19 @@ def test_browser_discovers_verifies_and_localizes(tmp_path, building, demo_maps)
         assert "error" not in res, res
         errors = [m for m in out["console"] if m["type"] in ("error", "pageerror", "requestfailed")]
         assert errors == [], errors
-        # Discovery through DoH: the lab and the office verified; the museum's tampered manifest dropped.
+        # The whole manifest rejection matrix gives the Python SDK's verdicts in the browser too.
+        assert res["matrix"] == {c["name"]: c["result"] for c in checks["manifests"]}
+        # Discovery through DoH: the lab verified; the tampered records dropped with their reasons
+        # (the copy elsewhere is never fetched: manifests come only from the pinned registry).
         assert res["methods"] == {APEX: "dns"}
-        assert res["services"] == sorted([sids[0], sids[2]]), res
+        assert res["services"] == [sids[0]], res
         dropped = {d["name"]: d["reason"] for d in res["dropped"]}
-        assert dropped.get(museum) == "bad_signature", res["dropped"]
+        assert dropped.get(museum) == "bad_records", res["dropped"]
+        assert "not under the pinned registry" in next(d["message"] for d in res["dropped"] if d["name"] == museum)
+        assert dropped.get(office) == "digest_mismatch", res["dropped"]
         assert res["dns_sent"] > 0 and res["warm_dns_sent"] == 0  # the second discovery came from the cache
         # The session's cycle sent the frame to the lab's node, which answered within 5 cm / 1°.
-        assert sids[0] in res["sent_to"] and museum not in res["sent_to"]
+        assert res["sent_to"] == [sids[0]]
         assert res["reply"]["ok"] and res["reply"]["geopose"], res["reply"]
         R, t = np.array(res["pose"]["R"]).reshape(3, 3), np.array(res["pose"]["t"])
         assert res["pose"]["axes"] == "opencv"

@@ -727,17 +727,31 @@ def policy_cases() -> list[dict]:
         {"allowed_domains": ["cmu.edu"], "quarantined": ["lab-b"]},
         {"max_services_per_cycle": 2, "subset": "nearest"},
         {"max_services_per_cycle": 4},
+        {"https_only": False, "denied_tlds": ["org"]},
     ]:
         p = Policy(**{k: (set(v) if isinstance(v, list) else v) for k, v in opts.items()})
         checks = []
-        for sid, dom, host in [
-            ("lab-a", "cmu.edu", "vps.cs.cmu.edu"),
-            ("lab-b", "cmu.edu", "vps.cmu.edu"),
-            ("lab-c", "evil.edu", "x.evil.edu"),
-            ("lab-d", "example.org", "vps.example.org"),
-            ("lab-e", "cmu.edu", "vps.evil.org"),
+        for sid, dom, host, scheme in [
+            ("lab-a", "cmu.edu", "vps.cs.cmu.edu", "https"),
+            ("lab-b", "cmu.edu", "vps.cmu.edu", "https"),
+            ("lab-c", "evil.edu", "x.evil.edu", "https"),
+            ("lab-d", "example.org", "vps.example.org", "https"),
+            ("lab-e", "cmu.edu", "vps.evil.org", "https"),
+            ("lab-f", "cmu.edu", "vps.cmu.edu", "http"),
+            ("lab-g", "cmu.edu", "127.0.0.1", "http"),
+            ("lab-h", "cmu.edu", "localhost", "http"),
+            ("lab-i", "cmu.edu", "[::1]", "http"),
+            ("lab-j", "example.org", "vps.example.org", "http"),
         ]:
-            checks.append({"service_id": sid, "domain": dom, "host": host, "result": p.check(sid, dom, host)})
+            checks.append(
+                {
+                    "service_id": sid,
+                    "domain": dom,
+                    "host": host,
+                    "scheme": scheme,
+                    "result": p.check(sid, dom, host, scheme),
+                }
+            )
         trust = {"lab-c": 0.2, "lab-a": 0.05, "lab-e": 0.4}
         dist = {"lab-a": 30.0, "lab-b": 3.0, "lab-d": 12.0}
         out.append(

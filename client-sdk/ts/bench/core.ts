@@ -10,6 +10,7 @@ import { Selector } from "../src/client/selector.js";
 import { Stitcher } from "../src/client/stitcher.js";
 import { configFromDict, createDiscoverer } from "../src/client/config.js";
 import { MemoryVersionStore } from "../src/protocol/verify.js";
+import { Policy } from "../src/client/policy.js";
 
 export interface CycleData {
   services: number;
@@ -63,6 +64,7 @@ export interface DiscoveryBench {
   lon: number;
   radius_m: number;
   repeats: number;
+  https_only?: boolean; // false for the demo federation (plain-http nodes on loopback addresses)
 }
 
 const median = (xs: number[]): number => {
@@ -73,18 +75,19 @@ const median = (xs: number[]): number => {
 /** Cold: a new discoverer (empty DNS cache, no manifest seen); warm: the same one again. */
 export async function benchDiscovery(b: DiscoveryBench): Promise<Record<string, number | string[]>> {
   const cfg = await configFromDict(b.config);
+  const policy = new Policy({ httpsOnly: b.https_only ?? true });
   const cold: number[] = [], warm: number[] = [];
   let services: string[] = [], sentCold = 0, sentWarm = 0;
   for (let r = 0; r < b.repeats; r++) {
     const d = createDiscoverer(cfg, { versionStore: () => new MemoryVersionStore() });
     const t0 = now();
-    const res = await d.discover(b.lat, b.lon, b.radius_m);
+    const res = await d.discover(b.lat, b.lon, b.radius_m, policy);
     cold.push(now() - t0);
     sentCold = res.dnsSent;
     services = res.services.map((s) => s.serviceId).sort();
     for (let w = 0; w < 3; w++) {
       const t1 = now();
-      const again = await d.discover(b.lat, b.lon, b.radius_m);
+      const again = await d.discover(b.lat, b.lon, b.radius_m, policy);
       warm.push(now() - t1);
       sentWarm = again.dnsSent;
     }

@@ -4,10 +4,10 @@
  */
 export * from "./protocol/index.js";
 export { parseLocalizationResponse, checkIntrinsics, type Intrinsics, type GpsFix, type LocalizationResponse } from "./protocol/localization.js";
-export { Policy, type PolicyOptions } from "./client/policy.js";
+export { Policy, isLoopback, type PolicyOptions } from "./client/policy.js";
 export { DohClient, DnsCache, DnsUnavailable, type DnsAnswer, type ResolverConfig } from "./client/doh.js";
 export { encodeQuery, decodeMessage, base64url } from "./client/dnswire.js";
-export { Discoverer, serviceSummary, coverageDistance, type DiscoveredService, type DiscoveryResult, type Dropped, type RegistryPin } from "./client/discovery.js";
+export { Discoverer, manifestUrlOk, registryBaseUrl, serviceSummary, coverageDistance, type DiscoveredService, type DiscoveryResult, type Dropped, type RegistryPin } from "./client/discovery.js";
 export { fanOut, buildRequest, openglToOpencv, type Frame, type Reply, type Target } from "./client/fanout.js";
 export { Selector, DEFAULT_QUARANTINE, type TrustScore, type QuarantineRule } from "./client/selector.js";
 export { Stitcher, FrameGraph } from "./client/stitcher.js";

@@ -234,8 +234,9 @@ test("client checks: policy", () => {
     const p = new Policy({
       allowedTlds: o.allowed_tlds ?? null, deniedTlds: o.denied_tlds, allowedDomains: o.allowed_domains ?? null,
       deniedDomains: o.denied_domains, quarantined: o.quarantined, maxServicesPerCycle: o.max_services_per_cycle, subset: o.subset,
+      httpsOnly: o.https_only,
     });
-    for (const x of c.checks) assert.equal(p.check(x.service_id, x.domain, x.host), x.result, JSON.stringify(o));
+    for (const x of c.checks) assert.equal(p.check(x.service_id, x.domain, x.host, x.scheme), x.result, `${JSON.stringify(o)} ${x.service_id}`);
     const chosen = p.choose(["lab-a", "lab-b", "lab-c", "lab-d", "lab-e"], { trust: new Map(Object.entries(c.trust)), distanceM: new Map(Object.entries(c.distance_m)) });
     assert.deepEqual(chosen, c.chosen, JSON.stringify(o));
     mark(F, "policy", i);

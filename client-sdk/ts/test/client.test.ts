@@ -15,7 +15,7 @@ import { Discoverer } from "../src/client/discovery.js";
 import { fanOut, openglToOpencv, type Frame } from "../src/client/fanout.js";
 import { FileVersionStore } from "../src/client/filestore.js";
 import { configFromDict, ConfigError } from "../src/client/config.js";
-import { Policy } from "../src/client/policy.js";
+import { isLoopback, Policy } from "../src/client/policy.js";
 import { keySetFromDict } from "../src/protocol/keys.js";
 import { parseTime } from "../src/protocol/timefmt.js";
 import { ManifestVerifier, ManifestRejected } from "../src/protocol/verify.js";
@@ -141,9 +141,9 @@ async function manifestServer(doc: string, rows: (base: string) => unknown[]) {
     if (req.url!.startsWith("/v1/discover")) {
       return res.writeHead(200, { "content-type": "application/json" }).end(JSON.stringify({ method: "spatial", precision: 7, query_cells: 0, truncated: false, services: rows(base) }));
     }
-    if (req.url === "/m/cmu-lab-a") return res.writeHead(200, { "content-type": "application/json" }).end(doc);
-    if (req.url === "/m/redirect") return res.writeHead(302, { location: "/m/cmu-lab-a" }).end();
-    if (req.url === "/m/huge") return res.writeHead(200).end(Buffer.alloc(200000, 32));
+    if (req.url === "/v1/manifests/cmu-lab-a") return res.writeHead(200, { "content-type": "application/json" }).end(doc);
+    if (req.url === "/v1/manifests/redirect") return res.writeHead(302, { location: "/v1/manifests/cmu-lab-a" }).end();
+    if (req.url === "/v1/manifests/huge") return res.writeHead(200).end(Buffer.alloc(200000, 32));
     res.writeHead(404).end();
   });
   return base;
@@ -154,10 +154,12 @@ test("discovery: beyond the DNS bound and without DNS, the registry's HTTP disco
   const keys = await keySetFromDict(V.keyset);
   const row = { service_id: "cmu-lab-a", organization: "cmu.edu", manifest_sha256: V.valid.sha256, manifest_version: 7, host: "vps.cs.cmu.edu", port: 8443 };
   const base = await manifestServer(V.valid.document, (b) => [
-    { ...row, manifest_url: `${b}/m/cmu-lab-a` },
-    { ...row, service_id: "Bad!", manifest_url: `${b}/m/x` },
-    { ...row, service_id: "redirected", manifest_url: `${b}/m/redirect` },
-    { ...row, service_id: "huge", manifest_url: `${b}/m/huge` },
+    { ...row, manifest_url: `${b}/v1/manifests/cmu-lab-a` },
+    { ...row, service_id: "Bad!", manifest_url: `${b}/v1/manifests/x` },
+    { ...row, service_id: "redirected", manifest_url: `${b}/v1/manifests/redirect` },
+    { ...row, service_id: "huge", manifest_url: `${b}/v1/manifests/huge` },
+    { ...row, service_id: "elsewhere", manifest_url: "https://attacker.example/v1/manifests/cmu-lab-a" },
+    { ...row, service_id: "queried", manifest_url: `${b}/v1/manifests/cmu-lab-a?x=1` },
   ]);
   const deadDns = await serve((_q, _b, res) => res.writeHead(500).end());
   const disc = new Discoverer({
@@ -172,12 +174,14 @@ test("discovery: beyond the DNS bound and without DNS, the registry's HTTP disco
     assert.deepEqual(res.services.map((s) => s.serviceId), ["cmu-lab-a"]);
     assert.equal(res.services[0]!.via, "http");
     const why = Object.fromEntries(res.dropped.map((d) => [d.name, d.reason]));
-    assert.deepEqual(why, { "Bad!": "bad_records", redirected: "fetch_failed", huge: "too_large" });
+    // a manifest only from under the pinned registry's /v1/manifests/: the others dropped unfetched
+    assert.deepEqual(why, { "Bad!": "bad_records", redirected: "fetch_failed", huge: "too_large", elsewhere: "bad_records", queried: "bad_records" });
+    assert.match(res.dropped.find((d) => d.name === "elsewhere")!.message, /not under the pinned registry/);
   }
   // far away: the coverage does not meet the circle
   const far = await disc.discover(40.5, -79.9, 20);
   assert.equal(far.dropped.find((d) => d.name === "cmu-lab-a")?.reason, "out_of_range");
-  // policy applies after verification
+  // policy applies after verification (the default one when none is given)
   const pol = await disc.discover(lat, lon, 20, new Policy({ deniedDomains: ["cmu.edu"] }));
   assert.equal(pol.services.length, 0);
   assert.match(pol.dropped.find((d) => d.name === "cmu-lab-a")!.reason, /^policy: domain/);
@@ -242,9 +246,18 @@ test("file version store: rollback protection survives a restart; a corrupt file
   assert.throws(() => new FileVersionStore(path), /corrupt/);
 });
 
+test("policy: plain http only on loopback unless allowed; loopback names", () => {
+  const p = new Policy();
+  assert.equal(p.check("a", "cmu.edu", "vps.cmu.edu", "https"), null);
+  assert.match(p.check("a", "cmu.edu", "vps.cmu.edu", "http")!, /plain-http/);
+  for (const h of ["127.0.0.1", "127.9.9.9", "localhost", "a.localhost", "[::1]", "::ffff:127.0.0.1"]) assert.ok(isLoopback(h), h);
+  for (const h of ["128.0.0.1", "localhost.evil.org", "::2", "10.0.0.1", "1.2.3.4.5"]) assert.ok(!isLoopback(h), h);
+  assert.equal(new Policy({ httpsOnly: false }).check("a", "cmu.edu", "vps.cmu.edu", "http"), null);
+});
+
 test("configuration: errors name the field", async () => {
   const V = vector("manifest_signatures.json");
-  const good = { registries: [{ apex: "vps.example.org", keys: V.keyset }], resolver: { doh: ["https://dns.example/dns-query"] } };
+  const good = { registries: [{ apex: "vps.example.org", keys: V.keyset, url: "https://registry.example" }], resolver: { doh: ["https://dns.example/dns-query"] } };
   const cfg = await configFromDict(good);
   assert.equal(cfg.registries[0]!.precision, 7);
   assert.equal(cfg.registries[0]!.maxQueryCells, 256);
@@ -255,6 +268,7 @@ test("configuration: errors name the field", async () => {
     [{ registries: [{ apex: "a.b", keys: { keys: [{ ...V.keyset.keys[0], keyid: "0".repeat(64) }] } }] }, /registries\[0\]\.keys/],
     [{ registries: [{ apex: "a.b", keys: V.keyset, precision: 13 }] }, /precision/],
     [{ registries: [{ apex: "a.b", keys: V.keyset, discovery_url: "ftp://x" }] }, /discovery_url/],
+    [{ registries: [{ apex: "a.b", keys: V.keyset }] }, /registries\[0\]\.url: the registry's public base URL/],
     [{ ...good, resolver: { doh: ["dns.example"] } }, /resolver\.doh/],
   ] as const) {
     await assert.rejects(configFromDict(bad), (e: Error) => e instanceof ConfigError && (msg as RegExp).test(e.message));

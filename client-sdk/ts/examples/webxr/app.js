@@ -39,8 +39,10 @@ async function makeSession(cfgJson, nextFrame) {
   const cfg = await of.configFromDict(cfgJson.client);
   const disc = of.createDiscoverer(cfg, { versionStore: (apex) => new of.IndexedDbVersionStore(apex) });
   const endpoints = cfgJson.endpoints ?? {}; // service id -> URL (a local federation's loopback nodes)
+  const p = cfgJson.policy ?? {};
+  const policy = new of.Policy({ httpsOnly: p.https_only ?? true, maxServicesPerCycle: p.max_services_per_cycle ?? 3 });
   const session = new of.Session({
-    discoverer: disc, nextFrame, periodS: cfgJson.period_s ?? 1.0, timeoutS: 2.0,
+    discoverer: disc, nextFrame, policy, periodS: cfgJson.period_s ?? 1.0, timeoutS: 2.0,
     endpointFor: (s) => endpoints[s.serviceId] ?? s.manifest.endpoint.url,
   });
   session.addEventListener("discovered", (e) => {

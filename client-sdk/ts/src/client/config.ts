@@ -3,14 +3,15 @@
  * DoH endpoints (a browser cannot send UDP)::
  *
  *   {"registries": [{"apex": "vps.example.org", "keys": {<key set>}, "precision": 7,
- *                    "max_query_cells": 256, "discovery_url": "https://registry.example.org/v1/discover"}],
+ *                    "max_query_cells": 256, "url": "https://registry.example.org",
+ *                    "discovery_url": "https://registry.example.org/v1/discover"}],
  *    "resolver": {"doh": ["https://dns.example.org/dns-query"], "timeout_s": 2.0}}
  */
 import * as covering from "../protocol/covering.js";
 import * as geocell from "../protocol/geocell.js";
 import { keySetFromDict } from "../protocol/keys.js";
 import { MemoryVersionStore, type VersionStore } from "../protocol/verify.js";
-import { Discoverer, type RegistryPin } from "./discovery.js";
+import { Discoverer, registryBaseUrl, type RegistryPin } from "./discovery.js";
 import { DohClient, type ResolverConfig } from "./doh.js";
 import type { FetchLike } from "./http.js";
 
@@ -48,9 +49,17 @@ export async function configFromDict(raw: unknown): Promise<ClientConfig> {
     const p = x["precision"] ?? covering.DEFAULT_PRECISION, m = x["max_query_cells"] ?? covering.DEFAULT_MAX_QUERY_CELLS;
     if (typeof p !== "number" || !Number.isInteger(p) || p < 1 || p > geocell.MAX_PRECISION) throw new ConfigError(`${where}.precision must be an integer 1..${geocell.MAX_PRECISION}`);
     if (typeof m !== "number" || !Number.isInteger(m) || m < 1) throw new ConfigError(`${where}.max_query_cells must be a positive integer`);
-    const url = x["discovery_url"] ?? null;
-    if (url !== null && (typeof url !== "string" || !/^https?:\/\//.test(url))) throw new ConfigError(`${where}.discovery_url must be an http(s) URL`);
-    pins.push({ apex, keys, precision: p, maxQueryCells: m, discoveryUrl: url as string | null });
+    const urls: Record<string, string | null> = {};
+    for (const name of ["discovery_url", "url"]) {
+      const u = x[name] ?? null;
+      if (u !== null && (typeof u !== "string" || !/^https?:\/\//.test(u))) throw new ConfigError(`${where}.${name} must be an http(s) URL`);
+      urls[name] = u as string | null;
+    }
+    const pin: RegistryPin = { apex, keys, precision: p, maxQueryCells: m, discoveryUrl: urls["discovery_url"]!, url: urls["url"]! };
+    if (registryBaseUrl(pin) === null) {
+      throw new ConfigError(`${where}.url: the registry's public base URL is needed (manifests are fetched only from under it)`);
+    }
+    pins.push(pin);
   }
   const res = (o["resolver"] ?? {}) as Record<string, unknown>;
   if (typeof res !== "object" || Array.isArray(res)) throw new ConfigError("resolver must be an object");

@@ -3,7 +3,9 @@
  * registry the query cells' PTRs over DoH (a concurrency cap bounds the burst), each instance's
  * SRV and TXT, each manifest fetched (65 536-byte cap, no redirects) and verified against the
  * pinned keys, the TXT digest and the rollback store, the coverage checked against the circle,
- * then the app's policy. Beyond the DNS bound (QueryTooLarge) or when DoH is unreachable, the
+ * then the app's policy (the default one when none is given: https only outside loopback). A
+ * manifest is fetched only from under the pinned registry's /v1/manifests/ (a forged TXT url is
+ * dropped unfetched, bad_records). Beyond the DNS bound (QueryTooLarge) or when DoH is unreachable, the
  * registry's HTTP discovery is used, each row checked on its own; if that fails too, the radius
  * is clamped to the bound and the result marked partial. Every service left out is reported with
  * a stable reason.
@@ -20,7 +22,7 @@ import { parseTime } from "../protocol/timefmt.js";
 import { ManifestRejected, ManifestVerifier, MemoryVersionStore, type VersionStore } from "../protocol/verify.js";
 import { DnsUnavailable, DohClient, type DnsAnswer } from "./doh.js";
 import { fetchWithDeadline, HttpError, readLimited, Semaphore, type FetchLike } from "./http.js";
-import type { Policy } from "./policy.js";
+import { Policy } from "./policy.js";
 
 export interface RegistryPin {
   apex: string;
@@ -28,6 +30,32 @@ export interface RegistryPin {
   precision: number;
   maxQueryCells: number;
   discoveryUrl: string | null;
+  /** The registry's public base URL: manifests are fetched only from under <url>/v1/manifests/
+   * (a DNS answer cannot send the device anywhere else); default: the base of discoveryUrl. */
+  url?: string | null;
+}
+
+export function registryBaseUrl(pin: RegistryPin): string | null {
+  if (pin.url) return pin.url.replace(/\/+$/, "");
+  const d = pin.discoveryUrl?.replace(/\/+$/, "");
+  return d && d.endsWith("/v1/discover") ? d.slice(0, -"/v1/discover".length) : null;
+}
+
+const defaultPort = (u: URL): string => u.port || (u.protocol === "https:" ? "443" : u.protocol === "http:" ? "80" : "");
+
+/** Whether a TXT url= lies under the pinned registry's /v1/manifests/ (same origin, no query). */
+export function manifestUrlOk(pin: RegistryPin, manifestUrl: string): boolean {
+  const base = registryBaseUrl(pin);
+  if (base === null) return false;
+  let b: URL, m: URL;
+  try {
+    b = new URL(base);
+    m = new URL(manifestUrl);
+  } catch {
+    return false;
+  }
+  const sameOrigin = b.protocol === m.protocol && b.hostname === m.hostname && defaultPort(b) === defaultPort(m);
+  return sameOrigin && m.pathname.startsWith(b.pathname.replace(/\/+$/, "") + "/v1/manifests/") && !m.search;
 }
 
 export interface DiscoveredService {
@@ -77,7 +105,8 @@ export interface DiscovererOptions {
   clock?: () => Date;
 }
 
-const MAX_DISCOVERY_BYTES = 4 * 1024 * 1024;
+/** The largest HTTP discovery answer read (the registry lists at most 1000 services of ~300 bytes). */
+const MAX_DISCOVERY_BYTES = 1 << 20;
 
 export class Discoverer {
   readonly registries: RegistryPin[];
@@ -114,15 +143,15 @@ export class Discoverer {
     const sent0 = this.dns.sent;
     const res: DiscoveryResult = { services: [], dropped: [], partial: false, methods: {}, namesQueried: 0, dnsSent: 0, elapsedMs: 0, notes: [] };
     for (const pin of this.registries) await this.discoverOne(pin, lat, lon, radiusM, res);
-    if (policy) {
-      const keep: DiscoveredService[] = [];
-      for (const s of res.services) {
-        const why = policy.check(s.serviceId, s.manifest.organization.domain, endpointHost(s.manifest));
-        if (why) res.dropped.push({ name: s.serviceId, registry: s.registry, reason: why, message: why });
-        else keep.push(s);
-      }
-      res.services = keep;
+    const pol = policy ?? new Policy(); // the defaults apply too (httpsOnly)
+    const keep: DiscoveredService[] = [];
+    for (const s of res.services) {
+      const scheme = new URL(s.manifest.endpoint.url).protocol.replace(/:$/, "");
+      const why = pol.check(s.serviceId, s.manifest.organization.domain, endpointHost(s.manifest), scheme);
+      if (why) res.dropped.push({ name: s.serviceId, registry: s.registry, reason: why, message: why });
+      else keep.push(s);
     }
+    res.services = keep;
     res.dnsSent = this.dns.sent - sent0;
     res.elapsedMs = performance.now() - t0;
     return res;
@@ -294,6 +323,10 @@ export class Discoverer {
       if (parseTime(cached[1].expires).getTime() > ver.clock().getTime() - ver.clockSkewS * 1000) manifest = cached[1];
     }
     if (!manifest) {
+      if (!manifestUrlOk(pin, inst.manifestUrl)) {
+        // never fetch from where a DNS answer points, only from the pinned registry
+        return { name: sid, registry: pin.apex, reason: "bad_records", message: `${inst.manifestUrl} is not under the pinned registry's ${registryBaseUrl(pin)}/v1/manifests/` };
+      }
       let doc: Uint8Array;
       try {
         doc = await this.fetchManifest(inst.manifestUrl);

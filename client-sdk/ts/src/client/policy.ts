@@ -1,7 +1,9 @@
 /**
  * The app's policy (as openflame.client.policy): which services a frame may go to, and how many
  * per cycle. TLD and domain rules match the organization's verified domain and the endpoint host
- * (a domain rule matches the name and every name under it); denials win. The privacy budget
+ * (a domain rule matches the name and every name under it); denials win. ``httpsOnly`` (default
+ * on) drops services whose endpoint is plain http://, except on loopback (localhost, 127.0.0.0/8,
+ * ::1), where a local test federation runs. The privacy budget
  * ``maxServicesPerCycle`` (default 3); ``subset``: ``trusted`` (best trust first, then unscored),
  * ``nearest`` (smallest coverage distance first) or ``random``; ``quarantined`` ids never contacted.
  */
@@ -12,6 +14,7 @@ export interface PolicyOptions {
   deniedTlds?: Iterable<string>;
   allowedDomains?: Iterable<string> | null;
   deniedDomains?: Iterable<string>;
+  httpsOnly?: boolean;
   maxServicesPerCycle?: number;
   subset?: Subset;
   quarantined?: Iterable<string>;
@@ -24,17 +27,38 @@ const under = (name: string, domain: string): boolean => {
 };
 const cmp = (a: string, b: string): number => (a < b ? -1 : a > b ? 1 : 0);
 
+/** localhost (and names under it), 127.0.0.0/8, ::1 and its IPv4-mapped forms. */
+export function isLoopback(host: string): boolean {
+  const h = norm(host).replace(/^\[|\]$/g, "");
+  if (h === "localhost" || h.endsWith(".localhost")) return true;
+  const v4 = /^(\d{1,3})\.(\d{1,3})\.(\d{1,3})\.(\d{1,3})$/.exec(h);
+  if (v4) return v4.slice(1).every((x) => Number(x) <= 255) && v4[1] === "127";
+  if (h.includes(":")) {
+    const mapped = /^(?:0{0,4}:){0,5}(?:0{0,4}:)?ffff:(\d{1,3}(?:\.\d{1,3}){3})$/.exec(h) ?? /^::ffff:(\d{1,3}(?:\.\d{1,3}){3})$/.exec(h);
+    if (mapped) return isLoopback(mapped[1]!);
+    const parts = h.split("::");
+    if (parts.length > 2) return false;
+    const head = parts[0] ? parts[0].split(":") : [], tail = parts.length === 2 && parts[1] ? parts[1].split(":") : [];
+    const groups = parts.length === 2 ? [...head, ...Array(8 - head.length - tail.length).fill("0"), ...tail] : head;
+    if (groups.length !== 8 || !groups.every((g) => /^[0-9a-f]{1,4}$/.test(g))) return false;
+    return groups.slice(0, 7).every((g) => parseInt(g, 16) === 0) && parseInt(groups[7]!, 16) === 1;
+  }
+  return false;
+}
+
 export class Policy {
   allowedTlds: Set<string> | null;
   deniedTlds: Set<string>;
   allowedDomains: Set<string> | null;
   deniedDomains: Set<string>;
+  httpsOnly: boolean;
   maxServicesPerCycle: number;
   subset: Subset;
   quarantined: Set<string>;
 
   constructor(o: PolicyOptions = {}) {
     this.maxServicesPerCycle = o.maxServicesPerCycle ?? 3;
+    this.httpsOnly = o.httpsOnly ?? true;
     this.subset = o.subset ?? "trusted";
     if (!(this.maxServicesPerCycle >= 1)) throw new RangeError("max_services_per_cycle must be >= 1");
     if (!["trusted", "nearest", "random"].includes(this.subset)) throw new RangeError(`subset must be trusted, nearest or random, got '${this.subset}'`);
@@ -46,8 +70,9 @@ export class Policy {
   }
 
   /** null when the service may be used, else the reason it may not. */
-  check(serviceId: string, domain: string, host: string): string | null {
+  check(serviceId: string, domain: string, host: string, scheme = "https"): string | null {
     if (this.quarantined.has(serviceId)) return "policy: quarantined";
+    if (this.httpsOnly && scheme !== "https" && !isLoopback(host)) return "policy: plain-http endpoint (set https_only=False to allow)";
     for (const name of new Set([norm(domain), norm(host)])) {
       const tld = name.split(".").pop()!;
       if (this.deniedTlds.has(tld)) return `policy: TLD .${tld} is denied`;

@@ -72,10 +72,18 @@ def federation_config(fed) -> dict:
         endpoints[sid] = url.replace(f"//{host}", f"//{addr}", 1)
     return {
         "client": {
-            "registries": [{"apex": APEX, "keys": fed.keyset, "discovery_url": f"{fed.registry_url}/v1/discover"}],
+            "registries": [
+                {
+                    "apex": APEX,
+                    "keys": fed.keyset,
+                    "url": fed.registry_url,
+                    "discovery_url": f"{fed.registry_url}/v1/discover",
+                }
+            ],
             "resolver": {"doh": [fed.doh_url]},
         },
         "endpoints": endpoints,
+        "policy": {"https_only": False},  # the demo's nodes speak plain http (on loopback addresses)
     }
 
 
