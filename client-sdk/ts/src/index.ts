@@ -1,5 +1,5 @@
 /**
- * OpenFLAME client SDK for browsers (and Node: import "@openflame/client", whose Node entry adds
+ * OpenFLAME client SDK for browsers (and Node: import "@openflame/sdk", whose Node entry adds
  * the file-backed version store). See client-sdk/ts/README.md and docs/app-guide.md.
  */
 export * from "./protocol/index.js";

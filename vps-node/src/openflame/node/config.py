@@ -163,6 +163,30 @@ class NodeSettings(BaseModel):
     )
     pnp_threads: int = Field(default=1, ge=1)
     workers_threads: int = Field(default=8, ge=1, description="requests processed at once")
+    # The hot path (issue 20; docs/node-guide.md "Hot path"). Each request runs on one core, so
+    # concurrent requests use the others; the values of before are BASELINE_HOT_PATH.
+    query_max_keypoints: int | None = Field(
+        default=2048, ge=64, description="local features kept per query, best first (None: the configuration's)"
+    )
+    query_options: dict[str, dict[str, Any]] = Field(
+        default_factory=lambda: {
+            "sift": {"first_octave": 0, "upsample_below": 800, "processes": min(4, os.cpu_count() or 1)}
+        },
+        description="per extractor, options merged over the map configuration's query options",
+    )
+    query_retry: bool = Field(
+        default=True,
+        description="a query the fast extraction leaves without a pose or under 2 x min_inliers inliers is "
+        "extracted again with the map configuration's own query options",
+    )
+    point_matching: list[str] = Field(
+        default_factory=lambda: ["xfeat"],
+        description="extractors whose queries are matched against one mean descriptor per 3D point of the "
+        "retrieved images, not against each retrieved image's descriptors",
+    )
+    library_threads: int = Field(
+        default=1, ge=0, description="threads of numpy's BLAS and OpenCV, process-wide (0: theirs, one per core)"
+    )
     access: AccessSettings = AccessSettings()
     privacy: PrivacySettings = PrivacySettings()
     registration: RegistrationSettings = RegistrationSettings()
@@ -187,6 +211,16 @@ class NodeSettings(BaseModel):
         if self.cors_origins is not None:
             return self.cors_origins
         return ["*"] if self.access.mode == "public" else []
+
+
+#: The hot-path settings of before issue 20 (bench/node_bench.py runs them beside the defaults).
+BASELINE_HOT_PATH: dict[str, Any] = {
+    "query_max_keypoints": None,
+    "query_options": {},
+    "point_matching": [],
+    "query_retry": False,
+    "library_threads": 0,
+}
 
 
 def load_settings(path: Path | None = None, overrides: dict[str, Any] | None = None) -> NodeSettings:

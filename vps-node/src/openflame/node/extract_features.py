@@ -17,13 +17,26 @@ import numpy as np
 from tqdm import tqdm
 
 from .confidence import encode_thumb
-from .extractors import Features, load_extractor
+from .extractors import KEYPOINT_OPTION, Features, extractor_class, load_extractor
 from .files import atomic_save_npz, atomic_write_text, feature_path
 from .images import read_image, resize_max, to_gray
 from .masking import Detections, load_masker, points_in_boxes
 from .retrieval import load_retrieval
 
 log = logging.getLogger(__name__)
+
+
+def _extractor_conf(
+    name: str, base: dict[str, Any], max_keypoints: int | None, options: dict[str, dict[str, Any]] | None
+) -> dict[str, Any]:
+    """``base`` with the server's own query options for extractor ``name`` (NodeSettings.query_options)
+    merged over it, then its keypoint cap (NodeSettings.query_max_keypoints, never above ``base``'s)."""
+    econf = {**base, **(options or {}).get(name, {})}
+    key = KEYPOINT_OPTION.get(name)
+    if max_keypoints is not None and key is not None:
+        have = econf.get(key, extractor_class(name).default_conf[key])
+        econf[key] = min(int(have), int(max_keypoints))
+    return econf
 
 
 class QueryFeaturizer:
@@ -33,17 +46,41 @@ class QueryFeaturizer:
     dropped here, so map building and localization mask alike.
     """
 
-    def __init__(self, conf: dict[str, Any], *, query: bool = False) -> None:
+    def __init__(
+        self,
+        conf: dict[str, Any],
+        *,
+        query: bool = False,
+        max_keypoints: int | None = None,
+        options: dict[str, dict[str, Any]] | None = None,
+    ) -> None:
         self.conf = conf
         fc, rc = conf["features"], conf["retrieval"]
         # A configuration may extract queries more cheaply than map images (``query_conf``
         # overrides ``conf`` and ``query_resize_max`` overrides ``resize_max`` for queries):
         # map keypoints want accuracy, queries want speed.
-        econf = {**(fc.get("conf") or {}), **(fc.get("query_conf") or {})} if query else fc.get("conf")
+        base = {**(fc.get("conf") or {}), **(fc.get("query_conf") or {})} if query else dict(fc.get("conf") or {})
+        econf = _extractor_conf(fc["name"], base, max_keypoints, options)
+        self._query = query
+        self._econf = econf
         self.extractor = load_extractor(fc["name"], econf)
         self.retrieval = load_retrieval(rc["name"], rc.get("conf"))
         self.masker = load_masker(conf.get("masking"))
         self.resize_max = fc.get("query_resize_max", fc.get("resize_max")) if query else fc.get("resize_max")
+
+    def variant(self, max_keypoints: int | None = None, options: dict[str, dict[str, Any]] | None = None):
+        """This featurizer with another extractor configuration (the same retrieval and masking
+        models, not loaded again); itself when the extractor's options would be the same."""
+        other = QueryFeaturizer.__new__(QueryFeaturizer)
+        other.__dict__.update(self.__dict__)
+        fc = self.conf["features"]
+        base = {**(fc.get("conf") or {}), **(fc.get("query_conf") or {})} if self._query else dict(fc.get("conf") or {})
+        econf = _extractor_conf(fc["name"], base, max_keypoints, options)
+        if econf == self._econf:
+            return self
+        other._econf = econf
+        other.extractor = load_extractor(fc["name"], econf)
+        return other
 
     def local_masked(self, rgb: np.ndarray) -> tuple[Features, np.ndarray, Detections | None]:
         """Kept features, the dropped keypoints [m, 2] and the detections (None without masking)."""

@@ -23,8 +23,10 @@ from .bundle import MapBundle
 from .confidence import RenderCompare, count_inliers, inlier_features, load_calibration
 from .config import NodeSettings
 from .extract_features import QueryFeaturizer
+from .extractors import l2_normalise
 from .gate import PlaceGate
 from .matching import match_mutual_nn
+from .threads import use_library_threads
 
 #: The uncalibrated heuristic (maps without confidence.json).
 CONFIDENCE_METHOD = "inlier-logistic"
@@ -54,6 +56,14 @@ def camera_from_request(req: LocalizationRequest, width: int, height: int) -> py
     return cam
 
 
+def mean_point_descriptors(bundle: MapBundle, rows: list[np.ndarray]) -> np.ndarray:
+    """One descriptor per 3D point [n_points, d]: the L2-normalised mean of its observations' descriptors."""
+    acc = np.zeros((len(bundle.xyz), bundle.images[0].descriptors.shape[1]), np.float64)
+    for m, r in zip(bundle.images, rows, strict=True):
+        np.add.at(acc, r, m.descriptors)
+    return l2_normalise(acc)
+
+
 @dataclass
 class Estimate:
     """What one PnP run produced: the pose (cam_from_world), its support, and the matches behind it."""
@@ -71,8 +81,24 @@ class Localizer:
     def __init__(self, bundle: MapBundle, settings: NodeSettings, featurizer: QueryFeaturizer | None = None) -> None:
         self.bundle = bundle
         self.settings = settings
-        self.featurizer = featurizer or QueryFeaturizer(bundle.meta.conf, query=True)
+        self.featurizer = featurizer or QueryFeaturizer(
+            bundle.meta.conf, query=True, max_keypoints=settings.query_max_keypoints, options=settings.query_options
+        )
         self.match_conf = self.featurizer.extractor.match_conf
+        # The configuration's own query extraction, for queries the fast one leaves weak (see estimate).
+        self.retry_featurizer: QueryFeaturizer | None = None
+        if settings.query_retry:
+            name = self.featurizer.conf["features"]["name"]
+            # How the extraction runs (worker processes, threads) carries over; what it extracts does not.
+            run = {k: v for k, v in settings.query_options.get(name, {}).items() if k in ("processes", "num_threads")}
+            full = self.featurizer.variant(options={name: run})
+            self.retry_featurizer = None if full is self.featurizer else full
+        # Per map image, the rows of its points in ``bundle.xyz`` (looked up once, not per request).
+        self._rows = [bundle.rows(m.point3D_ids) for m in bundle.images]
+        self.point_descriptors: np.ndarray | None = None
+        if self.featurizer.extractor.name in settings.point_matching and bundle.images:
+            self.point_descriptors = mean_point_descriptors(bundle, self._rows)
+        use_library_threads(settings.library_threads)
         retrieval = self.featurizer.retrieval
         has_gate = bundle.globals is not None and retrieval is not None
         self.gate = PlaceGate.load(bundle.path, bundle.globals) if has_gate else None
@@ -128,6 +154,7 @@ class Localizer:
         self, rgb: np.ndarray, req: LocalizationRequest, timings: dict[str, float] | None = None
     ) -> LocalizationResponse:
         s, b = self.settings, self.bundle
+        use_library_threads(s.library_threads)  # a no-op unless another Localizer in this process changed it
         timings = dict(timings or {})
         t_all = time.perf_counter()
         h, w = rgb.shape[:2]
@@ -180,24 +207,57 @@ class Localizer:
     def estimate(
         self, rgb: np.ndarray, camera: pycolmap.Camera, candidates: list[int], timings: dict[str, float]
     ) -> tuple[Estimate | None, str, int, int]:
-        """(estimate or None, why not, inliers, matches): masked features, 2D-3D matches, PnP."""
+        """(estimate or None, why not, inliers, matches): masked features, 2D-3D matches, PnP.
+
+        A query extracted the fast way (the server's ``query_options`` and keypoint cap) that gives
+        no pose or fewer than 2 x ``min_inliers`` inliers (where the inlier heuristic's confidence
+        falls below 0.5) is extracted again with the map configuration's own query options, and
+        the pose with more inliers is kept (``query_retry``); the timings then add both attempts.
+        """
+        first = self._estimate_with(self.featurizer, rgb, camera, candidates, timings)
+        if self.retry_featurizer is None or (first[0] is not None and first[2] >= 2 * self.settings.min_inliers):
+            return first
+        again: dict[str, float] = {}
+        second = self._estimate_with(self.retry_featurizer, rgb, camera, candidates, again)
+        for k, v in again.items():
+            timings[k] = timings.get(k, 0.0) + v
+        if second[0] is not None and (first[0] is None or second[2] > first[2]):
+            return second
+        return first
+
+    def _estimate_with(
+        self,
+        featurizer: QueryFeaturizer,
+        rgb: np.ndarray,
+        camera: pycolmap.Camera,
+        candidates: list[int],
+        timings: dict[str, float],
+    ) -> tuple[Estimate | None, str, int, int]:
         s, b = self.settings, self.bundle
         t = time.perf_counter()
-        f = self.featurizer.local(rgb)
+        f = featurizer.local(rgb)
         timings["features"] = (time.perf_counter() - t) * 1e3
 
         t = time.perf_counter()
-        q_idx, p_rows = [], []
-        for ci in candidates:
-            m = b.images[ci]
-            mm = match_mutual_nn(f.descriptors, m.descriptors, **self.match_conf)
-            if len(mm):
-                q_idx.append(mm[:, 0].astype(np.int64))
-                p_rows.append(b.rows(m.point3D_ids[mm[:, 1]]))
-        if q_idx:
-            pairs = np.unique(np.stack([np.concatenate(q_idx), np.concatenate(p_rows)], axis=1), axis=0)
+        if self.point_descriptors is not None:
+            # Against the 3D points the retrieved images see, one mean descriptor each: one similarity
+            # matrix of (query keypoints x points) instead of one per image over each image's observations.
+            rows = np.unique(np.concatenate([self._rows[ci] for ci in candidates]))
+            mm = match_mutual_nn(f.descriptors, self.point_descriptors[rows], **self.match_conf)
+            pairs = np.stack([mm[:, 0].astype(np.int64), rows[mm[:, 1]]], axis=1)
         else:
-            pairs = np.zeros((0, 2), np.int64)
+            keys = []
+            n_points = max(len(b.xyz), 1)
+            for ci in candidates:
+                mm = match_mutual_nn(f.descriptors, b.images[ci].descriptors, **self.match_conf)
+                if len(mm):
+                    # One int64 key per (query keypoint, 3D point): np.unique on it sorts like the pairs would.
+                    keys.append(mm[:, 0].astype(np.int64) * n_points + self._rows[ci][mm[:, 1]])
+            if keys:
+                k = np.unique(np.concatenate(keys))
+                pairs = np.stack([k // n_points, k % n_points], axis=1)
+            else:
+                pairs = np.zeros((0, 2), np.int64)
         timings["matching"] = (time.perf_counter() - t) * 1e3
         num_matches = len(pairs)
         if num_matches < s.min_inliers:
