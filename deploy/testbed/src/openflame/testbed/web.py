@@ -8,6 +8,7 @@ from __future__ import annotations
 import functools
 import json
 import shutil
+import signal
 import subprocess
 import tempfile
 from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
@@ -99,6 +100,10 @@ def web(
         typer.echo("openflame web: give --config FILE or --federation (not both)", err=True)
         raise typer.Exit(2)
     fed = None
+
+    def _stop(*_: object) -> None:  # SIGTERM stops like Ctrl-C: the federation's processes go too
+        raise KeyboardInterrupt
+
     try:
         if federation:
             from openflame.testbed import building as bld
@@ -125,6 +130,8 @@ def web(
                 f"  DoH {fed.doh_url} has a self-signed certificate: start Chromium with "
                 f"--ignore-certificate-errors-spki-list={spki_sha256_b64(fed.doh_cert)}"
             )
+        # Installed here, after the imports: pycolmap's logging installs a SIGTERM handler of its own.
+        signal.signal(signal.SIGTERM, _stop)
         try:
             httpd.serve_forever()
         except KeyboardInterrupt:
@@ -132,6 +139,8 @@ def web(
         finally:
             httpd.server_close()
             shutil.rmtree(root, ignore_errors=True)
+    except KeyboardInterrupt:
+        pass
     finally:
         if fed is not None:
             fed.stop()
