@@ -64,7 +64,7 @@ class Policy:
             return "policy: quarantined"
         if self.https_only and scheme != "https" and not _loopback(host):
             return "policy: plain-http endpoint (set https_only=False to allow)"
-        for name in {_norm(domain), _norm(host)}:
+        for name in dict.fromkeys((_norm(domain), _norm(host))):  # domain first: a stable message
             tld = name.rsplit(".", 1)[-1]
             if tld in self.denied_tlds:
                 return f"policy: TLD .{tld} is denied"
