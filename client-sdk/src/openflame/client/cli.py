@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -35,9 +36,13 @@ def discover(
     allow_http: bool = typer.Option(False, help="keep services with plain-http endpoints (a local test federation)"),
     deny_domain: list[str] = typer.Option([], help="never these domains (repeatable)"),
     state_dir: Path = typer.Option(None, help="where accepted manifest versions are kept"),
+    resolve: list[str] = typer.Option(
+        [], help="HOST:PORT:ADDRESS, as curl's: reach HOST:PORT at a loopback ADDRESS (local testing; repeatable)"
+    ),
 ) -> None:
     """Discover and verify the services around a fix; prints JSON (services, and dropped ones with reasons)."""
     from .discovery import Discoverer
+    from .resolve import parse_resolve
 
     try:
         if config is not None:
@@ -57,6 +62,8 @@ def discover(
             _fail("give --config, or --apex with --keys")
             return
         policy = Policy(allowed_tlds=set(allow_tld) or None, denied_domains=set(deny_domain), https_only=not allow_http)
+        if resolve:
+            cfg = dataclasses.replace(cfg, resolve={**cfg.resolve, **parse_resolve(resolve)})
     except (ConfigError, OSError, ValueError) as e:
         _fail(str(e))
         return

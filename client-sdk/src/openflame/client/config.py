@@ -24,6 +24,8 @@ from openflame.protocol import covering, geocell
 from openflame.protocol.files import write_atomic
 from openflame.protocol.keys import KeyFormatError, KeySet
 
+from .resolve import ResolveError, parse_resolve
+
 
 class ConfigError(ValueError):
     """The client configuration is invalid; the message names the field."""
@@ -72,6 +74,8 @@ class ClientConfig:
     registries: tuple[RegistryPin, ...]
     resolver: ResolverConfig = field(default_factory=ResolverConfig)
     state_dir: Path = Path(os.environ.get("XDG_STATE_HOME", "~/.local/state")).expanduser() / "openflame"
+    #: development only: (host, port) -> loopback address, as curl's --resolve (client.resolve)
+    resolve: dict[tuple[str, int], str] = field(default_factory=dict)
 
 
 def load_config(path: str | Path) -> ClientConfig:
@@ -130,7 +134,14 @@ def config_from_dict(raw: Any, base: Path | None = None) -> ClientConfig:
     state_dir = Path(state).expanduser() if state else ClientConfig.__dataclass_fields__["state_dir"].default
     if base is not None and not state_dir.is_absolute():
         state_dir = base / state_dir
-    return ClientConfig(tuple(pins), resolver, state_dir)
+    entries = raw.get("resolve", []) or []
+    if not isinstance(entries, list) or not all(isinstance(x, str) for x in entries):
+        raise ConfigError("resolve must be a list of 'host:port:address' strings")
+    try:
+        overrides = parse_resolve(entries)
+    except ResolveError as e:
+        raise ConfigError(str(e)) from None
+    return ClientConfig(tuple(pins), resolver, state_dir, overrides)
 
 
 class FileVersionStore:

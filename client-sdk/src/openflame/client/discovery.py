@@ -47,6 +47,7 @@ from openflame.protocol.timefmt import parse_time
 
 from .config import ClientConfig, FileVersionStore, RegistryPin, ResolverConfig
 from .policy import Policy
+from .resolve import async_client, is_overridden
 
 #: The largest HTTP discovery answer read (the registry lists at most 1000 services of ~300 bytes).
 MAX_DISCOVERY_BYTES = 1 << 20
@@ -241,7 +242,7 @@ class Discoverer:
     @property
     def http(self) -> httpx.AsyncClient:
         if self._http is None:
-            self._http = httpx.AsyncClient(timeout=self.http_timeout_s, follow_redirects=False)
+            self._http = async_client(self.config.resolve, timeout=self.http_timeout_s, follow_redirects=False)
         return self._http
 
     def verifier(self, pin: RegistryPin) -> ManifestVerifier:
@@ -261,7 +262,7 @@ class Discoverer:
         for s in res.services:
             why = policy.check(
                 s.service_id, s.manifest.organization.domain, s.manifest.endpoint.host,
-                urlsplit(s.manifest.endpoint.url).scheme,
+                urlsplit(s.manifest.endpoint.url).scheme, is_overridden(s.manifest.endpoint.url, self.config.resolve),
             )  # fmt: skip
             if why:
                 res.dropped.append(Dropped(s.service_id, s.registry, why, why))

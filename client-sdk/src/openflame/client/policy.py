@@ -58,11 +58,14 @@ class Policy:
         self.allowed_tlds = None if self.allowed_tlds is None else {_norm(t) for t in self.allowed_tlds}
         self.denied_tlds = {_norm(t) for t in self.denied_tlds}
 
-    def check(self, service_id: str, domain: str, host: str, scheme: str = "https") -> str | None:
-        """None when the service may be used, else the reason it may not."""
+    def check(
+        self, service_id: str, domain: str, host: str, scheme: str = "https", on_loopback: bool = False
+    ) -> str | None:
+        """None when the service may be used, else the reason it may not. ``on_loopback``: the
+        endpoint is reached on a loopback address by a development override (client.resolve)."""
         if service_id in self.quarantined:
             return "policy: quarantined"
-        if self.https_only and scheme != "https" and not _loopback(host):
+        if self.https_only and scheme != "https" and not (on_loopback or _loopback(host)):
             return "policy: plain-http endpoint (set https_only=False to allow)"
         for name in dict.fromkeys((_norm(domain), _norm(host))):  # domain first: a stable message
             tld = name.rsplit(".", 1)[-1]
