@@ -49,3 +49,14 @@ def test_response_status_rules():
     with pytest.raises(ValidationError):
         LocalizationResponse.model_validate({"status": "ok", "pose": POSE, "confidence": {"value": 1.5, "method": "x"}})
     assert LocalizationResponse(status="unauthorized", message="token expired").pose is None
+
+
+def test_uncertain_carries_a_pose_and_no_intrinsics_is_a_request():
+    u = LocalizationResponse.model_validate(
+        {"status": "uncertain", "pose": POSE, "confidence": {"value": 0.18, "method": "inlier-logistic"}}
+    )
+    assert u.pose is not None and u.status == "uncertain"
+    with pytest.raises(ValidationError, match="'uncertain' answer carries a pose"):
+        LocalizationResponse.model_validate({"status": "uncertain", "message": "x"})
+    # A photo without EXIF: no intrinsics; the node estimates the focal length.
+    assert LocalizationRequest.model_validate({}).intrinsics is None

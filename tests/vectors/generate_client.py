@@ -570,6 +570,10 @@ def localization_answers() -> list[dict]:
             },
         },
         "failed": {"status": "failed", "message": "no pose"},
+        # A pose the node does not stand behind: parsed, carried, never used as an ok answer.
+        "uncertain": {**ok, "status": "uncertain", "confidence": {"value": 0.18, "method": "inlier-logistic"},
+                      "message": "confidence 0.18 (inlier-logistic) is below this node's floor of 0.50"},
+        "uncertain_without_pose": {"status": "uncertain", "message": "x"},
         "ok_without_pose": {k: v for k, v in ok.items() if k != "pose"},
         "failed_with_pose": {"status": "failed", "pose": pose_w},
         "unknown_field": {**ok, "vio_prior": {}},

@@ -25,7 +25,7 @@ from openflame.protocol.pose import CameraAxes
 @dataclass(frozen=True)
 class Frame:
     image: bytes
-    intrinsics: Intrinsics
+    intrinsics: Intrinsics | None  # None: a photo without EXIF (the node estimates the focal length)
     vio_pose: np.ndarray  # 4x4 camera-to-VIO, OpenCV camera axes
     timestamp: float
     content_type: str = "image/jpeg"

@@ -24,7 +24,10 @@ CAMERA_MODELS: dict[str, tuple[str, ...]] = {
     "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
 }
 
-Status = Literal["ok", "out_of_coverage", "failed", "unauthorized"]
+Status = Literal["ok", "uncertain", "out_of_coverage", "failed", "unauthorized"]
+#: The statuses that carry a pose: ``ok`` (the node stands behind it) and ``uncertain`` (a pose
+#: whose confidence is below the node's calibrated floor: shown for what it is, never used as ok).
+POSED: frozenset[str] = frozenset({"ok", "uncertain"})
 
 
 class _Wire(BaseModel):
@@ -57,7 +60,11 @@ class GpsFix(_Wire):
 
 
 class LocalizationRequest(_Wire):
-    intrinsics: Intrinsics
+    intrinsics: Intrinsics | None = Field(
+        default=None,
+        description="the camera, in pixels of the uploaded image; absent (a photo without EXIF or "
+        "calibration): the node assumes a centred principal point and estimates the focal length",
+    )
     gps: GpsFix | None = Field(
         default=None,
         description="optional fix; a node that knows its coverage answers out_of_coverage at once when the fix's "
@@ -92,8 +99,8 @@ class LocalizationResponse(_Wire):
 
     @model_validator(mode="after")
     def _ok_has_pose(self) -> LocalizationResponse:
-        if self.status == "ok" and (self.pose is None or self.confidence is None):
-            raise ValueError("an 'ok' answer carries a pose and a confidence")
-        if self.status != "ok" and self.pose is not None:
+        if self.status in POSED and (self.pose is None or self.confidence is None):
+            raise ValueError(f"an {self.status!r} answer carries a pose and a confidence")
+        if self.status not in POSED and self.pose is not None:
             raise ValueError(f"a {self.status!r} answer carries no pose")
         return self

@@ -13,7 +13,8 @@ import { readLimited, Semaphore, type FetchLike } from "./http.js";
 
 export interface Frame {
   image: Uint8Array | Blob;
-  intrinsics: Intrinsics;
+  /** Absent: a photo without EXIF; the node estimates the focal length. */
+  intrinsics?: Intrinsics;
   /** 4x4 row-major camera-to-VIO pose, OpenCV camera axes (see ``openglToOpencv``). */
   vioPose: number[];
   timestamp: number;
@@ -38,7 +39,8 @@ export interface Reply {
 const MAX_ANSWER_BYTES = 1024 * 1024;
 
 export function buildRequest(frame: Frame, requestId: string, cameraAxes: CameraAxes = "opencv", shareGps = false): LocalizationRequest {
-  const req: LocalizationRequest = { intrinsics: frame.intrinsics, timestamp: frame.timestamp, request_id: requestId, camera_axes: cameraAxes };
+  const req: LocalizationRequest = { timestamp: frame.timestamp, request_id: requestId, camera_axes: cameraAxes };
+  if (frame.intrinsics !== undefined) req.intrinsics = frame.intrinsics;
   if (shareGps && frame.gps) req.gps = frame.gps;
   return req;
 }

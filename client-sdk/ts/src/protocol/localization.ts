@@ -29,14 +29,18 @@ export interface GpsFix {
 }
 
 export interface LocalizationRequest {
-  intrinsics: Intrinsics;
+  /** Absent: the node assumes a centred principal point and estimates the focal length. */
+  intrinsics?: Intrinsics;
   gps?: GpsFix;
   timestamp?: number;
   request_id?: string;
   camera_axes: CameraAxes;
 }
 
-export type Status = "ok" | "out_of_coverage" | "failed" | "unauthorized";
+export type Status = "ok" | "uncertain" | "out_of_coverage" | "failed" | "unauthorized";
+
+/** The statuses that carry a pose: ok, and uncertain (below the node's confidence floor: never used as ok). */
+export const POSED: ReadonlySet<Status> = new Set<Status>(["ok", "uncertain"]);
 
 export interface LocalizationResponse {
   status: Status;
@@ -70,7 +74,7 @@ export function parseLocalizationResponse(v: unknown): LocalizationResponse {
   const o = obj(v, "", fields);
   const s = (x: unknown, l: string) => str(x, l);
   const r: LocalizationResponse = {
-    status: lit(req(o, "status", ""), "status", ["ok", "out_of_coverage", "failed", "unauthorized"] as const),
+    status: lit(req(o, "status", ""), "status", ["ok", "uncertain", "out_of_coverage", "failed", "unauthorized"] as const),
     service_id: opt(o, "service_id", "", s),
     request_id: opt(o, "request_id", "", s),
     timestamp: opt(o, "timestamp", "", (x, l) => num(x, l)),
@@ -93,8 +97,8 @@ export function parseLocalizationResponse(v: unknown): LocalizationResponse {
     geopose: opt(o, "geopose", "", parseGeoPose),
     message: opt(o, "message", "", s),
   };
-  if (r.status === "ok" && (!r.pose || !r.confidence)) fail("", "Value error, an 'ok' answer carries a pose and a confidence");
-  if (r.status !== "ok" && r.pose) fail("", `Value error, a '${r.status}' answer carries no pose`);
+  if (POSED.has(r.status) && (!r.pose || !r.confidence)) fail("", `Value error, an '${r.status}' answer carries a pose and a confidence`);
+  if (!POSED.has(r.status) && r.pose) fail("", `Value error, a '${r.status}' answer carries no pose`);
   return r;
 }
 
