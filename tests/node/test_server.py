@@ -273,3 +273,22 @@ def test_the_pixel_cap_counts_bit_depth_and_channels(sacre_map):
     assert rgba.status_code == 413
     _, plain = send(np.full((h, w, 3), 200, np.uint8))  # the same size at 8 bits is decoded
     assert plain.status_code == 200 and plain.json()["status"] in ("out_of_coverage", "failed")
+
+
+def test_no_intrinsics_and_a_confidence_floor(sacre_map):
+    """A photo without EXIF is sent without intrinsics and localizes (the node estimates the focal
+    length); below the node's confidence floor the same pose comes back 'uncertain', not 'ok'."""
+    from fastapi.testclient import TestClient
+
+    data = need(QUERY).read_bytes()
+
+    def send(settings: NodeSettings) -> LocalizationResponse:
+        files = {"image": ("q.jpg", data, "image/jpeg"), "request": (None, json.dumps({"request_id": "r"}))}
+        r = TestClient(create_app(settings)).post("/v1/localize", files=files)
+        return LocalizationResponse.model_validate(r.json())
+
+    ok = send(NodeSettings(map=sacre_map))
+    assert ok.status == "ok" and 0.5 <= ok.confidence.value < 1.0, ok
+    floor = NodeSettings(map=sacre_map, min_confidence=float(np.nextafter(ok.confidence.value, 2.0)))
+    unsure = send(floor)
+    assert unsure.status == "uncertain" and unsure.pose == ok.pose and "below this node's floor" in unsure.message

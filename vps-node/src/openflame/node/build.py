@@ -19,10 +19,36 @@ from . import extract_features, gate, match_features, reconstruction
 from .bundle import MapMetadata, write_bundle
 from .config import get_conf
 from .georegister import geo_register
-from .images import list_images
+from .images import exif_focal_px, list_images, read_size
 from .kapture import read_colmap_model, read_kapture
 
 log = logging.getLogger(__name__)
+def _exif_cameras(
+    image_dir: Path, names: list[str], cameras: dict[str, pycolmap.Camera] | None
+) -> tuple[dict[str, pycolmap.Camera] | None, str | None]:
+    """Cameras for the photos without a given one: the EXIF focal length where the photo has it;
+    the others start from COLMAP's guess (1.2 x the long side). Bundle adjustment refines every
+    focal length either way. Returns the cameras and a note for the build's output."""
+    given = dict(cameras or {})
+    todo = [n for n in names if n not in given]
+    if not todo:
+        return cameras, None
+    from_exif = 0
+    for n in todo:
+        f = exif_focal_px(image_dir / n)
+        if f is None:
+            continue
+        w, h = read_size(image_dir / n)
+        given[n] = pycolmap.Camera(model="SIMPLE_RADIAL", width=w, height=h, params=[f, w / 2, h / 2, 0.0])
+        from_exif += 1
+    guessed = len(todo) - from_exif
+    note = f"focal length: {from_exif} of {len(todo)} photos from EXIF"
+    if guessed:
+        note += f", {guessed} without EXIF started at 1.2 x the long side"
+    note += "; all estimated by bundle adjustment"
+    return given or None, note
+
+
 def _features_and_matches(
     image_dir: Path, names: list[str], work_dir: Path, conf: dict, num_pairs: int
 ) -> tuple[Path, Path, list[tuple[str, str]]]:
@@ -78,6 +104,7 @@ def build(
         missing = [n for n in names if n not in poses]
         if missing:
             raise ValueError(f"images without a pose: {', '.join(missing[:5])}")
+    cameras, focal_note = _exif_cameras(image_dir, names, cameras)
     work_dir = Path(work_dir or Path(out).with_name(Path(out).name + ".work"))
     reconstruction.log_colmap_to(log_dir or work_dir / "logs")
     sfm_dir = Path(sfm_dir or work_dir / "sfm")
@@ -99,6 +126,8 @@ def build(
         rec = reconstruction.incremental_sfm(db, image_dir, sfm_dir / "models", seed)
         metric = False
     notes = [f"{rec.num_reg_images()} of {len(names)} images registered, {rec.num_points3D()} points"]
+    if focal_note:
+        notes.append(focal_note)
     anchor = None
     if gnss:
         anchor, metric, note = geo_register(rec, gnss, metric)

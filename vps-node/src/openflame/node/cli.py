@@ -29,7 +29,14 @@ def build_cmd(
     ),
     mask_model: str | None = typer.Option(None, help="detector ONNX file (default: the plugin's)"),
     mask_min_score: float = typer.Option(0.3, help="detections below this score are ignored"),
+    as_json: bool = typer.Option(False, "--json", help="print the bundle's metadata.json instead of a summary"),
 ) -> None:
+    """Build a map bundle from photos (incremental SfM), a posed capture or a COLMAP model.
+
+    Photos without an EXIF focal length start from 1.2 x the long side, and bundle adjustment
+    estimates every focal length; the summary says how many. COLMAP's own log goes to
+    OUT.work/logs, not the terminal.
+    """
     from .build import build, build_from_colmap, build_from_kapture
 
     kw = {"frame_id": frame_id, "work_dir": work_dir, "seed": seed}
@@ -52,7 +59,15 @@ def build_cmd(
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         typer.echo(f"openflame node build: {e}", err=True)
         raise typer.Exit(2) from None
-    typer.echo((path / "metadata.json").read_text(encoding="utf-8"))
+    text = (path / "metadata.json").read_text(encoding="utf-8")
+    if as_json:
+        typer.echo(text)
+        return
+    meta = json.loads(text)
+    what = f"{meta.get('conf_name')}, {meta.get('num_images')} images"
+    typer.echo(f"map {meta.get('frame_id')} written to {path} ({what})")
+    for note in meta.get("notes", []):
+        typer.echo(f"  {note}")
 
 
 @node_app.command("calibrate")
@@ -78,10 +93,17 @@ def calibrate_cmd(
 def serve_cmd(
     map_: Path | None = typer.Option(None, "--map", help="map bundle directory"),
     config: Path | None = typer.Option(None, help="settings file (.toml or .json); env OPENFLAME_NODE_* also apply"),
-    host: str | None = typer.Option(None),
-    port: int | None = typer.Option(None),
+    host: str | None = typer.Option(None, help="address to listen on (default 127.0.0.1)"),
+    port: int | None = typer.Option(None, help="port to listen on (default 8080)"),
 ) -> None:
+    """Serve a map: POST /v1/localize, /health, /metrics, OpenAPI at /docs.
+
+    With registration configured the node registers with its registry, renews its lease and
+    deregisters on SIGTERM. Every setting: docs/node-guide.md#settings.
+    """
     import uvicorn
+
+    from openflame.cli.main import server_log_level
 
     from .config import load_settings
     from .server import create_app
@@ -89,10 +111,13 @@ def serve_cmd(
     try:
         settings = load_settings(config, {"map": map_, "host": host, "port": port})
         app = create_app(settings)
-    except (ValueError, FileNotFoundError) as e:
+    except (ValueError, OSError) as e:
         typer.echo(f"openflame node serve: {e}", err=True)
         raise typer.Exit(2) from None
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
+    m = app.state.localizer.bundle.meta
+    where = f"http://{settings.host}:{settings.port}"
+    typer.echo(f"openflame node serve: map {m.frame_id} ({m.num_images} images) on {where}", err=True)
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=server_log_level())
 
 
 def parse_intrinsics(text: str, width: int, height: int) -> dict:
@@ -109,30 +134,57 @@ def localize_cmd(
     image: Path = typer.Argument(..., exists=True, dir_okay=False),
     url: str = typer.Option(..., help="node base URL, e.g. http://127.0.0.1:8080"),
     intrinsics: str | None = typer.Option(None, help="JSON, or MODEL:params (default: a SIMPLE_RADIAL guess)"),
-    camera_axes: str = typer.Option("opencv"),
-    timeout: float = typer.Option(60.0),
+    camera_axes: str = typer.Option("opencv", help="axes of the answer's camera frame: opencv or opengl"),
+    timeout: float = typer.Option(60.0, help="seconds to wait for the answer"),
+    resolve: list[str] = typer.Option(
+        [], help="HOST:PORT:ADDRESS, as curl's: reach HOST:PORT at a loopback ADDRESS (local testing; repeatable)"
+    ),
+    token: str | None = typer.Option(None, envvar="OPENFLAME_TOKEN", help="bearer token for a token-mode node"),
 ) -> None:
+    """Send one photo to a node and print its answer (JSON). Exit 1 when the node refuses it.
+
+    The photo's EXIF focal length is sent as its intrinsics; without EXIF and without
+    --intrinsics the node estimates the focal length.
+    """
     import httpx
     from PIL import Image
 
+    from openflame.client.resolve import ResolveError, client, parse_resolve
+
+    try:
+        overrides = parse_resolve(resolve)
+    except ResolveError as e:
+        typer.echo(f"openflame node localize: {e}", err=True)
+        raise typer.Exit(2) from None
+
+    from .images import exif_focal_px
+
     with Image.open(image) as im:
         w, h = im.size
-    k = (
-        parse_intrinsics(intrinsics, w, h)
-        if intrinsics
-        else {"model": "SIMPLE_RADIAL", "width": w, "height": h, "params": [1.2 * max(w, h), w / 2, h / 2, 0.0]}
-    )
-    req = {"intrinsics": k, "camera_axes": camera_axes}
+    req: dict = {"camera_axes": camera_axes}
+    if intrinsics:
+        req["intrinsics"] = parse_intrinsics(intrinsics, w, h)
+    elif (f := exif_focal_px(image)) is not None:
+        req["intrinsics"] = {"model": "SIMPLE_RADIAL", "width": w, "height": h, "params": [f, w / 2, h / 2, 0.0]}
+        typer.echo(f"focal length {f:.0f} px from the photo's EXIF", err=True)
+    else:
+        typer.echo("no EXIF focal length and no --intrinsics: the node estimates the focal length", err=True)
     mime = mimetypes.guess_type(image.name)[0] or "application/octet-stream"
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
     try:
-        r = httpx.post(
-            url.rstrip("/") + "/v1/localize",
-            files={"image": (image.name, image.read_bytes(), mime), "request": (None, json.dumps(req))},
-            timeout=timeout,
-        )
+        with client(overrides, timeout=timeout) as http:
+            r = http.post(
+                url.rstrip("/") + "/v1/localize",
+                files={"image": (image.name, image.read_bytes(), mime), "request": (None, json.dumps(req))},
+                headers=headers,
+            )
     except httpx.HTTPError as e:
         typer.echo(f"openflame node localize: {e}", err=True)
         raise typer.Exit(2) from None
-    typer.echo(json.dumps(r.json(), indent=2))
+    try:
+        typer.echo(json.dumps(r.json(), indent=2))
+    except ValueError:  # not JSON: not a node (a proxy's error page, another server)
+        typer.echo(f"openflame node localize: HTTP {r.status_code}, not a JSON answer: {r.text[:200]}", err=True)
+        raise typer.Exit(1) from None
     if r.status_code >= 400:
         sys.exit(1)

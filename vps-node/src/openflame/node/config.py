@@ -184,6 +184,13 @@ class NodeSettings(PartSettings):
     )
     gps_sigmas: float = Field(default=3.0, ge=1.0, description="multiples of the fix's accuracy_m the check allows")
     gps_margin_m: float = Field(default=25.0, ge=0.0, description="metres the check adds (indoor fixes wander)")
+    min_confidence: float = Field(
+        default=0.5,
+        ge=0.0,
+        le=1.0,
+        description="a pose whose confidence is below is answered 'uncertain', not 'ok' (for a calibrated map: "
+        "P(pose right) below this)",
+    )
     min_inliers: int = Field(default=30, ge=4, description="fewer PnP inliers give status failed")
     ransac_max_error: float = Field(default=12.0, gt=0, description="PnP inlier threshold in pixels")
     ransac_seed: int = Field(default=0, description="fixed seed: the same request gives the same pose")

@@ -32,6 +32,25 @@ def image_paths(paths: list[Path]) -> list[Path]:
     return out
 
 
+def exif_focal_px(path: Path) -> float | None:
+    """The focal length in pixels from a photo's EXIF (its 35 mm equivalent, or the focal length
+    and the focal-plane resolution), or None when the photo does not say."""
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+            exif = im.getexif().get_ifd(0x8769)  # the Exif sub-IFD holds the focal tags
+    except (OSError, ValueError):
+        return None
+    f35 = exif.get(0xA405)  # FocalLengthIn35mmFilm
+    if f35:
+        return float(f35) / 36.0 * max(w, h)
+    f_mm, xres, unit = exif.get(0x920A), exif.get(0xA20E), exif.get(0xA210, 2)  # FocalLength, FocalPlaneXResolution
+    if f_mm and xres:
+        per_mm = float(xres) / {2: 25.4, 3: 10.0, 4: 1.0}.get(int(unit), 25.4)
+        return float(f_mm) * per_mm if per_mm > 0 else None
+    return None
+
+
 class ImageError(ValueError):
     """An upload that is not a usable image; the message says why."""
 
@@ -71,6 +90,12 @@ def decode_upload(data: bytes, max_pixels: int) -> np.ndarray:
     except (OSError, SyntaxError, ValueError) as e:
         raise ImageError(f"image cannot be decoded: {e}") from None
     return rgb
+
+
+def read_size(path: Path) -> tuple[int, int]:
+    """(width, height) from the header."""
+    with Image.open(path) as im:
+        return im.size
 
 
 def read_image(path: Path) -> np.ndarray:

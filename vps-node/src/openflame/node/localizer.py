@@ -29,6 +29,7 @@ from .extract_features import QueryFeaturizer
 from .extractors import l2_normalise
 from .gate import PlaceGate
 from .matching import match_mutual_nn
+from .reconstruction import guess_camera
 from .threads import use_library_threads
 
 #: The uncalibrated heuristic (maps without confidence.json).
@@ -48,7 +49,11 @@ def inlier_confidence(num_inliers: int, min_inliers: int) -> float:
 
 
 def camera_from_request(req: LocalizationRequest, width: int, height: int) -> pycolmap.Camera:
+    """The request's camera; without intrinsics COLMAP's guess for a photo without EXIF (the focal
+    length is then estimated, see :meth:`Localizer.localize`)."""
     k = req.intrinsics
+    if k is None:
+        return guess_camera(1, width, height)
     if (k.width, k.height) != (width, height):
         raise RequestError(
             f"request.intrinsics: width x height is {k.width}x{k.height} but the image is {width}x{height}"
@@ -136,16 +141,19 @@ class Localizer:
             return RENDER_COMPARE
         return INLIER_CALIBRATED if cal is not None and cal.inlier is not None else CONFIDENCE_METHOD
 
-    def _pose_options(self) -> tuple[pycolmap.AbsolutePoseEstimationOptions, pycolmap.AbsolutePoseRefinementOptions]:
+    def _pose_options(
+        self, estimate_focal: bool | None = None
+    ) -> tuple[pycolmap.AbsolutePoseEstimationOptions, pycolmap.AbsolutePoseRefinementOptions]:
         s = self.settings
+        focal = s.estimate_focal_length if estimate_focal is None else estimate_focal
         est = pycolmap.AbsolutePoseEstimationOptions()
         est.ransac.max_error = s.ransac_max_error
         est.ransac.random_seed = s.ransac_seed
         est.ransac.num_threads = s.pnp_threads
-        est.estimate_focal_length = s.estimate_focal_length
+        est.estimate_focal_length = focal
         ref = pycolmap.AbsolutePoseRefinementOptions()
-        ref.refine_focal_length = s.estimate_focal_length
-        ref.refine_extra_params = s.estimate_focal_length
+        ref.refine_focal_length = focal
+        ref.refine_extra_params = focal
         return est, ref
 
     def pose_scores(self, rgb: np.ndarray, e: Estimate, R: np.ndarray | None = None, t: np.ndarray | None = None):
@@ -201,7 +209,9 @@ class Localizer:
             sims = b.globals @ g
             candidates = [int(i) for i in np.argsort(-sims, kind="stable")[: s.top_k]]
 
-        e, why, n_inl, num_matches = self.estimate(rgb, camera, candidates, timings)
+        # No intrinsics (a photo without EXIF): the focal length is estimated whatever the setting.
+        focal = True if req.intrinsics is None else None
+        e, why, n_inl, num_matches = self.estimate(rgb, camera, candidates, timings, focal)
         if e is None:
             return done("failed", inliers=Inliers(num_inliers=n_inl, num_matches=num_matches), message=why)
         pose = from_cam_from_world(e.R, e.t).with_camera_axes(req.camera_axes)
@@ -217,16 +227,28 @@ class Localizer:
         else:
             value = inlier_confidence(e.num_inliers, s.min_inliers)
         timings["confidence"] = (time.perf_counter() - t) * 1e3
+        value = float(np.clip(value, 0.0, 1.0))
+        # Below the floor the node does not stand behind the pose: 'uncertain', never 'ok'.
+        status, why = "ok", None
+        if value < s.min_confidence:
+            status = "uncertain"
+            why = f"confidence {value:.2f} ({method}) is below this node's floor of {s.min_confidence:.2f}"
         return done(
-            "ok",
+            status,
+            message=why,
             pose=pose.to_wire(b.meta.frame_id),
-            confidence=Confidence(value=float(np.clip(value, 0.0, 1.0)), method=method),
+            confidence=Confidence(value=value, method=method),
             inliers=Inliers(num_inliers=e.num_inliers, num_matches=e.num_matches),
             geopose=geopose,
         )
 
     def estimate(
-        self, rgb: np.ndarray, camera: pycolmap.Camera, candidates: list[int], timings: dict[str, float]
+        self,
+        rgb: np.ndarray,
+        camera: pycolmap.Camera,
+        candidates: list[int],
+        timings: dict[str, float],
+        estimate_focal: bool | None = None,
     ) -> tuple[Estimate | None, str, int, int]:
         """(estimate or None, why not, inliers, matches): masked features, 2D-3D matches, PnP.
 
@@ -234,12 +256,13 @@ class Localizer:
         no pose or fewer than 2 x ``min_inliers`` inliers (where the inlier heuristic's confidence
         falls below 0.5) is extracted again with the map configuration's own query options, and
         the pose with more inliers is kept (``query_retry``); the timings then add both attempts.
+        ``estimate_focal`` overrides the ``estimate_focal_length`` setting (a request without intrinsics).
         """
-        first = self._estimate_with(self.featurizer, rgb, camera, candidates, timings)
+        first = self._estimate_with(self.featurizer, rgb, camera, candidates, timings, estimate_focal)
         if self.retry_featurizer is None or (first[0] is not None and first[2] >= 2 * self.settings.min_inliers):
             return first
         again: dict[str, float] = {}
-        second = self._estimate_with(self.retry_featurizer, rgb, camera, candidates, again)
+        second = self._estimate_with(self.retry_featurizer, rgb, camera, candidates, again, estimate_focal)
         for k, v in again.items():
             timings[k] = timings.get(k, 0.0) + v
         if second[0] is not None and (first[0] is None or second[2] > first[2]):
@@ -253,6 +276,7 @@ class Localizer:
         camera: pycolmap.Camera,
         candidates: list[int],
         timings: dict[str, float],
+        estimate_focal: bool | None = None,
     ) -> tuple[Estimate | None, str, int, int]:
         s, b = self.settings, self.bundle
         t = time.perf_counter()
@@ -286,7 +310,7 @@ class Localizer:
             return None, why, 0, num_matches
 
         t = time.perf_counter()
-        est, ref = self._pose_options()
+        est, ref = self._pose_options(estimate_focal)
         pts2d = f.keypoints[pairs[:, 0]].astype(np.float64)
         pts3d = b.xyz[pairs[:, 1]]
         result = pycolmap.estimate_and_refine_absolute_pose(pts2d, pts3d, camera, est, ref)

@@ -9,6 +9,7 @@ bundle's keypoints (the same indices) for every backend, SIFT or XFeat alike.
 from __future__ import annotations
 
 import logging
+import os
 import shutil
 from pathlib import Path
 
@@ -34,6 +35,16 @@ def log_colmap_to(directory: Path) -> Path:
     for level in (lg.WARNING, lg.ERROR, lg.FATAL):
         lg.set_log_destination(level, "")  # one file, not one per level
     return directory
+
+
+def quiet_colmap() -> None:
+    """COLMAP's INFO lines (one per extractor created, per request) off the terminal of a serving
+    node; its warnings and errors still show. ``openflame --verbose`` leaves them on."""
+    if os.environ.get("OPENFLAME_VERBOSE") == "1":
+        return
+    lg = pycolmap.logging
+    lg.minloglevel = max(int(lg.minloglevel), 1)
+    lg.stderrthreshold = max(int(lg.stderrthreshold), 1)
 
 
 def guess_camera(camera_id: int, width: int, height: int) -> pycolmap.Camera:

@@ -38,6 +38,7 @@ from .config import NodeSettings
 from .images import ImageError, decode_upload
 from .localizer import CONFIDENCE_METHOD, INLIER_CALIBRATED, RENDER_COMPARE, Localizer, RequestError
 from .privacy import QueryStore, manifest_policy
+from .reconstruction import quiet_colmap
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +63,7 @@ def _unauthorized(e: AccessDenied, service_id: str | None) -> JSONResponse:
 
 
 def create_app(settings: NodeSettings, localizer: Localizer | None = None, registrar=None) -> FastAPI:
+    quiet_colmap()
     if localizer is None:
         if settings.map is None:
             raise ValueError("settings.map: no map bundle given")

@@ -44,6 +44,10 @@ def _exit_with_parent(parent: int) -> None:
     """Worker initializer: exit when the parent is gone. A server killed by a signal (uvicorn
     re-raises SIGTERM after its shutdown) runs no exit handlers, so the pool never stops its workers."""
 
+    from ..reconstruction import quiet_colmap
+
+    quiet_colmap()
+
     def watch() -> None:
         while os.getppid() == parent:
             time.sleep(1.0)
