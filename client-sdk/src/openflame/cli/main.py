@@ -8,6 +8,7 @@ entry point ``NAME = module:attr`` whose ``attr`` is a :class:`typer.Typer` beco
 from __future__ import annotations
 
 import logging
+import os
 import sys
 
 import typer
@@ -22,11 +23,28 @@ app = typer.Typer(
 )
 
 
+_verbose = False
+
+
+def verbose() -> bool:
+    """Whether ``openflame --verbose`` was given (servers then show their third-party logs too)."""
+    return _verbose
+
+
+def server_log_level() -> str:
+    """uvicorn's log level: its startup and access lines only at ``--verbose``."""
+    return "info" if _verbose else "warning"
+
+
 @app.callback()
 def _root(
     verbose: bool = typer.Option(False, "--verbose", "-v", help="log at debug level, third-party libraries too"),
 ) -> None:
     # Quiet by default: OpenFLAME's own INFO lines, other libraries' warnings and errors only.
+    global _verbose
+    _verbose = verbose
+    if verbose:  # child processes (worker pools, servers) see it too
+        os.environ["OPENFLAME_VERBOSE"] = "1"
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.WARNING,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",

@@ -110,10 +110,20 @@ def _show(data: Any, as_json: bool, lines: list[str]) -> None:
 @org_app.command("login")
 def login(
     registry: str = typer.Argument(..., help="the registry's base URL, e.g. https://registry.example.org"),
-    token: str = typer.Option(..., prompt=True, hide_input=True, help="an organization token from the operator"),
+    token: str | None = typer.Option(
+        None, envvar="OPENFLAME_ORG_TOKEN", help="an organization token from the operator (asked for when not given)"
+    ),
+    token_file: Path | None = typer.Option(None, help="read the token from this file instead"),
 ) -> None:
     """Check the token against the registry and keep both for the other commands."""
     url = registry.rstrip("/")
+    if token_file is not None:
+        try:
+            token = token_file.read_text(encoding="utf-8").strip()
+        except OSError as e:
+            _fail(f"cannot read {token_file}: {e}", 2)
+    if not token:
+        token = typer.prompt("token", hide_input=True)
     try:
         r = httpx.get(url + "/v1/org/domains", headers={"Authorization": f"Bearer {token}"}, timeout=30.0)
     except httpx.HTTPError as e:

@@ -58,7 +58,14 @@ def init(
 ) -> None:
     """Create the database schema (migrations), the first signing key, and an operator token."""
     s = _settings(config, data_dir, database_url, apex=apex)
-    store = _store(s)
+    from .publication import load_publisher
+
+    try:
+        load_publisher(s)  # the publisher and its options are checked now, not first at serve
+        store = _store(s)
+    except (ValueError, OSError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
     keyid = store.keys.init()
     out = {"data_dir": str(s.data_dir), "database": s.db_url.split("@")[-1], "apex": s.apex, "signing_key": keyid}
     if admin_token:
@@ -73,16 +80,23 @@ def serve(
     database_url: str | None = DbOpt,
     host: str | None = typer.Option(None),
     port: int | None = typer.Option(None),
-    log_level: str = typer.Option("info"),
+    log_level: str | None = typer.Option(None, help="uvicorn's log level (default: warning; info with --verbose)"),
 ) -> None:
     """Serve the HTTP API (OpenAPI docs at /docs) and run publication."""
     import uvicorn
 
+    from openflame.cli.main import server_log_level
+
     from .api import create_app
 
     s = _settings(config, data_dir, database_url, host=host, port=port)
-    app_ = create_app(s, _store(s))
-    uvicorn.run(app_, host=s.host, port=s.port, log_level=log_level)
+    try:
+        app_ = create_app(s, _store(s))
+    except (ValueError, OSError) as e:  # a publisher's options, an unreachable database: one line, no traceback
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(f"openflame registry: serving {s.apex} on http://{s.host}:{s.port} (API docs at /docs)", err=True)
+    uvicorn.run(app_, host=s.host, port=s.port, log_level=log_level or server_log_level())
 
 
 @org_app.command("create")
@@ -92,8 +106,13 @@ def org_create(
     config: Path | None = ConfigOpt,
     data_dir: Path | None = DataOpt,
     database_url: str | None = DbOpt,
+    token_out: Path | None = typer.Option(
+        None, help="write the token to this file (mode 0600) instead of printing it; hand it to the organization"
+    ),
 ) -> None:
-    """Create an organization and print a read/write token for it."""
+    """Create an organization and print a read/write token for it (shown once)."""
+    from openflame.protocol.files import write_atomic
+
     from .store import RegistryError
 
     store = _store(_settings(config, data_dir, database_url))
@@ -102,7 +121,11 @@ def org_create(
         token, token_id = store.create_token(org.id, {"read", "write"}, "created with the organization")
     except RegistryError as e:
         _fail(e)
-    typer.echo(json.dumps({"slug": org.slug, "name": org.name, "token": token, "token_id": token_id}, indent=2))
+    out = {"slug": org.slug, "name": org.name, "token": token, "token_id": token_id}
+    if token_out is not None:
+        write_atomic(token_out, (token + "\n").encode(), mode=0o600)
+        out["token"] = f"written to {token_out}"
+    typer.echo(json.dumps(out, indent=2))
 
 
 @org_app.command("list")
