@@ -29,6 +29,10 @@ from .test_discovery import APEX, LAT, LON, REG, _manifest, _room
 
 SDK = ROOT / "client-sdk"
 NEVER = {"cv2", "matplotlib", "pycolmap", "tqdm", "fastapi", "sqlalchemy", "onnxruntime"}
+#: Modules of the SDK's distribution that only the servers (registry, node) import: they may use
+#: what the servers install. No other SDK module may import them (checked below), so an app's
+#: code never reaches them.
+SERVER_ONLY = {"src/openflame/protocol/asgi.py"}
 
 
 def _declared() -> set[str]:
@@ -40,6 +44,8 @@ def _imports() -> dict[str, set[str]]:
     """Top-level modules the SDK's code imports, with the files that import them."""
     out: dict[str, set[str]] = {}
     for path in (SDK / "src").rglob("*.py"):
+        if str(path.relative_to(SDK)) in SERVER_ONLY:
+            continue
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             names = []
             if isinstance(node, ast.Import):
@@ -71,6 +77,9 @@ def test_declared_dependencies_cover_what_the_sdk_imports() -> None:
         if not owners & declared:
             missing[module] = sorted(files)
     assert not forbidden, f"the SDK imports what an app must not need: {forbidden}"
+    server_only = {"openflame." + f.removeprefix("src/openflame/").removesuffix(".py").replace("/", ".")
+                   for f in SERVER_ONLY}  # fmt: skip
+    assert not {m: f for m, f in imports.items() if m in server_only}, "an SDK module imports a server-only one"
     assert not missing, f"imported but not declared in client-sdk/pyproject.toml: {missing}"
     # And nothing declared that the code does not use (every dependency is imported somewhere).
     used = {d.lower().replace("_", "-") for m in imports for d in dists.get(m.split(".")[0], [])}

@@ -292,3 +292,43 @@ def test_no_intrinsics_and_a_confidence_floor(sacre_map):
     floor = NodeSettings(map=sacre_map, min_confidence=float(np.nextafter(ok.confidence.value, 2.0)))
     unsure = send(floor)
     assert unsure.status == "uncertain" and unsure.pose == ok.pose and "below this node's floor" in unsure.message
+
+
+def test_a_real_chunked_upload_is_cut_on_the_wire(server):
+    """The attack as it comes: a socket, Transfer-Encoding: chunked, no Content-Length, 1 MiB
+    chunks without end. The node answers 413 once it has read past its limit (8 MiB + framing)
+    and stops reading: the answer arrives long before the 64 MiB the attacker would send."""
+    host, port = server.removeprefix("http://").split(":")
+    boundary = "b" * 16
+    head = (
+        f"POST /v1/localize HTTP/1.1\r\nHost: {host}\r\nTransfer-Encoding: chunked\r\n"
+        f"Content-Type: multipart/form-data; boundary={boundary}\r\n\r\n"
+    ).encode()
+    part = f'--{boundary}\r\nContent-Disposition: form-data; name="image"; filename="q.jpg"\r\n\r\n'.encode()
+    chunk = b"\xff" * (1 << 20)
+    sent = 0
+    answer = b""
+    with socket.create_connection((host, int(port)), timeout=30) as s:
+        s.sendall(head + f"{len(part):x}\r\n".encode() + part + b"\r\n")
+        s.settimeout(0.05)
+        for _ in range(64):
+            try:
+                s.sendall(f"{len(chunk):x}\r\n".encode() + chunk + b"\r\n")
+                sent += len(chunk)
+            except (BrokenPipeError, ConnectionResetError):
+                break
+            try:
+                answer += s.recv(65536)
+            except TimeoutError:
+                continue
+            if answer:
+                break
+        s.settimeout(10)
+        while b"too_large" not in answer:  # the headers, then the ErrorOut body
+            data = s.recv(65536)
+            if not data:
+                break
+            answer += data
+    assert answer.startswith(b"HTTP/1.1 413") and b'"error":"too_large"' in answer, answer[:300]
+    assert sent < 32 << 20, f"the node kept reading: {sent >> 20} MiB sent before its answer"
+    assert httpx.get(server + "/health").json()["status"] == "ok"
