@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.openflame-setup
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test lint bench bench-dns bench-registry bench-client bench-node bench-node-federation bench-federation eval-client vectors schema clean
+.PHONY: setup demo test deploy-test lint bench bench-dns bench-registry bench-client bench-node bench-node-federation bench-federation eval-client vectors schema clean
 
 setup: $(STAMP)
 
@@ -18,6 +18,10 @@ demo: setup
 
 test: setup
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+# The compose stack end to end (Docker Engine and Compose: deploy/docker-setup.sh).
+deploy-test: setup
+	VENV=$(VENV) PYTEST_ARGS="$(PYTEST_ARGS)" bash deploy/stack-test.sh
 
 lint: setup
 	$(VENV)/bin/ruff check .

@@ -1,21 +1,33 @@
 # OpenFLAME production deployment on one host: PostGIS, the registry, CoreDNS serving the
-# registry's geohash zones, and one VPS node. See deploy/README.md: copy deploy/*.example to
-# the names without .example, then `docker compose up -d --build`, then `openflame registry init`
+# registry's geohash zones, and one VPS node. See deploy/README.md and docs/registry.md ("Deploy
+# with compose"): copy deploy/*.example to the names without .example, then
+# `docker compose up -d --build --wait postgis registry coredns`, then `openflame registry init`
 # inside the registry container.
 #
 # Start order (depends_on, condition service_healthy): postgis -> registry (healthy once it has
 # published its first snapshot into the zones volume) -> coredns and node. depends_on only orders
 # the start; afterwards each service runs on its own (`restart: unless-stopped`), so CoreDNS and
 # the node keep serving while the registry is down.
-# Validated by tests/deploy (compose-spec schema, variables, commands, paths, native runs).
+#
+# Variables (a project .env file beside this one, or the shell; defaults in brackets):
+#   SETTINGS_DIR [./deploy]        where registry.env, postgis.env, node.env and dns.toml are
+#   PUBLISH_ADDRESS [127.0.0.1]    host address the registry (8700) and the node (8080) are
+#                                  published on: a TLS-terminating proxy on this host reaches them
+#   DNS_ADDRESS [127.0.0.1]        host address CoreDNS is published on: set the public address
+#   REGISTRY_PORT [8700], DNS_PORT [53], NODE_PORT [8080]   host ports
+#   NODE_MAP [default]             the node's map bundle folder in the maps volume
+#   PYTHON_IMAGE [python:3.11-slim], GO_IMAGE [golang:1.26-bookworm]   build bases
+#   POSTGIS_IMAGE [postgis/postgis:16-3.5]   the database image
+#   (deploy/base-images.sh prints local stand-ins for the three images when they cannot be pulled)
+# Tested end to end by `make deploy-test` (tests/deploy/test_stack.py); validated by tests/deploy.
 name: openflame
 
 services:
   postgis:
-    image: postgis/postgis:16-3.5
+    image: ${POSTGIS_IMAGE:-postgis/postgis:16-3.5}
     restart: unless-stopped
     env_file:
-      - path: deploy/postgis.env
+      - path: ${SETTINGS_DIR:-./deploy}/postgis.env
         required: true
     volumes:
       - pgdata:/var/lib/postgresql/data
@@ -33,11 +45,14 @@ services:
     build:
       context: .
       dockerfile: deploy/registry/Dockerfile
+      # Base images: the Dockerfile's defaults unless set (deploy/base-images.sh).
+      args:
+        - PYTHON_IMAGE
     image: openflame/registry:0.1.0
     restart: unless-stopped
     command: ["openflame", "registry", "serve"]
     env_file:
-      - path: deploy/registry.env
+      - path: ${SETTINGS_DIR:-./deploy}/registry.env
         required: true
     environment:
       OPENFLAME_REGISTRY_HOST: 0.0.0.0
@@ -55,7 +70,7 @@ services:
       # volume first gives it the image's ownership (uid 10001), and coredns writes keys here.
       - dnskeys:/var/lib/openflame/dnskeys
     ports:
-      - "8700:8700"
+      - "${PUBLISH_ADDRESS:-127.0.0.1}:${REGISTRY_PORT:-8700}:8700"
     depends_on:
       postgis:
         condition: service_healthy
@@ -70,6 +85,10 @@ services:
     build:
       context: .
       dockerfile: deploy/coredns/Dockerfile
+      # Base images: the Dockerfile's defaults unless set (deploy/base-images.sh).
+      args:
+        - GO_IMAGE
+        - PYTHON_IMAGE
     image: openflame/coredns:0.1.0
     restart: unless-stopped
     # The entrypoint renders the Corefile with `openflame dns serve ... --print-corefile` and execs
@@ -99,8 +118,8 @@ services:
       - zones:/var/lib/openflame/zones:ro
       - dnskeys:/var/lib/openflame/dnskeys
     ports:
-      - "53:1053/udp"
-      - "53:1053/tcp"
+      - "${DNS_ADDRESS:-127.0.0.1}:${DNS_PORT:-53}:1053/udp"
+      - "${DNS_ADDRESS:-127.0.0.1}:${DNS_PORT:-53}:1053/tcp"
     depends_on:
       registry:
         condition: service_healthy
@@ -115,12 +134,15 @@ services:
     build:
       context: .
       dockerfile: deploy/node/Dockerfile
+      # Base images: the Dockerfile's defaults unless set (deploy/base-images.sh).
+      args:
+        - PYTHON_IMAGE
     image: openflame/node:0.1.0
     restart: unless-stopped
     # NODE_MAP: the bundle's folder in the maps volume (shell variable or a project .env file).
     command: ["openflame", "node", "serve", "--map", "/maps/${NODE_MAP:-default}"]
     env_file:
-      - path: deploy/node.env
+      - path: ${SETTINGS_DIR:-./deploy}/node.env
         required: true
     environment:
       OPENFLAME_NODE_HOST: 0.0.0.0
@@ -131,7 +153,7 @@ services:
       - models:/models:ro
       - node-data:/var/lib/openflame/node
     ports:
-      - "8080:8080"
+      - "${PUBLISH_ADDRESS:-127.0.0.1}:${NODE_PORT:-8080}:8080"
     depends_on:
       registry:
         condition: service_healthy
@@ -144,7 +166,7 @@ services:
 
 configs:
   dns-settings:
-    file: ./deploy/dns.toml
+    file: ${SETTINGS_DIR:-./deploy}/dns.toml
 
 volumes:
   pgdata: {}

@@ -1,14 +1,18 @@
 # CoreDNS for the registry's zones. Stage 1 builds the slim CoreDNS from the repository's Go
-# module (dns/src/openflame/dns/gobuild: only the plugins the Corefile uses, go.sum-pinned),
-# exactly as `openflame dns build` does. Stage 2 is Debian slim with Python and openflame-dns,
-# because the entrypoint renders the Corefile with the part's own renderer
-# (`openflame dns serve --print-corefile`) from the zone files present at start, then execs
-# CoreDNS as PID 1.
-# Build context: the repository root (compose.yaml sets it); ignore file: Dockerfile.dockerignore.
-
+# module (dns/src/openflame/dns/gobuild: only the plugins the Corefile uses, go.sum-pinned) with
+# the flags of `openflame dns build` (CGO_ENABLED=0, -trimpath -buildvcs=false -ldflags "-s -w"):
+# with the same Go toolchain the binary is byte for byte the one `openflame dns build` makes
+# (tests/deploy/test_stack.py checks it). Stage 2 is Python with openflame-dns, because the
+# entrypoint renders the Corefile with the part's own renderer (`openflame dns serve
+# --print-corefile`) from the zone files present at start, then execs CoreDNS as PID 1.
+# Build context: the repository root (compose.yaml sets it); ignore files: Dockerfile.dockerignore
+# (BuildKit) and the root .dockerignore (the classic builder).
+# GO_IMAGE / PYTHON_IMAGE: the public images, or local stand-ins (deploy/base-images.sh).
 # CoreDNS v1.15.0's go.mod needs Go >= 1.26.
-ARG GO_VERSION=1.26
-FROM golang:${GO_VERSION} AS build
+ARG GO_IMAGE=golang:1.26-bookworm
+ARG PYTHON_IMAGE=python:3.11-slim
+
+FROM ${GO_IMAGE} AS coredns
 WORKDIR /src
 COPY dns/src/openflame/dns/gobuild/go.mod dns/src/openflame/dns/gobuild/go.sum ./
 RUN go mod download
@@ -16,23 +20,32 @@ COPY dns/src/openflame/dns/gobuild/main.go ./
 RUN CGO_ENABLED=0 go build -trimpath -buildvcs=false -ldflags "-s -w" -o /out/coredns . \
  && /out/coredns -version
 
-FROM python:3.11-slim
-ENV PYTHONDONTWRITEBYTECODE=1 \
-    PYTHONUNBUFFERED=1 \
-    PIP_NO_CACHE_DIR=1 \
-    PIP_DISABLE_PIP_VERSION_CHECK=1
-RUN groupadd --system --gid 10001 openflame \
- && useradd --system --uid 10001 --gid openflame --no-create-home --shell /usr/sbin/nologin openflame
-
-WORKDIR /opt/openflame/src
+FROM ${PYTHON_IMAGE} AS venv
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+WORKDIR /src
 COPY constraints.txt ./
 COPY client-sdk/ client-sdk/
 COPY dns/ dns/
-RUN pip install -c constraints.txt ./client-sdk ./dns \
- && rm -rf /opt/openflame/src \
- && install -d -o openflame -g openflame /var/lib/openflame/zones /var/lib/openflame/dnskeys
+# The services never plot (only `openflame demo` and `openflame eval` do, never in these images):
+# the plotting stack that openflame-sdk requires is left out (about 110 MB), and the build fails
+# if a service's command no longer loads without it.
+RUN python3 -m venv /opt/openflame/venv \
+ && /opt/openflame/venv/bin/pip install -q -c constraints.txt ./client-sdk ./dns \
+ && /opt/openflame/venv/bin/pip uninstall -q -y matplotlib fonttools kiwisolver contourpy cycler pyparsing pillow \
+ && /opt/openflame/venv/bin/pip uninstall -q -y pip setuptools \
+ && find /opt/openflame/venv -depth -type d \( -name tests -o -name test \) -path '*/site-packages/*' \
+        ! -path '*/openflame/*' -exec rm -rf {} +
 
-COPY --from=build /out/coredns /usr/local/bin/coredns
+FROM ${PYTHON_IMAGE}
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PATH=/opt/openflame/venv/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin
+RUN groupadd --system --gid 10001 openflame \
+ && useradd --system --uid 10001 --gid openflame --no-create-home --shell /usr/sbin/nologin openflame \
+ && install -d -o openflame -g openflame /var/lib/openflame/zones /var/lib/openflame/dnskeys
+COPY --from=venv /opt/openflame/venv /opt/openflame/venv
+RUN openflame dns --help >/dev/null && python -c "import openflame.dns.coredns, dns.query"
+COPY --from=coredns /out/coredns /usr/local/bin/coredns
 COPY deploy/coredns/entrypoint.sh /opt/openflame/entrypoint.sh
 COPY deploy/healthcheck.py /opt/openflame/healthcheck.py
 

@@ -2,30 +2,43 @@
 # variables. Map bundles live in the maps volume (build them with `openflame node build` inside
 # this image, or copy a bundle in); ONNX model files (only for the sift-gem and xfeat
 # configurations) in the models volume ($OPENFLAME_MODELS).
-# Build context: the repository root (compose.yaml sets it); ignore file: Dockerfile.dockerignore.
-FROM python:3.11-slim
+# Build context: the repository root (compose.yaml sets it); ignore files: Dockerfile.dockerignore
+# (BuildKit) and the root .dockerignore (the classic builder).
+# PYTHON_IMAGE: python:3.11-slim, or a local stand-in (deploy/base-images.sh).
+ARG PYTHON_IMAGE=python:3.11-slim
 
-ENV PYTHONDONTWRITEBYTECODE=1 \
-    PYTHONUNBUFFERED=1 \
-    PIP_NO_CACHE_DIR=1 \
-    PIP_DISABLE_PIP_VERSION_CHECK=1
-
-# OpenMP and GLib runtime libraries that the pycolmap, onnxruntime and OpenCV wheels load.
-RUN apt-get update \
- && apt-get install -y --no-install-recommends libgomp1 libglib2.0-0 \
- && rm -rf /var/lib/apt/lists/*
-RUN groupadd --system --gid 10002 openflame-node \
- && useradd --system --uid 10002 --gid openflame-node --no-create-home --shell /usr/sbin/nologin openflame-node
-
-WORKDIR /opt/openflame/src
+# Stage 1: a virtual environment with client-sdk and vps-node, every version pinned by the
+# repository's constraints.txt (pycolmap, onnxruntime and OpenCV included), so that map bundles
+# built by the set-up's environment load here. Only the environment reaches the image.
+FROM ${PYTHON_IMAGE} AS build
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+WORKDIR /src
 COPY constraints.txt ./
 COPY client-sdk/ client-sdk/
 COPY vps-node/ vps-node/
-# openflame-sdk is pinned by constraints.txt; pycolmap, onnxruntime and OpenCV are not (yet).
-RUN pip install -c constraints.txt ./client-sdk ./vps-node \
- && rm -rf /opt/openflame/src \
- && install -d -o openflame-node -g openflame-node /maps /models /var/lib/openflame/node
+# The services never plot (only `openflame demo` and `openflame eval` do, never in these images):
+# the plotting stack that openflame-sdk requires is left out (about 85 MB), and the build fails
+# if a service's command no longer loads without it.
+RUN python3 -m venv /opt/openflame/venv \
+ && /opt/openflame/venv/bin/pip install -q -c constraints.txt ./client-sdk ./vps-node \
+ && /opt/openflame/venv/bin/pip uninstall -q -y matplotlib fonttools kiwisolver contourpy cycler pyparsing \
+ && /opt/openflame/venv/bin/pip uninstall -q -y pip setuptools \
+ && find /opt/openflame/venv -depth -type d \( -name tests -o -name test \) -path '*/site-packages/*' \
+        ! -path '*/openflame/*' -exec rm -rf {} +
 
+FROM ${PYTHON_IMAGE}
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PATH=/opt/openflame/venv/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin
+# OpenMP runtime that the onnxruntime and pycolmap wheels load.
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends libgomp1 \
+ && rm -rf /var/lib/apt/lists/* /var/cache/apt/*.bin \
+ && groupadd --system --gid 10002 openflame-node \
+ && useradd --system --uid 10002 --gid openflame-node --no-create-home --shell /usr/sbin/nologin openflame-node \
+ && install -d -o openflame-node -g openflame-node /maps /models /var/lib/openflame/node
+COPY --from=build /opt/openflame/venv /opt/openflame/venv
+RUN openflame node --help >/dev/null && python -c "import pycolmap, onnxruntime, cv2, openflame.node.server"
 COPY deploy/healthcheck.py /opt/openflame/healthcheck.py
 
 ENV OPENFLAME_NODE_HOST=0.0.0.0 \

@@ -1,29 +1,41 @@
 # The OpenFLAME registry (control plane): `openflame registry serve`, settings from
 # OPENFLAME_REGISTRY_* variables, zone files published through the `dns` publisher plug-in
 # (openflame-dns) into the shared zones volume that the coredns service serves.
-# Build context: the repository root (compose.yaml sets it); ignore file: Dockerfile.dockerignore.
-FROM python:3.11-slim
+# Build context: the repository root (compose.yaml sets it); ignore files: Dockerfile.dockerignore
+# (BuildKit) and the root .dockerignore (the classic builder).
+# PYTHON_IMAGE: python:3.11-slim, or a local stand-in (deploy/base-images.sh).
+ARG PYTHON_IMAGE=python:3.11-slim
 
-ENV PYTHONDONTWRITEBYTECODE=1 \
-    PYTHONUNBUFFERED=1 \
-    PIP_NO_CACHE_DIR=1 \
-    PIP_DISABLE_PIP_VERSION_CHECK=1
-
-# One unprivileged user with the same uid in the registry and coredns images: both read and
-# write the zones and DNSSEC key volumes.
-RUN groupadd --system --gid 10001 openflame \
- && useradd --system --uid 10001 --gid openflame --no-create-home --shell /usr/sbin/nologin openflame
-
-WORKDIR /opt/openflame/src
+# Stage 1: a virtual environment with the three parts, pinned by the repository's constraints.txt
+# (the versions the tests run with). Only the environment reaches the image, not the sources.
+FROM ${PYTHON_IMAGE} AS build
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+WORKDIR /src
 COPY constraints.txt ./
 COPY client-sdk/ client-sdk/
 COPY registry/ registry/
 COPY dns/ dns/
-# Versions pinned by the repository's constraints.txt (the same the tests run with).
-RUN pip install -c constraints.txt ./client-sdk ./registry ./dns \
- && rm -rf /opt/openflame/src \
- && install -d -o openflame -g openflame /var/lib/openflame/registry /var/lib/openflame/zones /var/lib/openflame/dnskeys
+# The services never plot (only `openflame demo` and `openflame eval` do, never in these images):
+# the plotting stack that openflame-sdk requires is left out (about 110 MB), and the build fails
+# if a service's command no longer loads without it.
+RUN python3 -m venv /opt/openflame/venv \
+ && /opt/openflame/venv/bin/pip install -q -c constraints.txt ./client-sdk ./registry ./dns \
+ && /opt/openflame/venv/bin/pip uninstall -q -y matplotlib fonttools kiwisolver contourpy cycler pyparsing pillow \
+ && /opt/openflame/venv/bin/pip uninstall -q -y pip setuptools \
+ && find /opt/openflame/venv -depth -type d \( -name tests -o -name test \) -path '*/site-packages/*' \
+        ! -path '*/openflame/*' -exec rm -rf {} +
 
+FROM ${PYTHON_IMAGE}
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PATH=/opt/openflame/venv/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin
+# One unprivileged user with the same uid in the registry and coredns images: both read and
+# write the zones and DNSSEC key volumes.
+RUN groupadd --system --gid 10001 openflame \
+ && useradd --system --uid 10001 --gid openflame --no-create-home --shell /usr/sbin/nologin openflame \
+ && install -d -o openflame -g openflame /var/lib/openflame/registry /var/lib/openflame/zones /var/lib/openflame/dnskeys
+COPY --from=build /opt/openflame/venv /opt/openflame/venv
+RUN openflame registry --help >/dev/null && python -c "import openflame.registry.api, openflame.dns.zones"
 COPY deploy/healthcheck.py /opt/openflame/healthcheck.py
 
 # Paths match the volumes in compose.yaml; an empty named volume takes over this ownership.

@@ -49,7 +49,8 @@ def env_files_of(service: dict[str, Any]) -> list[Path]:
     items = service.get("env_file") or []
     if isinstance(items, str):
         items = [items]
-    return [ROOT / (i["path"] if isinstance(i, dict) else i) for i in items]
+    # Paths may use compose variables (${SETTINGS_DIR:-./deploy}): their defaults apply here.
+    return [(ROOT / interpolate(i["path"] if isinstance(i, dict) else i)).resolve() for i in items]
 
 
 def service_environment(service: dict[str, Any]) -> dict[str, str]:
@@ -197,6 +198,25 @@ def dockerignore_allows(ignore_file: Path, path: str) -> bool:
 
 def dockerfiles() -> list[Path]:
     return sorted(DEPLOY.glob("*/Dockerfile"))
+
+
+def build_context(dockerfile: Path) -> Path:
+    """The build context of a Dockerfile: compose.yaml's for the service images (the repository
+    root), the Dockerfile's own folder for the PostGIS stand-in (deploy/base-images.sh builds it)."""
+    for svc in load_compose()["services"].values():
+        b = svc.get("build")
+        if b and (ROOT / b["dockerfile"]).resolve() == dockerfile.resolve():
+            return (ROOT / b["context"]).resolve()
+    return dockerfile.parent
+
+
+def build_args(df: Dockerfile) -> dict[str, str]:
+    """ARG NAME=default lines (before and after FROM)."""
+    out = {}
+    for rest in df.args("ARG"):
+        name, _, default = rest.partition("=")
+        out[name.strip()] = default.strip()
+    return out
 
 
 # -- settings and variables -----------------------------------------------------------------------

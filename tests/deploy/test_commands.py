@@ -12,6 +12,8 @@ from tests.deploy.deployfiles import (
     DEPLOY,
     ROOT,
     as_list,
+    build_args,
+    build_context,
     check_openflame_command,
     copy_sources,
     dockerfiles,
@@ -104,16 +106,40 @@ def test_help_through_python_dash_m():
 
 @pytest.mark.parametrize("dockerfile", [p.parent.name for p in dockerfiles()])
 def test_copy_sources_exist_and_reach_the_build(dockerfile):
-    df = parse_dockerfile(DEPLOY / dockerfile / "Dockerfile")
-    ignore = DEPLOY / dockerfile / "Dockerfile.dockerignore"
-    assert ignore.is_file()
+    path = DEPLOY / dockerfile / "Dockerfile"
+    df = parse_dockerfile(path)
+    context = build_context(path)
     sources = copy_sources(df)
     assert sources
     for src in sources:
-        assert (ROOT / src).exists(), f"{dockerfile}: COPY {src}: no such path in the repository"
-        assert dockerignore_allows(ignore, src), f"{dockerfile}: COPY {src} is excluded by {ignore.name}"
-    for junk in ("client-sdk/src/openflame/__pycache__", ".venv", "tests", ".git"):
-        assert not dockerignore_allows(ignore, junk), f"{dockerfile}: {junk} would enter the build context"
+        assert (context / src).exists(), f"{dockerfile}: COPY {src}: no such path in {context}"
+    if context != ROOT:
+        assert context == path.parent and sorted(p.name for p in context.iterdir()) == ["Dockerfile", "entrypoint.sh"]
+        return
+    # BuildKit reads the per-Dockerfile ignore file, the classic builder the root one: both let
+    # every COPY source through and keep everything else out.
+    for ignore in (DEPLOY / dockerfile / "Dockerfile.dockerignore", ROOT / ".dockerignore"):
+        assert ignore.is_file(), ignore
+        for src in sources:
+            assert dockerignore_allows(ignore, src), f"{dockerfile}: COPY {src} is excluded by {ignore}"
+        for junk in ("client-sdk/src/openflame/__pycache__", ".venv", "tests", ".git", "out", "bench"):
+            assert not dockerignore_allows(ignore, junk), f"{dockerfile}: {junk} would enter the build context"
+
+
+def test_the_root_dockerignore_lets_in_only_what_some_dockerfile_copies():
+    copied = {
+        s.rstrip("/") for p in dockerfiles() if build_context(p) == ROOT for s in copy_sources(parse_dockerfile(p))
+    }
+    whole = {c for c in copied if "/" not in c}  # copied as a whole: client-sdk, constraints.txt, ...
+    for entry in sorted(p.name for p in ROOT.iterdir()):
+        if entry == "deploy":  # only single files of it (below)
+            continue
+        allowed = dockerignore_allows(ROOT / ".dockerignore", entry)
+        assert allowed == (entry in whole), f"{entry}: {'let in' if allowed else 'kept out'} by .dockerignore"
+    for path in ("deploy/healthcheck.py", "deploy/coredns/entrypoint.sh"):
+        assert dockerignore_allows(ROOT / ".dockerignore", path)
+    for path in ("deploy/registry.env", "deploy/dns.toml", "deploy/README.md", "vps-node/models"):
+        assert not dockerignore_allows(ROOT / ".dockerignore", path), path
 
 
 def test_a_missing_copy_source_is_detected(tmp_path):
@@ -127,7 +153,7 @@ def test_a_missing_copy_source_is_detected(tmp_path):
 def test_copy_from_another_stage_is_not_a_context_path():
     df = parse_dockerfile(DEPLOY / "coredns" / "Dockerfile")
     assert "/out/coredns" not in copy_sources(df)
-    assert any(r.startswith("--from=build") for r in df.args("COPY"))
+    assert any(r.startswith("--from=coredns") for r in df.args("COPY"))
 
 
 def test_coredns_is_built_from_the_repository_go_module():
@@ -136,10 +162,40 @@ def test_coredns_is_built_from_the_repository_go_module():
     for f in ("go.mod", "go.sum", "main.go"):
         assert f"dns/src/openflame/dns/gobuild/{f}" in srcs
     froms = df.args("FROM")
-    assert froms[0].startswith("golang:") and froms[-1].startswith("python:3.11-slim")
+    assert froms[0] == "${GO_IMAGE} AS coredns" and froms[-1] == "${PYTHON_IMAGE}"
     # The build flags are those of openflame.dns.coredns.build_coredns.
     run = " ".join(df.args("RUN"))
     assert "CGO_ENABLED=0 go build -trimpath -buildvcs=false" in run
+    assert '-ldflags "-s -w"' in run
+
+
+PUBLIC_BASES = {"PYTHON_IMAGE": "python:3.11-slim", "GO_IMAGE": "golang:1.26-bookworm"}
+
+
+@pytest.mark.parametrize("service", ["registry", "coredns", "node"])
+def test_base_images_are_build_arguments_defaulting_to_the_public_images(service):
+    """FROM names only ARGs; their defaults are the public images; compose passes exactly those
+    ARGs through (unset: the default), and deploy/base-images.sh knows the same defaults."""
+    df = parse_dockerfile(DEPLOY / service / "Dockerfile")
+    args = build_args(df)
+    for line in df.args("FROM"):
+        image = line.split()[0]
+        assert image.startswith("${") and image.endswith("}"), f"{service}: FROM {image} is not a build argument"
+        assert args.get(image[2:-1]) == PUBLIC_BASES[image[2:-1]], f"{service}: {image} default"
+    used = {line.split()[0][2:-1] for line in df.args("FROM")}
+    assert set(load_compose()["services"][service]["build"]["args"]) == used
+    script = (DEPLOY / "base-images.sh").read_text(encoding="utf-8")
+    for name in used:
+        assert f"usable {PUBLIC_BASES[name]};" in script and f"{name}={PUBLIC_BASES[name]}" in script
+
+
+def test_base_images_script_defaults_match_compose():
+    script = (DEPLOY / "base-images.sh").read_text(encoding="utf-8")
+    default = load_compose()["services"]["postgis"]["image"]
+    assert default == "${POSTGIS_IMAGE:-postgis/postgis:16-3.5}"
+    assert "usable postgis/postgis:16-3.5;" in script and "POSTGIS_IMAGE=postgis/postgis:16-3.5" in script
+    df = parse_dockerfile(DEPLOY / "postgis" / "Dockerfile")
+    assert build_args(df) == {"DEBIAN_IMAGE": "debian:bookworm-slim"} and df.args("FROM") == ["${DEBIAN_IMAGE}"]
 
 
 @pytest.mark.parametrize(
@@ -162,6 +218,13 @@ def test_image_defaults_agree_with_compose(dockerfile, service):
 
 def test_every_python_image_installs_with_the_constraints():
     for path in dockerfiles():
-        df = parse_dockerfile(path).final_stage()
-        installs = [r for r in df.args("RUN") if "pip install" in r]
+        if path.parent.name == "postgis":
+            continue
+        installs = [r for r in parse_dockerfile(path).args("RUN") if "pip install" in r]
         assert installs and all("-c constraints.txt" in r for r in installs), path
+
+
+def test_every_image_runs_as_an_unprivileged_user():
+    for path in dockerfiles():
+        users = parse_dockerfile(path).final_stage().args("USER")
+        assert users and users[-1] not in ("root", "0"), f"{path}: runs as {users[-1:] or 'root'}"

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from tests.deploy.deployfiles import COMPOSE, ROOT, env_files_of, example_of, load_compose, volume_mounts
+from tests.deploy.deployfiles import COMPOSE, ROOT, env_files_of, example_of, interpolate, load_compose, volume_mounts
 
 SERVICES = {"postgis", "registry", "coredns", "node"}
 
@@ -27,6 +27,11 @@ def test_compose_validates_against_the_vendored_compose_spec():
     r = check_jsonschema(COMPOSE)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "ok -- validation done" in r.stdout
+
+
+def test_the_stack_test_override_validates_too():
+    r = check_jsonschema(Path(__file__).with_name("compose.e2e.yaml"))
+    assert r.returncode == 0, r.stdout + r.stderr
 
 
 def test_schema_check_catches_a_broken_file(tmp_path):
@@ -174,10 +179,10 @@ def test_env_files_have_examples_and_configs_exist():
     doc = load_compose()
     for name, svc in doc["services"].items():
         for f in env_files_of(svc):
-            assert f.parent == ROOT / "deploy", f"{name}: env file {f} outside deploy/"
+            assert f.parent == (ROOT / "deploy").resolve(), f"{name}: env file {f} outside deploy/"
             assert example_of(f).is_file(), f"{name}: {f.name} has no {example_of(f).name} in deploy/"
     for name, cfg in doc["configs"].items():
-        src = (ROOT / cfg["file"]).resolve()
+        src = (ROOT / interpolate(cfg["file"])).resolve()
         assert src.with_name(src.name + ".example").is_file(), f"config {name}: no example for {cfg['file']}"
 
 
@@ -201,4 +206,29 @@ def test_images_are_built_from_the_repository_dockerfiles():
         b = s[name]["build"]
         assert b["context"] == "."
         assert (ROOT / b["dockerfile"]).is_file()
-    assert s["postgis"]["image"].startswith("postgis/postgis:")
+    assert s["postgis"]["image"] == "${POSTGIS_IMAGE:-postgis/postgis:16-3.5}"
+
+
+def test_ports_are_published_on_loopback_unless_set():
+    """Nothing is reachable from outside until the operator says so (PUBLISH_ADDRESS, DNS_ADDRESS)."""
+    s = load_compose()["services"]
+    ports = {n: [str(p) for p in svc.get("ports") or []] for n, svc in s.items()}
+    assert ports["postgis"] == []
+    assert ports["registry"] == ["${PUBLISH_ADDRESS:-127.0.0.1}:${REGISTRY_PORT:-8700}:8700"]
+    assert ports["node"] == ["${PUBLISH_ADDRESS:-127.0.0.1}:${NODE_PORT:-8080}:8080"]
+    assert ports["coredns"] == [f"${{DNS_ADDRESS:-127.0.0.1}}:${{DNS_PORT:-53}}:1053/{p}" for p in ("udp", "tcp")]
+    from tests.deploy.deployfiles import interpolate
+
+    for name, entries in ports.items():
+        for e in entries:
+            assert interpolate(e).startswith("127.0.0.1:"), f"{name}: {e}"
+
+
+def test_settings_files_come_from_one_folder():
+    """SETTINGS_DIR (default ./deploy) holds the env files and dns.toml: an operator can keep them
+    outside the checkout, and the stack test uses its own."""
+    doc = load_compose()
+    for name, svc in doc["services"].items():
+        for item in svc.get("env_file") or []:
+            assert item["path"].startswith("${SETTINGS_DIR:-./deploy}/"), name
+    assert doc["configs"]["dns-settings"]["file"] == "${SETTINGS_DIR:-./deploy}/dns.toml"
