@@ -19,6 +19,8 @@
 #   PYTHON_IMAGE [python:3.11-slim], GO_IMAGE [golang:1.26-bookworm]   build bases
 #   POSTGIS_IMAGE [postgis/postgis:16-3.5]   the database image
 #   (deploy/base-images.sh prints local stand-ins for the three images when they cannot be pulled)
+# Health checks probe every second during their start period on Docker Engine 25 or newer
+# (start_interval); older engines wait one interval before the first probe.
 # Tested end to end by `make deploy-test` (tests/deploy/test_stack.py); validated by tests/deploy.
 name: openflame
 
@@ -40,6 +42,7 @@ services:
       timeout: 5s
       retries: 5
       start_period: 60s
+      start_interval: 1s
 
   registry:
     build:
@@ -80,6 +83,7 @@ services:
       timeout: 5s
       retries: 3
       start_period: 30s
+      start_interval: 1s
 
   coredns:
     build:
@@ -129,6 +133,7 @@ services:
       timeout: 5s
       retries: 3
       start_period: 20s
+      start_interval: 1s
 
   node:
     build:
@@ -163,6 +168,7 @@ services:
       timeout: 5s
       retries: 3
       start_period: 120s
+      start_interval: 1s
 
 configs:
   dns-settings:

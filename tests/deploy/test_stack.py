@@ -258,6 +258,35 @@ def test_coredns_image_has_the_slim_build_of_openflame_dns_build(st: State):
         assert image_sha == hashlib.sha256(host.read_bytes()).hexdigest()
 
 
+def test_the_postgis_stand_in_refuses_what_it_cannot_initialise(st: State):
+    """No password: nothing initialised. A data directory whose initialisation was cut off
+    (PG_VERSION but no marker): refused, not served half-made."""
+    image = st.bases["POSTGIS_IMAGE"]
+    if not image.startswith("openflame-local/"):
+        pytest.skip("the public postgis image is in use")
+    vol = f"{PROJECT}_scratch"
+    subprocess.run(
+        ["docker", "volume", "create", "--label", f"com.docker.compose.project={PROJECT}", vol],
+        check=True,
+        capture_output=True,
+    )
+    try:
+        mount = ["-v", f"{vol}:/var/lib/postgresql/data"]
+        r = subprocess.run(["docker", "run", "--rm", *mount, image], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 1 and "POSTGRES_PASSWORD is not set" in r.stderr, r.stderr
+        plant = ["sh", "-c", 'echo 15 > "$PGDATA/PG_VERSION"']
+        subprocess.run(["docker", "run", "--rm", *mount, image, *plant], check=True, capture_output=True, timeout=120)
+        r = subprocess.run(
+            ["docker", "run", "--rm", "-e", "POSTGRES_PASSWORD=x", *mount, image],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert r.returncode == 1 and "did not finish" in r.stderr, r.stderr
+    finally:
+        subprocess.run(["docker", "volume", "rm", "-f", vol], capture_output=True)
+
+
 def test_ports_are_published_on_loopback_only(st: State):
     for svc in ("registry", "coredns"):
         pub = st.stack.published(svc)
