@@ -30,11 +30,11 @@ if [ "${have#v}" != "${COMPOSE_VERSION#v}" ]; then
     mod=$(mktemp -d /tmp/openflame-compose.XXXXXX)
     trap 'rm -rf "$mod"' EXIT
     printf 'module openflame.invalid/compose-build\n\ngo 1.26\n' >"$mod/go.mod"
-    printf '//go:build tools\n\npackage tools\n\nimport _ "github.com/docker/compose/v5/cmd"\n' >"$mod/tools.go"
     mkdir -p "$plugin_dir"
     (
         cd "$mod"
-        go get "github.com/docker/compose/v5@$COMPOSE_VERSION" >/dev/null 2>&1
+        # `go get` of the command's package records the checksums of everything it imports.
+        go get "github.com/docker/compose/v5/cmd@$COMPOSE_VERSION" 2>"$mod/get.log" || { cat "$mod/get.log" >&2; exit 1; }
         go build -trimpath -ldflags "-s -w -X github.com/docker/compose/v5/internal.Version=$COMPOSE_VERSION" \
             -o "$plugin_dir/docker-compose.tmp" github.com/docker/compose/v5/cmd
     )

@@ -27,7 +27,8 @@ from tests.deploy.deployfiles import (
 
 
 def deployment_commands() -> dict[str, list[str]]:
-    """Every openflame command line of compose.yaml, the Dockerfiles, the entrypoint and deploy/README.md."""
+    """Every openflame command line of compose.yaml, the Dockerfiles, the entrypoint and the deployment docs
+    (deploy/README.md, docs/registry.md)."""
     out: dict[str, list[str]] = {}
     for name, svc in load_compose()["services"].items():
         argv = [interpolate(a) for a in as_list(svc.get("command"))]
@@ -41,8 +42,9 @@ def deployment_commands() -> dict[str, list[str]]:
     for sh in sorted(DEPLOY.glob("*/*.sh")):
         for i, argv in enumerate(shell_openflame_commands(sh.read_text(encoding="utf-8"))):
             out[f"{sh.relative_to(ROOT)}: #{i}"] = argv
-    for i, argv in enumerate(readme_openflame_commands((DEPLOY / "README.md").read_text(encoding="utf-8"))):
-        out[f"deploy/README.md: #{i}"] = argv
+    for doc in (DEPLOY / "README.md", ROOT / "docs" / "registry.md"):
+        for i, argv in enumerate(readme_openflame_commands(doc.read_text(encoding="utf-8"))):
+            out[f"{doc.relative_to(ROOT)}: #{i}"] = argv
     return out
 
 
