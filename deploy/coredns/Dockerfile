@@ -16,7 +16,7 @@ FROM ${GO_IMAGE} AS coredns
 WORKDIR /src
 COPY dns/src/openflame/dns/gobuild/go.mod dns/src/openflame/dns/gobuild/go.sum ./
 RUN go mod download
-COPY dns/src/openflame/dns/gobuild/main.go ./
+COPY dns/src/openflame/dns/gobuild/*.go ./
 RUN CGO_ENABLED=0 go build -trimpath -buildvcs=false -ldflags "-s -w" -o /out/coredns . \
  && /out/coredns -version
 

@@ -114,7 +114,8 @@ def test_copy_sources_exist_and_reach_the_build(dockerfile):
     sources = copy_sources(df)
     assert sources
     for src in sources:
-        assert (context / src).exists(), f"{dockerfile}: COPY {src}: no such path in {context}"
+        found = list(context.glob(src)) if "*" in src else [context / src]
+        assert found and all(f.exists() for f in found), f"{dockerfile}: COPY {src}: no such path in {context}"
     if context != ROOT:
         assert context == path.parent and sorted(p.name for p in context.iterdir()) == ["Dockerfile", "entrypoint.sh"]
         return
@@ -124,7 +125,8 @@ def test_copy_sources_exist_and_reach_the_build(dockerfile):
         assert ignore.is_file(), ignore
         for src in sources:
             assert dockerignore_allows(ignore, src), f"{dockerfile}: COPY {src} is excluded by {ignore}"
-        for junk in ("client-sdk/src/openflame/__pycache__", ".venv", "tests", ".git", "out", "bench"):
+        for junk in ("client-sdk/src/openflame/__pycache__", ".venv", "tests", ".git", "out", "bench",
+                     "client-sdk/ts/node_modules"):  # fmt: skip
             assert not dockerignore_allows(ignore, junk), f"{dockerfile}: {junk} would enter the build context"
 
 
@@ -161,8 +163,10 @@ def test_copy_from_another_stage_is_not_a_context_path():
 def test_coredns_is_built_from_the_repository_go_module():
     df = parse_dockerfile(DEPLOY / "coredns" / "Dockerfile")
     srcs = copy_sources(df)
-    for f in ("go.mod", "go.sum", "main.go"):
+    for f in ("go.mod", "go.sum"):
         assert f"dns/src/openflame/dns/gobuild/{f}" in srcs
+    # Every Go file of the module (main.go and the plug-ins beside it, e.g. the DoH front).
+    assert "dns/src/openflame/dns/gobuild/*.go" in srcs
     froms = df.args("FROM")
     assert froms[0] == "${GO_IMAGE} AS coredns" and froms[-1] == "${PYTHON_IMAGE}"
     # The build flags are those of openflame.dns.coredns.build_coredns.

@@ -89,7 +89,7 @@ def _free_port() -> int:
 
 
 def _coverage(room) -> dict[str, Any]:
-    from openflame.demo.federation import geo_of
+    from openflame.testbed.federation import geo_of
 
     corners = [
         geo_of(np.array([x, y, 0.0]))
@@ -115,7 +115,7 @@ def _wait(pred, timeout: float, what: str, step: float = 0.5):
 
 @pytest.fixture(scope="module")
 def st(tmp_path_factory) -> Iterator[State]:
-    from openflame.demo import building as bld
+    from openflame.testbed import building as bld
 
     work = tmp_path_factory.mktemp("stack")
     report: dict[str, Any] = {"stages_s": {}, "images_mb": {}, "steps": {}}
@@ -377,8 +377,8 @@ def _service(st: State, sid: str) -> dict[str, Any]:
 
 
 def test_the_node_registers_itself_from_its_container(st: State):
-    from openflame.demo import building as bld
-    from openflame.demo.federation import build_maps, maps_cache
+    from openflame.testbed import building as bld
+    from openflame.testbed.federation import build_maps, maps_cache
 
     t0 = time.monotonic()
     maps = build_maps(bld.Building(SEED), maps_cache(SEED), "sift", SEED)
@@ -408,8 +408,8 @@ def _dns(st: State, name: str, rdtype: str, tcp: bool = False) -> dns.message.Me
 
 def _published(st: State, sid: str) -> dict[str, str] | None:
     """What CoreDNS says about ``sid`` at the lab's cell: PTR, then SRV and TXT; None if absent."""
-    from openflame.demo.federation import geo_of
     from openflame.protocol import covering, dnssd
+    from openflame.testbed.federation import geo_of
 
     lat, lon = geo_of(np.array([*st.lab.centre, 0.0]))
     browse = dnssd.browse_name(covering.query_cells(lat, lon, 0.0).cells[0], APEX) + "."
@@ -450,7 +450,7 @@ def test_coredns_answers_and_the_manifest_verifies(st: State):
 
 
 def _frame(T_B_C: np.ndarray) -> bytes:
-    from openflame.demo import building as bld
+    from openflame.testbed import building as bld
 
     img = bld.Building(SEED).render(T_B_C)
     ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 92])
@@ -459,9 +459,9 @@ def _frame(T_B_C: np.ndarray) -> bytes:
 
 
 def test_a_demo_frame_localizes_through_the_node_container(st: State):
-    from openflame.demo import building as bld
     from openflame.protocol.localization import LocalizationResponse
     from openflame.protocol.pose import RigidPose
+    from openflame.testbed import building as bld
 
     rng = np.random.default_rng([SEED, 7])  # not the scan's views
     errs = []
