@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -14,10 +14,10 @@ import typer
 from openflame.protocol.keys import write_atomic
 from openflame.protocol.publication import PublishedSet
 
-from .coredns import CoreDnsError, CorefileOptions, build_coredns, render_corefile, served_origins
+from .coredns import CoreDnsError, CorefileOptions, build_coredns, die_with_parent, render_corefile, served_origins
 from .keys import KeyFileError, find_keys, generate_key
 from .settings import SettingsError, load_settings
-from .zones import RenderError, ZonePublisher
+from .zones import RenderError, ZonePublisher, legacy_instance_zone, zone_file_name
 
 dns_app = typer.Typer(help="Geohash zones served by CoreDNS: build, keygen, init, serve.", no_args_is_help=True)
 
@@ -57,7 +57,7 @@ def keygen(
 def init(
     zones: Path = typer.Option(..., "--zones", help="zone directory"),
     config: Path | None = typer.Option(None, help="DNS settings (TOML/JSON); default $OPENFLAME_DNS_CONFIG"),
-    keys: Path | None = typer.Option(None, "--keys", help="DNSSEC key directory (publishes DS records)"),
+    keys: Path | None = typer.Option(None, "--keys", help="DNSSEC key directory: sign the zones"),
 ) -> None:
     """Write the zones of an empty published set (the registry fills them later); keeps existing files."""
     try:
@@ -72,25 +72,48 @@ def init(
     typer.echo(f"wrote {len(result.written)} zones into {zones}")
 
 
+def _check_signed(zones: Path, origins: list[str], keys_dir: Path) -> None:
+    """``serve --keys``: the zones must be signed (by the publisher) with these keys."""
+    tags = {str(k.tag) for k in find_keys(keys_dir)}
+    for origin in origins:
+        text = (zones / zone_file_name(origin)).read_text(encoding="utf-8", errors="replace")
+        if "; resign-after: " not in text[:2000]:
+            if origin == legacy_instance_zone(min(origins, key=len)):
+                continue  # served unsigned by design (docs/dns.md#dnssec)
+            raise KeyFileError(
+                f"zone {origin} is not signed: configure the publisher with the keys (publisher_options.keys, "
+                "or `openflame dns init --keys`); CoreDNS serves the signed files as they are"
+            )
+        found = {line.split()[10] for line in text.splitlines() if " IN RRSIG SOA " in line}
+        if not tags <= found:
+            raise KeyFileError(f"zone {origin} is signed with key tags {sorted(found)}, not {sorted(tags)}")
+
+
 @dns_app.command()
 def serve(
     zones: Path = typer.Option(..., "--zones", help="the registry's zone directory"),
     port: int = typer.Option(53, "--port", min=1, max=65535),
     bind: str = typer.Option("127.0.0.1", "--bind", help="address to listen on"),
-    keys: Path | None = typer.Option(None, "--keys", help="DNSSEC key directory: sign answers online"),
-    transfer_to: list[str] = typer.Option([], "--transfer-to", help="address allowed to AXFR (repeat; '*' = any)"),
-    reload: str = typer.Option("2s", help="how often each zone file's SOA serial is checked"),
+    keys: Path | None = typer.Option(
+        None, "--keys", help="DNSSEC key directory: check that the zones are signed with these keys"
+    ),
+    transfer_to: list[str] = typer.Option(
+        [], "--transfer-to", help="address allowed to AXFR and sent NOTIFY (repeat; ADDR[:PORT]; '*' = any)"
+    ),
+    reload: str = typer.Option("1s", help="how often each zone file is checked (its mtime)"),
     ready_port: int | None = typer.Option(None, help="serve CoreDNS's /ready on this port"),
     log_queries: bool = typer.Option(False, "--log", help="log every query"),
     print_corefile: bool = typer.Option(False, "--print-corefile", help="print the Corefile and exit"),
 ) -> None:
-    """Run CoreDNS on the zone directory (foreground; Ctrl-C stops it)."""
+    """Run CoreDNS on the zone directory (foreground; SIGTERM or Ctrl-C stops it and CoreDNS)."""
     if not zones.is_dir():
         _fail(f"zone directory {zones} does not exist (create it with `openflame dns init`)")
     origins = served_origins(zones)
     if not origins:
         _fail(f"{zones} holds no openflame zone files (db.*); run `openflame dns init` or the registry first")
     try:
+        if keys is not None:
+            _check_signed(zones, origins, keys)
         opts = CorefileOptions(
             zone_dir=zones,
             origins=origins,
@@ -99,7 +122,6 @@ def serve(
             reload=reload,
             ready_port=ready_port,
             transfer_to=transfer_to,
-            keys=find_keys(keys) if keys else (),
             log_queries=log_queries,
         )
         text = render_corefile(opts)
@@ -107,21 +129,44 @@ def serve(
             typer.echo(text, nl=False)
             return
         binary = build_coredns(log=lambda m: typer.echo(m, err=True))
-    except (KeyFileError, CoreDnsError) as e:
+    except (KeyFileError, CoreDnsError, OSError) as e:
         _fail(str(e))
+    sys.exit(run_coredns(binary, text, f"{len(origins)} zones of {min(origins, key=len)} on {bind}:{port}"))
+
+
+def run_coredns(binary: Path, corefile_text: str, what: str) -> int:
+    """Run CoreDNS in the foreground until it exits or this process gets SIGTERM, SIGINT or SIGHUP;
+    then stop CoreDNS (SIGTERM, SIGKILL after 10 s) and remove the Corefile. CoreDNS also gets
+    SIGTERM from the kernel if this process is killed outright (``PR_SET_PDEATHSIG``)."""
     workdir = Path(tempfile.mkdtemp(prefix="openflame-dns-"))
     corefile = workdir / "Corefile"
-    write_atomic(corefile, text.encode())
-    typer.echo(
-        f"serving {len(origins)} zones of {min(origins, key=len)} on {bind}:{port} (Corefile {corefile})", err=True
-    )
-    proc = subprocess.Popen([str(binary), "-conf", str(corefile)], cwd=workdir)
+    write_atomic(corefile, corefile_text.encode())
+    stop = {"signal": 0}
+
+    def on_signal(signum, _frame) -> None:
+        stop["signal"] = signum
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}
     try:
-        rc = proc.wait()
-    except KeyboardInterrupt:
-        proc.send_signal(signal.SIGTERM)
-        rc = proc.wait()
+        proc = subprocess.Popen([str(binary), "-conf", str(corefile)], cwd=workdir, preexec_fn=die_with_parent)
+        typer.echo(f"serving {what} (Corefile {corefile}, CoreDNS pid {proc.pid})", err=True)
+        while proc.poll() is None and not stop["signal"]:
+            try:
+                proc.wait(timeout=0.2)
+            except subprocess.TimeoutExpired:
+                pass
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        rc = proc.returncode
     finally:
-        os.unlink(corefile)
-        os.rmdir(workdir)
-    sys.exit(rc if rc >= 0 else 0)
+        for s, h in previous.items():
+            signal.signal(s, h)
+        shutil.rmtree(workdir, ignore_errors=True)
+    if stop["signal"]:
+        return 0
+    return rc if rc >= 0 else 1

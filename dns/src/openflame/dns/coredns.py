@@ -12,10 +12,12 @@ set-up or CI run builds it once per machine:
 from __future__ import annotations
 
 import atexit
+import ctypes
 import fcntl
 import hashlib
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import tempfile
@@ -31,7 +33,6 @@ import dns.query
 import dns.rdatatype
 from openflame.protocol.keys import write_atomic
 
-from .keys import ZoneKey
 from .zones import ZONE_MARKER, zone_file_name
 
 COREDNS_VERSION = "v1.15.0"
@@ -106,17 +107,19 @@ class CorefileOptions:
     origins: Sequence[str]  # every zone to serve; the shortest is the apex
     port: int
     bind: str = "127.0.0.1"
-    reload: str = "1s"  # how often CoreDNS checks each zone file's SOA serial
+    reload: str = "1s"  # how often CoreDNS checks each zone file
+    reload_by_mtime: bool = True  # check the file's mtime (one stat) rather than open it and parse its SOA
     ready_port: int | None = None
-    transfer_to: Sequence[str] = ()  # addresses allowed to AXFR/IXFR ("*" for anyone)
-    keys: Sequence[ZoneKey] = ()  # DNSSEC: sign answers online with these
+    transfer_to: Sequence[str] = ()  # addresses allowed to AXFR/IXFR and sent NOTIFY ("*" for anyone)
     log_queries: bool = False
     extra: dict[str, str] = field(default_factory=dict)
 
 
 def render_corefile(opts: CorefileOptions) -> str:
-    """One server block per zone: with the ``file`` plugin each block reloads its own zone file,
-    and DS queries for a child zone are routed to the parent block that holds the DS."""
+    """One server block per zone: CoreDNS finds a block by a map lookup per label (the ``file``
+    and ``auto`` plugins scan their zones linearly), each block reloads its own zone file, and DS
+    queries for a child zone are routed to the apex block that holds the DS. Signed zones are
+    served as they are (the publisher signs them; no ``dnssec`` plugin)."""
     if not opts.origins:
         raise CoreDnsError("no zones to serve")
     apex = min(opts.origins, key=len)
@@ -125,20 +128,28 @@ def render_corefile(opts: CorefileOptions) -> str:
         snippet.append("    log")
     snippet.append("}")
     out = ["# Rendered by openflame-dns; regenerate rather than edit.", *snippet, ""]
+    mtime = "\n        reload_by_mtime" if opts.reload_by_mtime else ""
     for origin in sorted(opts.origins, key=lambda o: (len(o), o)):
         path = (Path(opts.zone_dir) / zone_file_name(origin)).resolve()
         out.append(f"{origin}:{opts.port} {{")
         out.append("    import openflame")
         if origin == apex and opts.ready_port:
             out.append(f"    ready {opts.bind}:{opts.ready_port}")
-        if opts.keys:
-            files = " ".join(str(Path(k.base).resolve()) for k in opts.keys)
-            out.append(f"    dnssec {origin} {{\n        key file {files}\n    }}")
         if opts.transfer_to:
             out.append(f"    transfer {{\n        to {' '.join(opts.transfer_to)}\n    }}")
-        out.append(f"    file {path} {origin} {{\n        reload {opts.reload}\n    }}")
+        out.append(f"    file {path} {origin} {{\n        reload {opts.reload}{mtime}\n    }}")
         out.append("}")
     return "\n".join(out) + "\n"
+
+
+def die_with_parent() -> None:
+    """``preexec_fn`` for children: the kernel sends SIGTERM when the parent dies, even by SIGKILL
+    (Linux ``PR_SET_PDEATHSIG``), so no CoreDNS outlives the process that started it."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
 
 
 def served_origins(zone_dir: Path) -> list[str]:
@@ -169,8 +180,15 @@ def free_port() -> int:
 class CoreDnsServer:
     """A CoreDNS process on a zone directory; start() waits until it answers for the apex."""
 
-    def __init__(self, opts: CorefileOptions, binary: Path | None = None, workdir: Path | None = None) -> None:
+    def __init__(
+        self,
+        opts: CorefileOptions,
+        binary: Path | None = None,
+        workdir: Path | None = None,
+        env: dict[str, str] | None = None,
+    ) -> None:
         self.opts = opts
+        self.env = env
         self.binary = binary or build_coredns()
         self._own_workdir = workdir is None
         self.workdir = Path(workdir or tempfile.mkdtemp(prefix="openflame-coredns-"))
@@ -186,7 +204,12 @@ class CoreDnsServer:
         write_atomic(corefile, render_corefile(self.opts).encode())
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen(
-            [str(self.binary), "-conf", str(corefile)], stdout=self._log, stderr=subprocess.STDOUT, cwd=self.workdir
+            [str(self.binary), "-conf", str(corefile)],
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            cwd=self.workdir,
+            env=self.env,
+            preexec_fn=die_with_parent,
         )
         atexit.register(self.stop)  # a caller that crashes before stop() must not leave CoreDNS running
         deadline = time.monotonic() + timeout

@@ -1,8 +1,9 @@
 """Operator-managed DNSSEC keys: Ed25519 (algorithm 15) combined signing keys in BIND's file format.
 
-CoreDNS's ``dnssec`` plugin signs answers online with these keys (``key file K...``); the zone
-renderer publishes a DS record for every child zone it delegates to itself, computed from the
-same keys, so a validator can follow the chain from the apex down to a cell.
+The publisher signs every zone it writes with these keys (offline signing with NSEC chains,
+:mod:`openflame.dns.signer`), and publishes a DS record for every child zone it delegates to
+itself, computed from the same keys, so a validator follows the chain from the apex down to a
+cell and to an instance. CoreDNS serves the signed files as they are.
 
 The files are what ``dnssec-keygen -a ED25519 -f KSK`` writes: ``K<apex>.+015+<tag>.key`` (the
 DNSKEY record) and ``K<apex>.+015+<tag>.private`` (mode 0600).
@@ -43,7 +44,7 @@ class KeyFileError(ValueError):
 
 @dataclass(frozen=True)
 class ZoneKey:
-    base: Path  # path without .key / .private, as CoreDNS's "key file" wants it
+    base: Path  # path without .key / .private
     dnskey: dns.rdtypes.ANY.DNSKEY.DNSKEY
 
     @property
@@ -53,6 +54,28 @@ class ZoneKey:
     def ds(self, zone: str) -> dns.rdtypes.ANY.DS.DS:
         """The DS record a parent publishes for ``zone`` signed by this key (SHA-256 digest)."""
         return dns.dnssec.make_ds(dns.name.from_text(zone.rstrip(".") + "."), self.dnskey, "SHA256")
+
+    def private_key(self) -> Ed25519PrivateKey:
+        """The signing half, read from ``<base>.private`` (BIND's v1.3 format)."""
+        path = self.base.with_name(self.base.name + ".private")
+        try:
+            text = path.read_text(encoding="ascii")
+        except (OSError, UnicodeDecodeError) as e:
+            raise KeyFileError(f"cannot read {path}: {e}") from e
+        fields = dict(
+            (k.strip(), v.strip()) for k, _, v in (ln.partition(":") for ln in text.splitlines()) if v.strip()
+        )
+        if not fields.get("Algorithm", "").startswith(str(int(ALGORITHM))):
+            raise KeyFileError(f"{path}: not an Ed25519 (algorithm 15) key")
+        try:
+            seed = base64.b64decode(fields["PrivateKey"], validate=True)
+            key = Ed25519PrivateKey.from_private_bytes(seed)
+        except (KeyError, ValueError) as e:
+            raise KeyFileError(f"{path}: no valid PrivateKey: {e}") from e
+        raw = key.public_key().public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+        if raw != self.dnskey.key:
+            raise KeyFileError(f"{path} does not match {self.base.name}.key")
+        return key
 
 
 def generate_key(key_dir: str | Path, apex: str) -> ZoneKey:
@@ -87,7 +110,7 @@ def load_key(base: str | Path) -> ZoneKey:
         base = base.with_suffix("")
     pub_path, priv_path = base.with_name(base.name + ".key"), base.with_name(base.name + ".private")
     if not priv_path.is_file():
-        raise KeyFileError(f"{priv_path} is missing (CoreDNS needs the private key to sign)")
+        raise KeyFileError(f"{priv_path} is missing (the publisher needs the private key to sign)")
     try:
         text = pub_path.read_text(encoding="ascii")
     except (OSError, UnicodeDecodeError) as e:

@@ -101,6 +101,19 @@ class DnsSettings(PartSettings):
     delegations: tuple[Delegation, ...] = Field(
         (), description="cell prefixes served by other registries: [{prefix, nameservers, ds?}]"
     )
+    shard_chars: int = Field(
+        2, ge=1, le=3, description="geohash characters per shard zone: 1 = 32 zones, 2 = 1 024, 3 = 32 768"
+    )
+    legacy_names: bool = Field(
+        True, description="also publish the version-1 instance names (txtvers=1) for clients of version 1"
+    )
+    legacy_interval: float = Field(
+        10.0, ge=0.0, description="rewrite the version-1 instance zone at most this often (seconds)"
+    )
+    signature_days: float = Field(14.0, ge=2.0, le=90.0, description="DNSSEC: validity of a new signature (days)")
+    resign_days: float = Field(
+        7.0, ge=1.0, description="DNSSEC: a signature with less than this left is made again (days)"
+    )
 
     @field_validator("apex")
     @classmethod
@@ -131,6 +144,8 @@ class DnsSettings(PartSettings):
                     f"name server {ns.name!r} is outside the apex, so it takes no glue addresses "
                     "(its own zone answers for it)"
                 )
+        if self.resign_days >= self.signature_days:
+            raise ValueError("resign_days must be smaller than signature_days")
         for d in self.delegations:
             for ns in d.nameservers:
                 if ns.addresses and not _under(ns.name, self.apex):

@@ -1,30 +1,43 @@
-"""Zone files from the registry's published set: the DNS part's :class:`Publisher`.
+"""Zone files from the registry's published set: the DNS part's publisher.
 
-Zone layout for apex ``A`` (docs/dns.md has the full story):
+Zone layout for apex ``A`` with ``shard_chars = 2`` (docs/dns.md has the full story):
 
 - ``A``: SOA, NS (+ glue for name servers under A), a delegation (NS, and DS when signing) to
-  each child zone below, and the configured delegations of one-character prefixes;
-- ``_openflame._tcp.A``: the instance zone, every service's SRV and TXT;
-- ``<g>.A`` for each of the 32 geohash characters ``g`` (a *shard*): the PTRs of every cell
-  starting with ``g``, and the referrals of configured delegations of longer prefixes in it.
+  each child zone below, the configured delegations of prefixes of at most two characters, and
+  the PTRs of cells coarser than a shard (precision 1, rare);
+- ``<c2>.<c1>.A`` for each two-character geohash prefix (a *shard*, 1 024 of them): the PTRs of
+  every cell starting with ``c1c2``, the SRV/TXT of every service whose instance shard
+  (:func:`openflame.protocol.dnssd.instance_shard`, a hash of its id) is ``c1c2``, and the
+  referrals of configured delegations of longer prefixes in it;
+- ``_openflame._tcp.A`` while ``legacy_names`` is on: the version-1 instance names (SRV/TXT,
+  ``txtvers=1``) for clients of version 1, rewritten at most every ``legacy_interval`` seconds.
 
-A service's covering almost always sits inside one first character, so a change rewrites one
-shard and (if its SRV/TXT changed) the instance zone; the apex zone only changes with the
-settings or the keys. Each zone is rendered in memory and checked, and only a zone whose
-records changed is written, atomically, with its SOA serial bumped. A render that raises
-writes nothing, so CoreDNS keeps serving the previous files.
+Every child zone is delegated directly from the apex: CoreDNS routes a DS query to the topmost
+zone it serves, so a zone delegated from another child zone would not validate.
+
+The publisher keeps the published set in memory, and for each zone the services that touch it.
+A change of one service re-renders only the zones its old and new records touch (two or three
+small zones), and a zone file is written only when its records changed: atomically, with its SOA
+serial bumped. The registry hands over whole snapshots (:meth:`ZonePublisher.publish`) or the
+changes since the last one (:meth:`ZonePublisher.apply_changes`). A service that cannot be
+rendered is skipped and reported (:attr:`PublishResult.skipped`, ``status()``, the log); it never
+stops the others. With keys the zones are signed here, offline (:mod:`openflame.dns.signer`).
 """
 
 from __future__ import annotations
 
+import ctypes
+import fcntl
 import hashlib
 import logging
 import os
 import re
+import tempfile
 import threading
 import time
-from collections.abc import Iterable
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import dns.exception
@@ -32,107 +45,281 @@ import dns.name
 import dns.rdata
 import dns.rdataclass
 import dns.rdatatype
-from openflame.protocol import geocell
-from openflame.protocol.dnssd import NEGATIVE_TTL, SERVICE_TYPE, records_for_service
-from openflame.protocol.keys import write_atomic
-from openflame.protocol.publication import PublishedService, PublishedSet
+from openflame.protocol import dnssd, geocell
+from openflame.protocol.dnssd import CELL_TTL, INSTANCE_TTL, NEGATIVE_TTL, SERVICE_TYPE
+from openflame.protocol.publication import PublishedChanges, PublishedService, PublishedSet
 
 from .keys import ZoneKey
 from .settings import DnsSettings, NameServer, SettingsError
+from .signer import SignatureCache, ZoneSigner, signatures_from_text
 
 log = logging.getLogger(__name__)
 
 ZONE_MARKER = "; openflame-dns zone"
+HEADER_LINES = 6
 _SERIAL_RE = re.compile(r"^; serial: (\d+)$", re.M)
 _BODY_RE = re.compile(r"^; body-sha256: ([0-9a-f]{64})$", re.M)
+_RESIGN_RE = re.compile(r"^; resign-after: (\d+)$", re.M)
+LOCK_FILE = ".openflame-publisher.lock"
+_URL_RE = re.compile(r"^https?://[!-~]+$")
+_SHA_RE = re.compile(r"^[0-9a-f]{64}$")
+_CELL_RE = re.compile(r"^[0-9b-hjkmnp-z]{1,12}$")
+_PLAIN_URL_RE = re.compile(r'^[!#-\[\]-~]+$')  # no '"' or '\\': nothing to escape in TXT
+_BROWSE_PREFIX = SERVICE_TYPE + "."
+#: A publication writing more files than this syncs the file system once instead of each file.
+SYNCFS_BATCH = 8
 
 
 class RenderError(ValueError):
-    """The snapshot cannot be rendered; nothing was written."""
+    """The snapshot as a whole cannot be rendered (wrong apex, unreadable); nothing was written."""
+
+
+class StaleChanges(RuntimeError):
+    """A change set does not apply on top of the publisher's state; send a snapshot instead."""
+
+
+class PublisherBusy(RuntimeError):
+    """Another process holds the zone directory's write lock."""
 
 
 def zone_file_name(origin: str) -> str:
     return f"db.{origin}"
 
 
-def instance_zone(apex: str) -> str:
+def legacy_instance_zone(apex: str) -> str:
+    """The zone of the version-1 instance names (``<id>._openflame._tcp.<apex>``)."""
     return f"{SERVICE_TYPE}.{apex}"
 
 
-def shard_origin(char: str, apex: str) -> str:
-    return f"{char}.{apex}"
+# Kept for callers of version 1: the old name of :func:`legacy_instance_zone`.
+instance_zone = legacy_instance_zone
+
+
+def shard_origin(prefix: str, apex: str) -> str:
+    """The zone of a shard: the DNS name of its geohash prefix (``dr`` -> ``r.d.<apex>``)."""
+    return geocell.cell_to_name(prefix, apex)
 
 
 @dataclass(frozen=True)
 class PublishResult:
     generation: int
     written: tuple[str, ...]  # origins whose file was rewritten
-    removed: tuple[str, ...]  # origins whose file was deleted (now delegated away)
+    removed: tuple[str, ...]  # origins whose file was deleted (no longer served)
     serials: dict[str, int]
     skipped_delegated: int  # PTR records dropped because their cell is delegated to another registry
+    skipped: tuple[tuple[str, str], ...] = ()  # (service id, reason): services that cannot be rendered
+    bytes_written: int = 0
+    signatures: int = 0  # new RRSIGs made
+    legacy_pending: bool = False  # version-1 zone changes wait for legacy_interval
 
 
-def _rdata_text(rdtype: str, text: str, where: str) -> str:
-    """Parse rdata with dnspython (so a bad record fails the render) and give its canonical text."""
+class _Entry:
+    """One published service as this publisher lays it out."""
+
+    __slots__ = ("dropped", "ptr_cells", "shard_zone", "svc", "target", "zones")
+
+    def __init__(
+        self, svc: PublishedService, shard_zone: str, target: str, ptr_cells: dict[str, tuple[str, ...]], dropped: int
+    ) -> None:
+        self.svc = svc
+        self.shard_zone = shard_zone  # where its SRV/TXT live
+        self.target = target  # its instance name (version 2), without the dot
+        self.ptr_cells = ptr_cells  # zone -> cells whose PTR lives there
+        self.dropped = dropped  # cells inside delegated prefixes
+        self.zones = frozenset((shard_zone, *ptr_cells))  # every zone it has records in
+
+
+@dataclass
+class _ZoneState:
+    serial: int
+    digest: str
+    resign_after: int | None = None
+
+
+@dataclass
+class _Pending:
+    origin: str
+    data: bytes
+    state: _ZoneState
+    signatures: int
+
+
+@dataclass
+class _Legacy:
+    written: dict[str, dnssd.ServiceInstance] = field(default_factory=dict)  # in the file on disk
+    last_write: float = float("-inf")
+    dirty: bool = True
+
+
+_LIBC = None
+
+
+def _syncfs_available() -> bool:
+    global _LIBC
+    if _LIBC is None:
+        try:
+            _LIBC = ctypes.CDLL(None, use_errno=True)
+            _LIBC.syncfs  # noqa: B018 - Linux only
+        except (OSError, AttributeError):
+            _LIBC = False
+    return bool(_LIBC)
+
+
+def _syncfs(directory: Path) -> None:
+    fd = os.open(directory, os.O_RDONLY)
     try:
-        rd = dns.rdata.from_text(
-            dns.rdataclass.IN, dns.rdatatype.from_text(rdtype), text, origin=dns.name.root, relativize=False
-        )
-    except (dns.exception.DNSException, ValueError) as e:
-        raise RenderError(f"{where}: {rdtype} {text!r} is not a valid record: {e}") from e
-    return rd.to_text()
+        if _LIBC.syncfs(fd) != 0:
+            err = ctypes.get_errno()
+            raise OSError(err, os.strerror(err), str(directory))
+    finally:
+        os.close(fd)
+
+
+def _txt(inst: dnssd.ServiceInstance, txtvers: str) -> str:
+    """TXT rdata text; the common case (nothing to escape) without the protocol's general path."""
+    url = inst.manifest_url
+    if not _PLAIN_URL_RE.match(url):
+        return inst.txt_text(txtvers)
+    ver = "" if inst.manifest_version is None else f' "ver={inst.manifest_version}"'
+    return f'"txtvers={txtvers}" "url={url}" "sha256={inst.manifest_sha256}"{ver}'
+
+
+def replace_file(src: str, dst: Path) -> None:
+    """The rename that makes a zone file current (a seam for the crash test)."""
+    os.replace(src, dst)
 
 
 def _line(owner: str, ttl: int, rdtype: str, rdata: str) -> str:
     return f"{owner}. {ttl} IN {rdtype} {rdata}"
 
 
-class ZonePublisher:
-    """Writes the zone files of one apex into ``zone_dir``; implements ``openflame.protocol.publication.Publisher``."""
+def _rdata_text(rdtype: str, text: str, where: str) -> str:
+    """Parse settings-given rdata with dnspython and give its canonical text."""
+    try:
+        rd = dns.rdata.from_text(
+            dns.rdataclass.IN, dns.rdatatype.from_text(rdtype), text, origin=dns.name.root, relativize=False
+        )
+    except (dns.exception.DNSException, ValueError) as e:
+        raise SettingsError(f"{where}: {rdtype} {text!r} is not a valid record: {e}") from e
+    return rd.to_text()
 
-    def __init__(self, zone_dir: str | Path, settings: DnsSettings, keys: Iterable[ZoneKey] = ()) -> None:
+
+class ZonePublisher:
+    """Writes the zone files of one apex into ``zone_dir``; an ``IncrementalPublisher``."""
+
+    def __init__(
+        self,
+        zone_dir: str | Path,
+        settings: DnsSettings,
+        keys: Iterable[ZoneKey] = (),
+        clock: Callable[[], float] = time.time,
+    ) -> None:
         self.zone_dir = Path(zone_dir)
         self.settings = settings
         self.apex = settings.apex
         self.keys = tuple(keys)
+        self.clock = clock
+        self.k = settings.shard_chars
+        self._apex_suffix = "." + self.apex
+        self._long_apex = len(self.apex) + len(SERVICE_TYPE) + 2 * geocell.MAX_PRECISION + 2 > 253
         self._delegated = {d.prefix: d for d in settings.delegations}
-        self._lock = threading.Lock()
-        self._state: dict[str, tuple[int, str]] | None = None  # origin -> (serial, body digest) on disk
-        # The published set as zones: per zone, the lines each service contributes. A snapshot
-        # re-renders only the services that differ from the last one, and only their zones.
-        self._services: dict[str, PublishedService] = {}
-        self._contrib: dict[str, dict[str, tuple[str, ...]]] = {o: {} for o in self.origins()}
-        self._zones_of: dict[str, tuple[str, ...]] = {}
-        self._dropped: dict[str, int] = {}
-        self._static: dict[str, list[str]] = {}
-        self._rendered: dict[str, str] = {}  # origin -> digest of the body last rendered
+        self._delegated_lengths = sorted({len(p) for p in self._delegated})
+        self._shards: dict[str, str] = {}  # prefix -> origin, for every shard served
+        self._enum_shards("")
+        self._shard_by_index = [None] * (32**self.k)  # top 5k bits of the id's hash -> shard, if served
+        for prefix in self._shards:
+            i = 0
+            for c in prefix:
+                i = i * 32 + geocell.ALPHABET.index(c)
+            self._shard_by_index[i] = prefix
+        self.legacy_zone = legacy_instance_zone(self.apex) if settings.legacy_names else None
+        self._served = set(self.origins())
+        self.signer = (
+            ZoneSigner(
+                self.keys,
+                validity_days=settings.signature_days,
+                refresh_days=settings.resign_days,
+                dnskey_ttl=settings.ns_ttl,
+                clock=clock,
+            )
+            if self.keys
+            else None
+        )
+        # Part of every body digest: a change of keys re-signs every zone.
+        self._sign_tag = ("keys " + " ".join(str(t) for t in sorted(self.signer.tags)) + "\n") if self.signer else ""
         for ns in settings.nameservers:
             # Glue for the apex's own servers must sit in the apex zone, above every child's cut.
-            inside = ns.name.endswith("." + self.apex)
-            if inside and self.zone_of(ns.name) != self.apex:
+            if ns.name.endswith(self._apex_suffix) and self.zone_of(ns.name) != self.apex:
                 raise SettingsError(
                     f"name server {ns.name!r} lies inside the child zone {self.zone_of(ns.name)!r}, which it serves; "
                     f"name it directly under the apex (e.g. ns1.{self.apex})"
                 )
+        self._static = self._static_lines()
+        self._lock = threading.Lock()
+        #: Called inside the directory lock before anything is written (the registry checks its
+        #: publisher lease there); raising stops the write.
+        self.fence: Callable[[], None] | None = None
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything held in memory; the next call must be a snapshot (after a hand-over)."""
+        self._entries: dict[str, _Entry] = {}
+        self._members: dict[str, set[str]] = {o: set() for o in self._served}
+        self._skipped: dict[str, str] = {}
+        self._state: dict[str, _ZoneState] | None = None  # on disk
+        self._rendered: dict[str, str] = {}  # origin -> digest of the body last rendered
+        self._sigs: dict[str, SignatureCache] = {}
+        self._legacy = _Legacy()
+        self.cursor: int | None = None
+        self.generation: int | None = None
+        self.last: PublishResult | None = None
 
     # -- layout ---------------------------------------------------------------------------------
+    def _enum_shards(self, prefix: str) -> None:
+        if prefix in self._delegated:
+            return
+        if len(prefix) == self.k:
+            self._shards[prefix] = shard_origin(prefix, self.apex)
+            return
+        for c in geocell.ALPHABET:
+            self._enum_shards(prefix + c)
+
     def origins(self) -> list[str]:
-        """Every zone this publisher serves: apex, instance zone, shards not delegated away."""
-        shards = [shard_origin(c, self.apex) for c in geocell.ALPHABET if c not in self._delegated]
-        return [self.apex, instance_zone(self.apex), *shards]
+        """Every zone this publisher serves: the apex, the shards not delegated away, the version-1 zone."""
+        extra = [self.legacy_zone] if self.legacy_zone else []
+        return [self.apex, *sorted(self._shards.values()), *extra]
 
     def zone_of(self, name: str) -> str:
         """The served zone that holds ``name`` (longest matching origin)."""
-        best = self.apex
-        for origin in self.origins():
-            if (name == origin or name.endswith("." + origin)) and len(origin) > len(best):
-                best = origin
-        return best
+        name = name.rstrip(".").lower()
+        while True:
+            if name in self._served:
+                return name
+            if "." not in name:
+                return self.apex
+            name = name.split(".", 1)[1]
 
-    def _delegated_prefix(self, cell: str) -> str | None:
-        for p in self._delegated:
-            if cell.startswith(p):
-                return p
+    def _cell_zone(self, cell: str) -> str | None:
+        """The zone of a cell's PTR, or None when the cell lies in a prefix delegated away."""
+        for n in self._delegated_lengths:
+            if cell[:n] in self._delegated:
+                return None
+        if len(cell) >= self.k:
+            return self._shards[cell[: self.k]]
+        return self.apex
+
+    def instance_shard(self, service_id: str) -> str | None:
+        """The first shard of the id's hash sequence (:func:`dnssd.instance_shard`) that this
+        publisher serves (a shard inside a prefix delegated to another registry is passed over)."""
+        # Attempt 0 inline (the same arithmetic as the protocol's, checked by a test).
+        n = int.from_bytes(hashlib.sha256(service_id.encode()).digest()[:4], "big") >> (32 - 5 * self.k)
+        s = self._shard_by_index[n]
+        if s is not None:
+            return s
+        for attempt in range(1, 64):
+            s = dnssd.instance_shard(service_id, self.k, attempt)
+            if s in self._shards:
+                return s
         return None
 
     # -- rendering ------------------------------------------------------------------------------
@@ -148,204 +335,436 @@ class ZonePublisher:
     def _static_lines(self) -> dict[str, list[str]]:
         """Records that come from the settings and keys, not from services: NS, glue, DS, referrals."""
         s = self.settings
-        zones: dict[str, list[str]] = {o: self._ns_lines(o, s.nameservers) for o in self.origins()}
+        zones: dict[str, list[str]] = {o: self._ns_lines(o, s.nameservers) for o in self._served}
         self._glue(s.nameservers, zones)
-        # The apex delegates to its own child zones (same servers) and signs that with DS.
+        # The apex delegates to its own child zones (same servers) and, when signing, vouches for
+        # them with DS. The version-1 zone is delegated without DS: it is served unsigned.
         for origin in self.origins()[1:]:
             zones[self.apex].extend(self._ns_lines(origin, s.nameservers))
-            for key in self.keys:
-                zones[self.apex].append(_line(origin, s.ns_ttl, "DS", key.ds(origin).to_text()))
+            if origin != self.legacy_zone:
+                for key in self.keys:
+                    zones[self.apex].append(_line(origin, s.ns_ttl, "DS", key.ds(origin).to_text()))
         for d in s.delegations:
             owner = geocell.cell_to_name(d.prefix, self.apex)
-            parent = self.zone_of(owner) if len(d.prefix) > 1 else self.apex
+            parent = self.zone_of(owner.split(".", 1)[1])
             zones[parent].extend(self._ns_lines(owner, d.nameservers))
             for ds in d.ds:
                 zones[parent].append(_line(owner, s.ns_ttl, "DS", _rdata_text("DS", ds, f"delegation {d.prefix!r}")))
             self._glue(d.nameservers, zones)
         return zones
 
-    def _contributions(self, svc: PublishedService) -> tuple[dict[str, tuple[str, ...]], int]:
-        """The lines one service adds to each zone, and how many of its PTRs a delegation occludes."""
-        where = f"service {svc.instance.service_id!r}"
+    def _entry(self, svc: PublishedService) -> _Entry | str:
+        """Lay one service out, or say why it cannot be rendered. Cheap checks only (no dnspython),
+        but everything that reaches a zone file is checked here: the renderer never writes a line
+        CoreDNS would refuse, whatever the registry handed over."""
         try:
-            records = records_for_service(svc.instance, list(svc.cells), self.apex)
-        except ValueError as e:
-            raise RenderError(f"{where}: {e}") from e
-        out: dict[str, list[str]] = {instance_zone(self.apex): []}
-        ptr_text: dict[str, str] = {}
-        prefix = SERVICE_TYPE + "."
+            inst = svc.instance
+            sid = inst.service_id
+            if not isinstance(sid, str) or not dnssd.SERVICE_ID_RE.match(sid):
+                return f"service id {str(sid)[:80]!r} is not one DNS label of [a-z0-9-]"
+            host = inst.host
+            if not isinstance(host, str) or not dnssd.HOST_RE.match(host):
+                return f"endpoint host {str(host)[:80]!r} is not a DNS name of letters, digits, hyphens and dots"
+            if type(inst.port) is not int or not 1 <= inst.port <= 65535:
+                return f"port {inst.port!r} is outside 1..65535"
+            url = inst.manifest_url
+            if not isinstance(url, str) or not _URL_RE.match(url) or len(url) > 251:
+                return f"manifest url {str(url)[:80]!r} is not a printable absolute http(s) URL of at most 251 bytes"
+            if not isinstance(inst.manifest_sha256, str) or not _SHA_RE.match(inst.manifest_sha256):
+                return "manifest sha256 is not 64 lower-case hex characters"
+            ver = inst.manifest_version
+            if ver is not None and (type(ver) is not int or not 0 <= ver < 10**240):
+                return f"manifest version {str(ver)[:40]!r} is not a non-negative integer"
+            cells = svc.cells
+            if type(cells) is not tuple or list(cells) != sorted(set(cells)):
+                cells = tuple(sorted(set(cells)))
+            for c in cells:
+                if not isinstance(c, str) or not _CELL_RE.match(c):
+                    return f"cell {str(c)[:20]!r} is not a lower-case geohash of 1 to 12 characters"
+        except (TypeError, AttributeError) as e:
+            return f"not a published service: {e}"
+        shard = self.instance_shard(sid)
+        if shard is None:
+            return "every shard of its id lies in a delegated prefix"
+        target = f"{sid}.{SERVICE_TYPE}.{self._shards[shard]}"
+        if len(target) > 253 or (self._long_apex and cells and len(self._browse(max(cells, key=len))) > 253):
+            return "its names are longer than 253 characters under this apex"
+        ptr: dict[str, list[str]] = {}
         dropped = 0
-        for owner, ttl, rdtype, rdata in records:
-            if rdtype != "PTR":
-                out[instance_zone(self.apex)].append(_line(owner, ttl, rdtype, _rdata_text(rdtype, rdata, where)))
-                continue
-            if rdata not in ptr_text:  # every PTR of a service has the same target: parse it once
-                ptr_text[rdata] = _rdata_text(rdtype, rdata, where)
-            cell = geocell.name_to_cell(owner[len(prefix) :], self.apex)
-            if self._delegated_prefix(cell) is not None:
+        k, shards = self.k, self._shards
+        for c in cells:
+            if self._delegated_lengths:
+                z = self._cell_zone(c)
+            else:
+                z = shards[c[:k]] if len(c) >= k else self.apex
+            if z is None:
                 dropped += 1  # the other registry answers for this cell; a record here would be occluded
                 continue
-            out.setdefault(shard_origin(cell[0], self.apex), []).append(_line(owner, ttl, rdtype, ptr_text[rdata]))
-        return {o: tuple(lines) for o, lines in out.items()}, dropped
+            ptr.setdefault(z, []).append(c)
+        return _Entry(svc, self._shards[shard], target, {z: tuple(cs) for z, cs in ptr.items()}, dropped)
 
-    def _read_services(self, snapshot: PublishedSet) -> dict[str, PublishedService]:
-        if not isinstance(snapshot, PublishedSet):
-            raise RenderError(f"expected a PublishedSet, got {type(snapshot).__name__}")
-        if geocell.validate_apex(snapshot.apex) != self.apex:
-            raise RenderError(f"snapshot is for apex {snapshot.apex!r}, this publisher serves {self.apex!r}")
-        try:
-            services = tuple(snapshot.services)
-        except Exception as e:
-            raise RenderError(f"snapshot {snapshot.generation}: cannot read its services: {e}") from e
-        out: dict[str, PublishedService] = {}
-        for svc in services:
-            if not isinstance(svc, PublishedService):
-                raise RenderError(f"snapshot {snapshot.generation}: {svc!r} is not a PublishedService")
-            sid = svc.instance.service_id
-            if sid in out and out[sid] != svc:
-                raise RenderError(f"service id {sid!r} appears twice in snapshot {snapshot.generation}")
-            out[sid] = svc
-        return out
+    def _browse(self, cell: str) -> str:
+        return _BROWSE_PREFIX + ".".join(cell[::-1]) + self._apex_suffix
 
-    def _update(self, snapshot: PublishedSet) -> set[str]:
-        """Apply the snapshot to the per-zone contributions; return the zones whose records changed.
-
-        Everything that can fail (reading the snapshot, rendering the changed services) happens
-        before any state changes, so a failing snapshot leaves both memory and disk as they were.
-        """
-        services = self._read_services(snapshot)
-        static = self._static_lines()
-        changed = {sid: svc for sid, svc in services.items() if self._services.get(sid) != svc}
-        rendered = {sid: self._contributions(svc) for sid, svc in changed.items()}
-        gone = self._services.keys() - services.keys()
-        # -- commit: nothing below raises --
-        dirty: set[str] = set()
-        for sid in list(changed) + list(gone):
-            for origin in self._zones_of.pop(sid, ()):
-                self._contrib[origin].pop(sid, None)
-                dirty.add(origin)
-            self._dropped.pop(sid, None)
-            self._services.pop(sid, None)
-        for sid, (zones, dropped) in rendered.items():
-            self._services[sid] = changed[sid]
-            self._zones_of[sid] = tuple(zones)
-            self._dropped[sid] = dropped
-            for origin, lines in zones.items():
-                self._contrib[origin][sid] = lines
-                dirty.add(origin)
-        if static != self._static:
-            self._static = static
-            dirty.update(static)
-        return dirty
-
-    def _body(self, origin: str) -> str:
-        lines = set(self._static[origin])
-        for contrib in self._contrib[origin].values():
-            lines.update(contrib)
-        return "\n".join(sorted(lines)) + "\n"
+    def _lines(self, origin: str) -> list[str]:
+        """The body of one zone (everything but the SOA), sorted."""
+        lines = list(self._static[origin])
+        if origin == self.legacy_zone:
+            for sid, inst in self._legacy.written.items():
+                old = f"{sid}.{SERVICE_TYPE}{self._apex_suffix}. {INSTANCE_TTL} IN "
+                lines.append(old + "SRV " + inst.srv_text())
+                lines.append(old + "TXT " + _txt(inst, dnssd.LEGACY_TXT_VERSION))
+            lines.sort()
+            return lines
+        legacy = self._legacy.written if self.legacy_zone else {}
+        browse, suffix = _BROWSE_PREFIX, self._apex_suffix + ". " + str(CELL_TTL) + " IN PTR "
+        for sid in self._members[origin]:
+            e = self._entries[sid]
+            if e.shard_zone == origin:
+                inst = e.svc.instance
+                head = f"{e.target}. {INSTANCE_TTL} IN "
+                lines.append(f"{head}SRV 0 0 {inst.port} {inst.host}.")
+                lines.append(head + "TXT " + _txt(inst, dnssd.TXT_VERSION))
+            cells = e.ptr_cells.get(origin)
+            if cells:
+                ptr = suffix + e.target + "."
+                lines.extend(browse + ".".join(c[::-1]) + ptr for c in cells)
+                if sid in legacy:
+                    old = f"{suffix}{sid}.{SERVICE_TYPE}{self._apex_suffix}."
+                    lines.extend(browse + ".".join(c[::-1]) + old for c in cells)
+        lines.sort()
+        return lines
 
     def _soa(self, origin: str, serial: int) -> str:
         s = self.settings
         primary = s.nameservers[0].name
-        rname = s.rname
         return _line(
             origin,
             s.soa_ttl,
             "SOA",
-            f"{primary}. {rname}. {serial} {s.refresh} {s.retry} {s.expire} {NEGATIVE_TTL}",
+            f"{primary}. {s.rname}. {serial} {s.refresh} {s.retry} {s.expire} {NEGATIVE_TTL}",
         )
 
     # -- state on disk --------------------------------------------------------------------------
-    def _load_state(self) -> dict[str, tuple[int, str]]:
-        state: dict[str, tuple[int, str]] = {}
-        for origin in set(self.origins()) | self._files_on_disk():
-            path = self.zone_dir / zone_file_name(origin)
-            try:
-                with open(path, encoding="utf-8") as f:
-                    head = "".join(f.readline() for _ in range(6))
-            except (OSError, UnicodeDecodeError):
+    def _read_header(self, path: Path) -> str | None:
+        try:
+            with open(path, encoding="utf-8", errors="replace") as f:
+                head = "".join(f.readline() for _ in range(HEADER_LINES))
+        except OSError:
+            return None
+        return head if head.startswith(ZONE_MARKER) else None
+
+    def _load_state(self) -> dict[str, _ZoneState]:
+        state: dict[str, _ZoneState] = {}
+        for origin in self._served | self._files_on_disk():
+            head = self._read_header(self.zone_dir / zone_file_name(origin))
+            if head is None:
                 continue
-            serial, body = _SERIAL_RE.search(head), _BODY_RE.search(head)
-            if head.startswith(ZONE_MARKER) and serial and body:
-                state[origin] = (int(serial.group(1)), body.group(1))
+            serial, body, resign = _SERIAL_RE.search(head), _BODY_RE.search(head), _RESIGN_RE.search(head)
+            if serial and body:
+                after = int(resign.group(1)) if resign else None
+                state[origin] = _ZoneState(int(serial.group(1)), body.group(1), after)
         return state
 
     def _files_on_disk(self) -> set[str]:
         out = set()
         for p in self.zone_dir.glob("db.*"):
-            try:
-                with open(p, encoding="utf-8", errors="replace") as f:
-                    if f.readline().startswith(ZONE_MARKER):
-                        out.add(p.name[3:])
-            except OSError:
-                continue
+            if self._read_header(p) is not None:
+                out.add(p.name[3:])
         return out
 
-    @staticmethod
-    def next_serial(previous: int | None) -> int:
+    def next_serial(self, previous: int | None) -> int:
         # Unix time keeps serials increasing even if the zone directory is lost; +1 within a second.
-        now = int(time.time())
+        now = int(self.clock())
         return now if previous is None else max(previous + 1, now)
+
+    @contextmanager
+    def _directory_lock(self, timeout: float = 30.0) -> Iterator[None]:
+        """One writer per zone directory, across processes (flock; released when the process dies)."""
+        self.zone_dir.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.zone_dir / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            deadline = time.monotonic() + timeout
+            while True:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    if time.monotonic() > deadline:
+                        raise PublisherBusy(f"another process holds {self.zone_dir / LOCK_FILE}") from None
+                    time.sleep(0.02)
+            if self.fence is not None:
+                self.fence()
+            yield
+        finally:
+            os.close(fd)
 
     # -- the Publisher interface ----------------------------------------------------------------
     def publish(self, snapshot: PublishedSet) -> PublishResult:
         """Make the zone files say exactly ``snapshot``; only changed zones are rewritten."""
-        with self._lock:
-            dirty = self._update(snapshot)
-            self.zone_dir.mkdir(parents=True, exist_ok=True)
-            if self._state is None:
-                self._state = self._load_state()
-                dirty.update(self.origins())  # first call: compare every zone with what is on disk
-            # A zone whose last write failed (disk full, crash) is rendered again.
-            dirty.update(o for o in self.origins() if self._rendered.get(o) != self._state.get(o, (0, ""))[1])
-            written: list[str] = []
-            # Instances before shards: a new PTR should find its SRV/TXT already on disk.
-            order = sorted(dirty, key=lambda o: (o != instance_zone(self.apex), o))
-            for origin in order:
-                body = self._body(origin)
-                digest = hashlib.sha256(body.encode()).hexdigest()
-                self._rendered[origin] = digest
-                prev = self._state.get(origin)
-                if prev is not None and prev[1] == digest:
+        if not isinstance(snapshot, PublishedSet):
+            raise RenderError(f"expected a PublishedSet, got {type(snapshot).__name__}")
+        self._check_apex(snapshot.apex)
+        try:
+            services = tuple(snapshot.services)
+        except Exception as e:
+            raise RenderError(f"snapshot {snapshot.generation}: cannot read its services: {e}") from e
+        with self._lock, self._directory_lock():
+            incoming: dict[str, PublishedService] = {}
+            skipped: dict[str, str] = {}
+            for svc in services:
+                sid = getattr(getattr(svc, "instance", None), "service_id", None)
+                if not isinstance(svc, PublishedService) or not isinstance(sid, str):
+                    skipped[repr(sid if isinstance(sid, str) else svc)[:80]] = "not a PublishedService"
                     continue
-                serial = self.next_serial(prev[0] if prev else None)
-                text = (
-                    f"{ZONE_MARKER} {origin}: written by the registry, do not edit\n"
-                    f"; generation: {snapshot.generation}\n"
-                    f"; serial: {serial}\n"
-                    f"; body-sha256: {digest}\n"
-                    f"$ORIGIN {origin}.\n"
-                    f"{self._soa(origin, serial)}\n{body}"
-                )
-                write_atomic(self.zone_dir / zone_file_name(origin), text.encode())
-                self._state[origin] = (serial, digest)
-                written.append(origin)
-            removed = []
-            for origin in sorted(self._files_on_disk() - set(self.origins())):
-                os.unlink(self.zone_dir / zone_file_name(origin))
-                self._state.pop(origin, None)
-                removed.append(origin)
-            if written or removed:
-                log.info("generation %d: wrote %s, removed %s", snapshot.generation, written, removed)
-            return PublishResult(
-                snapshot.generation,
-                tuple(written),
-                tuple(removed),
-                {o: self._state[o][0] for o in self.origins()},
-                sum(self._dropped.values()),
-            )
+                if sid in incoming and incoming[sid] != svc:
+                    skipped[sid] = f"service id appears twice in snapshot {snapshot.generation}"
+                    continue
+                incoming[sid] = svc
+            for sid in skipped:
+                incoming.pop(sid, None)
+            upserts = [svc for sid, svc in incoming.items() if self._changed(sid, svc)]
+            removed = [sid for sid in (self._entries.keys() | self._skipped.keys()) if sid not in incoming]
+            result = self._apply(upserts, removed, snapshot.generation, extra_skips=skipped)
+            self.cursor = snapshot.cursor
+            return result
+
+    def apply_changes(self, changes: PublishedChanges) -> PublishResult:
+        """Apply the changes since ``changes.since`` (raises :class:`StaleChanges` if that is not
+        where this publisher stands: the registry then sends a snapshot)."""
+        self._check_apex(changes.apex)
+        with self._lock:
+            if self._state is None or self.cursor is None or changes.since != self.cursor:
+                raise StaleChanges(f"publisher is at cursor {self.cursor}, changes start at {changes.since}")
+            with self._directory_lock():
+                upserts = [s for s in changes.upserts if self._changed(s.instance.service_id, s)]
+                result = self._apply(upserts, list(changes.removed), changes.generation)
+                self.cursor = changes.cursor
+                return result
+
+    def maintain(self) -> PublishResult | None:
+        """Periodic work (the registry calls it every sweep): write a version-1 zone that waited
+        for ``legacy_interval``, and re-sign zones whose signatures come due."""
+        with self._lock:
+            if self._state is None:
+                return None
+            now = self.clock()
+            due = {o for o, st in self._state.items() if st.resign_after is not None and st.resign_after <= now}
+            legacy_due = self.legacy_zone is not None and self._legacy.dirty and self._legacy_ready(now)
+            if not due and not legacy_due:
+                return None
+            with self._directory_lock():
+                return self._write(due & self._served, self.generation or 0)
+
+    def _check_apex(self, apex: str) -> None:
+        try:
+            ok = geocell.validate_apex(apex) == self.apex
+        except (geocell.GeoCellError, AttributeError) as e:
+            raise RenderError(f"apex {apex!r}: {e}") from e
+        if not ok:
+            raise RenderError(f"snapshot is for apex {apex!r}, this publisher serves {self.apex!r}")
+
+    def _changed(self, sid: str, svc: PublishedService) -> bool:
+        e = self._entries.get(sid)
+        return e is None or e.svc != svc
+
+    def _legacy_ready(self, now: float) -> bool:
+        return now - self._legacy.last_write >= self.settings.legacy_interval
+
+    def _apply(
+        self, upserts: list[PublishedService], removed: list[str], generation: int, extra_skips: dict | None = None
+    ) -> PublishResult:
+        dirty: set[str] = set()
+        first: set[str] = set()  # zones that gain instance records: written before the PTRs
+        skips = dict(extra_skips or {})
+        for sid in removed:
+            self._skipped.pop(sid, None)
+            old = self._entries.pop(sid, None)
+            if old is not None:
+                for z in old.zones:
+                    self._members[z].discard(sid)
+                dirty |= old.zones
+                self._legacy.dirty = True
+        for svc in upserts:
+            sid = svc.instance.service_id
+            new = self._entry(svc)
+            old = self._entries.pop(sid, None)
+            if old is not None:
+                for z in old.zones:
+                    self._members[z].discard(sid)
+                dirty |= old.zones
+            self._legacy.dirty = True
+            if isinstance(new, str):
+                skips[sid] = new
+                continue
+            self._skipped.pop(sid, None)
+            self._entries[sid] = new
+            for z in new.zones:
+                self._members[z].add(sid)
+            dirty |= new.zones
+            first.add(new.shard_zone)
+        for sid, why in skips.items():
+            if self._skipped.get(sid) != why:
+                log.warning("service %r cannot be published and is skipped: %s", sid, why)
+            self._skipped[sid] = why
+        return self._write(dirty, generation, first)
+
+    def _write(self, dirty: set[str], generation: int, first: set[str] = frozenset()) -> PublishResult:
+        self.generation = generation
+        now = self.clock()
+        if self._state is None:
+            self._state = self._load_state()
+            dirty = set(self._served)  # first call: compare every zone with what is on disk
+            self._legacy.dirty = True
+            self._legacy.last_write = float("-inf")
+        # A zone whose last write failed (disk full, crash) is rendered again.
+        dirty |= {o for o in self._served if self._rendered.get(o) != getattr(self._state.get(o), "digest", None)}
+        dirty |= {o for o, st in self._state.items() if st.resign_after is not None and st.resign_after <= now}
+        dirty &= self._served
+        pending: list[_Pending] = []
+        # The version-1 zone first (so a version-1 PTR never points at a name not yet written),
+        # then the shards whose version-1 PTRs come or go with it.
+        if self.legacy_zone is not None and (self._legacy.dirty or self.legacy_zone in dirty):
+            if self._legacy_ready(now) or (self.legacy_zone in dirty and not self._legacy.dirty):
+                before = self._legacy.written
+                after = {sid: e.svc.instance for sid, e in self._entries.items()}
+                self._legacy.written = after
+                for sid in before.keys() ^ after.keys():
+                    if sid in self._entries:
+                        dirty |= set(self._entries[sid].ptr_cells)
+                p = self._render_zone(self.legacy_zone, generation, now)
+                if p is not None:
+                    pending.append(p)
+                self._legacy.dirty = False
+                self._legacy.last_write = now
+            dirty.discard(self.legacy_zone)
+        # Shards gaining instance records before those holding PTRs: a new PTR should find its
+        # SRV/TXT already written.
+        for origin in sorted(dirty, key=lambda o: (o not in first, o == self.apex, o)):
+            p = self._render_zone(origin, generation, now)
+            if p is not None:
+                pending.append(p)
+        written = self._commit(pending)
+        nbytes = sum(len(p.data) for p in pending)
+        sigs = sum(p.signatures for p in pending)
+        removed = []
+        for origin in sorted(self._files_on_disk() - self._served):
+            os.unlink(self.zone_dir / zone_file_name(origin))
+            self._state.pop(origin, None)
+            removed.append(origin)
+        if written or removed:
+            log.info("generation %d: wrote %d zones (%d bytes), removed %s", generation, len(written), nbytes, removed)
+        self.last = PublishResult(
+            generation,
+            tuple(written),
+            tuple(removed),
+            {o: self._state[o].serial for o in self.origins() if o in self._state},
+            sum(e.dropped for e in self._entries.values()),
+            tuple(sorted(self._skipped.items())),
+            nbytes,
+            sigs,
+            bool(self.legacy_zone and self._legacy.dirty),
+        )
+        return self.last
+
+    def _render_zone(self, origin: str, generation: int, now: float) -> _Pending | None:
+        """Render one zone; None if its records (and due signatures) are what the disk holds."""
+        body_lines = self._lines(origin)
+        body = "\n".join(body_lines) + "\n"
+        signed = self.signer is not None and origin != self.legacy_zone
+        digest = hashlib.sha256(((self._sign_tag if signed else "") + body).encode()).hexdigest()
+        self._rendered[origin] = digest
+        prev = self._state.get(origin)
+        if prev is not None and prev.digest == digest and (prev.resign_after is None or prev.resign_after > now):
+            return None
+        serial = self.next_serial(prev.serial if prev else None)
+        soa = self._soa(origin, serial)
+        tail, resign, made = "", None, 0
+        if signed:
+            cache = self._sigs.get(origin)
+            if cache is None or not cache.loaded:
+                cache = self._sigs[origin] = self._cache_from_disk(origin, prev)
+            z = self.signer.sign(origin, [soa, *body_lines], cache)
+            tail = "; signed\n" + "\n".join(z.lines) + "\n"
+            resign, made = z.resign_after, z.signatures_made
+        header = (
+            f"{ZONE_MARKER} {origin}: written by the registry, do not edit\n"
+            f"; generation: {generation}\n"
+            f"; serial: {serial}\n"
+            f"; body-sha256: {digest}\n"
+            + (f"; resign-after: {resign}\n" if resign is not None else "; unsigned\n")
+            + f"$ORIGIN {origin}.\n"
+        )
+        data = (header + soa + "\n" + body + tail).encode()
+        return _Pending(origin, data, _ZoneState(serial, digest, resign), made)
+
+    def _commit(self, pending: list[_Pending]) -> list[str]:
+        """Write rendered zones atomically, in order: every file is whole (old or new) at every
+        moment. The data reaches the disk before any rename (one syncfs for a large batch)."""
+        tmps: list[tuple[str, _Pending]] = []
+        try:
+            for p in pending:
+                fd, tmp = tempfile.mkstemp(dir=self.zone_dir, prefix=f".{zone_file_name(p.origin)}.", suffix=".tmp")
+                tmps.append((tmp, p))
+                with os.fdopen(fd, "wb") as f:
+                    f.write(p.data)
+                    if len(pending) <= SYNCFS_BATCH or not _syncfs_available():
+                        f.flush()
+                        os.fsync(f.fileno())
+                os.chmod(tmp, 0o644)
+            if len(pending) > SYNCFS_BATCH and _syncfs_available():
+                _syncfs(self.zone_dir)
+            done = []
+            for tmp, p in tmps:
+                replace_file(tmp, self.zone_dir / zone_file_name(p.origin))
+                self._state[p.origin] = p.state
+                done.append(p.origin)
+            if done:
+                dfd = os.open(self.zone_dir, os.O_RDONLY)
+                try:
+                    os.fsync(dfd)
+                finally:
+                    os.close(dfd)
+            return done
+        finally:
+            for tmp, _ in tmps:
+                if os.path.exists(tmp):
+                    os.unlink(tmp)
+
+    def _cache_from_disk(self, origin: str, prev: _ZoneState | None) -> SignatureCache:
+        """Signatures of the file on disk, so a restarted publisher re-signs only what changed."""
+        if prev is None or prev.resign_after is None:
+            return SignatureCache(loaded=True)
+        try:
+            text = (self.zone_dir / zone_file_name(origin)).read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError):
+            return SignatureCache(loaded=True)
+        return signatures_from_text(text, self.signer.tags)
+
+    def status(self) -> dict:
+        """What /health shows about DNS publication."""
+        last = self.last
+        return {
+            "zones": len(self._served),
+            "services": len(self._entries),
+            "cursor": self.cursor,
+            "skipped": [{"service_id": s, "reason": r} for s, r in sorted(self._skipped.items())],
+            "legacy_pending": bool(last and last.legacy_pending),
+            "signed": self.signer is not None,
+        }
 
 
 def publisher_from_registry(
     registry_settings: object, zone_dir: str, config: str | None = None, keys: str | None = None
-):
+) -> ZonePublisher:
     """Factory for the registry's ``openflame.publishers`` entry point ``dns``.
 
     Registry settings: ``publisher = "dns"``, ``publisher_options = {zone_dir = "...", config = "dns.toml",
-    keys = "keys/"}`` (``config`` defaults to ``$OPENFLAME_DNS_CONFIG``; ``keys`` only for DNSSEC).
+    keys = "keys/"}`` (``config`` defaults to ``$OPENFLAME_DNS_CONFIG``; ``keys`` only for DNSSEC:
+    the registry process then signs the zones and needs the private key files).
     """
     from .keys import find_keys
-    from .settings import SettingsError, load_settings
+    from .settings import load_settings
 
     settings = load_settings(config)
     apex = getattr(registry_settings, "apex", None)

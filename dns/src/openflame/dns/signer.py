@@ -1,0 +1,307 @@
+"""Offline DNSSEC signing of the publisher's zones: NSEC chains and RRSIGs, with a signature cache.
+
+CoreDNS's ``file`` plugin serves a pre-signed zone as it is (NSEC only; it drops NSEC3), so the
+publisher signs each zone when it writes it. A real NSEC chain gives real NXDOMAIN proofs, and a
+record changed in a file without re-signing fails validation (unlike CoreDNS's online signing,
+whose "black lies" also broke validation at empty non-terminals; docs/dns.md#dnssec).
+
+Each zone keeps a cache: RRset (owner, type, TTL, rdata texts) -> its RRSIG lines and their
+expiry. A change re-signs only the RRsets whose text changed (a changed TXT, the NSEC records of
+its neighbours, the SOA), so one change costs a handful of Ed25519 signatures. A restarted
+publisher reads the cache back from the signed file (:func:`signatures_from_text`).
+
+Everything is built here from the zone-file lines the publisher renders
+(``<owner>. <ttl> IN <type> <rdata>``): the RFC 4034 canonical wire form of the types the
+publisher writes in bulk (PTR, SRV, TXT, NSEC) is encoded directly; the rest (SOA, NS, A, AAAA,
+DS, DNSKEY; a few per zone) goes through dnspython.
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import struct
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+
+import dns.name
+import dns.rdata
+import dns.rdataclass
+import dns.rdatatype
+
+from .keys import ALGORITHM, ZoneKey
+
+DAY = 86_400
+#: Signatures start this long before the signing time (clock skew of validators).
+INCEPTION_SKEW = 3600
+_TYPE_CODE: dict[str, int] = {}
+
+
+def type_code(rtype: str) -> int:
+    code = _TYPE_CODE.get(rtype)
+    if code is None:
+        code = _TYPE_CODE[rtype] = int(dns.rdatatype.from_text(rtype))
+    return code
+
+
+def name_wire(name: str) -> bytes:
+    """Canonical (lower-case, uncompressed) wire form of an absolute name, with or without the dot."""
+    name = name.rstrip(".").lower()
+    if not name:
+        return b"\0"
+    out = bytearray()
+    for label in name.split("."):
+        b = label.encode("ascii")
+        out.append(len(b))
+        out += b
+    out.append(0)
+    return bytes(out)
+
+
+def _txt_strings(text: str) -> list[bytes]:
+    """The character strings of TXT presentation text the publisher wrote (quoted, \\" \\\\ \\DDD)."""
+    out: list[bytes] = []
+    i, n = 0, len(text)
+    while i < n:
+        if text[i] == " ":
+            i += 1
+            continue
+        if text[i] != '"':
+            raise ValueError(f"TXT text {text[:40]!r}: expected a quoted string")
+        i += 1
+        buf = bytearray()
+        while text[i] != '"':
+            c = text[i]
+            if c == "\\":
+                if text[i + 1].isdigit():
+                    buf.append(int(text[i + 1 : i + 4]))
+                    i += 4
+                    continue
+                buf += text[i + 1].encode()
+                i += 2
+                continue
+            buf += c.encode()
+            i += 1
+        i += 1
+        out.append(bytes(buf))
+    return out
+
+
+def rdata_wire(rtype: str, text: str) -> bytes:
+    """RFC 4034 §6.2 canonical wire form of one rdata given in presentation text."""
+    if rtype == "PTR" or rtype == "NS":
+        return name_wire(text)
+    if rtype == "SRV":
+        prio, weight, port, target = text.split()
+        return struct.pack(">HHH", int(prio), int(weight), int(port)) + name_wire(target)
+    if rtype == "TXT":
+        return b"".join(bytes([len(s)]) + s for s in _txt_strings(text))
+    rd = dns.rdata.from_text(dns.rdataclass.IN, type_code(rtype), text, origin=dns.name.root)
+    return rd.to_digestable(dns.name.root)
+
+
+def _bitmap(codes: Iterable[int]) -> bytes:
+    windows: dict[int, bytearray] = {}
+    for c in sorted(set(codes)):
+        w = windows.setdefault(c >> 8, bytearray(32))
+        w[(c & 0xFF) >> 3] |= 0x80 >> (c & 7)
+    out = bytearray()
+    for w, bits in sorted(windows.items()):
+        last = max(i for i, b in enumerate(bits) if b)
+        out += bytes([w, last + 1]) + bits[: last + 1]
+    return bytes(out)
+
+
+def canonical_key(owner: str) -> tuple[bytes, ...]:
+    """Sort key for RFC 4034 §6.1 canonical name order (labels compared from the right)."""
+    return tuple(label.encode() for label in reversed(owner.rstrip(".").lower().split(".")))
+
+
+def _time_text(t: int) -> str:
+    return datetime.fromtimestamp(t, UTC).strftime("%Y%m%d%H%M%S")
+
+
+def _parse_time(s: str) -> int:
+    return int(datetime.strptime(s, "%Y%m%d%H%M%S").replace(tzinfo=UTC).timestamp())
+
+
+RRsetKey = tuple[str, str, int, tuple[str, ...]]  # owner, type, ttl, sorted rdata texts
+
+
+@dataclass
+class SignatureCache:
+    """RRSIG lines of one zone's RRsets, by RRset; entries not used by the last signing are dropped."""
+
+    entries: dict[RRsetKey, tuple[tuple[str, ...], int]] = field(default_factory=dict)  # -> (lines, expires)
+    loaded: bool = False  # read back from the file on disk (or known to be empty)
+
+
+def signatures_from_text(text: str, tags: Sequence[int]) -> SignatureCache:
+    """The signature cache of a signed zone file the publisher wrote, keyed by its RRsets.
+
+    Only RRsets signed by every key in ``tags`` are kept; anything else is simply signed again."""
+    rrsets: dict[tuple[str, str], list[str]] = {}
+    ttls: dict[tuple[str, str], int] = {}
+    sigs: dict[tuple[str, str], list[tuple[int, int, str]]] = {}
+    for line in text.splitlines():
+        if not line or line[0] in ";$":
+            continue
+        parts = line.split(" ", 4)
+        if len(parts) != 5:
+            continue
+        owner, ttl, _cls, rtype, rdata = parts
+        if rtype == "RRSIG":
+            f = rdata.split(" ", 8)
+            sigs.setdefault((owner, f[0]), []).append((int(f[6]), _parse_time(f[4]), line))
+        else:
+            rrsets.setdefault((owner, rtype), []).append(rdata)
+            ttls[(owner, rtype)] = int(ttl)
+    cache = SignatureCache(loaded=True)
+    want = set(tags)
+    for k, lines in sigs.items():
+        if k not in rrsets or {t for t, _, _ in lines} != want:
+            continue
+        key = (k[0].rstrip("."), k[1], ttls[k], tuple(sorted(rrsets[k])))
+        cache.entries[key] = (tuple(line for _, _, line in sorted(lines)), min(e for _, e, _ in lines))
+    return cache
+
+
+@dataclass(frozen=True)
+class SignedZone:
+    lines: list[str]  # DNSKEY, NSEC and RRSIG lines to append to the unsigned body
+    resign_after: int  # when the earliest signature needs renewing
+    signatures_made: int
+
+
+class ZoneSigner:
+    """Signs zones with the operator's keys (every key signs every RRset; one key is the usual case).
+
+    ``validity_days``: how long a new signature is valid (plus a per-zone jitter of up to a day,
+    so zones signed together do not all expire together); ``refresh_days``: a signature with
+    less than this left is made again."""
+
+    def __init__(
+        self,
+        keys: Sequence[ZoneKey],
+        *,
+        validity_days: float = 14,
+        refresh_days: float = 7,
+        dnskey_ttl: int = 3600,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        if not keys:
+            raise ValueError("a signer needs at least one key")
+        if refresh_days >= validity_days:
+            raise ValueError("signatures must be refreshed before they expire (refresh < validity)")
+        self.keys = list(keys)
+        self.tags = tuple(k.tag for k in self.keys)
+        self._signers = [(k.tag, k.private_key()) for k in self.keys]
+        self.validity = int(validity_days * DAY)
+        self.refresh = int(refresh_days * DAY)
+        self.dnskey_ttl = dnskey_ttl
+        self.clock = clock
+        self._wire_cache: dict[tuple[str, str], bytes] = {}
+        self._last_origin = ("", b"")
+
+    def _wire(self, rtype: str, text: str) -> bytes:
+        k = (rtype, text)
+        w = self._wire_cache.get(k)
+        if w is None:
+            w = rdata_wire(rtype, text)
+            if len(self._wire_cache) > 500_000:
+                self._wire_cache.clear()
+            self._wire_cache[k] = w
+        return w
+
+    def _sign_rrset(
+        self, origin: str, owner: str, rtype: str, ttl: int, rdatas: Sequence[str], times: tuple[int, int, str]
+    ) -> list[str]:
+        inception, expiration, when = times
+        code = type_code(rtype)
+        labels = owner.count(".") + 1 if owner else 0
+        wires = sorted(self._wire(rtype, t) for t in rdatas)
+        rr_head = name_wire(owner) + struct.pack(">HHI", code, 1, ttl)
+        body = b"".join(rr_head + struct.pack(">H", len(w)) + w for w in wires)
+        signer_w = self._origin_wire(origin)
+        out = []
+        for tag, priv in self._signers:
+            head = struct.pack(">HBBIIIH", code, int(ALGORITHM), labels, ttl, expiration, inception, tag)
+            sig = priv.sign(head + signer_w + body)
+            out.append(
+                f"{owner}. {ttl} IN RRSIG {rtype} {int(ALGORITHM)} {labels} {ttl} {when} {tag} {origin}. "
+                + base64.b64encode(sig).decode()
+            )
+        return out
+
+    def _origin_wire(self, origin: str) -> bytes:
+        if self._last_origin[0] != origin:
+            self._last_origin = (origin, name_wire(origin))
+        return self._last_origin[1]
+
+    def sign(self, origin: str, lines: Sequence[str], cache: SignatureCache) -> SignedZone:
+        """Sign one zone given its unsigned lines (SOA included). Updates ``cache`` in place."""
+        now = int(self.clock())
+        jitter = int.from_bytes(hashlib.sha256(origin.encode()).digest()[:4], "big") % DAY
+        inception, expiration = now - INCEPTION_SKEW, now + self.validity + jitter
+        times = (inception, expiration, f"{_time_text(expiration)} {_time_text(inception)}")
+        rrsets: dict[tuple[str, str], list[str]] = {}
+        ttls: dict[tuple[str, str], int] = {}
+        for line in lines:
+            owner, ttl, _cls, rtype, rdata = line.split(" ", 4)
+            owner = owner[:-1]
+            k = (owner, rtype)
+            rrsets.setdefault(k, []).append(rdata)
+            ttls[k] = int(ttl)
+        soa = rrsets.get((origin, "SOA"))
+        if not soa:
+            raise ValueError(f"zone {origin} has no SOA")
+        f = soa[0].split()
+        neg_ttl = min(ttls[(origin, "SOA")], int(f[6]))
+        extra = [f"{origin}. {self.dnskey_ttl} IN DNSKEY {k.dnskey.to_text()}" for k in self.keys]
+        rrsets[(origin, "DNSKEY")] = [k.dnskey.to_text() for k in self.keys]
+        ttls[(origin, "DNSKEY")] = self.dnskey_ttl
+        # Zone cuts (NS below the origin) and the names below them (glue): not signed, glue not chained.
+        types: dict[str, list[str]] = {}
+        for owner, rtype in rrsets:
+            types.setdefault(owner, []).append(rtype)
+        cuts = {o for o, ts in types.items() if "NS" in ts and o != origin}
+        suffix = "." + origin
+
+        def occluded(name: str) -> bool:
+            n = name
+            while n != origin and n.endswith(suffix):
+                n = n.split(".", 1)[1]
+                if n in cuts:
+                    return True
+            return False
+
+        names = sorted((o for o in types if not occluded(o)), key=canonical_key)
+        for i, owner in enumerate(names):
+            nxt = names[(i + 1) % len(names)]
+            codes = [type_code(t) for t in types[owner]] + [46, 47]  # RRSIG, NSEC
+            text = f"{nxt}. " + " ".join(dns.rdatatype.to_text(c) for c in sorted(set(codes)))
+            wire = name_wire(nxt) + _bitmap(codes)
+            self._wire_cache[("NSEC", text)] = wire
+            rrsets[(owner, "NSEC")] = [text]
+            ttls[(owner, "NSEC")] = neg_ttl
+            extra.append(f"{owner}. {neg_ttl} IN NSEC {text}")
+        kept: dict[RRsetKey, tuple[tuple[str, ...], int]] = {}
+        made = 0
+        earliest = expiration
+        for (owner, rtype), rdatas in rrsets.items():
+            if owner not in types or occluded(owner) or (owner in cuts and rtype not in ("DS", "NSEC")):
+                continue
+            key = (owner, rtype, ttls[(owner, rtype)], tuple(sorted(rdatas)))
+            hit = cache.entries.get(key)
+            if hit is None or hit[1] - now < self.refresh:
+                sig_lines = self._sign_rrset(origin, owner, rtype, key[2], rdatas, times)
+                hit = (tuple(sig_lines), expiration)
+                made += 1
+            kept[key] = hit
+            earliest = min(earliest, hit[1])
+            extra.extend(hit[0])
+        cache.entries = kept
+        cache.loaded = True
+        return SignedZone(extra, earliest - self.refresh, made)
