@@ -32,6 +32,7 @@ def make_settings(**extra) -> DnsSettings:
             # A whole first character delegated, with in-bailiwick glue.
             {"prefix": "9", "nameservers": [{"name": f"ns.9.{APEX}", "addresses": ["192.0.2.9"]}]},
         ],
+        "legacy_interval": 0,  # the version-1 zone is written with every change (its own test sets one)
     }
     data.update(extra)
     return DnsSettings.from_values(data)
@@ -65,7 +66,7 @@ class DnsEnv:
         return send(q, "127.0.0.1", port=self.port, timeout=2)
 
     def wait_for(self, check: Callable[[], bool], timeout: float = 8.0) -> None:
-        """Poll until CoreDNS has reloaded (the Corefile polls each zone's serial every 200 ms)."""
+        """Poll until CoreDNS has reloaded (the Corefile checks each zone file every 200 ms)."""
         deadline = time.monotonic() + timeout
         while True:
             if check():
@@ -93,7 +94,6 @@ def dns_env(coredns_binary: Path, tmp_path_factory: pytest.TempPathFactory) -> I
         reload="200ms",
         ready_port=free_port(),
         transfer_to=["127.0.0.1"],
-        keys=[key],
     )
     server = CoreDnsServer(opts, binary=coredns_binary, workdir=base / "run").start()
     try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import random
@@ -17,9 +18,17 @@ from openflame.cli.main import app
 from openflame.dns.coredns import CorefileOptions, render_corefile, served_origins
 from openflame.dns.keys import KeyFileError, find_keys, generate_key, load_key
 from openflame.dns.settings import SettingsError, load_settings
-from openflame.dns.zones import ZonePublisher, instance_zone, publisher_from_registry, shard_origin, zone_file_name
-from openflame.protocol.dnssd import NEGATIVE_TTL, browse_name, instance_name
-from openflame.protocol.publication import PublishedSet
+from openflame.dns.zones import (
+    StaleChanges,
+    ZonePublisher,
+    legacy_instance_zone,
+    publisher_from_registry,
+    shard_origin,
+    zone_file_name,
+)
+from openflame.protocol import geocell
+from openflame.protocol.dnssd import NEGATIVE_TTL, browse_name, instance_name, instance_shard, legacy_instance_name
+from openflame.protocol.publication import PublishedChanges, PublishedService, PublishedSet
 
 from .conftest import APEX, make_settings
 from .test_coredns import service
@@ -34,91 +43,263 @@ def test_layout_every_zone_parses_and_holds_what_it_should(tmp_path: Path):
     svc = service("lab-a")
     pub.publish(PublishedSet(APEX, 1, (svc,)))
     origins = pub.origins()
-    assert len(origins) == 2 + 31  # apex, instances, 32 shards less the delegated "9"
-    assert shard_origin("9", APEX) not in origins
+    # apex, 1 024 two-character shards less the 32 under the delegated "9", the version-1 zone
+    assert len(origins) == 1 + 1024 - 32 + 1
+    assert shard_origin("9q", APEX) not in origins and shard_origin("dr", APEX) in origins
     assert set(served_origins(tmp_path)) == set(origins)
     for origin in origins:
         z = _load(tmp_path, origin)
         soa = z.find_rdataset(origin + ".", "SOA")[0]
         assert soa.minimum == NEGATIVE_TTL
-    shard = _load(tmp_path, shard_origin("d", APEX))
+    shard = _load(tmp_path, shard_origin(svc.cells[0][:2], APEX))
     for cell in svc.cells:
-        assert shard.find_rdataset(browse_name(cell, APEX) + ".", "PTR")
-    inst = _load(tmp_path, instance_zone(APEX))
-    assert inst.find_rdataset(instance_name("lab-a", APEX) + ".", "SRV")[0].port == 443
+        targets = {r.target.to_text() for r in shard.find_rdataset(browse_name(cell, APEX) + ".", "PTR")}
+        assert targets == {instance_name("lab-a", APEX) + ".", legacy_instance_name("lab-a", APEX) + "."}
+    home = _load(tmp_path, shard_origin(instance_shard("lab-a"), APEX))
+    assert home.find_rdataset(instance_name("lab-a", APEX) + ".", "SRV")[0].port == 443
+    legacy = _load(tmp_path, legacy_instance_zone(APEX))
+    assert b"txtvers=1" in legacy.find_rdataset(legacy_instance_name("lab-a", APEX) + ".", "TXT")[0].strings
     apex = _load(tmp_path, APEX)
     # The apex delegates to each child zone it serves itself, and to the other registry for "9".
-    assert apex.find_rdataset(shard_origin("d", APEX) + ".", "NS")
+    assert apex.find_rdataset(shard_origin("dr", APEX) + ".", "NS")
+    assert apex.find_rdataset(legacy_instance_zone(APEX) + ".", "NS")
     assert {r.target.to_text() for r in apex.find_rdataset(f"9.{APEX}.", "NS")} == {f"ns.9.{APEX}."}
     assert apex.find_rdataset(f"ns.9.{APEX}.", "A")[0].address == "192.0.2.9"
     assert apex.find_rdataset(f"ns1.{APEX}.", "A")[0].address == "127.0.0.1"
+    # The campus delegation (dr5x) sits in its shard.
+    campus = _load(tmp_path, shard_origin("dr", APEX))
+    assert campus.find_rdataset(geocell.cell_to_name("dr5x", APEX) + ".", "NS")
+
+
+@pytest.mark.parametrize(("chars", "zones"), [(1, 1 + 31 + 1), (2, 1 + 1024 - 32 + 1), (3, 1 + 32768 - 1024 + 1)])
+def test_shard_length_sets_the_zone_count(tmp_path: Path, chars: int, zones: int):
+    pub = ZonePublisher(tmp_path, make_settings(shard_chars=chars, delegations=[make_settings().delegations[1]]))
+    assert len(pub.origins()) == zones
+    svc = service("lab-a")
+    e = pub._entry(svc)
+    assert e.target == instance_name("lab-a", APEX, instance_shard("lab-a", chars))
+    assert set(e.ptr_cells) == {shard_origin(svc.cells[0][:chars], APEX)}
+
+
+def test_instance_shard_is_the_protocols_and_skips_delegated_prefixes(tmp_path: Path):
+    pub = ZonePublisher(tmp_path, make_settings(delegations=[]))
+    ids = [f"svc-{i}" for i in range(3000)] + ["a", "z" * 63, "0-0"]
+    assert all(pub.instance_shard(sid) == instance_shard(sid) for sid in ids)
+    # With "9" delegated away, ids whose first shard starts with 9 go to their next attempt.
+    pub9 = ZonePublisher(tmp_path, make_settings())
+    moved = [sid for sid in ids if instance_shard(sid).startswith("9")]
+    assert moved
+    for sid in moved:
+        got = pub9.instance_shard(sid)
+        assert not got.startswith("9") and got == next(
+            instance_shard(sid, 2, a) for a in range(1, 64) if not instance_shard(sid, 2, a).startswith("9")
+        )
+
+
+def _written(result) -> set[str]:
+    return set(result.written)
+
+
+def test_one_changed_service_rewrites_only_the_zones_it_touches(tmp_path: Path):
+    """Issue 16: a change of one service rewrites the small zones it touches and nothing else; the
+    version-1 zone follows at most every legacy_interval seconds (maintain() writes it)."""
+    now = [1_800_000_000.0]
+    pub = ZonePublisher(tmp_path, make_settings(legacy_interval=30), clock=lambda: now[0])
+    rng = random.Random(1)
+    places = [(40.44, -79.94), (-33.86, 151.2), (48.85, 2.35), (37.77, -122.42), (35.68, 139.69)]
+    svcs = {f"s{i}": service(f"s{i}", *rng.choice(places)) for i in range(40)}
+    first = pub.publish(PublishedSet(APEX, 1, tuple(svcs.values()), cursor=10))
+    assert len(first.written) == len(pub.origins()) and legacy_instance_zone(APEX) in first.written
+    home = shard_origin(instance_shard("s3"), APEX)
+    ptr = {shard_origin(c[:2], APEX) for c in svcs["s3"].cells}
+    assert home not in ptr  # the test wants the two apart
+
+    gen = [1]
+
+    def change(upserts=(), removed=()):
+        gen[0] += 1
+        now[0] += 1
+        return pub.apply_changes(
+            PublishedChanges(APEX, gen[0], pub.cursor, pub.cursor + 1, tuple(upserts), tuple(removed))
+        )
+
+    # A new manifest (TXT only): the instance's shard, one file of a few kilobytes.
+    old = svcs["s3"]
+    new_manifest = dataclasses.replace(old.instance, manifest_sha256="ef" * 32, manifest_version=2)
+    r = change([PublishedService(new_manifest, old.cells)])
+    assert _written(r) == {home} and r.legacy_pending and r.bytes_written < 10_000
+    # A move to another continent: the old and the new PTR shard and the instance's shard.
+    moved = service("s3", -33.0, 151.0, version=3)
+    r = change([moved])
+    assert _written(r) == {home} | ptr | {shard_origin(c[:2], APEX) for c in moved.cells}
+    # Removal: the same zones as it had.
+    r = change(removed=["s3"])
+    assert _written(r) == {home} | {shard_origin(c[:2], APEX) for c in moved.cells}
+    # An unchanged service handed over again: nothing.
+    assert change([svcs["s5"]]).written == ()
+    # The version-1 zone waited; after legacy_interval, maintain() writes it (and only it).
+    assert pub.maintain() is None
+    now[0] += 30
+    r = pub.maintain()
+    assert r is not None and _written(r) == {legacy_instance_zone(APEX)} and not r.legacy_pending
+    legacy = _load(tmp_path, legacy_instance_zone(APEX))
+    assert legacy.get_rdataset(legacy_instance_name("s3", APEX) + ".", "SRV") is None
+    # A change set that does not start where the publisher stands is refused.
+    with pytest.raises(StaleChanges):
+        pub.apply_changes(PublishedChanges(APEX, 99, pub.cursor - 1, pub.cursor + 5, (svcs["s1"],)))
+
+
+def test_version_1_ptrs_wait_for_their_instance_records(tmp_path: Path):
+    """A new service's version-1 PTR appears only once the version-1 zone holds its SRV/TXT."""
+    now = [1_800_000_000.0]
+    pub = ZonePublisher(tmp_path, make_settings(legacy_interval=30), clock=lambda: now[0])
+    pub.publish(PublishedSet(APEX, 1, (service("lab-a"),), cursor=1))
+    now[0] += 1
+    new = service("lab-b", lat=-33.86, lon=151.2)
+    pub.apply_changes(PublishedChanges(APEX, 2, 1, 2, (new,)))
+    z = _load(tmp_path, shard_origin(new.cells[0][:2], APEX))
+    assert {r.target.to_text() for r in z.find_rdataset(browse_name(new.cells[0], APEX) + ".", "PTR")} == {
+        instance_name("lab-b", APEX) + "."
+    }
+    now[0] += 30
+    r = pub.maintain()
+    assert legacy_instance_zone(APEX) in r.written and shard_origin(new.cells[0][:2], APEX) in r.written
+    assert r.written.index(legacy_instance_zone(APEX)) == 0  # the instance records first
+    z = _load(tmp_path, shard_origin(new.cells[0][:2], APEX))
+    assert len(z.find_rdataset(browse_name(new.cells[0], APEX) + ".", "PTR")) == 2
 
 
 def test_serials_bump_only_for_changed_zones_and_survive_a_restart(tmp_path: Path):
     settings = make_settings()
     pub = ZonePublisher(tmp_path, settings)
-    a, b = service("lab-a"), service("lab-b", lat=-33.86, lon=151.2)  # Pittsburgh (d), Sydney (r)
+    a, b = service("lab-a"), service("lab-b", lat=-33.86, lon=151.2)  # Pittsburgh (dp), Sydney (r3)
     first = pub.publish(PublishedSet(APEX, 1, (a,)))
     assert len(first.written) == len(pub.origins())
     second = pub.publish(PublishedSet(APEX, 2, (a, b)))
-    assert set(second.written) == {instance_zone(APEX), shard_origin("r", APEX)}
-    assert second.serials[shard_origin("r", APEX)] > first.serials[shard_origin("r", APEX)]
-    assert second.serials[shard_origin("d", APEX)] == first.serials[shard_origin("d", APEX)]
+    home_b, ptr_b = shard_origin(instance_shard("lab-b"), APEX), shard_origin(b.cells[0][:2], APEX)
+    assert set(second.written) == {legacy_instance_zone(APEX), home_b, ptr_b}
+    assert second.serials[ptr_b] > first.serials[ptr_b]
+    assert second.serials[shard_origin(a.cells[0][:2], APEX)] == first.serials[shard_origin(a.cells[0][:2], APEX)]
     assert second.serials[APEX] == first.serials[APEX]
     # A new process on the same directory: same snapshot writes nothing, a change continues the serial.
     again = ZonePublisher(tmp_path, settings)
     assert again.publish(PublishedSet(APEX, 3, (a, b))).written == ()
     moved = service("lab-b", lat=-33.87, lon=151.2, version=2)
     third = again.publish(PublishedSet(APEX, 4, (a, moved)))
-    assert third.serials[shard_origin("r", APEX)] > second.serials[shard_origin("r", APEX)]
+    assert third.serials[ptr_b] > second.serials[ptr_b]
 
 
 def _bodies(zone_dir: Path) -> dict[str, str]:
-    return {p.name: p.read_text().split("\n", 6)[6] for p in zone_dir.glob("db.*")}
+    """Each zone's records without the header and SOA (serials differ between publishers)."""
+    out = {}
+    for p in zone_dir.glob("db.*"):
+        lines = p.read_text().splitlines()
+        body = [ln for ln in lines[7:] if ln != "; signed" and " IN RRSIG " not in ln]
+        out[p.name] = "\n".join(body)
+    return out
 
 
-def test_incremental_publishes_equal_a_fresh_render(tmp_path: Path):
-    """After many random changes, the files say exactly what a fresh publisher writes for the last set."""
+@pytest.mark.parametrize("signed", [False, True])
+def test_incremental_publishes_equal_a_fresh_render(tmp_path: Path, signed: bool):
+    """After many random changes (snapshots and change sets), the files say exactly what a fresh
+    publisher writes for the last set, NSEC chains included."""
+    key = [generate_key(tmp_path / "keys", APEX)] if signed else []
     rng = random.Random(4)
     places = [(40.44, -79.94), (40.70, -73.70), (-33.86, 151.2), (48.85, 2.35), (37.77, -122.42)]
-    pub = ZonePublisher(tmp_path / "inc", make_settings())
+    pub = ZonePublisher(tmp_path / "inc", make_settings(), key)
     current: dict[str, object] = {}
-    for gen in range(40):
+    pub.publish(PublishedSet(APEX, 0, (), cursor=0))
+    for gen in range(1, 40):
+        ups, gone = [], []
         for _ in range(rng.randint(1, 3)):
             sid = f"s{rng.randrange(12)}"
             if sid in current and rng.random() < 0.3:
                 del current[sid]
+                gone.append(sid)
             else:
                 lat, lon = rng.choice(places)
                 current[sid] = service(sid, lat + rng.uniform(0, 0.01), lon, version=gen + 1)
-        pub.publish(PublishedSet(APEX, gen, tuple(current.values())))
-    fresh = ZonePublisher(tmp_path / "fresh", make_settings())
+                ups.append(current[sid])
+        if gen % 5:
+            pub.apply_changes(PublishedChanges(APEX, gen, gen - 1, gen, tuple(ups), tuple(gone)))
+        else:
+            pub.publish(PublishedSet(APEX, gen, tuple(current.values()), cursor=gen))
+    fresh = ZonePublisher(tmp_path / "fresh", make_settings(), key)
     fresh.publish(PublishedSet(APEX, 99, tuple(current.values())))
     assert _bodies(tmp_path / "inc") == _bodies(tmp_path / "fresh")
     assert any("PTR" in b for b in _bodies(tmp_path / "inc").values())
+    if signed:
+        assert any(" IN NSEC " in b for b in _bodies(tmp_path / "inc").values())
 
 
-def test_delegating_a_first_character_removes_its_shard_file(tmp_path: Path):
+def test_a_restarted_signing_publisher_reuses_its_signatures(tmp_path: Path):
+    key = generate_key(tmp_path / "keys", APEX)
+    svcs = [service(f"s{i}", lat=40.44 + i * 0.001) for i in range(20)]
+    first = ZonePublisher(tmp_path / "z", make_settings(), [key]).publish(PublishedSet(APEX, 1, tuple(svcs)))
+    assert first.signatures > len(first.written)  # every zone: SOA, NS, DNSKEY, NSEC at least
+    again = ZonePublisher(tmp_path / "z", make_settings(), [key])
+    assert again.publish(PublishedSet(APEX, 2, tuple(svcs))).written == ()  # nothing signed, nothing written
+    svcs[3] = service("s3", lat=40.443, version=2)  # a new manifest: its TXT
+    r = again.publish(PublishedSet(APEX, 3, tuple(svcs)))
+    assert set(r.written) == {shard_origin(instance_shard("s3"), APEX), legacy_instance_zone(APEX)}
+    # The TXT, the SOA: signatures read back from the file are used for everything else.
+    assert 0 < r.signatures <= 3
+
+
+def test_signatures_are_renewed_before_they_expire(tmp_path: Path):
+    key = generate_key(tmp_path / "keys", APEX)
+    now = [1_800_000_000.0]
+    pub = ZonePublisher(tmp_path / "z", make_settings(signature_days=14, resign_days=7), [key], clock=lambda: now[0])
+    pub.publish(PublishedSet(APEX, 1, (service("lab-a"),)))
+    assert pub.maintain() is None
+    now[0] += 6 * 86400
+    assert pub.maintain() is None
+    now[0] += 2 * 86400  # 8 days later: less than 7 left on every signature
+    r = pub.maintain()
+    assert r is not None and len(r.written) == len(pub.origins()) - 1  # all but the unsigned version-1 zone
+    z = _load(tmp_path / "z", APEX)
+    sig = z.find_rdataset(APEX + ".", "RRSIG", "SOA")[0]
+    assert sig.expiration > now[0] + 13 * 86400
+    assert pub.maintain() is None
+
+
+def test_delegating_a_first_character_removes_its_shard_files(tmp_path: Path):
     pub = ZonePublisher(tmp_path, make_settings(delegations=[]))
     pub.publish(PublishedSet(APEX, 1, ()))
-    assert (tmp_path / zone_file_name(shard_origin("9", APEX))).exists()
+    assert (tmp_path / zone_file_name(shard_origin("9q", APEX))).exists()
     later = ZonePublisher(tmp_path, make_settings())
     result = later.publish(PublishedSet(APEX, 2, ()))
-    assert result.removed == (shard_origin("9", APEX),)
-    assert not (tmp_path / zone_file_name(shard_origin("9", APEX))).exists()
+    assert set(result.removed) == {shard_origin("9" + c, APEX) for c in geocell.ALPHABET}
+    assert not (tmp_path / zone_file_name(shard_origin("9q", APEX))).exists()
     (tmp_path / "db.unrelated.example").write_text("; someone else's file\n")
     later.publish(PublishedSet(APEX, 3, (service("lab-a"),)))
     assert (tmp_path / "db.unrelated.example").exists()  # files without our marker are never touched
 
 
-def test_dnssec_publishes_ds_for_each_child(tmp_path: Path):
+def test_turning_version_1_names_off_removes_their_zone(tmp_path: Path):
+    ZonePublisher(tmp_path, make_settings()).publish(PublishedSet(APEX, 1, (service("lab-a"),)))
+    later = ZonePublisher(tmp_path, make_settings(legacy_names=False))
+    r = later.publish(PublishedSet(APEX, 2, (service("lab-a"),)))
+    assert r.removed == (legacy_instance_zone(APEX),)
+    shard = _load(tmp_path, shard_origin(service("lab-a").cells[0][:2], APEX))
+    targets = {
+        x.target.to_text() for x in shard.find_rdataset(browse_name(service("lab-a").cells[0], APEX) + ".", "PTR")
+    }
+    assert targets == {instance_name("lab-a", APEX) + "."}
+    assert _load(tmp_path, APEX).get_rdataset(legacy_instance_zone(APEX) + ".", "NS") is None
+
+
+def test_dnssec_publishes_ds_for_each_signed_child(tmp_path: Path):
     key = generate_key(tmp_path / "keys", APEX)
     pub = ZonePublisher(tmp_path / "z", make_settings(), [key])
     pub.publish(PublishedSet(APEX, 1, ()))
     apex = _load(tmp_path / "z", APEX)
     for child in pub.origins()[1:]:
-        ds = apex.find_rdataset(child + ".", "DS")
-        assert key.ds(child) in set(ds)
+        ds = apex.get_rdataset(child + ".", "DS")
+        if child == legacy_instance_zone(APEX):
+            assert ds is None  # served unsigned: an insecure delegation, proven by the apex's NSEC
+        else:
+            assert key.ds(child) in set(ds)
 
 
 @pytest.mark.parametrize(
@@ -157,7 +338,7 @@ def test_bad_settings_name_the_problem(change: dict, message: str):
 
 
 def test_apex_name_server_inside_a_child_zone_is_refused(tmp_path: Path):
-    settings = make_settings(nameservers=[{"name": f"ns1.d.{APEX}", "addresses": ["192.0.2.1"]}])
+    settings = make_settings(nameservers=[{"name": f"ns1.r.d.{APEX}", "addresses": ["192.0.2.1"]}])
     with pytest.raises(SettingsError, match="inside the child zone"):
         ZonePublisher(tmp_path, settings)
 
@@ -206,14 +387,14 @@ def test_keys_round_trip_and_bad_key_files(tmp_path: Path):
 
 
 def test_corefile_serves_every_zone_with_its_own_block(tmp_path: Path):
-    key = generate_key(tmp_path, APEX)
     text = render_corefile(
-        CorefileOptions(tmp_path, [APEX, f"d.{APEX}"], 5300, transfer_to=["192.0.2.53"], keys=[key], ready_port=8181)
+        CorefileOptions(tmp_path, [APEX, f"r.d.{APEX}"], 5300, transfer_to=["192.0.2.53"], ready_port=8181)
     )
-    assert f"{APEX}:5300 {{" in text and f"d.{APEX}:5300 {{" in text
-    assert text.count("    file ") == 2 and text.count("reload 1s") == 2
+    assert f"{APEX}:5300 {{" in text and f"r.d.{APEX}:5300 {{" in text
+    assert text.count("    file ") == 2 and text.count("reload 1s") == 2 and text.count("reload_by_mtime") == 2
     assert text.count("ready 127.0.0.1:8181") == 1  # only one ready per listener
-    assert "to 192.0.2.53" in text and f"key file {key.base}" in text
+    assert "to 192.0.2.53" in text
+    assert "dnssec" not in text and "cache" not in text  # the zones come signed; no cache in front
 
 
 def test_cli_init_keygen_and_print_corefile(tmp_path: Path):
@@ -223,13 +404,20 @@ def test_cli_init_keygen_and_print_corefile(tmp_path: Path):
     r = runner.invoke(app, ["dns", "keygen", "--keys", str(tmp_path / "keys"), "--config", str(cfg)])
     assert r.exit_code == 0, r.output
     assert "IN DS" in r.output
+    args = ["dns", "serve", "--zones", str(tmp_path / "z"), "--port", "5399", "--keys", str(tmp_path / "keys")]
     r = runner.invoke(app, ["dns", "init", "--zones", str(tmp_path / "z"), "--config", str(cfg)])
     assert r.exit_code == 0, r.output
-    assert len(served_origins(tmp_path / "z")) == 34
-    args = ["dns", "serve", "--zones", str(tmp_path / "z"), "--port", "5399", "--keys", str(tmp_path / "keys")]
+    assert len(served_origins(tmp_path / "z")) == 1 + 1024 + 1
+    r = runner.invoke(app, [*args, "--print-corefile"])
+    assert r.exit_code == 2 and "is not signed" in r.output  # --keys checks that the zones are signed
+    r = runner.invoke(
+        app, ["dns", "init", "--zones", str(tmp_path / "zs"), "--config", str(cfg), "--keys", str(tmp_path / "keys")]
+    )
+    assert r.exit_code == 0, r.output
+    args[3] = str(tmp_path / "zs")
     r = runner.invoke(app, [*args, "--print-corefile"])
     assert r.exit_code == 0, r.output
-    assert f"{APEX}:5399" in r.output and "dnssec" in r.output
+    assert f"{APEX}:5399" in r.output and "reload_by_mtime" in r.output
     r = runner.invoke(app, ["dns", "serve", "--zones", str(tmp_path / "missing"), "--port", "5399"])
     assert r.exit_code == 2 and "does not exist" in r.output
     r = runner.invoke(app, ["dns", "init", "--zones", str(tmp_path / "z2"), "--config", str(tmp_path / "nope.json")])
@@ -260,4 +448,4 @@ def test_registry_finds_the_dns_publisher_by_entry_point(tmp_path: Path):
 
     pub = ep.load()(RegistrySettings(), zone_dir=str(tmp_path / "z"), config=str(cfg))
     pub.publish(PublishedSet(APEX, 1, (service("lab-a"),)))
-    assert (tmp_path / "z" / zone_file_name(instance_zone(APEX))).exists()
+    assert (tmp_path / "z" / zone_file_name(shard_origin(instance_shard("lab-a"), APEX))).exists()

@@ -253,30 +253,68 @@ def manifest_vectors() -> dict:
 
 
 def dnssd_vectors() -> dict:
+    apex = "vps.example.org"
     inst = dnssd.ServiceInstance(
         "cmu-lab-a", "vps.cs.cmu.edu", 8443, "https://registry.vps.example.org/v1/manifests/cmu-lab-a", "9f" * 32, 7
     )
-    records = dnssd.records_for_service(inst, ["dppnhf6", "dppnhf7"], "vps.example.org")
+    cells = ["dppnhf6", "dppnhf7"]
+    records = dnssd.records_for_service(inst, cells, apex)
+    both = dnssd.records_for_service(inst, cells, apex, legacy=True)
+    legacy = [r for r in both if r not in records]
     txt_cases = [
-        {"strings": ["txtvers=1", "url=https://r.example/m/a", "sha256=" + "ab" * 32], "ok": True},
+        {"strings": ["txtvers=2", "url=https://r.example/m/a", "sha256=" + "ab" * 32], "ok": True},
         {
-            "strings": ["TXTVERS=1", "URL=https://r.example/m/a", "sha256=" + "AB" * 32, "url=https://x/y", "new=1"],
+            "strings": ["txtvers=1", "url=https://r.example/m/a", "sha256=" + "ab" * 32],
+            "ok": True,
+            "comment": "version 1 is still read",
+        },
+        {
+            "strings": ["TXTVERS=2", "URL=https://r.example/m/a", "sha256=" + "AB" * 32, "url=https://x/y", "new=1"],
             "ok": True,
             "comment": "keys case-insensitive; first occurrence wins; unknown keys ignored",
         },
         {"strings": ["url=https://r.example/m/a", "sha256=" + "ab" * 32], "ok": False, "error": "txtvers"},
         {
-            "strings": ["txtvers=2", "url=https://r.example/m/a", "sha256=" + "ab" * 32],
+            "strings": ["txtvers=3", "url=https://r.example/m/a", "sha256=" + "ab" * 32],
             "ok": False,
             "error": "not supported",
         },
-        {"strings": ["txtvers=1", "sha256=" + "ab" * 32], "ok": False, "error": "lacks 'url'"},
-        {"strings": ["txtvers=1", "url=ftp://r.example/m", "sha256=" + "ab" * 32], "ok": False, "error": "http"},
-        {"strings": ["txtvers=1", "url=https://r.example/m/a", "sha256=abc"], "ok": False, "error": "64 hex"},
+        {"strings": ["txtvers=2", "sha256=" + "ab" * 32], "ok": False, "error": "lacks 'url'"},
+        {"strings": ["txtvers=2", "url=ftp://r.example/m", "sha256=" + "ab" * 32], "ok": False, "error": "http"},
+        {"strings": ["txtvers=2", "url=https://r.example/m/a", "sha256=abc"], "ok": False, "error": "64 hex"},
+        {"strings": ["txtvers=2", "url=http://[/", "sha256=" + "ab" * 32], "ok": False, "error": "url"},
+    ]
+    shards = []
+    for sid in ("cmu-lab-a", "a", "museum-b", "svc-0", "svc-1", "0", "z" * 63):
+        for chars in (1, 2, 3):
+            shards.append({"service_id": sid, "chars": chars, "attempt": 0, "shard": dnssd.instance_shard(sid, chars)})
+    for attempt in (1, 2):
+        shard = dnssd.instance_shard("cmu-lab-a", 2, attempt)
+        shards.append({"service_id": "cmu-lab-a", "chars": 2, "attempt": attempt, "shard": shard})
+    names_ok = [
+        f"cmu-lab-a._openflame._tcp.f.8.{apex}.",
+        f"cmu-lab-a._openflame._tcp.{apex}",
+        f"CMU-Lab-A._OpenFLAME._TCP.F.8.{apex.upper()}.",
+        f"x._openflame._tcp.0.{apex}",
+    ]
+    names_bad = [
+        ("evil._openflame._tcp.attacker.org.", "not an instance"),
+        (f"cmu-lab-a._openflame._udp.{apex}.", "not an instance"),
+        (f"a.b._openflame._tcp.{apex}.", "not an instance"),
+        (f"cmu-lab-a._openflame._tcp.fa.8.{apex}.", "geohash"),
+        (f"cmu-lab-a._openflame._tcp.a.{apex}.", "geohash"),
+        (f"-bad._openflame._tcp.f.8.{apex}.", "one DNS label"),
+        (f"_openflame._tcp.f.8.{apex}.", "not an instance"),
     ]
     return {
-        "description": "DNS-SD records of one service and TXT parsing cases",
+        "description": "DNS-SD records of one service (version 2: sharded instance names; and the version-1 "
+        "records a registry still publishes for one version), instance shards, instance names, TXT parsing cases",
         "ttl": {"cell_ptr": dnssd.CELL_TTL, "instance": dnssd.INSTANCE_TTL, "negative": dnssd.NEGATIVE_TTL},
+        "txt_versions": {
+            "published": dnssd.TXT_VERSION,
+            "legacy": dnssd.LEGACY_TXT_VERSION,
+            "accepted": list(dnssd.ACCEPTED_TXT_VERSIONS),
+        },
         "service": {
             "service_id": inst.service_id,
             "host": inst.host,
@@ -284,10 +322,19 @@ def dnssd_vectors() -> dict:
             "manifest_url": inst.manifest_url,
             "manifest_sha256": inst.manifest_sha256,
             "manifest_version": inst.manifest_version,
-            "cells": ["dppnhf6", "dppnhf7"],
-            "apex": "vps.example.org",
+            "cells": cells,
+            "apex": apex,
+            "shard": dnssd.instance_shard(inst.service_id),
         },
         "records": [{"name": n, "ttl": t, "type": ty, "rdata": rd} for n, t, ty, rd in records],
+        "legacy_records": [{"name": n, "ttl": t, "type": ty, "rdata": rd} for n, t, ty, rd in legacy],
+        "shards": shards,
+        "instance_names": [
+            {"name": n, "ok": True, "service_id": sid, "shard": shard}
+            for n in names_ok
+            for sid, shard in [dnssd.parse_instance_name(n, apex)]
+        ]
+        + [{"name": n, "ok": False, "error": e} for n, e in names_bad],
         "txt_cases": txt_cases,
     }
 

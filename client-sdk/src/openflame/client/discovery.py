@@ -4,7 +4,9 @@ For each pinned registry (docs/protocol.md §5, §6, §9, §12):
 
 1. ``covering.query_cells`` gives the cells of the error circle and their ancestors; their
    ``dnssd.browse_name`` PTR names are queried in parallel (a concurrency cap bounds the burst);
-2. each PTR target's SRV and TXT are queried (``dnssd.parse_instance``);
+2. each PTR target's SRV and TXT are queried (``dnssd.parse_instance``): a version-2 instance
+   name under its shard, or a version-1 name directly under the apex (read for one more
+   version; the version-2 name wins when a service has both);
 3. each manifest is fetched with httpx and verified by ``signing.ManifestVerifier`` against the
    pinned keys, the TXT digest and a persistent version store (rollback survives restarts);
 4. the manifest's coverage is checked against the circle (``covering.coverage_meets_circle``);
@@ -46,6 +48,18 @@ from openflame.protocol.timefmt import parse_time
 
 from .config import ClientConfig, FileVersionStore, RegistryPin, ResolverConfig
 from .policy import Policy
+
+
+def _prefer(name: str, current: str, sid: str, apex: str) -> bool:
+    """Between two instance names of one service: the version-2 name over the version-1 one, and
+    among version-2 names the one of the default shard, else the smaller (deterministic)."""
+    legacy = dnssd.legacy_instance_name(sid, apex)
+    if (name == legacy) != (current == legacy):
+        return current == legacy
+    default = dnssd.instance_name(sid, apex)
+    if (name == default) != (current == default):
+        return name == default
+    return name < current
 
 
 class DnsUnavailable(Exception):
@@ -314,22 +328,29 @@ class Discoverer:
         if failed:
             res.partial = True
             res.notes.append(f"{pin.apex}: {len(failed)} of {len(names)} PTR queries failed; results are partial")
-        sids: dict[str, None] = {}
+        # PTR targets of either version (docs/protocol.md §6): one instance name per service id,
+        # the version-2 (sharded) name when both are published.
+        targets: dict[str, str] = {}
         for a in answers:
             if isinstance(a, BaseException):
                 continue
             for rd in a.records:
                 target = rd.target.to_text()
                 try:
-                    sids[dnssd.service_id_from_instance(target, pin.apex)] = None
+                    sid, _shard = dnssd.parse_instance_name(target, pin.apex)
                 except dnssd.RecordError as e:
                     res.dropped.append(Dropped(target, pin.apex, "bad_records", str(e)))
-        found = await asyncio.gather(*(self._instance(pin, sid, res) for sid in sids))
-        entries = [(sid, inst) for sid, inst in zip(sids, found, strict=True) if inst is not None]
+                    continue
+                name = target.rstrip(".").lower()
+                if sid not in targets or _prefer(name, targets[sid], sid, pin.apex):
+                    targets[sid] = name
+        found = await asyncio.gather(*(self._instance(pin, sid, name, res) for sid, name in targets.items()))
+        entries = [(sid, inst) for sid, inst in zip(targets, found, strict=True) if inst is not None]
         await self._verify_all(pin, entries, lat, lon, r, "dns", res)
 
-    async def _instance(self, pin: RegistryPin, sid: str, res: DiscoveryResult) -> dnssd.ServiceInstance | None:
-        name = dnssd.instance_name(sid, pin.apex)
+    async def _instance(
+        self, pin: RegistryPin, sid: str, name: str, res: DiscoveryResult
+    ) -> dnssd.ServiceInstance | None:
         res.names_queried += 2
         try:
             srv, txt = await asyncio.gather(self._q(name, "SRV"), self._q(name, "TXT"))

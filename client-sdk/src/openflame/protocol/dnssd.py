@@ -50,8 +50,10 @@ SERVICE_ID_RE = re.compile(r"^[a-z0-9](?:[a-z0-9-]{0,61}[a-z0-9])?$")
 #: at least two labels, the last one starting with a letter, so no IP literals).
 HOST_RE = re.compile(r"^(?=.{1,253}$)([a-z0-9]([a-z0-9-]{0,61}[a-z0-9])?\.)+[a-z]([a-z0-9-]{0,61}[a-z0-9])?$")
 _SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
-_PLAIN_TXT_RE = re.compile(r'^[ !#-\[\]-~]*$')  # printable ASCII but '"' and '\\': no escaping needed
+_PLAIN_TXT_RE = re.compile(r"^[ !#-\[\]-~]*$")  # printable ASCII but '"' and '\\': no escaping needed
 _URL_CHARS_RE = re.compile(r"^[!-~]+$")
+
+
 class RecordError(ValueError):
     """A DNS-SD record is malformed; the message names the record and the field."""
 
@@ -119,9 +121,7 @@ def parse_instance_name(name: str, apex: str) -> tuple[str, str | None]:
     if len(labels) == 3:
         return sid, None
     shard_labels = labels[3:]
-    if len(shard_labels) > geocell.MAX_PRECISION or any(
-        len(x) != 1 or x not in geocell.ALPHABET for x in shard_labels
-    ):
+    if len(shard_labels) > geocell.MAX_PRECISION or any(len(x) != 1 or x not in geocell.ALPHABET for x in shard_labels):
         raise RecordError(f"PTR target {name[:80]!r}: the shard below {SERVICE_TYPE} is not a geohash prefix")
     return sid, "".join(reversed(shard_labels))
 

@@ -64,7 +64,7 @@ LOCK_FILE = ".openflame-publisher.lock"
 _URL_RE = re.compile(r"^https?://[!-~]+$")
 _SHA_RE = re.compile(r"^[0-9a-f]{64}$")
 _CELL_RE = re.compile(r"^[0-9b-hjkmnp-z]{1,12}$")
-_PLAIN_URL_RE = re.compile(r'^[!#-\[\]-~]+$')  # no '"' or '\\': nothing to escape in TXT
+_PLAIN_URL_RE = re.compile(r"^[!#-\[\]-~]+$")  # no '"' or '\\': nothing to escape in TXT
 _BROWSE_PREFIX = SERVICE_TYPE + "."
 #: A publication writing more files than this syncs the file system once instead of each file.
 SYNCFS_BATCH = 8
@@ -517,12 +517,12 @@ class ZonePublisher:
                 if not isinstance(svc, PublishedService) or not isinstance(sid, str):
                     skipped[repr(sid if isinstance(sid, str) else svc)[:80]] = "not a PublishedService"
                     continue
-                if sid in incoming and incoming[sid] != svc:
-                    skipped[sid] = f"service id appears twice in snapshot {snapshot.generation}"
+                if sid in incoming:
+                    if incoming[sid] != svc:  # a registry bug, not the service's fault: the first one counts
+                        log.warning("service %r appears twice in snapshot %d; the second is ignored", sid,
+                                    snapshot.generation)  # fmt: skip
                     continue
                 incoming[sid] = svc
-            for sid in skipped:
-                incoming.pop(sid, None)
             upserts = [svc for sid, svc in incoming.items() if self._changed(sid, svc)]
             removed = [sid for sid in (self._entries.keys() | self._skipped.keys()) if sid not in incoming]
             result = self._apply(upserts, removed, snapshot.generation, extra_skips=skipped)
