@@ -29,8 +29,9 @@ def make_settings(**extra) -> DnsSettings:
         "delegations": [
             # A campus registry inside shard "d", name servers outside our apex (no glue).
             {"prefix": "dr5x", "nameservers": [{"name": "ns1.campus.example.edu"}, {"name": "ns2.campus.example.edu"}]},
-            # A whole first character delegated, with in-bailiwick glue.
-            {"prefix": "9", "nameservers": [{"name": f"ns.9.{APEX}", "addresses": ["192.0.2.9"]}]},
+            # A whole first character delegated, its name server under our apex (an address record
+            # in the apex zone; inside "9" it would be glue below the cut, refused when signing).
+            {"prefix": "9", "nameservers": [{"name": f"ns-9.{APEX}", "addresses": ["192.0.2.9"]}]},
         ],
         "legacy_interval": 0,  # the version-1 zone is written with every change (its own test sets one)
     }

@@ -205,12 +205,12 @@ def test_delegated_prefix_answers_with_a_referral(dns_env: DnsEnv):
     ns = [rrs for rrs in r.authority if rrs.rdtype == dns.rdatatype.NS]
     assert ns and ns[0].name.to_text() == geocell.cell_to_name("dr5x", APEX) + "."
     assert {rd.target.to_text() for rd in ns[0]} == {"ns1.campus.example.edu.", "ns2.campus.example.edu."}
-    # A delegated first character, with glue for its in-bailiwick name server.
+    # A delegated first character; its name server's address is ours to answer, authoritatively.
     r = dns_env.query(browse_name("9q8yyk8", APEX), "PTR")
     ns = [rrs for rrs in r.authority if rrs.rdtype == dns.rdatatype.NS]
-    assert ns and {rd.target.to_text() for rd in ns[0]} == {f"ns.9.{APEX}."}
-    glue = [rrs for rrs in r.additional if rrs.rdtype == dns.rdatatype.A]
-    assert glue and glue[0].name.to_text() == f"ns.9.{APEX}." and glue[0][0].address == "192.0.2.9"
+    assert ns and ns[0].name.to_text() == f"9.{APEX}." and {rd.target.to_text() for rd in ns[0]} == {f"ns-9.{APEX}."}
+    r = dns_env.query(f"ns-9.{APEX}", "A")
+    assert r.flags & dns.flags.AA and r.answer[0][0].address == "192.0.2.9"
 
 
 class _ExplodingServices(tuple):

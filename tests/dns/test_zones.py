@@ -63,8 +63,8 @@ def test_layout_every_zone_parses_and_holds_what_it_should(tmp_path: Path):
     # The apex delegates to each child zone it serves itself, and to the other registry for "9".
     assert apex.find_rdataset(shard_origin("dr", APEX) + ".", "NS")
     assert apex.find_rdataset(legacy_instance_zone(APEX) + ".", "NS")
-    assert {r.target.to_text() for r in apex.find_rdataset(f"9.{APEX}.", "NS")} == {f"ns.9.{APEX}."}
-    assert apex.find_rdataset(f"ns.9.{APEX}.", "A")[0].address == "192.0.2.9"
+    assert {r.target.to_text() for r in apex.find_rdataset(f"9.{APEX}.", "NS")} == {f"ns-9.{APEX}."}
+    assert apex.find_rdataset(f"ns-9.{APEX}.", "A")[0].address == "192.0.2.9"
     assert apex.find_rdataset(f"ns1.{APEX}.", "A")[0].address == "127.0.0.1"
     # The campus delegation (dr5x) sits in its shard.
     campus = _load(tmp_path, shard_origin("dr", APEX))
@@ -335,6 +335,17 @@ def test_dnssec_publishes_ds_for_each_signed_child(tmp_path: Path):
 def test_bad_settings_name_the_problem(change: dict, message: str):
     with pytest.raises(SettingsError, match=message):
         make_settings(**change)
+
+
+def test_glue_below_a_cut_is_refused_when_signing(tmp_path: Path):
+    """CoreDNS's file plugin takes the glue name for the predecessor of the names after it and
+    then sends no NSEC: a validator fails there. Unsigned, such glue is fine."""
+    glue = {"prefix": "9", "nameservers": [{"name": f"ns.9.{APEX}", "addresses": ["192.0.2.9"]}]}
+    settings = make_settings(delegations=[glue])
+    ZonePublisher(tmp_path / "a", settings).publish(PublishedSet(APEX, 1, ()))
+    assert _load(tmp_path / "a", APEX).find_rdataset(f"ns.9.{APEX}.", "A")[0].address == "192.0.2.9"
+    with pytest.raises(SettingsError, match="must not lie inside"):
+        ZonePublisher(tmp_path / "b", settings, [generate_key(tmp_path / "keys", APEX)])
 
 
 def test_apex_name_server_inside_a_child_zone_is_refused(tmp_path: Path):

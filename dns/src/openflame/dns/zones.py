@@ -254,6 +254,17 @@ class ZonePublisher:
                     f"name server {ns.name!r} lies inside the child zone {self.zone_of(ns.name)!r}, which it serves; "
                     f"name it directly under the apex (e.g. ns1.{self.apex})"
                 )
+        if self.keys:
+            for d in settings.delegations:
+                cut = geocell.cell_to_name(d.prefix, self.apex)
+                for ns in d.nameservers:
+                    if ns.addresses and (ns.name == cut or ns.name.endswith("." + cut)):
+                        # Glue below a cut has no NSEC, and CoreDNS's file plugin then gives no
+                        # proof for the names that sort after it: validators would fail there.
+                        raise SettingsError(
+                            f"delegation {d.prefix!r}: with DNSSEC keys, name server {ns.name!r} must not lie inside "
+                            f"the delegated {cut!r} (name it under the apex outside it, e.g. ns-{d.prefix}.{self.apex})"
+                        )
         self._static = self._static_lines()
         self._lock = threading.Lock()
         #: Called inside the directory lock before anything is written (the registry checks its

@@ -1,0 +1,98 @@
+"""`openflame dns serve` as an operator runs it: a real process tree, stopped by signals."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import dns.exception
+import dns.message
+import dns.query
+import pytest
+
+from openflame.dns.coredns import free_port
+
+from .conftest import APEX
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
+    except OSError:
+        return []
+    return [int(x) for x in text.split()]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    return "\nState:\tZ" not in status  # a zombie has exited
+
+
+def _wait(cond, timeout: float) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return cond()
+
+
+@pytest.fixture
+def zones(tmp_path: Path) -> Path:
+    cfg = tmp_path / "dns.json"
+    cfg.write_text(json.dumps({"apex": APEX, "nameservers": [{"name": f"ns1.{APEX}", "addresses": ["127.0.0.1"]}]}))
+    openflame = Path(sys.executable).with_name("openflame")
+    subprocess.run([str(openflame), "dns", "init", "--zones", str(tmp_path / "z"), "--config", str(cfg)], check=True)
+    return tmp_path / "z"
+
+
+def _serve(zones: Path, coredns_binary: Path) -> tuple[subprocess.Popen, int, int]:
+    port = free_port()
+    openflame = Path(sys.executable).with_name("openflame")
+    env = dict(os.environ, OPENFLAME_COREDNS=str(coredns_binary))
+    proc = subprocess.Popen(
+        [str(openflame), "dns", "serve", "--zones", str(zones), "--port", str(port)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+
+    def answers() -> bool:
+        try:
+            q = dns.message.make_query(APEX + ".", "SOA")
+            return bool(dns.query.udp(q, "127.0.0.1", port=port, timeout=0.3).answer)
+        except Exception:
+            return False
+
+    assert _wait(answers, 30), proc.stderr.read1().decode() if proc.poll() is not None else "no answer"
+    (child,) = _children(proc.pid)
+    return proc, child, port
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP])
+def test_a_signal_to_serve_stops_coredns(zones: Path, coredns_binary: Path, sig: int):
+    """What systemd and docker send (SIGTERM), Ctrl-C (SIGINT), a closed terminal (SIGHUP): serve
+    stops its CoreDNS and exits 0, and no child outlives it."""
+    proc, child, _ = _serve(zones, coredns_binary)
+    assert _alive(child)
+    proc.send_signal(sig)
+    assert proc.wait(timeout=15) == 0
+    assert _wait(lambda: not _alive(child), 5), f"CoreDNS {child} outlived serve after signal {sig}"
+
+
+def test_coredns_does_not_outlive_a_killed_serve(zones: Path, coredns_binary: Path):
+    """Even SIGKILL, which no handler sees: the kernel stops CoreDNS (PR_SET_PDEATHSIG)."""
+    proc, child, port = _serve(zones, coredns_binary)
+    proc.kill()
+    proc.wait(timeout=5)
+    assert _wait(lambda: not _alive(child), 5), f"CoreDNS {child} outlived a killed serve"
+    with pytest.raises((dns.exception.Timeout, ConnectionRefusedError)):  # nothing answers on the port any more
+        dns.query.udp(dns.message.make_query(APEX + ".", "SOA"), "127.0.0.1", port=port, timeout=0.5)
