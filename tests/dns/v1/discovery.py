@@ -1,0 +1,424 @@
+# Frozen copy of protocol version 1 (commit f736aa3); see __init__.py. Do not edit.
+"""Discovery: DNS-SD over the protocol's query cells, manifest fetch and verification.
+
+For each pinned registry (docs/protocol.md §5, §6, §9, §12):
+
+1. ``covering.query_cells`` gives the cells of the error circle and their ancestors; their
+   ``dnssd.browse_name`` PTR names are queried in parallel (a concurrency cap bounds the burst);
+2. each PTR target's SRV and TXT are queried (``dnssd.parse_instance``);
+3. each manifest is fetched with httpx and verified by ``signing.ManifestVerifier`` against the
+   pinned keys, the TXT digest and a persistent version store (rollback survives restarts);
+4. the manifest's coverage is checked against the circle (``covering.coverage_meets_circle``);
+5. the app's policy is applied.
+
+Answers are cached for their TTL; NXDOMAIN/NODATA are cached for the SOA's negative TTL
+(RFC 2308: min(SOA TTL, SOA MINIMUM)); SERVFAIL and timeouts are not cached. When DNS is
+unreachable or the circle is beyond the DNS bound (``QueryTooLarge``), the registry's HTTP
+discovery ``GET <discovery_url>?lat=&lon=&radius=`` is used; if that fails too, the radius is
+clamped to the guaranteed bound and the result is marked ``partial``. Every service that is
+left out is reported with a stable reason the app can read.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import dns.asyncquery
+import dns.exception
+import dns.flags
+import dns.message
+import dns.name
+import dns.rcode
+import dns.rdatatype
+import dns.resolver
+import httpx
+from pydantic import ValidationError
+
+from openflame.client.config import ClientConfig, FileVersionStore, RegistryPin, ResolverConfig
+from openflame.client.policy import Policy
+from openflame.protocol import covering
+from openflame.protocol.api import DiscoveredService as DiscoveryRow
+from openflame.protocol.api import DiscoveryAnswer
+from openflame.protocol.manifest import MAX_MANIFEST_BYTES, ServiceManifest
+from openflame.protocol.signing import ManifestRejected, ManifestVerifier, VersionStore
+from openflame.protocol.timefmt import parse_time
+
+from . import dnssd
+
+
+class DnsUnavailable(Exception):
+    """No configured name server answered."""
+
+
+@dataclass(frozen=True)
+class DnsAnswer:
+    rcode: str  # NOERROR, NXDOMAIN
+    records: tuple[Any, ...]  # dnspython rdata
+    ttl: int
+    from_cache: bool = False
+
+
+class DnsCache:
+    """TTL-respecting positive and negative cache keyed by (name, type)."""
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic, max_entries: int = 8192) -> None:
+        self.clock = clock
+        self.max_entries = max_entries
+        self._d: dict[tuple[str, str], tuple[float, DnsAnswer]] = {}
+        self.hits = 0
+        self.misses = 0
+
+    def get(self, name: str, rdtype: str) -> DnsAnswer | None:
+        e = self._d.get((name, rdtype))
+        if e is None or e[0] <= self.clock():
+            self._d.pop((name, rdtype), None)
+            self.misses += 1
+            return None
+        self.hits += 1
+        a = e[1]
+        return DnsAnswer(a.rcode, a.records, max(0, int(e[0] - self.clock())), True)
+
+    def put(self, name: str, rdtype: str, answer: DnsAnswer) -> None:
+        if answer.ttl <= 0:
+            return
+        if len(self._d) >= self.max_entries:  # drop the entry closest to expiry
+            self._d.pop(min(self._d, key=lambda k: self._d[k][0]))
+        self._d[(name, rdtype)] = (self.clock() + answer.ttl, answer)
+
+    def clear(self) -> None:
+        self._d.clear()
+
+
+class DnsClient:
+    """Stub queries (UDP, TCP on truncation) to the configured or system name servers."""
+
+    def __init__(self, cfg: ResolverConfig, cache: DnsCache | None = None) -> None:
+        ns = list(cfg.nameservers) or list(dns.resolver.Resolver().nameservers)
+        if not ns:
+            raise DnsUnavailable("no name servers configured and none in /etc/resolv.conf")
+        self.nameservers = ns
+        self.port = cfg.port
+        self.timeout = cfg.timeout_s
+        self.cache = cache or DnsCache()
+        self.sent = 0  # queries that went to the network
+
+    async def query(self, name: str, rdtype: str) -> DnsAnswer:
+        name = name.rstrip(".").lower() + "."
+        if (hit := self.cache.get(name, rdtype)) is not None:
+            return hit
+        q = dns.message.make_query(name, rdtype)
+        q.flags |= dns.flags.RD
+        last: Exception | None = None
+        for server in self.nameservers:
+            self.sent += 1
+            try:
+                r, _tcp = await dns.asyncquery.udp_with_fallback(q, server, timeout=self.timeout, port=self.port)
+            except (dns.exception.DNSException, OSError) as e:
+                last = e
+                continue
+            rc = r.rcode()
+            if rc not in (dns.rcode.NOERROR, dns.rcode.NXDOMAIN):
+                last = DnsUnavailable(f"{server} answered {dns.rcode.to_text(rc)} for {name} {rdtype}")
+                continue
+            want = dns.rdatatype.from_text(rdtype)
+            qname = dns.name.from_text(name)
+            rrs = [rr for rr in r.answer if rr.rdtype == want and rr.name == qname]
+            if rrs:
+                ans = DnsAnswer("NOERROR", tuple(x for rr in rrs for x in rr), min(rr.ttl for rr in rrs))
+            else:
+                soa = [rr for rr in r.authority if rr.rdtype == dns.rdatatype.SOA]
+                # RFC 2308 §5: negative TTL = min(SOA TTL, SOA MINIMUM); no SOA, no caching.
+                neg = min(soa[0].ttl, soa[0][0].minimum) if soa else 0
+                ans = DnsAnswer(dns.rcode.to_text(rc), (), neg)
+            self.cache.put(name, rdtype, ans)
+            return ans
+        raise DnsUnavailable(f"no name server answered {name} {rdtype}: {last}")
+
+
+@dataclass(frozen=True)
+class DiscoveredService:
+    service_id: str
+    registry: str
+    instance: dnssd.ServiceInstance
+    manifest: ServiceManifest
+    digest: str
+    via: str  # dns | http
+
+    def to_json(self) -> dict[str, Any]:
+        m = self.manifest
+        return {
+            "service_id": self.service_id,
+            "registry": self.registry,
+            "organization": m.organization.domain,
+            "endpoint": m.endpoint.url,
+            "host": self.instance.host,
+            "port": self.instance.port,
+            "version": m.version,
+            "sha256": self.digest,
+            "frame_id": m.map.frame_id,
+            "metric_scale": m.map.metric_scale,
+            "geo_registered": m.map.geo_anchor is not None,
+            "expires": m.expires,
+            "via": self.via,
+        }
+
+
+@dataclass(frozen=True)
+class Dropped:
+    name: str  # service id, or the record name when no id is known
+    registry: str
+    reason: str  # a verifier reason code, or bad_records, out_of_range, endpoint_mismatch, fetch_failed, policy: ...
+    message: str
+
+    def to_json(self) -> dict[str, str]:
+        return {"name": self.name, "registry": self.registry, "reason": self.reason, "message": self.message}
+
+
+@dataclass
+class DiscoveryResult:
+    services: list[DiscoveredService] = field(default_factory=list)
+    dropped: list[Dropped] = field(default_factory=list)
+    partial: bool = False
+    methods: dict[str, str] = field(default_factory=dict)  # apex -> dns | http | dns-clamped | failed
+    names_queried: int = 0
+    dns_sent: int = 0
+    elapsed_ms: float = 0.0
+    notes: list[str] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "services": [s.to_json() for s in self.services],
+            "dropped": [d.to_json() for d in self.dropped],
+            "partial": self.partial,
+            "methods": self.methods,
+            "names_queried": self.names_queried,
+            "dns_queries_sent": self.dns_sent,
+            "elapsed_ms": round(self.elapsed_ms, 3),
+            "notes": self.notes,
+        }
+
+
+class Discoverer:
+    """Finds and verifies the services around a fix, for every pinned registry."""
+
+    def __init__(
+        self,
+        config: ClientConfig,
+        *,
+        http: httpx.AsyncClient | None = None,
+        dns_client: DnsClient | None = None,
+        version_stores: dict[str, VersionStore] | None = None,
+        concurrency: int = 32,
+        http_timeout_s: float = 5.0,
+    ) -> None:
+        self.config = config
+        self.dns = dns_client or DnsClient(config.resolver)
+        self._http = http
+        self._own_http = http is None
+        self.http_timeout_s = http_timeout_s
+        self._sem = asyncio.Semaphore(concurrency)
+        self._stores = version_stores or {}
+        self._verifiers: dict[str, ManifestVerifier] = {}
+        self._manifests: dict[tuple[str, str], tuple[str, ServiceManifest]] = {}  # (apex, sid) -> digest
+
+    async def __aenter__(self) -> Discoverer:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        if self._own_http and self._http is not None:
+            await self._http.aclose()
+            self._http = None
+
+    @property
+    def http(self) -> httpx.AsyncClient:
+        if self._http is None:
+            self._http = httpx.AsyncClient(timeout=self.http_timeout_s, follow_redirects=False)
+        return self._http
+
+    def verifier(self, pin: RegistryPin) -> ManifestVerifier:
+        if pin.apex not in self._verifiers:
+            store = self._stores.get(pin.apex) or FileVersionStore(self.config.state_dir / f"versions-{pin.apex}.json")
+            self._verifiers[pin.apex] = ManifestVerifier(pin.keys, registry=pin.apex, versions=store)
+        return self._verifiers[pin.apex]
+
+    async def discover(self, lat: float, lon: float, radius_m: float, policy: Policy | None = None) -> DiscoveryResult:
+        t0 = time.perf_counter()
+        sent0 = self.dns.sent
+        res = DiscoveryResult()
+        for pin in self.config.registries:
+            await self._discover_one(pin, lat, lon, radius_m, res)
+        if policy is not None:
+            keep = []
+            for s in res.services:
+                why = policy.check(s.service_id, s.manifest.organization.domain, s.manifest.endpoint.host)
+                if why:
+                    res.dropped.append(Dropped(s.service_id, s.registry, why, why))
+                else:
+                    keep.append(s)
+            res.services = keep
+        res.dns_sent = self.dns.sent - sent0
+        res.elapsed_ms = (time.perf_counter() - t0) * 1e3
+        return res
+
+    # ------------------------------------------------------------------ one registry
+
+    async def _discover_one(self, pin: RegistryPin, lat: float, lon: float, r: float, res: DiscoveryResult) -> None:
+        try:
+            plan = covering.query_cells(lat, lon, r, pin.precision, pin.max_query_cells)
+        except covering.QueryTooLarge as e:
+            res.notes.append(f"{pin.apex}: {e}")
+            if await self._http_discovery(pin, lat, lon, r, res):
+                return
+            plan = self._clamped_plan(pin, lat, lon, r)
+            res.partial = True
+            res.methods[pin.apex] = "dns-clamped"
+            res.notes.append(f"{pin.apex}: HTTP discovery unavailable; DNS radius clamped, results are partial")
+        try:
+            await self._dns_discovery(pin, plan, lat, lon, r, res)
+            res.methods.setdefault(pin.apex, "dns")
+        except DnsUnavailable as e:
+            res.notes.append(f"{pin.apex}: DNS unavailable ({e})")
+            if not await self._http_discovery(pin, lat, lon, r, res):
+                res.partial = True
+                res.methods[pin.apex] = "failed"
+
+    def _clamped_plan(self, pin: RegistryPin, lat: float, lon: float, r: float) -> covering.QueryPlan:
+        lo, hi = 0.0, min(r, covering.MAX_QUERY_RADIUS_M)
+        best = covering.query_cells(lat, lon, 0.0, pin.precision, pin.max_query_cells)
+        for _ in range(20):  # bisection on the largest radius within the cap
+            mid = (lo + hi) / 2
+            try:
+                best, lo = covering.query_cells(lat, lon, mid, pin.precision, pin.max_query_cells), mid
+            except covering.QueryTooLarge:
+                hi = mid
+        return best
+
+    async def _q(self, name: str, rdtype: str) -> DnsAnswer:
+        async with self._sem:
+            return await self.dns.query(name, rdtype)
+
+    async def _dns_discovery(
+        self, pin: RegistryPin, plan: covering.QueryPlan, lat: float, lon: float, r: float, res: DiscoveryResult
+    ) -> None:
+        names = [dnssd.browse_name(c, pin.apex) for c in plan.all_cells]
+        res.names_queried += len(names)
+        answers = await asyncio.gather(*(self._q(n, "PTR") for n in names), return_exceptions=True)
+        failed = [a for a in answers if isinstance(a, BaseException)]
+        if failed and len(failed) == len(answers):
+            raise DnsUnavailable(str(failed[0]))
+        if failed:
+            res.partial = True
+            res.notes.append(f"{pin.apex}: {len(failed)} of {len(names)} PTR queries failed; results are partial")
+        sids: dict[str, None] = {}
+        for a in answers:
+            if isinstance(a, BaseException):
+                continue
+            for rd in a.records:
+                target = rd.target.to_text()
+                try:
+                    sids[dnssd.service_id_from_instance(target, pin.apex)] = None
+                except dnssd.RecordError as e:
+                    res.dropped.append(Dropped(target, pin.apex, "bad_records", str(e)))
+        found = await asyncio.gather(*(self._instance(pin, sid, res) for sid in sids))
+        entries = [(sid, inst) for sid, inst in zip(sids, found, strict=True) if inst is not None]
+        await self._verify_all(pin, entries, lat, lon, r, "dns", res)
+
+    async def _instance(self, pin: RegistryPin, sid: str, res: DiscoveryResult) -> dnssd.ServiceInstance | None:
+        name = dnssd.instance_name(sid, pin.apex)
+        res.names_queried += 2
+        try:
+            srv, txt = await asyncio.gather(self._q(name, "SRV"), self._q(name, "TXT"))
+        except DnsUnavailable as e:
+            res.dropped.append(Dropped(sid, pin.apex, "dns_failed", str(e)))
+            res.partial = True
+            return None
+        if not srv.records or not txt.records:
+            res.dropped.append(
+                Dropped(sid, pin.apex, "bad_records", f"{name} has no {'SRV' if not srv.records else 'TXT'}")
+            )
+            return None
+        try:
+            return dnssd.parse_instance(sid, srv.records[0], list(txt.records[0].strings))
+        except dnssd.RecordError as e:
+            res.dropped.append(Dropped(sid, pin.apex, "bad_records", str(e)))
+            return None
+
+    async def _http_discovery(self, pin: RegistryPin, lat: float, lon: float, r: float, res: DiscoveryResult) -> bool:
+        if not pin.discovery_url:
+            return False
+        try:
+            resp = await self.http.get(pin.discovery_url, params={"lat": lat, "lon": lon, "radius": r})
+            resp.raise_for_status()
+            body = DiscoveryAnswer.model_validate_json(resp.content)
+        except (httpx.HTTPError, ValidationError) as e:
+            res.notes.append(f"{pin.apex}: HTTP discovery failed: {str(e).splitlines()[0]}")
+            return False
+        if body.truncated:
+            n = len(body.services)
+            res.notes.append(f"{pin.apex}: HTTP discovery listed only the first {n} services (truncated)")
+        entries = []
+        for raw in body.services:  # each row on its own: one bad row drops that service, not the answer
+            try:
+                row = DiscoveryRow.model_validate(raw)
+                if not row.manifest_sha256:
+                    raise dnssd.RecordError("HTTP discovery row has no manifest_sha256")
+                sid = dnssd.validate_service_id(row.service_id)
+                inst = dnssd.ServiceInstance(sid, row.host, row.port, row.manifest_url, row.manifest_sha256,
+                                             row.manifest_version)  # fmt: skip
+            except (ValidationError, ValueError) as e:
+                name = str(raw.get("service_id", "?")) if isinstance(raw, dict) else "?"
+                res.dropped.append(Dropped(name, pin.apex, "bad_records", str(e).splitlines()[0]))
+                continue
+            entries.append((sid, inst))
+        res.methods[pin.apex] = "http"
+        await self._verify_all(pin, entries, lat, lon, r, "http", res)
+        return True
+
+    # ------------------------------------------------------------------ manifests
+
+    async def _verify_all(self, pin, entries, lat, lon, r, via, res) -> None:
+        out = await asyncio.gather(*(self._verify(pin, sid, inst, lat, lon, r, via) for sid, inst in entries))
+        for item in out:
+            (res.services if isinstance(item, DiscoveredService) else res.dropped).append(item)
+
+    async def _fetch(self, url: str) -> bytes:
+        async with self._sem, self.http.stream("GET", url) as resp:
+            resp.raise_for_status()
+            buf = bytearray()
+            async for chunk in resp.aiter_bytes():
+                buf += chunk
+                if len(buf) > MAX_MANIFEST_BYTES:
+                    break  # the verifier reports too_large; never read an unbounded body
+            return bytes(buf)
+
+    async def _verify(self, pin, sid, inst, lat, lon, r, via) -> DiscoveredService | Dropped:
+        cached = self._manifests.get((pin.apex, sid))
+        manifest: ServiceManifest | None = None
+        if cached and cached[0] == inst.manifest_sha256:
+            # Same digest as the last verified document: the same bytes, so no fetch; expiry still counts.
+            ver = self.verifier(pin)
+            if parse_time(cached[1].expires) > ver.clock() - ver.clock_skew:
+                manifest = cached[1]
+        if manifest is None:
+            try:
+                doc = await self._fetch(inst.manifest_url)
+            except httpx.HTTPError as e:
+                return Dropped(sid, pin.apex, "fetch_failed", f"{inst.manifest_url}: {e}")
+            try:
+                v = self.verifier(pin).verify(doc, expected_sha256=inst.manifest_sha256, expected_service_id=sid)
+            except ManifestRejected as e:
+                return Dropped(sid, pin.apex, e.reason, e.message)
+            manifest = v.manifest
+            self._manifests[(pin.apex, sid)] = (v.digest, manifest)
+        if manifest.endpoint.host != inst.host.lower():
+            return Dropped(sid, pin.apex, "endpoint_mismatch", f"SRV host {inst.host} is not the manifest's endpoint")
+        if not covering.coverage_meets_circle(manifest.coverage.shape(), lat, lon, r):
+            return Dropped(sid, pin.apex, "out_of_range", "coverage does not meet the error circle")
+        return DiscoveredService(sid, pin.apex, inst, manifest, inst.manifest_sha256, via)
