@@ -4,6 +4,7 @@ client tests of this part discover (the version tests and the discovery guarante
 from __future__ import annotations
 
 import asyncio
+import json
 import time
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -33,7 +34,7 @@ class Federation:
 
     def __init__(self, base: Path, coredns_binary: Path, **settings) -> None:
         self.docs: dict[str, bytes] = {}
-        self.http = HttpServer({("GET", "/m/"): self._manifest})
+        self.http = HttpServer({("GET", "/v1/manifests/"): self._manifest})
         self.publisher = ZonePublisher(base / "zones", make_settings(delegations=[], **settings))
         self.generation = 0
         self.publisher.publish(PublishedSet(APEX, 0, ()))
@@ -60,40 +61,52 @@ class Federation:
             node_key={
                 "keyval": {"public": SigningKey.from_seed(sid.encode().ljust(32, b"x")[:32]).public_key.public_hex}
             },
-            coverage={"geometry": mapping(polygon)},
+            coverage={"geometry": json.loads(json.dumps(mapping(polygon)))},
             map={"frame_id": f"{sid}-map", "metric_scale": True},
             capabilities={"apis": ["openflame-localize/1"]},
             access={"mode": "public"},
         )
         doc = sign_manifest(m, [REG])
         self.docs[sid] = doc
-        inst = dnssd.ServiceInstance(sid, f"vps.{domain}", 443, f"{self.http.url}/m/{sid}", manifest_digest(doc), 1)
+        inst = dnssd.ServiceInstance(
+            sid, f"vps.{domain}", 443, f"{self.http.url}/v1/manifests/{sid}", manifest_digest(doc), 1
+        )
         cells = covering.cover_polygon(polygon, precision).cells
         return PublishedService(inst, cells)
 
     def publish(self, services: list[PublishedService]) -> None:
-        """Publish exactly ``services`` and wait until CoreDNS answers every one of them."""
+        """Publish exactly ``services`` and wait until CoreDNS answers every one of them as given."""
         self.generation += 1
         self.services = {s.instance.service_id: s for s in services}
         self.publisher.publish(PublishedSet(APEX, self.generation, tuple(services)))
         end = time.monotonic() + 15
+
+        def served(s: PublishedService) -> bool:
+            target = self.target(s) + "."
+            ptr = self.query(dnssd.browse_name(s.cells[-1], APEX), "PTR")
+            txt = self.query(target, "TXT")
+            digest = f"sha256={s.instance.manifest_sha256}".encode()
+            return target in {rd.to_text() for rrs in ptr.answer for rd in rrs} and any(
+                digest in rd.strings for rrs in txt.answer for rd in rrs
+            )
+
         for s in services:
-            for name, rdtype in ((dnssd.browse_name(s.cells[-1], APEX), "PTR"), (self.target(s), "SRV")):
-                while not self.query(name, rdtype).answer:
-                    assert time.monotonic() < end, f"{name} {rdtype} not served; {self.server.log_text()[-1000:]}"
-                    time.sleep(0.05)
+            while not served(s):
+                assert time.monotonic() < end, f"{s.instance.service_id} not served; {self.server.log_text()[-1000:]}"
+                time.sleep(0.05)
 
     def target(self, s: PublishedService) -> str:
         return self.publisher._entries[s.instance.service_id].target
 
     def query(self, name: str, rdtype: str) -> dns.message.Message:
         q = dns.message.make_query(name.rstrip(".") + ".", rdtype)
-        return dns.query.udp(q, "127.0.0.1", port=self.port, timeout=2)
+        return dns.query.udp_with_fallback(q, "127.0.0.1", port=self.port, timeout=2)[0]  # TCP when truncated
 
     def config(self, state: Path) -> ClientConfig:
         ks = KeySet()
         ks.add(REG.public_key)
-        return ClientConfig((RegistryPin(APEX, ks),), ResolverConfig(("127.0.0.1",), self.port, 2.0), state)
+        pin = RegistryPin(APEX, ks, url=self.http.url)
+        return ClientConfig((pin,), ResolverConfig(("127.0.0.1",), self.port, 2.0), state)
 
     def discover(self, discoverer_cls, state: Path, lat: float, lon: float, r: float):
         async def go():

@@ -1,4 +1,4 @@
-# Frozen copy of protocol version 1 (commit f736aa3); see __init__.py. Do not edit.
+# Frozen copy of protocol version 1 (commit f077225); see __init__.py. Do not edit.
 """Discovery: DNS-SD over the protocol's query cells, manifest fetch and verification.
 
 For each pinned registry (docs/protocol.md §5, §6, §9, §12):
@@ -26,6 +26,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
+from urllib.parse import urlsplit
 
 import dns.asyncquery
 import dns.exception
@@ -48,6 +49,9 @@ from openflame.protocol.signing import ManifestRejected, ManifestVerifier, Versi
 from openflame.protocol.timefmt import parse_time
 
 from . import dnssd
+
+#: The largest HTTP discovery answer read (the registry lists at most 1000 services of ~300 bytes).
+MAX_DISCOVERY_BYTES = 1 << 20
 
 
 class DnsUnavailable(Exception):
@@ -254,15 +258,18 @@ class Discoverer:
         res = DiscoveryResult()
         for pin in self.config.registries:
             await self._discover_one(pin, lat, lon, radius_m, res)
-        if policy is not None:
-            keep = []
-            for s in res.services:
-                why = policy.check(s.service_id, s.manifest.organization.domain, s.manifest.endpoint.host)
-                if why:
-                    res.dropped.append(Dropped(s.service_id, s.registry, why, why))
-                else:
-                    keep.append(s)
-            res.services = keep
+        policy = policy or Policy()  # the defaults apply too (https_only)
+        keep = []
+        for s in res.services:
+            why = policy.check(
+                s.service_id, s.manifest.organization.domain, s.manifest.endpoint.host,
+                urlsplit(s.manifest.endpoint.url).scheme,
+            )  # fmt: skip
+            if why:
+                res.dropped.append(Dropped(s.service_id, s.registry, why, why))
+            else:
+                keep.append(s)
+        res.services = keep
         res.dns_sent = self.dns.sent - sent0
         res.elapsed_ms = (time.perf_counter() - t0) * 1e3
         return res
@@ -354,10 +361,12 @@ class Discoverer:
         if not pin.discovery_url:
             return False
         try:
-            resp = await self.http.get(pin.discovery_url, params={"lat": lat, "lon": lon, "radius": r})
-            resp.raise_for_status()
-            body = DiscoveryAnswer.model_validate_json(resp.content)
-        except (httpx.HTTPError, ValidationError) as e:
+            raw = await self._fetch(pin.discovery_url, params={"lat": lat, "lon": lon, "radius": r},
+                                    limit=MAX_DISCOVERY_BYTES)  # fmt: skip
+            if len(raw) > MAX_DISCOVERY_BYTES:
+                raise ValueError(f"the answer is over {MAX_DISCOVERY_BYTES} bytes")
+            body = DiscoveryAnswer.model_validate_json(raw)
+        except (httpx.HTTPError, ValidationError, ValueError) as e:
             res.notes.append(f"{pin.apex}: HTTP discovery failed: {str(e).splitlines()[0]}")
             return False
         if body.truncated:
@@ -388,15 +397,17 @@ class Discoverer:
         for item in out:
             (res.services if isinstance(item, DiscoveredService) else res.dropped).append(item)
 
-    async def _fetch(self, url: str) -> bytes:
-        async with self._sem, self.http.stream("GET", url) as resp:
+    async def _fetch(self, url: str, params: dict | None = None, limit: int = MAX_MANIFEST_BYTES) -> bytes:
+        """GET with the body cut one byte past ``limit`` (the caller sees it is over): no answer
+        is read unbounded."""
+        async with self._sem, self.http.stream("GET", url, params=params) as resp:
             resp.raise_for_status()
             buf = bytearray()
             async for chunk in resp.aiter_bytes():
                 buf += chunk
-                if len(buf) > MAX_MANIFEST_BYTES:
-                    break  # the verifier reports too_large; never read an unbounded body
-            return bytes(buf)
+                if len(buf) > limit:
+                    break
+            return bytes(buf[: limit + 1])
 
     async def _verify(self, pin, sid, inst, lat, lon, r, via) -> DiscoveredService | Dropped:
         cached = self._manifests.get((pin.apex, sid))
@@ -407,6 +418,10 @@ class Discoverer:
             if parse_time(cached[1].expires) > ver.clock() - ver.clock_skew:
                 manifest = cached[1]
         if manifest is None:
+            if not pin.manifest_url_ok(inst.manifest_url):
+                # Never fetch from where a DNS answer points, only from the pinned registry.
+                why = f"{inst.manifest_url} is not under the pinned registry's {pin.base_url}/v1/manifests/"
+                return Dropped(sid, pin.apex, "bad_records", why)
             try:
                 doc = await self._fetch(inst.manifest_url)
             except httpx.HTTPError as e:

@@ -1,4 +1,4 @@
-# Frozen copy of protocol version 1 (commit f736aa3); see __init__.py. Do not edit.
+# Frozen copy of protocol version 1 (commit f077225); see __init__.py. Do not edit.
 """DNS-SD (RFC 6763) record shapes for OpenFLAME discovery.
 
 - ``_openflame._tcp.<cell name>  PTR  <service id>._openflame._tcp.<apex>`` at every cell a
