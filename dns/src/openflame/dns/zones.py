@@ -32,6 +32,7 @@ import hashlib
 import logging
 import os
 import re
+import socket
 import tempfile
 import threading
 import time
@@ -267,6 +268,8 @@ class ZonePublisher:
                         )
         self._static = self._static_lines()
         self._lock = threading.Lock()
+        #: Who writes (host:pid), in every header: an operator sees which registry process published.
+        self.writer = f"{socket.gethostname()}:{os.getpid()}"
         #: Called inside the directory lock before anything is written (the registry checks its
         #: publisher lease there); raising stops the write.
         self.fence: Callable[[], None] | None = None
@@ -700,7 +703,7 @@ class ZonePublisher:
             resign, made = z.resign_after, z.signatures_made
         header = (
             f"{ZONE_MARKER} {origin}: written by the registry, do not edit\n"
-            f"; generation: {generation}\n"
+            f"; generation: {generation} by {self.writer}\n"
             f"; serial: {serial}\n"
             f"; body-sha256: {digest}\n"
             + (f"; resign-after: {resign}\n" if resign is not None else "; unsigned\n")

@@ -95,6 +95,9 @@ class Service(Base):
     manifest_doc: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
     manifest_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
     manifest_expires_at: Mapped[float | None] = mapped_column(Float, nullable=True)
+    #: The registry's change counter when DNS-visible state of this service last changed
+    #: (store/publication.py): the publisher hands over the services changed since its cursor.
+    change_seq: Mapped[int] = mapped_column(Integer, default=0, server_default="0", index=True)
     # The coverage as validated at registration (shapely WKB): discovery never re-validates it.
     coverage_wkb: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
 

@@ -52,6 +52,15 @@ class RegistrySettings(PartSettings):
     publisher_options: dict[str, Any] = Field(default_factory=dict, description="the publisher's own options")
     debounce_seconds: float = Field(0.5, ge=0.0, description="wait this long after a change before publishing")
     sweep_seconds: float = Field(5.0, gt=0.0, description="how often lapsed leases and stale manifests are checked")
+    poll_seconds: float = Field(
+        0.5, gt=0.0, description="how often the publishing process looks for changes made by other registry processes"
+    )
+    publisher_lease_seconds: float = Field(
+        15.0,
+        ge=1.0,
+        description="with several registry processes on one database: a standby takes over publication "
+        "within this long after the publishing process dies or hangs",
+    )
     challenge_resolvers: list[str] = Field(
         default_factory=list, description="DNS resolvers ('ip' or 'ip:port') for dns-01 checks; empty = system"
     )

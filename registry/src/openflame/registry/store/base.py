@@ -98,11 +98,11 @@ class StoreBase:
 
     @contextmanager
     def _write(self) -> Iterator[Session]:
-        with Session(self.engine, expire_on_commit=False) as s, s.begin():
+        # info["openflame_store"]: the publication part tracks DNS-visible changes at flush time.
+        with Session(self.engine, expire_on_commit=False, info={"openflame_store": self}) as s, s.begin():
             yield s
 
     @contextmanager
     def _read(self) -> Iterator[Session]:
         with Session(self.read_engine, expire_on_commit=False) as s:
             yield s
-
