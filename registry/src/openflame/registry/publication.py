@@ -218,6 +218,7 @@ class PublicationWorker:
         self.last_error: str | None = None
         self.last_snapshot: PublishedSet | None = None
         self.last: Publication | None = None
+        self._row_skips: dict[str, str] = {}
         self.became_publisher_at: float | None = None
 
     @property
@@ -248,6 +249,15 @@ class PublicationWorker:
                         raise
             self._cursor, self._as_of, self._next_expiry = pub.cursor, pub.as_of, pub.next_expiry
             self.last = pub
+            # Rows the store could not publish stay reported until they change.
+            if pub.snapshot is not None:
+                self._row_skips = {}
+            else:
+                for svc in pub.changes.upserts:
+                    self._row_skips.pop(svc.instance.service_id, None)
+                for sid in pub.changes.removed:
+                    self._row_skips.pop(sid, None)
+            self._row_skips.update(dict(pub.skipped))
             if not pub.empty:
                 self.published += 1
                 n = len(pub.snapshot.services) if pub.snapshot else len(pub.changes.upserts) + len(pub.changes.removed)
@@ -353,7 +363,7 @@ class PublicationWorker:
             "generation": self.last_snapshot.generation if self.last_snapshot else None,
             "services": len(self.last_snapshot.services) if self.last_snapshot else None,
             "last_error": self.last_error,
-            "skipped": [{"service_id": s, "reason": r} for s, r in (self.last.skipped if self.last else ())],
+            "skipped": [{"service_id": s, "reason": r} for s, r in sorted(self._row_skips.items())],
         }
         pub_status = getattr(self.publisher, "status", None)
         if callable(pub_status):

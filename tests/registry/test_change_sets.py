@@ -1,0 +1,81 @@
+"""The registry hands the DNS part the changes since its last publication (both backends): every
+write that changes what DNS shows of a service is in the next change set, nothing else is, and
+applied on top of a snapshot they always equal a fresh snapshot."""
+
+from __future__ import annotations
+
+from openflame.protocol.publication import PublishedChanges, PublishedSet
+from openflame.registry.publication import PublisherLease
+from openflame.testbed.onboarding import admin, enroll, make_org, prove_domain_dns, spec
+
+
+def _apply(state: dict, changes: PublishedChanges) -> dict:
+    state = dict(state)
+    for sid in changes.removed:
+        state.pop(sid, None)
+    for svc in changes.upserts:
+        state[svc.instance.service_id] = svc
+    return state
+
+
+def _as_dict(snapshot: PublishedSet) -> dict:
+    return {s.instance.service_id: s for s in snapshot.services}
+
+
+def test_change_sets_carry_exactly_the_dns_visible_changes(client, store, settings, dns_server, clock):
+    h = make_org(client, admin(store), "cmu")
+    prove_domain_dns(client, h, dns_server, "cs.cmu.edu")
+    key = enroll(client, h)
+
+    def put(sid: str, **kw) -> None:
+        r = client.put(f"/v1/org/services/{sid}", json=spec(sid, "cs.cmu.edu", **kw), headers=h,
+                       params={"node_keyid": key.keyid})  # fmt: skip
+        assert r.status_code == 200, r.text
+
+    put("lab-a")
+    put("lab-b", lon=-79.94)
+    base = store.published_snapshot()
+    state, cursor, as_of = _as_dict(base.snapshot), base.cursor, base.as_of
+
+    def step():
+        nonlocal state, cursor, as_of
+        p = store.published_changes(cursor, as_of)
+        assert p.changes.since == cursor and p.cursor >= cursor
+        # A removal of what is not published is a no-op (a lapsed service re-signed, say): count
+        # only those that take something out of DNS.
+        removed = set(p.changes.removed) & state.keys()
+        state, cursor, as_of = _apply(state, p.changes), p.cursor, p.as_of
+        assert state == _as_dict(store.published_snapshot().snapshot)  # change sets add up to the truth
+        return {s.instance.service_id for s in p.changes.upserts}, removed
+
+    assert step() == (set(), set())  # nothing happened
+    clock.advance(5)
+    assert client.post("/v1/org/services/lab-a/renew", headers=h).status_code == 200
+    assert step() == (set(), set())  # a renewal of a live service changes nothing DNS shows
+    put("lab-a", size_m=9)  # a new covering and manifest
+    assert step() == ({"lab-a"}, set())
+    clock.advance(settings.lease_seconds + 1)  # both leases lapse (lab-a's was renewed 5 s later)
+    assert step() == (set(), {"lab-a", "lab-b"})
+    assert client.post("/v1/org/services/lab-b/renew", headers=h).status_code == 200  # back from a lapse
+    assert step() == ({"lab-b"}, set())
+    assert client.delete("/v1/org/services/lab-b", headers=h).status_code == 204
+    assert step() == (set(), {"lab-b"})
+    put("lab-c")
+    assert step() == ({"lab-c"}, set())
+    store.refresh_manifests(all_services=True)  # re-signed: a new digest in TXT
+    assert step() == ({"lab-c"}, set())
+    assert client.delete(f"/v1/org/node-keys/{key.keyid}", headers=h).status_code == 204
+    assert step() == (set(), {"lab-c"})  # unsigned with its revoked key: out of DNS
+
+
+def test_one_publisher_lease_per_data_directory(settings, store):
+    """On SQLite the lease is a lock file: a second process (here a second lease) stays standby
+    until the first lets go, as a killed process does."""
+    first, second = PublisherLease(store, settings), PublisherLease(store, settings)
+    assert first.try_acquire()
+    assert not second.try_acquire()
+    first.check()
+    first.release()
+    assert second.try_acquire()
+    second.check()
+    second.release()
