@@ -1,28 +1,35 @@
-"""DNS benchmark: zone rendering, CoreDNS memory and throughput, publication latency.
+"""DNS benchmark (issue 16): publication, serving near CoreDNS's own ceiling, change to answer.
 
-Run: ``.venv/bin/python bench/dns_bench.py`` (``--sizes 1000,10000`` for a quicker run;
-``make bench-dns``). Prints one JSON object and a final ``summary:`` line.
+Run: ``make bench-dns`` (``.venv/bin/python bench/dns_bench.py``; ``--sizes 10000`` or ``--quick``
+for a shorter run). Prints one JSON object and a final ``summary:`` line. For each size (10k and
+100k services) and each signing mode (unsigned; DNSSEC-signed by the publisher), in one run on
+this machine:
 
-- render: first publish (every zone written) and one-service republish (one shard + the instance
-  zone) for 1k, 10k, 100k services, with the bytes on disk;
-- CoreDNS resident memory (VmRSS) serving the largest zone set, after start and after the load;
-- queries per second against it on loopback: ``dnsperf`` (Debian package) when installed, else an
-  asyncio dnspython load generator; both bounded in count and time;
-- publication latency: ``publish()`` returns -> the new PTR answered by CoreDNS, p50/p95 over
-  ``--changes`` changes, at the CoreDNS ``reload`` interval given (the poll interval dominates).
+- **publication** with the registry's path (``ZonePublisher``): the first publication (every
+  zone written), one changed service handed over as a change set (a new manifest: its TXT; a
+  move: its PTRs and its TXT), with the bytes rewritten, and a restarted publisher on the
+  unchanged set (compares, writes nothing);
+- **serving**: CoreDNS (the project's slim build, the project's Corefile) on those zones, and
+  right before it the same build on a one-record zone (the ceiling), both loaded by ``dnsperf``
+  (Debian package) with the same settings: queries/s, the ratio, lost queries; CoreDNS's resident
+  memory after start and after the load against the bytes of the zone files;
+- **change to answer**: a service moved by a change set at a random moment, until CoreDNS
+  answers its new PTR, over ``--changes`` changes: p50, p95.
 
-Services are synthetic: a random point (lat -60..70, lon -180..180) and the precision-7 cells of a
-100 m box around it (1 to 4 cells, what ``cover_polygon`` gives for a building), so the set is
-made in seconds rather than with 100k polygon coverings.
+Services are synthetic: a random point (lat -60..70, lon -180..180) and the precision-7 cells of
+a 100 m box around it (1 to 4 cells, what ``cover_polygon`` gives for a building), so a set of
+100k is made in seconds. The query mix: 64 % PTRs of populated cells, 16 % empty cells, 20 %
+SRV/TXT of instances (the client asks for both after each PTR target).
 """
 
 from __future__ import annotations
 
 import argparse
-import asyncio
+import dataclasses
 import hashlib
 import json
 import math
+import os
 import random
 import shutil
 import statistics
@@ -32,85 +39,59 @@ import tempfile
 import time
 from pathlib import Path
 
-import dns.asyncquery
 import dns.message
 import dns.query
-import dns.rcode
 
 from openflame.dns.coredns import CoreDnsServer, CorefileOptions, build_coredns, free_port
 from openflame.dns.keys import generate_key
-from openflame.dns.settings import parse_settings
+from openflame.dns.settings import DnsSettings
+from openflame.dns.signer import SignatureCache, ZoneSigner
 from openflame.dns.zones import ZonePublisher
 from openflame.protocol import geocell
-from openflame.protocol.dnssd import ServiceInstance, browse_name, instance_name
-from openflame.protocol.publication import PublishedService, PublishedSet
+from openflame.protocol.dnssd import ServiceInstance, browse_name
+from openflame.protocol.publication import PublishedChanges, PublishedService, PublishedSet
 
 APEX = "vps.example.org"
-SETTINGS = parse_settings({"apex": APEX, "nameservers": [{"name": f"ns1.{APEX}", "addresses": ["127.0.0.1"]}]})
 D = 100 / 111_320  # 100 m in degrees of latitude
+GOALS = {
+    "qps_ratio_min": 2 / 3,
+    "first_publish_s_max": 5.0,
+    "one_change_ms_max": 50.0,
+    "one_change_bytes_max": 1_000_000,
+    "restart_s_max": 5.0,
+    "change_to_answer_p95_ms_max": 1500.0,
+    "rss_to_zone_bytes_max": 3.0,
+}
+
+
+def settings(**extra) -> DnsSettings:
+    return DnsSettings.from_values(
+        {"apex": APEX, "nameservers": [{"name": f"ns1.{APEX}", "addresses": ["127.0.0.1"]}], **extra}
+    )
 
 
 def make_service(i: int, rng: random.Random, version: int = 1) -> PublishedService:
     lat, lon = rng.uniform(-60, 70), rng.uniform(-180, 179.99)
     dlon = D / max(0.2, abs(math.cos(math.radians(lat))))
-    cells = sorted({geocell.encode(lat + a, lon + b, 7) for a in (0, D) for b in (0, dlon)})
+    cells = tuple(sorted({geocell.encode(lat + a, lon + b, 7) for a in (0, D) for b in (0, dlon)}))
     sid = f"svc-{i}"
     digest = hashlib.sha256(f"{sid}/{version}".encode()).hexdigest()
     inst = ServiceInstance(
-        sid, f"node{i}.org{i % 997}.example.com", 443, f"https://reg.example.org/m/{sid}", digest, version
+        sid, f"node{i}.org{i % 997}.example.com", 443, f"https://reg.example.org/v1/manifests/{sid}", digest, version
     )
-    return PublishedService(inst, tuple(cells))
+    return PublishedService(inst, cells)
 
 
-def dir_bytes(path: Path) -> tuple[int, int]:
-    files = list(path.glob("db.*"))
-    return sum(p.stat().st_size for p in files), len(files)
-
-
-def bench_render(n: int, base: Path) -> tuple[dict, ZonePublisher, list[PublishedService]]:
-    rng = random.Random(n)
-    t = time.perf_counter()
-    services = [make_service(i, rng) for i in range(n)]
-    gen_s = time.perf_counter() - t
-    zone_dir = base / f"zones-{n}"
-    pub = ZonePublisher(zone_dir, SETTINGS)
-    t = time.perf_counter()
-    first = pub.publish(PublishedSet(APEX, 1, tuple(services)))
-    first_s = time.perf_counter() - t
-    size, files = dir_bytes(zone_dir)
-    largest_shard = max(p.stat().st_size for p in zone_dir.glob("db.?.*"))
-    # One service moves to a random new place with a new manifest: its old and new shard and the
-    # instance zone are rewritten. Warm publisher, as in the registry.
-    changes = []
-    for k in range(5):
-        services[k] = make_service(k, random.Random(10_000 + k), version=2)
-        t = time.perf_counter()
-        r = pub.publish(PublishedSet(APEX, 2 + k, tuple(services)))
-        changes.append(time.perf_counter() - t)
-    # A restarted publisher (cold cache) publishing the same set: compares, writes nothing.
-    cold = ZonePublisher(zone_dir, SETTINGS)
-    t = time.perf_counter()
-    same = cold.publish(PublishedSet(APEX, 9, tuple(services)))
-    cold_same_s = time.perf_counter() - t
-    return (
-        {
-            "services": n,
-            "records": sum(len(s.cells) + 2 for s in services),
-            "generate_s": round(gen_s, 2),
-            "first_publish_s": round(first_s, 2),
-            "first_zones_written": len(first.written),
-            "one_move_publish_ms_median": round(statistics.median(changes) * 1e3, 1),
-            "one_move_zones_written": len(r.written),
-            "cold_restart_same_set_s": round(cold_same_s, 2),
-            "cold_restart_zones_written": len(same.written),
-            "bytes_total": size,
-            "files": files,
-            "bytes_instance_zone": (zone_dir / f"db._openflame._tcp.{APEX}").stat().st_size,
-            "bytes_largest_shard": largest_shard,
-        },
-        pub,
-        services,
+def new_manifest(svc: PublishedService, version: int) -> PublishedService:
+    digest = hashlib.sha256(f"{svc.instance.service_id}/{version}".encode()).hexdigest()
+    return PublishedService(
+        dataclasses.replace(svc.instance, manifest_sha256=digest, manifest_version=version), svc.cells
     )
+
+
+def zone_bytes(zone_dir: Path) -> tuple[int, int, int]:
+    sizes = [p.stat().st_size for p in zone_dir.glob("db.*")]
+    return sum(sizes), len(sizes), max(sizes)
 
 
 def rss_kb(pid: int) -> int:
@@ -120,16 +101,92 @@ def rss_kb(pid: int) -> int:
     return -1
 
 
-def qps_dnsperf(port: int, names: list[str], seconds: int, clients: int, do: bool = False) -> dict:
+def loadavg() -> list[float]:
+    return [float(x) for x in Path("/proc/loadavg").read_text().split()[:3]]
+
+
+class Run:
+    """One zone set: a publisher and its services, with the cursor of the change sets."""
+
+    def __init__(self, n: int, base: Path, signed: bool) -> None:
+        self.n, self.signed = n, signed
+        self.dir = base / f"zones-{n}-{'signed' if signed else 'unsigned'}"
+        self.keys = [generate_key(base / f"keys-{n}-{signed}", APEX)] if signed else []
+        self.settings = settings()
+        rng = random.Random(n)
+        self.services = [make_service(i, rng) for i in range(n)]
+        self.pub = ZonePublisher(self.dir, self.settings, self.keys)
+        self.cursor = 0
+        self.gen = 0
+        self.rng = random.Random(7)
+
+    def change(self, svc: PublishedService):
+        self.gen += 1
+        self.services[int(svc.instance.service_id[4:])] = svc
+        ch = PublishedChanges(APEX, self.gen, self.cursor, self.cursor + 1, (svc,))
+        self.cursor += 1
+        return self.pub.apply_changes(ch)
+
+
+def bench_publication(run: Run, changes: int = 20) -> dict:
+    t = time.perf_counter()
+    first = run.pub.publish(PublishedSet(APEX, 0, tuple(run.services), cursor=0))
+    first_s = time.perf_counter() - t
+    total, files, largest = zone_bytes(run.dir)
+    out = {
+        "services": run.n,
+        "signed": run.signed,
+        "records": sum(2 * len(s.cells) + 4 for s in run.services),  # version-2 and version-1 records
+        "first_publish_s": round(first_s, 2),
+        "first_signatures": first.signatures,
+        "zone_files": files,
+        "zone_bytes": total,
+        "largest_zone_bytes": largest,
+    }
+    kinds = {}
+    for kind in ("new_manifest", "moved"):
+        times, nbytes, nzones = [], [], []
+        for k in range(changes):
+            idx = run.rng.randrange(run.n)
+            old = run.services[idx]
+            svc = new_manifest(old, 2 + k) if kind == "new_manifest" else make_service(idx, run.rng, 100 + k)
+            t = time.perf_counter()
+            r = run.change(svc)
+            times.append(time.perf_counter() - t)
+            nbytes.append(r.bytes_written)
+            nzones.append(len(r.written))
+        kinds[kind] = {
+            "ms_median": round(statistics.median(times) * 1e3, 1),
+            "ms_max": round(max(times) * 1e3, 1),
+            "bytes_median": int(statistics.median(nbytes)),
+            "bytes_max": max(nbytes),
+            "zones_median": statistics.median(nzones),
+        }
+    out["one_change"] = kinds
+    t = time.perf_counter()
+    flushed = run.pub.maintain(flush=True)  # the version-1 zone the changes left pending
+    out["legacy_zone_flush_s"] = round(time.perf_counter() - t, 2)
+    out["legacy_zone_flush_bytes"] = flushed.bytes_written if flushed else 0
+    cold = ZonePublisher(run.dir, run.settings, run.keys)
+    t = time.perf_counter()
+    same = cold.publish(PublishedSet(APEX, run.gen, tuple(run.services), cursor=run.cursor))
+    out["restart_same_set_s"] = round(time.perf_counter() - t, 2)
+    out["restart_zones_written"] = len(same.written)
+    run.pub = cold
+    return out
+
+
+def dnsperf(port: int, queries: list[str], seconds: int, do: bool) -> dict:
     with tempfile.NamedTemporaryFile("w", suffix=".txt", delete=False) as f:
-        f.writelines(f"{n} PTR\n" for n in names)
-    cmd = ["dnsperf", "-s", "127.0.0.1", "-p", str(port), "-d", f.name, "-l", str(seconds), "-c", str(clients)]
-    cmd += ["-T", "1", "-Q", "200000"]  # one sender thread; rate cap keeps the run bounded
+        f.writelines(f"{q}\n" for q in queries)
+    cmd = ["dnsperf", "-s", "127.0.0.1", "-p", str(port), "-d", f.name, "-l", str(seconds), "-c", "8", "-T", "1"]
     if do:
-        cmd.append("-D")  # DNSSEC OK: CoreDNS signs every answer online
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=seconds + 30).stdout
-    Path(f.name).unlink()
-    res: dict = {"tool": "dnsperf"}
+        cmd.append("-D")  # DNSSEC OK: answers carry their signatures
+    try:
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=seconds + 60).stdout
+    finally:
+        Path(f.name).unlink()
+    res: dict = {}
     for line in out.splitlines():
         line = line.strip()
         if line.startswith("Queries per second:"):
@@ -137,157 +194,177 @@ def qps_dnsperf(port: int, names: list[str], seconds: int, clients: int, do: boo
         elif line.startswith("Queries sent:"):
             res["sent"] = int(line.split(":")[1])
         elif line.startswith("Queries lost:"):
-            res["lost"] = line.split(":")[1].strip()
+            res["lost"] = int(line.split(":")[1].split()[0])
         elif line.startswith("Average Latency"):
             res["latency"] = line.split(":", 1)[1].strip()
+    if "qps" not in res:
+        raise RuntimeError(f"dnsperf gave no result:\n{out[-2000:]}")
     return res
 
 
-async def _qps_async(
-    port: int, names: list[str], seconds: float, concurrency: int, max_queries: int, do: bool = False
-) -> dict:
-    sent = ok = 0
-    deadline = time.monotonic() + seconds
-
-    async def worker(k: int) -> None:
-        nonlocal sent, ok
-        i = k
-        while time.monotonic() < deadline and sent < max_queries:
-            q = dns.message.make_query(names[i % len(names)], "PTR", want_dnssec=do)
-            sent += 1
-            try:
-                r = await dns.asyncquery.udp(q, "127.0.0.1", port=port, timeout=2)
-                ok += r.rcode() in (dns.rcode.NOERROR, dns.rcode.NXDOMAIN)
-            except Exception:
-                pass
-            i += concurrency
-
-    t = time.monotonic()
-    await asyncio.gather(*(worker(k) for k in range(concurrency)))
-    el = time.monotonic() - t
-    return {"tool": "dnspython-asyncio", "qps": round(ok / el, 1), "sent": sent, "answered": ok}
+def ceiling(binary: Path, base: Path, seconds: int, do: bool, keys) -> dict:
+    """The same CoreDNS build and Corefile shape on a one-record zone (SOA, NS and the one A record
+    asked for; signed like the deployment when it is), under the same load."""
+    z = base / "one-record"
+    z.mkdir(exist_ok=True)
+    lines = [
+        f"{APEX}. 60 IN SOA ns1.{APEX}. hostmaster.{APEX}. 1 300 60 604800 60",
+        f"{APEX}. 3600 IN NS ns1.{APEX}.",
+        f"ns1.{APEX}. 3600 IN A 127.0.0.1",
+    ]
+    if keys:
+        lines += ZoneSigner(keys).sign(APEX, lines, SignatureCache()).lines
+    (z / f"db.{APEX}").write_text(f"$ORIGIN {APEX}.\n" + "\n".join(lines) + "\n")
+    port = free_port()
+    with CoreDnsServer(CorefileOptions(z, [APEX], port, reload="1s"), binary=binary, workdir=base / "run-one") as srv:
+        res = dnsperf(port, [f"ns1.{APEX}. A"], seconds, do)
+        res["rss_mb_after_load"] = round(rss_kb(srv.proc.pid) / 1024, 1)
+    shutil.rmtree(z, ignore_errors=True)
+    return res
 
 
-def measure_qps(port: int, names: list[str], seconds: int, do: bool) -> dict:
-    if shutil.which("dnsperf"):
-        return qps_dnsperf(port, names, seconds, clients=8, do=do)
-    return asyncio.run(_qps_async(port, names, seconds, 64, 500_000, do=do))
+def query_mix(run: Run) -> list[str]:
+    rng = random.Random(3)
+    out = []
+    for _ in range(20_000):
+        x = rng.random()
+        svc = rng.choice(run.services)
+        if x < 0.64:
+            out.append(f"{browse_name(rng.choice(svc.cells), APEX)}. PTR")
+        elif x < 0.80:
+            cell = geocell.encode(rng.uniform(-60, 70), rng.uniform(-180, 179), 7)
+            out.append(f"{browse_name(cell, APEX)}. PTR")
+        else:
+            target = run.pub._entries[svc.instance.service_id].target
+            out.append(f"{target}. {'SRV' if x < 0.9 else 'TXT'}")
+    return out
 
 
-def latency(pub: ZonePublisher, services: list[PublishedService], port: int, changes: int, reload_s: float) -> dict:
-    """Move one service to a new random place per change; time from the call of publish() until its
-    new first cell answers. Changes arrive at random moments (a uniform pause up to one reload
-    interval), as registry changes would, rather than in lock step with CoreDNS's poll ticker."""
-    rng = random.Random(7)
-    samples = []
-    gen = 100
+def change_to_answer(run: Run, port: int, changes: int) -> dict:
+    """A service moved by a change set at a random moment (not in step with CoreDNS's 1 s
+    check), until CoreDNS answers its new PTR."""
+    rng = random.Random(11)
+    samples, publish_ms = [], []
     for k in range(changes):
-        idx = rng.randrange(len(services))
-        new = make_service(idx, rng, version=3 + k)
-        services[idx] = new
-        gen += 1
-        target = instance_name(new.instance.service_id, APEX) + "."
-        q = dns.message.make_query(browse_name(new.cells[0], APEX), "PTR")
-        time.sleep(rng.uniform(0, reload_s))
+        idx = rng.randrange(run.n)
+        svc = make_service(idx, rng, 1000 + k)
+        q = dns.message.make_query(browse_name(svc.cells[0], APEX), "PTR")
+        time.sleep(rng.uniform(0, 1.0))
         t = time.perf_counter()
-        pub.publish(PublishedSet(APEX, gen, tuple(services)))
+        run.change(svc)
+        publish_ms.append((time.perf_counter() - t) * 1e3)
+        target = run.pub._entries[svc.instance.service_id].target + "."
         while True:
-            r = dns.query.udp(q, "127.0.0.1", port=port, timeout=2)
+            r = dns.query.udp_with_fallback(q, "127.0.0.1", port=port, timeout=2)[0]
             if any(rd.to_text() == target for rrs in r.answer for rd in rrs):
                 break
             if time.perf_counter() - t > 30:
-                raise RuntimeError(f"change {k} not visible after 30 s")
+                raise RuntimeError(f"change {k} not answered after 30 s")
             time.sleep(0.005)
         samples.append(time.perf_counter() - t)
     samples.sort()
     return {
         "changes": changes,
         "p50_ms": round(samples[len(samples) // 2] * 1e3, 1),
-        "p95_ms": round(samples[int(len(samples) * 0.95) - 1] * 1e3, 1),
+        "p95_ms": round(samples[max(0, math.ceil(len(samples) * 0.95) - 1)] * 1e3, 1),
         "max_ms": round(samples[-1] * 1e3, 1),
+        "publish_ms_median": round(statistics.median(publish_ms), 1),
+    }
+
+
+def bench_serving(run: Run, binary: Path, base: Path, seconds: int, changes: int, gogc: str | None) -> dict:
+    out: dict = {}
+    out["ceiling"] = ceiling(binary, base, seconds, run.signed, run.keys)
+    port = free_port()
+    env = dict(os.environ, **({"GOGC": gogc} if gogc else {}))
+    opts = CorefileOptions(run.dir, run.pub.origins(), port, reload="1s")
+    t = time.perf_counter()
+    with CoreDnsServer(opts, binary=binary, workdir=base / f"run-{run.n}-{run.signed}", env=env) as srv:
+        out["start_to_answer_s"] = round(time.perf_counter() - t, 2)
+        out["rss_mb_after_start"] = round(rss_kb(srv.proc.pid) / 1024, 1)
+        out["load"] = dnsperf(port, query_mix(run), seconds, run.signed)
+        rss = rss_kb(srv.proc.pid)
+        out["rss_mb_after_load"] = round(rss / 1024, 1)
+        total, _, _ = zone_bytes(run.dir)
+        out["rss_to_zone_bytes"] = round(rss * 1024 / total, 2)
+        out["qps_ratio"] = round(out["load"]["qps"] / out["ceiling"]["qps"], 3)
+        out["change_to_answer"] = change_to_answer(run, port, changes)
+    return out
+
+
+def verdict(res: dict) -> dict:
+    s, p = res["serving"], res["publication"]
+    worst = p["one_change"]["moved"]
+    return {
+        "qps_ratio": s["qps_ratio"] >= GOALS["qps_ratio_min"] and s["load"].get("lost", 1) == 0,
+        "first_publish": p["first_publish_s"] < GOALS["first_publish_s_max"],
+        "one_change": worst["ms_median"] < GOALS["one_change_ms_max"]
+        and worst["bytes_median"] < GOALS["one_change_bytes_max"],
+        "restart": p["restart_same_set_s"] < GOALS["restart_s_max"],
+        "change_to_answer": s["change_to_answer"]["p95_ms"] < GOALS["change_to_answer_p95_ms_max"],
+        "rss": s["rss_to_zone_bytes"] <= GOALS["rss_to_zone_bytes_max"],
     }
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--sizes", default="1000,10000,100000")
+    ap.add_argument("--sizes", default="10000,100000")
+    ap.add_argument("--signing", default="off,on", help="off, on or both (off,on)")
     ap.add_argument("--qps-seconds", type=int, default=10)
-    ap.add_argument("--changes", type=int, default=100)
-    ap.add_argument("--latency-size", type=int, default=10000, help="services in the zone set for the latency run")
-    ap.add_argument("--reload", default="1s", help="CoreDNS reload interval for the latency run")
+    ap.add_argument("--changes", type=int, default=100, help="changes for change-to-answer")
+    ap.add_argument("--gogc", default=None, help="GOGC for the CoreDNS under test (default: the project's, 50)")
+    ap.add_argument("--quick", action="store_true", help="10k only, 5 s loads, 20 changes")
     args = ap.parse_args()
-    sizes = [int(s) for s in args.sizes.split(",")]
+    if args.quick:
+        args.sizes, args.qps_seconds, args.changes = "10000", 5, 20
+    if not shutil.which("dnsperf"):
+        sys.exit("dnsperf is missing: deploy/dev-setup.sh installs it (Debian package dnsperf)")
     binary = build_coredns(log=lambda m: print(m, file=sys.stderr))
     base = Path(tempfile.mkdtemp(prefix="openflame-dns-bench-"))
-    out: dict = {"bench": "dns", "coredns": str(binary), "render": []}
+    out: dict = {
+        "bench": "dns",
+        "coredns": str(binary),
+        "cpus": os.cpu_count(),
+        "loadavg_start": loadavg(),
+        "goals": GOALS,
+        "runs": [],
+    }
     try:
-        pubs = {}
-        for n in sizes:
-            res, pub, services = bench_render(n, base)
-            out["render"].append(res)
-            pubs[n] = (pub, services)
-            print(f"render {n}: {res['first_publish_s']} s", file=sys.stderr)
-
-        big = max(sizes)
-        pub, services = pubs[big]
-        port = free_port()
-        opts = CorefileOptions(zone_dir=pub.zone_dir, origins=pub.origins(), port=port, reload="1s")
-        t = time.perf_counter()
-        with CoreDnsServer(opts, binary=binary) as srv:
-            start_s = time.perf_counter() - t
-            rss_start = rss_kb(srv.proc.pid)
-            rng = random.Random(3)
-            names = [browse_name(rng.choice(services).cells[0], APEX) + "." for _ in range(20000)]
-            names += [
-                browse_name(geocell.encode(rng.uniform(-60, 70), rng.uniform(-180, 179), 7), APEX) + "."
-                for _ in range(5000)
-            ]  # about 20 % empty cells (NXDOMAIN)
-            qps = measure_qps(port, names, args.qps_seconds, do=False)
-            out["coredns"] = {
-                "services": big,
-                "start_to_answer_s": round(start_s, 2),
-                "rss_mb_after_start": round(rss_start / 1024, 1),
-                "rss_mb_after_load": round(rss_kb(srv.proc.pid) / 1024, 1),
-                "qps": qps,
-            }
-        # The same zones signed online (dnssec plugin, Ed25519), queried with the DO bit: side by side.
-        key = generate_key(base / "keys", APEX)
-        port = free_port()
-        opts = CorefileOptions(zone_dir=pub.zone_dir, origins=pub.origins(), port=port, reload="1s", keys=[key])
-        with CoreDnsServer(opts, binary=binary) as srv:
-            out["coredns_dnssec"] = {
-                "services": big,
-                "qps_signed_do": measure_qps(port, names, args.qps_seconds, do=True),
-                "rss_mb_after_load": round(rss_kb(srv.proc.pid) / 1024, 1),
-            }
-        reload_s = float(args.reload[:-2]) / 1e3 if args.reload.endswith("ms") else float(args.reload.rstrip("s"))
-        n_lat = args.latency_size if args.latency_size in pubs else min(sizes)
-        pub, services = pubs[n_lat]
-        port = free_port()
-        opts = CorefileOptions(zone_dir=pub.zone_dir, origins=pub.origins(), port=port, reload=args.reload)
-        with CoreDnsServer(opts, binary=binary):
-            out["publication_latency"] = {
-                "services": n_lat,
-                "reload": args.reload,
-                **latency(pub, services, port, args.changes, reload_s),
-            }
+        for n in [int(x) for x in args.sizes.split(",")]:
+            for signed in [m == "on" for m in args.signing.split(",")]:
+                print(f"{n} services, {'signed' if signed else 'unsigned'} ...", file=sys.stderr)
+                run = Run(n, base, signed)
+                res = {"services": n, "signed": signed, "publication": bench_publication(run)}
+                res["serving"] = bench_serving(run, binary, base, args.qps_seconds, args.changes, args.gogc)
+                res["goals_met"] = verdict(res)
+                out["runs"].append(res)
+                print(json.dumps(res), file=sys.stderr)
+                shutil.rmtree(run.dir, ignore_errors=True)
     finally:
         shutil.rmtree(base, ignore_errors=True)
+    out["loadavg_end"] = loadavg()
     print(json.dumps(out, indent=1))
-    r = {x["services"]: x for x in out["render"]}
-    c, lat = out["coredns"], out["publication_latency"]
-    print(
-        "summary: "
-        + ", ".join(
-            f"{n} services render {x['first_publish_s']} s / {x['bytes_total'] / 1e6:.1f} MB, "
-            f"1 move {x['one_move_publish_ms_median']} ms"
-            for n, x in r.items()
+    parts = []
+    for r in out["runs"]:
+        p, s, g = r["publication"], r["serving"], r["goals_met"]
+        mv, nm = p["one_change"]["moved"], p["one_change"]["new_manifest"]
+        c = s["change_to_answer"]
+
+        def ok(k: str, g: dict = g) -> str:
+            return "" if g[k] else "(!)"
+
+        parts.append(
+            f"{r['services'] // 1000}k {'signed' if r['signed'] else 'unsigned'}: "
+            f"qps {s['load']['qps']:.0f} = {s['qps_ratio']:.2f} of ceiling {s['ceiling']['qps']:.0f}, "
+            f"lost {s['load'].get('lost')}{ok('qps_ratio')}; first {p['first_publish_s']} s{ok('first_publish')}; "
+            f"one change {mv['ms_median']} ms/{mv['bytes_median'] // 1000} KB moved, "
+            f"{nm['ms_median']} ms/{nm['bytes_median'] // 1000} KB new manifest{ok('one_change')}; "
+            f"restart {p['restart_same_set_s']} s{ok('restart')}; "
+            f"change->answer p50 {c['p50_ms']:.0f} p95 {c['p95_ms']:.0f} ms{ok('change_to_answer')}; "
+            f"RSS {s['rss_mb_after_load']:.0f} MB = {s['rss_to_zone_bytes']}x zones "
+            f"{p['zone_bytes'] / 1e6:.1f} MB{ok('rss')}"
         )
-        + f"; CoreDNS {c['services']} services RSS {c['rss_mb_after_load']} MB, {c['qps'].get('qps')} qps "
-        f"(signed, DO: {out['coredns_dnssec']['qps_signed_do'].get('qps')}) "
-        f"({c['qps']['tool']}); publish->visible p50 {lat['p50_ms']} ms p95 {lat['p95_ms']} ms "
-        f"({lat['changes']} changes, {lat['services']} services, reload {lat['reload']})"
-    )
+    print("summary: " + " | ".join(parts) + f" ((!) = goal not met; load {out['loadavg_start'][0]:.1f})")
 
 
 if __name__ == "__main__":

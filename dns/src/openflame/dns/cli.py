@@ -14,7 +14,15 @@ import typer
 from openflame.protocol.keys import write_atomic
 from openflame.protocol.publication import PublishedSet
 
-from .coredns import CoreDnsError, CorefileOptions, build_coredns, die_with_parent, render_corefile, served_origins
+from .coredns import (
+    CoreDnsError,
+    CorefileOptions,
+    build_coredns,
+    coredns_env,
+    die_with_parent,
+    render_corefile,
+    served_origins,
+)
 from .keys import KeyFileError, find_keys, generate_key
 from .settings import SettingsError, load_settings
 from .zones import RenderError, ZonePublisher, legacy_instance_zone, zone_file_name
@@ -148,7 +156,9 @@ def run_coredns(binary: Path, corefile_text: str, what: str) -> int:
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}
     try:
-        proc = subprocess.Popen([str(binary), "-conf", str(corefile)], cwd=workdir, preexec_fn=die_with_parent)
+        proc = subprocess.Popen(
+            [str(binary), "-conf", str(corefile)], cwd=workdir, env=coredns_env(), preexec_fn=die_with_parent
+        )
         typer.echo(f"serving {what} (Corefile {corefile}, CoreDNS pid {proc.pid})", err=True)
         while proc.poll() is None and not stop["signal"]:
             try:

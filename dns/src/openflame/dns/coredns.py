@@ -39,6 +39,15 @@ COREDNS_VERSION = "v1.15.0"
 GOBUILD_DIR = Path(__file__).parent / "gobuild"
 BINARY_ENV = "OPENFLAME_COREDNS"
 CACHE_ENV = "OPENFLAME_CACHE_DIR"
+#: Go's GC target for CoreDNS unless the environment sets GOGC: 50 holds 22 % less memory than
+#: Go's 100 at 100k services for the same queries/s (bench/dns_choices.py; docs/dns.md).
+DEFAULT_GOGC = "50"
+
+
+def coredns_env(env: dict[str, str] | None = None) -> dict[str, str]:
+    out = dict(os.environ if env is None else env)
+    out.setdefault("GOGC", DEFAULT_GOGC)
+    return out
 
 
 class CoreDnsError(RuntimeError):
@@ -112,6 +121,7 @@ class CorefileOptions:
     ready_port: int | None = None
     transfer_to: Sequence[str] = ()  # addresses allowed to AXFR/IXFR and sent NOTIFY ("*" for anyone)
     log_queries: bool = False
+    cache_seconds: int = 0  # > 0: CoreDNS's cache in front of each zone, answers at most this old
     extra: dict[str, str] = field(default_factory=dict)
 
 
@@ -135,6 +145,10 @@ def render_corefile(opts: CorefileOptions) -> str:
         out.append("    import openflame")
         if origin == apex and opts.ready_port:
             out.append(f"    ready {opts.bind}:{opts.ready_port}")
+        if opts.cache_seconds > 0:
+            t = opts.cache_seconds
+            body = f"success 20000 {t} {t}\n        denial 20000 {t} {t}\n        keepttl"
+            out.append(f"    cache {t} {{\n        {body}\n    }}")
         if opts.transfer_to:
             out.append(f"    transfer {{\n        to {' '.join(opts.transfer_to)}\n    }}")
         out.append(f"    file {path} {origin} {{\n        reload {opts.reload}{mtime}\n    }}")
@@ -208,7 +222,7 @@ class CoreDnsServer:
             stdout=self._log,
             stderr=subprocess.STDOUT,
             cwd=self.workdir,
-            env=self.env,
+            env=coredns_env(self.env),
             preexec_fn=die_with_parent,
         )
         atexit.register(self.stop)  # a caller that crashes before stop() must not leave CoreDNS running

@@ -556,13 +556,15 @@ class ZonePublisher:
                 self.cursor = changes.cursor
                 return result
 
-    def maintain(self) -> PublishResult | None:
+    def maintain(self, flush: bool = False) -> PublishResult | None:
         """Periodic work (the registry calls it every sweep): write a version-1 zone that waited
-        for ``legacy_interval``, and re-sign zones whose signatures come due."""
+        for ``legacy_interval`` (at once with ``flush``), and re-sign zones whose signatures come due."""
         with self._lock:
             if self._state is None:
                 return None
             now = self.clock()
+            if flush:
+                self._legacy.last_write = float("-inf")
             due = {o for o, st in self._state.items() if st.resign_after is not None and st.resign_after <= now}
             legacy_due = self.legacy_zone is not None and self._legacy.dirty and self._legacy_ready(now)
             if not due and not legacy_due:
