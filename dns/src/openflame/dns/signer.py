@@ -203,6 +203,9 @@ class ZoneSigner:
         self.dnskey_ttl = dnskey_ttl
         self.clock = clock
         self._wire_cache: dict[tuple[str, str], bytes] = {}
+        self._bitmaps: dict[tuple[str, ...], tuple[str, bytes]] = {}
+        self._names: dict[str, bytes] = {}
+        self._keys: dict[str, tuple[bytes, ...]] = {}
         self._last_origin = ("", b"")
 
     def _wire(self, rtype: str, text: str) -> bytes:
@@ -222,7 +225,7 @@ class ZoneSigner:
         code = type_code(rtype)
         labels = owner.count(".") + 1 if owner else 0
         wires = sorted(self._wire(rtype, t) for t in rdatas)
-        rr_head = name_wire(owner) + struct.pack(">HHI", code, 1, ttl)
+        rr_head = self._name_wire(owner) + struct.pack(">HHI", code, 1, ttl)
         body = b"".join(rr_head + struct.pack(">H", len(w)) + w for w in wires)
         signer_w = self._origin_wire(origin)
         out = []
@@ -234,6 +237,30 @@ class ZoneSigner:
                 + base64.b64encode(sig).decode()
             )
         return out
+
+    def _nsec_types(self, rtypes: tuple[str, ...]) -> tuple[str, bytes]:
+        """Type bitmap of an NSEC (the types at the owner, RRSIG and NSEC): text and wire, cached."""
+        hit = self._bitmaps.get(rtypes)
+        if hit is None:
+            codes = sorted({type_code(t) for t in rtypes} | {46, 47})
+            hit = self._bitmaps[rtypes] = (" ".join(dns.rdatatype.to_text(c) for c in codes), _bitmap(codes))
+        return hit
+
+    def _name_wire(self, name: str) -> bytes:
+        w = self._names.get(name)
+        if w is None:
+            if len(self._names) > 500_000:
+                self._names.clear()
+            w = self._names[name] = name_wire(name)
+        return w
+
+    def _canonical_key(self, name: str) -> tuple[bytes, ...]:
+        k = self._keys.get(name)
+        if k is None:
+            if len(self._keys) > 500_000:
+                self._keys.clear()
+            k = self._keys[name] = canonical_key(name)
+        return k
 
     def _origin_wire(self, origin: str) -> bytes:
         if self._last_origin[0] != origin:
@@ -270,6 +297,8 @@ class ZoneSigner:
         suffix = "." + origin
 
         def occluded(name: str) -> bool:
+            if not cuts:
+                return False
             n = name
             while n != origin and n.endswith(suffix):
                 n = n.split(".", 1)[1]
@@ -277,13 +306,13 @@ class ZoneSigner:
                     return True
             return False
 
-        names = sorted((o for o in types if not occluded(o)), key=canonical_key)
+        names = sorted((o for o in types if not occluded(o)), key=self._canonical_key)
         for i, owner in enumerate(names):
             nxt = names[(i + 1) % len(names)]
-            codes = [type_code(t) for t in types[owner]] + [46, 47]  # RRSIG, NSEC
-            text = f"{nxt}. " + " ".join(dns.rdatatype.to_text(c) for c in sorted(set(codes)))
-            wire = name_wire(nxt) + _bitmap(codes)
-            self._wire_cache[("NSEC", text)] = wire
+            bitmap_text, bitmap_wire = self._nsec_types(tuple(types[owner]))
+            text = f"{nxt}. {bitmap_text}"
+            if ("NSEC", text) not in self._wire_cache:
+                self._wire_cache[("NSEC", text)] = self._name_wire(nxt) + bitmap_wire
             rrsets[(owner, "NSEC")] = [text]
             ttls[(owner, "NSEC")] = neg_ttl
             extra.append(f"{owner}. {neg_ttl} IN NSEC {text}")

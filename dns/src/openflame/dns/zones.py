@@ -280,7 +280,9 @@ class ZonePublisher:
         self._entries: dict[str, _Entry] = {}
         self._members: dict[str, set[str]] = {o: set() for o in self._served}
         self._skipped: dict[str, str] = {}
+        self._dropped = 0  # PTRs left out because their cell is delegated away (sum over entries)
         self._state: dict[str, _ZoneState] | None = None  # on disk
+        self._stale: set[str] = set()  # our files on disk of zones no longer served
         self._rendered: dict[str, str] = {}  # origin -> digest of the body last rendered
         self._sigs: dict[str, SignatureCache] = {}
         self._legacy = _Legacy()
@@ -469,23 +471,22 @@ class ZonePublisher:
         return head if head.startswith(ZONE_MARKER) else None
 
     def _load_state(self) -> dict[str, _ZoneState]:
+        """Serial and body digest of every zone file of ours on disk (one header read each); files
+        of zones no longer served are marked for removal."""
         state: dict[str, _ZoneState] = {}
-        for origin in self._served | self._files_on_disk():
-            head = self._read_header(self.zone_dir / zone_file_name(origin))
+        ours: set[str] = set()
+        for path in self.zone_dir.glob("db.*"):
+            head = self._read_header(path)
             if head is None:
-                continue
+                continue  # not written by a publisher: never touched
+            origin = path.name[3:]
+            ours.add(origin)
             serial, body, resign = _SERIAL_RE.search(head), _BODY_RE.search(head), _RESIGN_RE.search(head)
             if serial and body:
                 after = int(resign.group(1)) if resign else None
                 state[origin] = _ZoneState(int(serial.group(1)), body.group(1), after)
+        self._stale = ours - self._served
         return state
-
-    def _files_on_disk(self) -> set[str]:
-        out = set()
-        for p in self.zone_dir.glob("db.*"):
-            if self._read_header(p) is not None:
-                out.add(p.name[3:])
-        return out
 
     def next_serial(self, previous: int | None) -> int:
         # Unix time keeps serials increasing even if the zone directory is lost; +1 within a second.
@@ -600,6 +601,7 @@ class ZonePublisher:
                 for z in old.zones:
                     self._members[z].discard(sid)
                 dirty |= old.zones
+                self._dropped -= old.dropped
                 self._legacy.dirty = True
         for svc in upserts:
             sid = svc.instance.service_id
@@ -609,12 +611,14 @@ class ZonePublisher:
                 for z in old.zones:
                     self._members[z].discard(sid)
                 dirty |= old.zones
+                self._dropped -= old.dropped
             self._legacy.dirty = True
             if isinstance(new, str):
                 skips[sid] = new
                 continue
             self._skipped.pop(sid, None)
             self._entries[sid] = new
+            self._dropped += new.dropped
             for z in new.zones:
                 self._members[z].add(sid)
             dirty |= new.zones
@@ -664,10 +668,14 @@ class ZonePublisher:
         nbytes = sum(len(p.data) for p in pending)
         sigs = sum(p.signatures for p in pending)
         removed = []
-        for origin in sorted(self._files_on_disk() - self._served):
-            os.unlink(self.zone_dir / zone_file_name(origin))
+        for origin in sorted(self._stale):  # zones no longer served (found when the state was loaded)
+            try:
+                os.unlink(self.zone_dir / zone_file_name(origin))
+            except FileNotFoundError:
+                pass
             self._state.pop(origin, None)
             removed.append(origin)
+        self._stale = set()
         if written or removed:
             log.info("generation %d: wrote %d zones (%d bytes), removed %s", generation, len(written), nbytes, removed)
         self.last = PublishResult(
@@ -675,7 +683,7 @@ class ZonePublisher:
             tuple(written),
             tuple(removed),
             {o: self._state[o].serial for o in self.origins() if o in self._state},
-            sum(e.dropped for e in self._entries.values()),
+            self._dropped,
             tuple(sorted(self._skipped.items())),
             nbytes,
             sigs,
