@@ -139,9 +139,9 @@ def test_coredns_entrypoint_initialises_an_empty_zone_volume_and_serves(layout, 
         out = wait_healthy(check, env, proc)
         assert "SOA of vps.example.org" in out
         zones = sorted(p.name for p in (layout.tmp / "zones").glob("db.*"))
-        assert len(zones) == 34, zones  # apex, instance zone, 32 shards
+        assert len(zones) == 1026, zones  # apex, 1 024 two-character shards, the version-1 instance zone
         corefile = (layout.tmp / "Corefile").read_text()
-        assert corefile.count("    file ") == 34 and corefile.count("    ready ") == 1
+        assert corefile.count("    file ") == 1026 and corefile.count("    ready ") == 1
         # exec: the entrypoint's process is now CoreDNS itself (PID 1 in the container).
         assert Path(os.readlink(f"/proc/{proc.pid}/exe")).resolve() == coredns_binary.resolve()
         # An empty cell answers NXDOMAIN with the shard's SOA, as the protocol says.
@@ -153,7 +153,7 @@ def test_coredns_entrypoint_initialises_an_empty_zone_volume_and_serves(layout, 
         q = dns.message.make_query("_openflame._tcp.7.u.r.5.r.d.vps.example.org.", "PTR")
         r = dns.query.udp(q, "127.0.0.1", port=port, timeout=3)
         assert r.rcode() == dns.rcode.NXDOMAIN
-        assert r.authority and r.authority[0].name.to_text() == "d.vps.example.org."
+        assert r.authority and r.authority[0].name.to_text() == "r.d.vps.example.org."
     finally:
         stop(proc)
     # The health check fails once CoreDNS is gone.
@@ -221,7 +221,7 @@ def test_registry_on_postgis_publishes_zones_that_coredns_serves(layout, coredns
     try:
         out = wait_healthy(layout.argv(svc["healthcheck"]["test"][1:]), env, registry)
         assert out.startswith("registry ok")
-        assert len(list((layout.tmp / "zones").glob("db.*"))) == 34
+        assert len(list((layout.tmp / "zones").glob("db.*"))) == 1026  # apex, 1 024 shards, version-1 zone
         assert (layout.tmp / "registry" / "keys" / "keys.json").is_file()
 
         # First-time step of deploy/README.md: `openflame registry init` next to the running server.

@@ -420,7 +420,7 @@ def test_cli_init_keygen_and_print_corefile(tmp_path: Path):
     assert r.exit_code == 0, r.output
     assert len(served_origins(tmp_path / "z")) == 1 + 1024 + 1
     r = runner.invoke(app, [*args, "--print-corefile"])
-    assert r.exit_code == 2 and "is not signed" in r.output  # --keys checks that the zones are signed
+    assert r.exit_code == 0 and "is not signed" in r.output  # --keys warns about unsigned zones
     r = runner.invoke(
         app, ["dns", "init", "--zones", str(tmp_path / "zs"), "--config", str(cfg), "--keys", str(tmp_path / "keys")]
     )
@@ -428,7 +428,7 @@ def test_cli_init_keygen_and_print_corefile(tmp_path: Path):
     args[3] = str(tmp_path / "zs")
     r = runner.invoke(app, [*args, "--print-corefile"])
     assert r.exit_code == 0, r.output
-    assert f"{APEX}:5399" in r.output and "reload_by_mtime" in r.output
+    assert f"{APEX}:5399" in r.output and "reload_by_mtime" in r.output and "warning" not in r.output
     r = runner.invoke(app, ["dns", "serve", "--zones", str(tmp_path / "missing"), "--port", "5399"])
     assert r.exit_code == 2 and "does not exist" in r.output
     r = runner.invoke(app, ["dns", "init", "--zones", str(tmp_path / "z2"), "--config", str(tmp_path / "nope.json")])

@@ -80,21 +80,23 @@ def init(
     typer.echo(f"wrote {len(result.written)} zones into {zones}")
 
 
-def _check_signed(zones: Path, origins: list[str], keys_dir: Path) -> None:
-    """``serve --keys``: the zones must be signed (by the publisher) with these keys."""
+def _check_signed(zones: Path, origins: list[str], keys_dir: Path) -> list[str]:
+    """``serve --keys``: whether the zones are signed (by the publisher) with these keys. Warnings
+    only: the publisher signs every zone at its first publication, which may come after CoreDNS
+    starts (a container's ``dns init`` writes unsigned zones)."""
     tags = {str(k.tag) for k in find_keys(keys_dir)}
+    out = []
     for origin in origins:
         text = (zones / zone_file_name(origin)).read_text(encoding="utf-8", errors="replace")
         if "; resign-after: " not in text[:2000]:
-            if origin == legacy_instance_zone(min(origins, key=len)):
-                continue  # served unsigned by design (docs/dns.md#dnssec)
-            raise KeyFileError(
-                f"zone {origin} is not signed: configure the publisher with the keys (publisher_options.keys, "
-                "or `openflame dns init --keys`); CoreDNS serves the signed files as they are"
-            )
+            if origin != legacy_instance_zone(min(origins, key=len)):  # unsigned by design (docs/dns.md#dnssec)
+                out.append(f"zone {origin} is not signed (yet): the publishing registry signs it when configured "
+                           "with the keys (publisher_options.keys)")  # fmt: skip
+            continue
         found = {line.split()[10] for line in text.splitlines() if " IN RRSIG SOA " in line}
         if not tags <= found:
-            raise KeyFileError(f"zone {origin} is signed with key tags {sorted(found)}, not {sorted(tags)}")
+            out.append(f"zone {origin} is signed with key tags {sorted(found)}, not {sorted(tags)}")
+    return out
 
 
 @dns_app.command()
@@ -103,7 +105,7 @@ def serve(
     port: int = typer.Option(53, "--port", min=1, max=65535),
     bind: str = typer.Option("127.0.0.1", "--bind", help="address to listen on"),
     keys: Path | None = typer.Option(
-        None, "--keys", help="DNSSEC key directory: check that the zones are signed with these keys"
+        None, "--keys", help="DNSSEC key directory: warn about zones not signed with these keys"
     ),
     transfer_to: list[str] = typer.Option(
         [], "--transfer-to", help="address allowed to AXFR and sent NOTIFY (repeat; ADDR[:PORT]; '*' = any)"
@@ -121,7 +123,11 @@ def serve(
         _fail(f"{zones} holds no openflame zone files (db.*); run `openflame dns init` or the registry first")
     try:
         if keys is not None:
-            _check_signed(zones, origins, keys)
+            problems = _check_signed(zones, origins, keys)
+            for msg in problems[:5]:
+                typer.echo(f"openflame dns serve: warning: {msg}", err=True)
+            if len(problems) > 5:
+                typer.echo(f"openflame dns serve: warning: ... and {len(problems) - 5} more zones", err=True)
         opts = CorefileOptions(
             zone_dir=zones,
             origins=origins,
