@@ -1,7 +1,8 @@
 """The CoreDNS choices behind docs/dns.md, measured side by side on one zone set (issue 16):
 shard length (zones of one or two geohash characters), CoreDNS's ``cache`` in front of each zone,
-and Go's ``GOGC`` for CoreDNS's memory. Each variant is loaded by ``dnsperf`` right after the
-one-record ceiling, so each ratio compares two numbers taken seconds apart.
+Go's ``GOGC`` for CoreDNS's memory, and the version-1 names (on in this version) off. Each
+variant is loaded by ``dnsperf`` right after the one-record ceiling, so each ratio compares two
+numbers taken seconds apart.
 
 Run: ``.venv/bin/python bench/dns_choices.py [--services 100000]``. Prints one JSON object and a
 final ``summary:`` line.
@@ -34,29 +35,33 @@ def main() -> None:
     base = Path(tempfile.mkdtemp(prefix="openflame-dns-choices-"))
     out: dict = {"bench": "dns-choices", "services": args.services, "loadavg_start": bb.loadavg(), "variants": []}
     try:
-        for chars in (1, 2):
+        for chars, legacy in ((1, True), (2, True), (2, False)):
             run = bb.Run(args.services, base, False)
-            run.settings = bb.settings(shard_chars=chars)
-            run.dir = base / f"zones-{chars}"
+            run.settings = bb.settings(shard_chars=chars, legacy_names=legacy)
+            run.dir = base / f"zones-{chars}-{legacy}"
             run.pub = ZonePublisher(run.dir, run.settings)
             run.pub.publish(PublishedSet(bb.APEX, 0, tuple(run.services), cursor=0))
             moved = [run.change(bb.make_service(i, run.rng, 50 + i)) for i in range(10)]
             total, files, largest = bb.zone_bytes(run.dir)
             queries = bb.query_mix(run)
-            variants = [("cache off, GOGC 100", 0, None)]
-            if chars == 2:
-                variants += [("cache 1 s", 1, None), ("GOGC 50", 0, "50"), ("GOGC 25", 0, "25")]
+            variants = [("cache off, GOGC 100", 0, "100")]
+            if chars == 2 and legacy:
+                variants += [("cache 1 s", 1, "100"), ("GOGC 50", 0, "50"), ("GOGC 25", 0, "25")]
+            if not legacy:
+                variants = [("version-1 names off, GOGC 50", 0, "50")]
             for name, cache, gogc in variants:
                 ceiling = bb.ceiling(binary, base, args.seconds, False, [])
                 port = free_port()
-                env = dict(os.environ, **({"GOGC": gogc} if gogc else {}))
+                env = dict(os.environ, GOGC=gogc)
                 opts = CorefileOptions(run.dir, run.pub.origins(), port, reload="1s", cache_seconds=cache)
-                with CoreDnsServer(opts, binary=binary, workdir=base / f"run-{chars}-{cache}-{gogc}", env=env) as srv:
+                work = base / f"run-{chars}-{legacy}-{cache}-{gogc}"
+                with CoreDnsServer(opts, binary=binary, workdir=work, env=env) as srv:
                     rss0 = bb.rss_kb(srv.proc.pid)
                     load = bb.dnsperf(port, queries, args.seconds, False)
                     rss = bb.rss_kb(srv.proc.pid)
                 v = {
                     "shard_chars": chars,
+                    "legacy_names": legacy,
                     "zones": files,
                     "variant": name,
                     "zone_bytes": total,

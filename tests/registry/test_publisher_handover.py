@@ -200,7 +200,8 @@ def test_a_hung_publisher_is_replaced_and_writes_nothing_when_it_wakes(two_regis
         _wait(lambda: not expected_in_zones(zone_state(zone_dir), _registry_view(cb, h)), 15, "lab published by a")
         before_stop = zone_state(zone_dir)["zones"]
         a.proc.send_signal(signal.SIGSTOP)
-        _wait(lambda: _health(b)["role"] == "publisher", LEASE + 6, "b takes over from a hung a")
+        took = _wait(lambda: _health(b)["role"] == "publisher", LEASE + 6, "b takes over from a hung a")
+        print(f"hung publisher replaced after {took:.2f} s (lease {LEASE} s)")
         _put(cb, h, key, "lab", 2)
         _put(cb, h, key, "hall", 3)
         view = _registry_view(cb, h)
