@@ -117,5 +117,20 @@ def openapi_errors(doc: dict[str, Any]) -> dict[str, Any]:
     return doc
 
 
+def openapi_rate_limited(doc: dict[str, Any]) -> dict[str, Any]:
+    """Declare the 429 answer (ErrorOut, ``Retry-After``) on every operation: a rate limit in front
+    of the routes may refuse any of them."""
+    answer = {
+        "description": "Too many requests (rate_limited); retry after Retry-After seconds",
+        "headers": {"Retry-After": {"description": "seconds to wait", "schema": {"type": "integer"}}},
+        "content": {"application/json": {"schema": {"$ref": ERROR_REF}}},
+    }
+    for ops in doc.get("paths", {}).values():
+        for op in ops.values():
+            if isinstance(op, dict) and "responses" in op:
+                op["responses"].setdefault("429", answer)
+    return openapi_errors(doc)
+
+
 #: Where :func:`openapi_errors` puts the ErrorOut schema.
 ERROR_REF = "#/components/schemas/ErrorOut"

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import tempfile
+import threading
 from pathlib import Path
 
 import typer
@@ -20,12 +22,14 @@ from .coredns import (
     DohOptions,
     build_coredns,
     cache_root,
+    coredns_env,
+    die_with_parent,
     render_corefile,
     served_origins,
 )
 from .keys import KeyFileError, find_keys, generate_key
 from .settings import SettingsError, load_settings
-from .zones import RenderError, ZonePublisher
+from .zones import RenderError, ZonePublisher, legacy_instance_zone, zone_file_name
 
 dns_app = typer.Typer(help="Geohash zones served by CoreDNS: build, keygen, init, serve.", no_args_is_help=True)
 
@@ -65,7 +69,7 @@ def keygen(
 def init(
     zones: Path = typer.Option(..., "--zones", help="zone directory"),
     config: Path | None = typer.Option(None, help="DNS settings (TOML/JSON); default $OPENFLAME_DNS_CONFIG"),
-    keys: Path | None = typer.Option(None, "--keys", help="DNSSEC key directory (publishes DS records)"),
+    keys: Path | None = typer.Option(None, "--keys", help="DNSSEC key directory: sign the zones"),
 ) -> None:
     """Write the zones of an empty published set (the registry fills them later); keeps existing files."""
     try:
@@ -90,6 +94,23 @@ def local_cert(
 
     cert, key = ensure_local_cert(out or cache_root() / "doh")
     typer.echo(f"cert {cert}\nkey {key}\nspki-sha256 {spki_sha256_b64(cert)}")
+def _check_signed(zones: Path, origins: list[str], keys_dir: Path) -> list[str]:
+    """``serve --keys``: whether the zones are signed (by the publisher) with these keys. Warnings
+    only: the publisher signs every zone at its first publication, which may come after CoreDNS
+    starts (a container's ``dns init`` writes unsigned zones)."""
+    tags = {str(k.tag) for k in find_keys(keys_dir)}
+    out = []
+    for origin in origins:
+        text = (zones / zone_file_name(origin)).read_text(encoding="utf-8", errors="replace")
+        if "; resign-after: " not in text[:2000]:
+            if origin != legacy_instance_zone(min(origins, key=len)):  # unsigned by design (docs/dns.md#dnssec)
+                out.append(f"zone {origin} is not signed (yet): the publishing registry signs it when configured "
+                           "with the keys (publisher_options.keys)")  # fmt: skip
+            continue
+        found = {line.split()[10] for line in text.splitlines() if " IN RRSIG SOA " in line}
+        if not tags <= found:
+            out.append(f"zone {origin} is signed with key tags {sorted(found)}, not {sorted(tags)}")
+    return out
 
 
 @dns_app.command()
@@ -97,12 +118,19 @@ def serve(
     zones: Path = typer.Option(..., "--zones", help="the registry's zone directory"),
     port: int = typer.Option(53, "--port", min=1, max=65535),
     bind: str = typer.Option("127.0.0.1", "--bind", help="address to listen on"),
-    keys: Path | None = typer.Option(None, "--keys", help="DNSSEC key directory: sign answers online"),
-    transfer_to: list[str] = typer.Option([], "--transfer-to", help="address allowed to AXFR (repeat; '*' = any)"),
-    reload: str = typer.Option("2s", help="how often each zone file's SOA serial is checked"),
+    keys: Path | None = typer.Option(
+        None, "--keys", help="DNSSEC key directory: warn about zones not signed with these keys"
+    ),
+    transfer_to: list[str] = typer.Option(
+        [], "--transfer-to", help="address allowed to AXFR and sent NOTIFY (repeat; ADDR[:PORT]; '*' = any)"
+    ),
+    reload: str = typer.Option("1s", help="how often each zone file is checked (its mtime)"),
     ready_port: int | None = typer.Option(None, help="serve CoreDNS's /ready on this port"),
     log_queries: bool = typer.Option(False, "--log", help="log every query"),
     print_corefile: bool = typer.Option(False, "--print-corefile", help="print the Corefile and exit"),
+    verbose: bool = typer.Option(
+        False, "--verbose", "-v", help="show CoreDNS's [INFO] lines (zone reloads) too; also OPENFLAME_VERBOSE=1"
+    ),
     doh_port: int | None = typer.Option(
         None, "--doh-port", min=1, max=65535, help="also serve DNS over HTTPS (RFC 8484, with CORS) on this port"
     ),
@@ -119,7 +147,7 @@ def serve(
         [], "--doh-origin", help="browser origin allowed to read DoH answers (repeat; default any: '*')"
     ),
 ) -> None:
-    """Run CoreDNS on the zone directory (foreground; Ctrl-C stops it)."""
+    """Run CoreDNS on the zone directory (foreground; SIGTERM or Ctrl-C stops it and CoreDNS)."""
     if not zones.is_dir():
         _fail(f"zone directory {zones} does not exist (create it with `openflame dns init`)")
     origins = served_origins(zones)
@@ -145,6 +173,12 @@ def serve(
     elif doh_cert or doh_key or doh_local_cert or doh_origins or doh_plain_http:
         _fail("the --doh-* options need --doh-port")
     try:
+        if keys is not None:
+            problems = _check_signed(zones, origins, keys)
+            for msg in problems[:5]:
+                typer.echo(f"openflame dns serve: warning: {msg}", err=True)
+            if len(problems) > 5:
+                typer.echo(f"openflame dns serve: warning: ... and {len(problems) - 5} more zones", err=True)
         opts = CorefileOptions(
             zone_dir=zones,
             origins=origins,
@@ -153,7 +187,6 @@ def serve(
             reload=reload,
             ready_port=ready_port,
             transfer_to=transfer_to,
-            keys=find_keys(keys) if keys else (),
             log_queries=log_queries,
             doh=doh,
         )
@@ -162,23 +195,72 @@ def serve(
             typer.echo(text, nl=False)
             return
         binary = build_coredns(log=lambda m: typer.echo(m, err=True))
-    except (KeyFileError, CoreDnsError) as e:
+    except (KeyFileError, CoreDnsError, OSError) as e:
         _fail(str(e))
-    workdir = Path(tempfile.mkdtemp(prefix="openflame-dns-"))
-    corefile = workdir / "Corefile"
-    write_atomic(corefile, text.encode())
-    typer.echo(
-        f"serving {len(origins)} zones of {min(origins, key=len)} on {bind}:{port} (Corefile {corefile})", err=True
-    )
     if doh is not None:
         typer.echo(f"DNS over HTTPS for browsers at {doh.url}", err=True)
-    proc = subprocess.Popen([str(binary), "-conf", str(corefile)], cwd=workdir)
+    what = f"{len(origins)} zones of {min(origins, key=len)} on {bind}:{port}"
+    sys.exit(run_coredns(binary, text, what, verbose=verbose or log_queries or _env_verbose()))
+
+
+def _env_verbose() -> bool:
+    return os.environ.get("OPENFLAME_VERBOSE", "").strip().lower() in ("1", "true", "yes", "on")
+
+
+def _relay_output(stream, verbose: bool) -> None:
+    """CoreDNS's output, line by line: warnings and errors always reach stderr; its [INFO] lines
+    (every zone reload, the start banner) and query logs only with ``verbose``."""
+    for raw in iter(stream.readline, b""):
+        line = raw.decode("utf-8", "replace").rstrip("\n")
+        if verbose or not line.startswith(("[INFO]", "[DEBUG]")):
+            typer.echo(line, err=True)
+    stream.close()
+
+
+def run_coredns(binary: Path, corefile_text: str, what: str, verbose: bool = False) -> int:
+    """Run CoreDNS in the foreground until it exits or this process gets SIGTERM, SIGINT or SIGHUP;
+    then stop CoreDNS (SIGTERM, SIGKILL after 10 s) and remove the Corefile. CoreDNS also gets
+    SIGTERM from the kernel if this process is killed outright (``PR_SET_PDEATHSIG``). Its [INFO]
+    lines are shown only when ``verbose``."""
+    workdir = Path(tempfile.mkdtemp(prefix="openflame-dns-"))
+    corefile = workdir / "Corefile"
+    write_atomic(corefile, corefile_text.encode())
+    stop = {"signal": 0}
+
+    def on_signal(signum, _frame) -> None:
+        stop["signal"] = signum
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}
     try:
-        rc = proc.wait()
-    except KeyboardInterrupt:
-        proc.send_signal(signal.SIGTERM)
-        rc = proc.wait()
+        proc = subprocess.Popen(
+            [str(binary), "-conf", str(corefile), *([] if verbose else ["-quiet"])],
+            cwd=workdir,
+            env=coredns_env(),
+            preexec_fn=die_with_parent,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )
+        relay = threading.Thread(target=_relay_output, args=(proc.stdout, verbose), daemon=True)
+        relay.start()
+        typer.echo(f"serving {what} (Corefile {corefile}, CoreDNS pid {proc.pid})", err=True)
+        while proc.poll() is None and not stop["signal"]:
+            try:
+                proc.wait(timeout=0.2)
+            except subprocess.TimeoutExpired:
+                pass
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        rc = proc.returncode
+        relay.join(timeout=2)
     finally:
-        os.unlink(corefile)
-        os.rmdir(workdir)
-    sys.exit(rc if rc >= 0 else 0)
+        for s, h in previous.items():
+            signal.signal(s, h)
+        shutil.rmtree(workdir, ignore_errors=True)
+    if stop["signal"]:
+        return 0
+    return rc if rc >= 0 else 1

@@ -12,10 +12,12 @@ set-up or CI run builds it once per machine:
 from __future__ import annotations
 
 import atexit
+import ctypes
 import fcntl
 import hashlib
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import tempfile
@@ -31,13 +33,21 @@ import dns.query
 import dns.rdatatype
 from openflame.protocol.files import write_atomic
 
-from .keys import ZoneKey
 from .zones import ZONE_MARKER, zone_file_name
 
 COREDNS_VERSION = "v1.15.0"
 GOBUILD_DIR = Path(__file__).parent / "gobuild"
 BINARY_ENV = "OPENFLAME_COREDNS"
 CACHE_ENV = "OPENFLAME_CACHE_DIR"
+#: Go's GC target for CoreDNS unless the environment sets GOGC: 50 holds 22 % less memory than
+#: Go's 100 at 100k services for the same queries/s (bench/dns_choices.py; docs/dns.md).
+DEFAULT_GOGC = "50"
+
+
+def coredns_env(env: dict[str, str] | None = None) -> dict[str, str]:
+    out = dict(os.environ if env is None else env)
+    out.setdefault("GOGC", DEFAULT_GOGC)
+    return out
 
 
 class CoreDnsError(RuntimeError):
@@ -132,18 +142,21 @@ class CorefileOptions:
     origins: Sequence[str]  # every zone to serve; the shortest is the apex
     port: int
     bind: str = "127.0.0.1"
-    reload: str = "1s"  # how often CoreDNS checks each zone file's SOA serial
+    reload: str = "1s"  # how often CoreDNS checks each zone file
+    reload_by_mtime: bool = True  # check the file's mtime (one stat) rather than open it and parse its SOA
     ready_port: int | None = None
-    transfer_to: Sequence[str] = ()  # addresses allowed to AXFR/IXFR ("*" for anyone)
-    keys: Sequence[ZoneKey] = ()  # DNSSEC: sign answers online with these
+    transfer_to: Sequence[str] = ()  # addresses allowed to AXFR/IXFR and sent NOTIFY ("*" for anyone)
     log_queries: bool = False
+    cache_seconds: int = 0  # > 0: CoreDNS's cache in front of each zone, answers at most this old
     extra: dict[str, str] = field(default_factory=dict)
     doh: DohOptions | None = None  # a DoH front for browsers, in the apex block
 
 
 def render_corefile(opts: CorefileOptions) -> str:
-    """One server block per zone: with the ``file`` plugin each block reloads its own zone file,
-    and DS queries for a child zone are routed to the parent block that holds the DS."""
+    """One server block per zone: CoreDNS finds a block by a map lookup per label (the ``file``
+    and ``auto`` plugins scan their zones linearly), each block reloads its own zone file, and DS
+    queries for a child zone are routed to the apex block that holds the DS. Signed zones are
+    served as they are (the publisher signs them; no ``dnssec`` plugin)."""
     if not opts.origins:
         raise CoreDnsError("no zones to serve")
     apex = min(opts.origins, key=len)
@@ -152,6 +165,7 @@ def render_corefile(opts: CorefileOptions) -> str:
         snippet.append("    log")
     snippet.append("}")
     out = ["# Rendered by openflame-dns; regenerate rather than edit.", *snippet, ""]
+    mtime = "\n        reload_by_mtime" if opts.reload_by_mtime else ""
     for origin in sorted(opts.origins, key=lambda o: (len(o), o)):
         path = (Path(opts.zone_dir) / zone_file_name(origin)).resolve()
         out.append(f"{origin}:{opts.port} {{")
@@ -160,12 +174,13 @@ def render_corefile(opts: CorefileOptions) -> str:
             out.append(f"    ready {opts.bind}:{opts.ready_port}")
         if origin == apex and opts.doh is not None:
             out.append(_doh_block(opts))
-        if opts.keys:
-            files = " ".join(str(Path(k.base).resolve()) for k in opts.keys)
-            out.append(f"    dnssec {origin} {{\n        key file {files}\n    }}")
+        if opts.cache_seconds > 0:
+            t = opts.cache_seconds
+            body = f"success 20000 {t} {t}\n        denial 20000 {t} {t}\n        keepttl"
+            out.append(f"    cache {t} {{\n        {body}\n    }}")
         if opts.transfer_to:
             out.append(f"    transfer {{\n        to {' '.join(opts.transfer_to)}\n    }}")
-        out.append(f"    file {path} {origin} {{\n        reload {opts.reload}\n    }}")
+        out.append(f"    file {path} {origin} {{\n        reload {opts.reload}{mtime}\n    }}")
         out.append("}")
     return "\n".join(out) + "\n"
 
@@ -180,6 +195,14 @@ def _doh_block(opts: CorefileOptions) -> str:
     lines.append(f"        origins {' '.join(d.origins)}")
     lines.append("    }")
     return "\n".join(lines)
+def die_with_parent() -> None:
+    """``preexec_fn`` for children: the kernel sends SIGTERM when the parent dies, even by SIGKILL
+    (Linux ``PR_SET_PDEATHSIG``), so no CoreDNS outlives the process that started it."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
 
 
 def served_origins(zone_dir: Path) -> list[str]:
@@ -210,8 +233,15 @@ def free_port() -> int:
 class CoreDnsServer:
     """A CoreDNS process on a zone directory; start() waits until it answers for the apex."""
 
-    def __init__(self, opts: CorefileOptions, binary: Path | None = None, workdir: Path | None = None) -> None:
+    def __init__(
+        self,
+        opts: CorefileOptions,
+        binary: Path | None = None,
+        workdir: Path | None = None,
+        env: dict[str, str] | None = None,
+    ) -> None:
         self.opts = opts
+        self.env = env
         self.binary = binary or build_coredns()
         self._own_workdir = workdir is None
         self.workdir = Path(workdir or tempfile.mkdtemp(prefix="openflame-coredns-"))
@@ -227,7 +257,12 @@ class CoreDnsServer:
         write_atomic(corefile, render_corefile(self.opts).encode())
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen(
-            [str(self.binary), "-conf", str(corefile)], stdout=self._log, stderr=subprocess.STDOUT, cwd=self.workdir
+            [str(self.binary), "-conf", str(corefile)],
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            cwd=self.workdir,
+            env=coredns_env(self.env),
+            preexec_fn=die_with_parent,
         )
         atexit.register(self.stop)  # a caller that crashes before stop() must not leave CoreDNS running
         deadline = time.monotonic() + timeout
