@@ -66,7 +66,9 @@ def test_get_and_post_answer_with_cors_for_an_allowed_origin(doh):
         assert "Origin" in r.headers["vary"]
         m = dns.message.from_wire(r.content)
         assert m.rcode() == dns.rcode.NOERROR
-        assert [rr.target.to_text() for rrset in m.answer for rr in rrset] == [dnssd.instance_name("lab-a", APEX) + "."]
+        names = sorted(rr.target.to_text() for rrset in m.answer for rr in rrset)
+        # the version-2 name, and the version-1 one this version still publishes (legacy_names)
+        assert names == sorted([dnssd.instance_name("lab-a", APEX) + ".", dnssd.legacy_instance_name("lab-a", APEX) + "."])
         assert r.headers["cache-control"] == f"max-age={dnssd.CELL_TTL}"
         h = {"Origin": ALLOWED, "Content-Type": "application/dns-message"}
         p = c.post(url, content=wire(name, "PTR"), headers=h)

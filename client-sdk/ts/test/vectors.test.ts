@@ -9,6 +9,7 @@ import { canonicalString, strictParse } from "../src/protocol/canonical.js";
 import * as coverage from "../src/protocol/coverage.js";
 import * as covering from "../src/protocol/covering.js";
 import * as dnssd from "../src/protocol/dnssd.js";
+import { RecordError } from "../src/protocol/errors.js";
 import * as geocell from "../src/protocol/geocell.js";
 import { ed25519Verify, keyId, keySetFromDict, publicKey, setWebCryptoEd25519 } from "../src/protocol/keys.js";
 import * as pose from "../src/protocol/pose.js";
@@ -100,25 +101,49 @@ test("DNS-SD records and TXT parsing", () => {
   const s = V.service;
   mark("dnssd_records.json", "service", 0);
   const inst = dnssd.makeInstance(s.service_id, s.host, s.port, s.manifest_url, s.manifest_sha256, s.manifest_version);
-  const name = dnssd.instanceName(s.service_id, s.apex);
-  const want = [
-    ...s.cells.map((c: string) => ({ name: dnssd.browseName(c, s.apex), ttl: dnssd.CELL_TTL, type: "PTR", rdata: name + "." })),
-    { name, ttl: dnssd.INSTANCE_TTL, type: "SRV", rdata: dnssd.srvText(inst) },
-    { name, ttl: dnssd.INSTANCE_TTL, type: "TXT", rdata: dnssd.txtText(inst) },
-  ];
+  assert.equal(dnssd.instanceShard(s.service_id), s.shard);
+  const want = dnssd.recordsForService(inst, s.cells, s.apex);
+  assert.equal(want.length, V.records.length);
   V.records.forEach((r: any, i: number) => {
     assert.deepEqual(r, want[i]);
     mark("dnssd_records.json", "records", i);
   });
-  // the records parse back into the instance
-  const srv = V.records.find((r: any) => r.type === "SRV").rdata;
-  const txt = [...V.records.find((r: any) => r.type === "TXT").rdata.matchAll(/"([^"]*)"/g)].map((m: any) => m[1]);
-  assert.equal(dnssd.serviceIdFromInstance(V.records[0].rdata, s.apex), s.service_id);
-  assert.deepEqual(dnssd.parseInstance(s.service_id, srv, txt), inst);
+  const both = dnssd.recordsForService(inst, s.cells, s.apex, undefined, true);
+  const legacy = both.slice(want.length);
+  assert.equal(legacy.length, V.legacy_records.length);
+  V.legacy_records.forEach((r: any, i: number) => {
+    assert.deepEqual(r, legacy[i]);
+    mark("dnssd_records.json", "legacy_records", i);
+  });
+  // the records of either version parse back into the instance
+  for (const recs of [V.records, V.legacy_records]) {
+    const srv = recs.find((r: any) => r.type === "SRV").rdata;
+    const txt = [...recs.find((r: any) => r.type === "TXT").rdata.matchAll(/"([^"]*)"/g)].map((m: any) => m[1]);
+    assert.equal(dnssd.serviceIdFromInstance(recs[0].rdata, s.apex), s.service_id);
+    assert.deepEqual(dnssd.parseInstance(s.service_id, srv, txt), inst);
+  }
+  V.shards.forEach((c: any, i: number) => {
+    assert.equal(dnssd.instanceShard(c.service_id, c.chars, c.attempt), c.shard, JSON.stringify(c));
+    mark("dnssd_records.json", "shards", i);
+  });
+  V.instance_names.forEach((c: any, i: number) => {
+    if (c.ok) {
+      assert.deepEqual(dnssd.parseInstanceName(c.name, s.apex), [c.service_id, c.shard], c.name);
+    } else {
+      assert.throws(() => dnssd.parseInstanceName(c.name, s.apex), (e: Error) => e instanceof RecordError && e.message.includes(c.error), c.name);
+    }
+    mark("dnssd_records.json", "instance_names", i);
+  });
+  assert.deepEqual(
+    [V.txt_versions.published, V.txt_versions.legacy, V.txt_versions.accepted],
+    [dnssd.TXT_VERSION, dnssd.LEGACY_TXT_VERSION, [...dnssd.ACCEPTED_TXT_VERSIONS]],
+  );
+  mark("dnssd_records.json", "txt_versions", 0);
   V.txt_cases.forEach((c: any, i: number) => {
     if (c.ok) {
       const p = dnssd.parseTxt(c.strings);
-      assert.equal(p["txtvers"], "1");
+      const given = c.strings.find((x: string) => x.toLowerCase().startsWith("txtvers=")).slice(8);
+      assert.equal(p["txtvers"], given);
       assert.match(p["sha256"]!, /^[0-9a-f]{64}$/);
       assert.equal(p["url"], c.strings.find((x: string) => x.toLowerCase().startsWith("url=")).slice(4));
     } else {
@@ -195,4 +220,12 @@ test("pose conversions and GeoPose", () => {
 
 test("every case of every client-side vector file is checked here (runs last)", () => {
   assertAllChecked("vectors.test.js");
+});
+
+test("the synchronous SHA-256 (instance shards) agrees with WebCrypto at every padding boundary", async () => {
+  const { sha256Sync, toHex } = await import("../src/protocol/bytes.js");
+  for (const n of [0, 1, 55, 56, 63, 64, 65, 119, 120, 1000]) {
+    const data = new Uint8Array(n).map((_, i) => (i * 131 + 7) & 255);
+    assert.equal(toHex(sha256Sync(data)), await sha256Hex(data), `length ${n}`);
+  }
 });

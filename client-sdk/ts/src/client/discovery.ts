@@ -108,6 +108,18 @@ export interface DiscovererOptions {
 /** The largest HTTP discovery answer read (the registry lists at most 1000 services of ~300 bytes). */
 const MAX_DISCOVERY_BYTES = 1 << 20;
 
+/**
+ * Between two instance names of one service: the version-2 name over the version-1 one, and among
+ * version-2 names the one of the default shard, else the smaller (deterministic).
+ */
+function prefer(name: string, current: string, sid: string, apex: string): boolean {
+  const legacy = dnssd.legacyInstanceName(sid, apex);
+  if ((name === legacy) !== (current === legacy)) return current === legacy;
+  const def = dnssd.instanceName(sid, apex);
+  if ((name === def) !== (current === def)) return name === def;
+  return name < current;
+}
+
 export class Discoverer {
   readonly registries: RegistryPin[];
   readonly dns: DohClient;
@@ -214,21 +226,28 @@ export class Discoverer {
       res.partial = true;
       res.notes.push(`${pin.apex}: ${failed.length} of ${names.length} PTR queries failed; results are partial`);
     }
-    const sids = new Set<string>();
+    // PTR targets of either version (docs/protocol.md §6): one instance name per service id,
+    // the version-2 (sharded) name when both are published.
+    const targets = new Map<string, string>();
     for (const a of answers) {
       if (a.status !== "fulfilled") continue;
       for (const rd of a.value.records) {
         const target = rd.ptr!;
+        let sid: string;
         try {
-          sids.add(dnssd.serviceIdFromInstance(target, pin.apex));
+          sid = dnssd.parseInstanceName(target, pin.apex)[0];
         } catch (e) {
           if (!(e instanceof RecordError)) throw e;
           res.dropped.push({ name: target, registry: pin.apex, reason: "bad_records", message: e.message });
+          continue;
         }
+        const name = target.replace(/\.+$/, "").toLowerCase();
+        const current = targets.get(sid);
+        if (current === undefined || prefer(name, current, sid, pin.apex)) targets.set(sid, name);
       }
     }
-    const ids = [...sids];
-    const found = await Promise.all(ids.map((sid) => this.instance(pin, sid, res)));
+    const ids = [...targets.keys()];
+    const found = await Promise.all(ids.map((sid) => this.instance(pin, sid, targets.get(sid)!, res)));
     const entries: [string, dnssd.ServiceInstance][] = [];
     ids.forEach((sid, i) => {
       if (found[i]) entries.push([sid, found[i]!]);
@@ -236,8 +255,7 @@ export class Discoverer {
     await this.verifyAll(pin, entries, lat, lon, r, "dns", res);
   }
 
-  private async instance(pin: RegistryPin, sid: string, res: DiscoveryResult): Promise<dnssd.ServiceInstance | null> {
-    const name = dnssd.instanceName(sid, pin.apex);
+  private async instance(pin: RegistryPin, sid: string, name: string, res: DiscoveryResult): Promise<dnssd.ServiceInstance | null> {
     res.namesQueried += 2;
     let srv: DnsAnswer, txt: DnsAnswer;
     try {

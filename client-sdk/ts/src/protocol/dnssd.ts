@@ -2,6 +2,7 @@
  * DNS-SD record shapes and parsing (docs/protocol.md §6), as openflame.protocol.dnssd.
  * Every error names the record and the field.
  */
+import { sha256Sync, utf8 } from "./bytes.js";
 import { RecordError } from "./errors.js";
 import * as geocell from "./geocell.js";
 
@@ -9,7 +10,16 @@ export const SERVICE_TYPE = "_openflame._tcp";
 export const CELL_TTL = 60;
 export const INSTANCE_TTL = 300;
 export const NEGATIVE_TTL = 60;
-export const TXT_VERSION = "1";
+/** The TXT version a registry of this protocol version publishes at sharded instance names. */
+export const TXT_VERSION = "2";
+/** The TXT version of version-1 instance names (`<id>._openflame._tcp.<apex>`). */
+export const LEGACY_TXT_VERSION = "1";
+/** What a client of this version accepts. */
+export const ACCEPTED_TXT_VERSIONS: readonly string[] = ["1", "2"];
+/** Geohash characters in an instance's shard: 2 gives 1 024 shards. */
+export const SHARD_CHARS = 2;
+/** Endpoint hosts: the manifest's DomainName (lower case, two labels or more, no IP literals). */
+export const HOST_RE = /^(?=.{1,253}$)([a-z0-9]([a-z0-9-]{0,61}[a-z0-9])?\.)+[a-z]([a-z0-9-]{0,61}[a-z0-9])?$/;
 export const SERVICE_ID_RE = /^[a-z0-9](?:[a-z0-9-]{0,61}[a-z0-9])?$/;
 const SHA256_RE = /^[0-9a-f]{64}$/;
 
@@ -35,28 +45,77 @@ export function browseName(cell: string, apex: string): string {
   return `${SERVICE_TYPE}.${geocell.cellToName(cell, apex)}`;
 }
 
-export function instanceName(serviceId: string, apex: string): string {
+/**
+ * The shard a registry puts a service's instance under: the first `chars` characters, in the
+ * geohash alphabet, of SHA-256 of the service id (`"<id>/<attempt>"` for a later attempt).
+ */
+export function instanceShard(serviceId: string, chars = SHARD_CHARS, attempt = 0): string {
+  if (!Number.isInteger(chars) || chars < 1 || chars > 4) throw new RecordError(`shard length ${chars} is outside 1..4`);
+  const sid = validateServiceId(serviceId);
+  const d = sha256Sync(utf8(attempt === 0 ? sid : `${sid}/${attempt}`));
+  const n = ((d[0]! << 24) | (d[1]! << 16) | (d[2]! << 8) | d[3]!) >>> 0;
+  let out = "";
+  for (let i = 0; i < chars; i++) out += geocell.ALPHABET[Math.floor(n / 2 ** (27 - 5 * i)) & 31];
+  return out;
+}
+
+/** The name of a service's SRV and TXT records (version 2: under its shard, by default instanceShard). */
+export function instanceName(serviceId: string, apex: string, shard?: string): string {
+  const s = shard ?? instanceShard(serviceId);
+  const name = `${validateServiceId(serviceId)}.${SERVICE_TYPE}.${geocell.cellToName(s, apex)}`;
+  if (name.length > 253) throw new RecordError(`instance name '${name.slice(0, 40)}'... is longer than 253 characters`);
+  return name;
+}
+
+/** The version-1 name of a service's SRV and TXT records: directly under the apex. */
+export function legacyInstanceName(serviceId: string, apex: string): string {
   return `${validateServiceId(serviceId)}.${SERVICE_TYPE}.${geocell.validateApex(apex)}`;
 }
 
-export function serviceIdFromInstance(name: string, apex: string): string {
-  name = name.trim().replace(/\.+$/, "").toLowerCase();
-  const suffix = `.${SERVICE_TYPE}.${geocell.validateApex(apex)}`;
-  if (!name.endsWith(suffix)) {
-    throw new RecordError(`PTR target '${name}' is not an instance under '${suffix.slice(1)}'`);
+/**
+ * [service id, shard] of an instance name of either version (shard null: version 1). A PTR target
+ * must lie under the pinned apex, as `<id>._openflame._tcp.<apex>` or
+ * `<id>._openflame._tcp.<shard name>.<apex>`; anything else is a RecordError.
+ */
+export function parseInstanceName(name: string, apex: string): [string, string | null] {
+  let a: string;
+  try {
+    a = geocell.validateApex(apex);
+  } catch (e) {
+    throw new RecordError((e as Error).message);
   }
-  return validateServiceId(name.slice(0, -suffix.length));
+  if (typeof name !== "string") throw new RecordError(`PTR target ${JSON.stringify(name)} is not a name`);
+  name = name.trim().replace(/\.+$/, "").toLowerCase();
+  const shown = JSON.stringify(name.slice(0, 80));
+  if (!name.endsWith("." + a)) throw new RecordError(`PTR target ${shown} is not an instance under '${a}'`);
+  const labels = name.slice(0, -a.length - 1).split(".");
+  if (labels.length < 3 || `${labels[1]}.${labels[2]}` !== SERVICE_TYPE) {
+    throw new RecordError(`PTR target ${shown} is not an instance <id>.${SERVICE_TYPE}[.<shard>].${a}`);
+  }
+  const sid = validateServiceId(labels[0]);
+  if (labels.length === 3) return [sid, null];
+  const shard = labels.slice(3);
+  if (shard.length > geocell.MAX_PRECISION || shard.some((x) => x.length !== 1 || !geocell.ALPHABET.includes(x))) {
+    throw new RecordError(`PTR target ${shown}: the shard below ${SERVICE_TYPE} is not a geohash prefix`);
+  }
+  return [sid, shard.reverse().join("")];
 }
 
-const HOST_LABEL = /^[a-z0-9_]([a-z0-9_-]{0,61}[a-z0-9_])?$/i;
+/** The service id of an instance name of either version; see parseInstanceName. */
+export function serviceIdFromInstance(name: string, apex: string): string {
+  return parseInstanceName(name, apex)[0];
+}
 
-function checkHost(host: string): void {
-  const h = host.replace(/\.$/, "");
-  const labels = h.split(".");
-  if (!h || h.length > 253 || labels.some((l) => l.length === 0 || l.length > 63)) {
-    throw new RecordError(`host '${host}' is not a DNS name`);
+/** An endpoint host, checked against HOST_RE (what an SRV target can carry); without a final dot. */
+export function checkHost(host: unknown): string {
+  if (typeof host !== "string") throw new RecordError(`host ${JSON.stringify(host)} is not a string`);
+  const h = host.endsWith(".") ? host.slice(0, -1) : host;
+  if (!HOST_RE.test(h)) {
+    throw new RecordError(
+      `host '${host.slice(0, 80)}' must be a fully qualified DNS name of lower-case letters, digits, hyphens and dots`,
+    );
   }
-  if (labels.length < 2) throw new RecordError(`host '${host}' must be a fully qualified DNS name`);
+  return h;
 }
 
 export function checkUrl(url: string, what = "manifest url"): URL {
@@ -88,8 +147,8 @@ export function srvText(inst: ServiceInstance): string {
   return `0 0 ${inst.port} ${inst.host.replace(/\.$/, "")}.`;
 }
 
-export function txtStrings(inst: ServiceInstance): string[] {
-  const out = [`txtvers=${TXT_VERSION}`, `url=${inst.manifestUrl}`, `sha256=${inst.manifestSha256}`];
+export function txtStrings(inst: ServiceInstance, txtvers = TXT_VERSION): string[] {
+  const out = [`txtvers=${txtvers}`, `url=${inst.manifestUrl}`, `sha256=${inst.manifestSha256}`];
   if (inst.manifestVersion !== null) out.push(`ver=${inst.manifestVersion}`);
   for (const s of out) {
     if (new TextEncoder().encode(s).length > 255) throw new RecordError(`TXT string '${s.slice(0, 40)}'... is longer than 255 bytes`);
@@ -97,8 +156,46 @@ export function txtStrings(inst: ServiceInstance): string[] {
   return out;
 }
 
-export function txtText(inst: ServiceInstance): string {
-  return txtStrings(inst).map((s) => `"${s}"`).join(" ");
+/** The TXT rdata in zone-file presentation form (quotes and backslashes escaped). */
+export function txtText(inst: ServiceInstance, txtvers = TXT_VERSION): string {
+  return txtStrings(inst, txtvers).map((s) => `"${txtEscape(s)}"`).join(" ");
+}
+
+function txtEscape(s: string): string {
+  if (/^[ !#-\[\]-~]*$/.test(s)) return s;
+  let out = "";
+  for (const b of utf8(s)) {
+    if (b === 0x22 || b === 0x5c) out += "\\" + String.fromCharCode(b);
+    else if (b >= 0x20 && b < 0x7f) out += String.fromCharCode(b);
+    else out += "\\" + String(b).padStart(3, "0");
+  }
+  return out;
+}
+
+export interface DnsRecord {
+  name: string;
+  ttl: number;
+  type: "PTR" | "SRV" | "TXT";
+  rdata: string;
+}
+
+/**
+ * Every record a service contributes (as openflame.protocol.dnssd.records_for_service): the
+ * instance under `shard` (default instanceShard); with `legacy` the version-1 records too.
+ */
+export function recordsForService(inst: ServiceInstance, cells: readonly string[], apex: string, shard?: string, legacy = false): DnsRecord[] {
+  const name = instanceName(inst.serviceId, apex, shard);
+  const names = cells.map((c) => browseName(c, apex));
+  const out: DnsRecord[] = names.map((n) => ({ name: n, ttl: CELL_TTL, type: "PTR", rdata: name + "." }));
+  out.push({ name, ttl: INSTANCE_TTL, type: "SRV", rdata: srvText(inst) });
+  out.push({ name, ttl: INSTANCE_TTL, type: "TXT", rdata: txtText(inst) });
+  if (legacy) {
+    const old = legacyInstanceName(inst.serviceId, apex);
+    for (const n of names) out.push({ name: n, ttl: CELL_TTL, type: "PTR", rdata: old + "." });
+    out.push({ name: old, ttl: INSTANCE_TTL, type: "SRV", rdata: srvText(inst) });
+    out.push({ name: old, ttl: INSTANCE_TTL, type: "TXT", rdata: txtText(inst, LEGACY_TXT_VERSION) });
+  }
+  return out;
 }
 
 export interface SrvData {
@@ -123,7 +220,7 @@ export function parseSrv(rdata: SrvData | string): [string, number] {
   if (host === "" || srv.port === 0) {
     throw new RecordError("SRV says the service is not available here (target '.' or port 0)");
   }
-  return [host, srv.port];
+  return [checkHost(host.toLowerCase()), srv.port];
 }
 
 /** The key/value pairs of an OpenFLAME TXT record, checked (RFC 6763 §6.4 rules). */
@@ -145,7 +242,9 @@ export function parseTxt(strings: (Uint8Array | string)[]): Record<string, strin
   }
   const txtvers = pairs.get("txtvers");
   if (txtvers === undefined) throw new RecordError("TXT lacks 'txtvers'");
-  if (txtvers !== TXT_VERSION) throw new RecordError(`TXT txtvers='${txtvers}' is not supported (want ${TXT_VERSION})`);
+  if (!ACCEPTED_TXT_VERSIONS.includes(txtvers)) {
+    throw new RecordError(`TXT txtvers='${txtvers.slice(0, 20)}' is not supported (want one of ${ACCEPTED_TXT_VERSIONS.join(", ")})`);
+  }
   for (const key of ["url", "sha256"]) {
     if (!pairs.get(key)) throw new RecordError(`TXT lacks '${key}'`);
   }
