@@ -67,11 +67,11 @@ def test_the_walkthrough_runs_as_written(tmp_path: Path) -> None:
             start_new_session=True,
         )  # fmt: skip
         try:
-            proc.wait(timeout=900)
+            proc.wait(timeout=600)
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-            pytest.fail(f"the walk-through did not finish in 900 s:\n{log.read_text()[-6000:]}")
+            pytest.fail(f"the walk-through did not finish in 600 s:\n{log.read_text()[-6000:]}")
     out = log.read_text(encoding="utf-8", errors="replace")
     times = [(m.group(1), float(m.group(2))) for m in re.finditer(r"^@@block (\S+) (\S+)$", out, flags=re.M)]
     took = {name: round(t1 - t0, 1) for (name, t0), (_, t1) in itertools.pairwise(times)}

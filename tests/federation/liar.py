@@ -36,12 +36,14 @@ def make_app(upstream: str, shift: float) -> FastAPI:
         ans = LocalizationResponse.model_validate_json(r.content).model_copy(
             update={"service_id": os.environ.get("OPENFLAME_NODE_SERVICE_ID")}
         )
-        if ans.status == "ok" and ans.pose is not None:
+        if ans.status in ("ok", "uncertain") and ans.pose is not None:  # it stands behind every pose
             p, a = ans.pose.position, rng.uniform(0, 2 * math.pi)
             moved = {"x": p.x + shift * math.cos(a), "y": p.y + shift * math.sin(a)}
             pose = ans.pose.model_copy(update={"position": p.model_copy(update=moved)})
             conf = ans.confidence.model_copy(update={"value": 0.99})
-            ans = ans.model_copy(update={"pose": pose, "confidence": conf})
+            # no geopose: clients check it against the pose and the manifest's anchor, and a moved
+            # pose with the honest geopose would be refused before any trust scoring
+            ans = ans.model_copy(update={"status": "ok", "message": None, "pose": pose, "confidence": conf, "geopose": None})
         return Response(ans.model_dump_json(), media_type="application/json", status_code=r.status_code)
 
     return app

@@ -22,6 +22,10 @@ from tests.protocol.test_covering import star_polygon
 HERE = Path(__file__).parent
 
 
+#: The testbed's nodes speak plain http (on loopback, under names its DNS resolves).
+HTTP_OK = Policy(https_only=False)
+
+
 def lab_walker(building) -> Walker:
     w = Walker(building, 2026, 1.0)
     n = next(i for i in range(len(w.gt)) if w.where(i) != "lab")  # the frames inside the lab
@@ -55,14 +59,14 @@ def test_registry_killed_mid_session(federation, building, demo_maps, tmp_path):
                 httpx.get(f"{fed.registry_url}/health", timeout=1)
             # A rediscovery now: DNS answers, the manifest comes from the client's cache (same digest).
             fix = (await walker.next_frame()).gps
-            res = await disc.discover(fix.lat, fix.lon, fix.accuracy_m)
+            res = await disc.discover(fix.lat, fix.lon, fix.accuracy_m, HTTP_OK)
             assert [x.service_id for x in res.services] == [sid], res.to_json() if hasattr(res, "to_json") else res
             # The node still localizes.
             reps = await steps(s, 2)
             assert all(r.replies and r.replies[0].ok for r in reps)
             # A client that never saw the manifest cannot verify it without the registry: dropped, with a reason.
             async with Discoverer(fed.client_config(tmp_path / "fresh"), http=http) as fresh:
-                res2 = await fresh.discover(fix.lat, fix.lon, fix.accuracy_m)
+                res2 = await fresh.discover(fix.lat, fix.lon, fix.accuracy_m, HTTP_OK)
                 assert res2.services == [] and any(d.name == sid for d in res2.dropped)
 
     asyncio.run(go())
@@ -79,7 +83,7 @@ def test_coredns_restarted(federation, building, demo_maps, tmp_path):
     async def discover(state: str) -> list[str]:
         async with httpx.AsyncClient() as http, Discoverer(fed.client_config(tmp_path / state), http=http) as disc:
             fix = (await lab_walker(building).next_frame()).gps
-            res = await disc.discover(fix.lat, fix.lon, fix.accuracy_m)
+            res = await disc.discover(fix.lat, fix.lon, fix.accuracy_m, HTTP_OK)
             return [x.service_id for x in res.services]
 
     fed.stop_dns()

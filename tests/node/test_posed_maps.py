@@ -144,7 +144,9 @@ def test_colmap_import_localizes_held_out_view(tmp_path):
     assert bundle.meta.source == "colmap" and not bundle.meta.metric_scale and bundle.meta.num_images == 3
     cam = ref.cameras[by_name[held].camera_id]
     k = {"model": cam.model_name, "width": cam.width, "height": cam.height, "params": list(cam.params)}
-    r = Localizer(bundle, NodeSettings()).localize(
+    # Three map images give about 30 inliers, below the default confidence floor of an uncalibrated
+    # map (the answer would be 'uncertain'): the floor is off here, the pose is what is checked.
+    r = Localizer(bundle, NodeSettings(min_confidence=0.0)).localize(
         read_image(model / "images" / held), LocalizationRequest.model_validate({"intrinsics": k})
     )
     assert r.status == "ok", r.message
