@@ -320,7 +320,8 @@ def test_an_organization_proves_its_domain_and_enrolls_a_node_key(st: State):
     token = ch.json()["challenge"]["body"]
     # Not served yet: refused with a reason, nothing verified.
     r = api.post(f"/v1/org/domains/{domain}/verify", headers=st.org)
-    assert 400 <= r.status_code < 500 and "404" in r.text, r.text
+    # (in generic words: the registry's guarded fetcher never tells what the domain's server answered)
+    assert 400 <= r.status_code < 500 and "was not found at" in r.text and "404" not in r.text, r.text
     (st.orgweb / ".well-known" / "openflame-challenge" / token).write_text(token)
     (st.orgweb / ".well-known" / "openflame-challenge" / token).chmod(0o644)
     r = api.post(f"/v1/org/domains/{domain}/verify", headers=st.org)

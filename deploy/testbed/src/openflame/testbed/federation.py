@@ -9,6 +9,7 @@ the benchmarks drive the same object.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
@@ -69,42 +70,52 @@ def map_anchor(T_B_M: np.ndarray) -> GeoPose:
 
 
 def build_maps(b: bld.Building, cache: Path, conf: str, seed: int, log_dir: Path | None = None) -> dict[str, Path]:
+    out = {}
+    cache.mkdir(parents=True, exist_ok=True)
+    for room in b.rooms:
+        target = cache / f"{room.name}-{conf}"
+        # One builder per map at a time (the test suite and `make deploy-test` may run side by
+        # side on one cache): the second waits for the first and then finds the map cached.
+        with open(cache / f".{room.name}-{conf}.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            out[room.name] = _build_room_map(b, room, target, cache, conf, seed, log_dir)
+    return out
+
+
+def _build_room_map(
+    b: bld.Building, room: bld.Room, target: Path, cache: Path, conf: str, seed: int, log_dir: Path | None
+) -> Path:
     from tqdm import tqdm
 
     from openflame.node.build import build_from_kapture
 
-    out = {}
-    for room in b.rooms:
-        target = cache / f"{room.name}-{conf}"
-        if (target / "metadata.json").exists():
-            say(f"  map {room.name}: cached ({target})")
-            out[room.name] = target
-            continue
-        rng = np.random.default_rng([seed, len(room.name)])
-        poses = bld.scan_views(room, 20, rng)
-        shots = []
-        for i, T_B_C in enumerate(tqdm(poses, desc=f"  scanning {room.name}", unit="view", file=sys.stdout)):
-            T_M_C = np.linalg.inv(room.T_B_M) @ T_B_C
-            shots.append((f"{room.name}{i:02d}.png", b.render(T_B_C), T_M_C))
-        work = Path(tempfile.mkdtemp(prefix=f"openflame-demo-{room.name}-"))
-        bld.write_kapture(work / "kapture", shots)
-        tmp = cache / f".{room.name}-{conf}.partial"
-        shutil.rmtree(tmp, ignore_errors=True)
-        say(f"  map {room.name}: building ({conf}, posed capture, metric)")
-        build_from_kapture(
-            tmp, work / "kapture", conf, work_dir=work / "work", frame_id=f"{room.name}-scan",
-            log_dir=log_dir or work / "logs",
-        )  # fmt: skip
-        # The organization geo-registers its scan: it knows where the room is in the building.
-        meta_path = tmp / "metadata.json"
-        meta = json.loads(meta_path.read_text())
-        meta["geo_anchor"] = map_anchor(room.T_B_M).model_dump(mode="json")
-        meta_path.write_text(json.dumps(meta, indent=2))
-        shutil.rmtree(target, ignore_errors=True)
-        tmp.rename(target)  # a crash mid-build never leaves a half map that looks cached
-        shutil.rmtree(work, ignore_errors=True)
-        out[room.name] = target
-    return out
+    if (target / "metadata.json").exists():
+        say(f"  map {room.name}: cached ({target})")
+        return target
+    rng = np.random.default_rng([seed, len(room.name)])
+    poses = bld.scan_views(room, 20, rng)
+    shots = []
+    for i, T_B_C in enumerate(tqdm(poses, desc=f"  scanning {room.name}", unit="view", file=sys.stdout)):
+        T_M_C = np.linalg.inv(room.T_B_M) @ T_B_C
+        shots.append((f"{room.name}{i:02d}.png", b.render(T_B_C), T_M_C))
+    work = Path(tempfile.mkdtemp(prefix=f"openflame-demo-{room.name}-"))
+    bld.write_kapture(work / "kapture", shots)
+    tmp = cache / f".{room.name}-{conf}.partial"
+    shutil.rmtree(tmp, ignore_errors=True)
+    say(f"  map {room.name}: building ({conf}, posed capture, metric)")
+    build_from_kapture(
+        tmp, work / "kapture", conf, work_dir=work / "work", frame_id=f"{room.name}-scan",
+        log_dir=log_dir or work / "logs",
+    )  # fmt: skip
+    # The organization geo-registers its scan: it knows where the room is in the building.
+    meta_path = tmp / "metadata.json"
+    meta = json.loads(meta_path.read_text())
+    meta["geo_anchor"] = map_anchor(room.T_B_M).model_dump(mode="json")
+    meta_path.write_text(json.dumps(meta, indent=2))
+    shutil.rmtree(target, ignore_errors=True)
+    tmp.rename(target)  # a crash mid-build never leaves a half map that looks cached
+    shutil.rmtree(work, ignore_errors=True)
+    return target
 
 
 # ----------------------------------------------------------------------------- processes
