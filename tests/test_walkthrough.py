@@ -32,6 +32,7 @@ NOISE = [
     re.compile(r"^\[(INFO|WARNING|ERROR)\]"),  # CoreDNS
     re.compile(r"^[IWEF]\d{8} "),  # COLMAP's glog
     re.compile(r"alembic|Context impl|Will assume"),
+    re.compile(r"^\S+:\d+: \w*Warning: "),  # Python's warnings (a leaked semaphore at exit, a deprecation)
 ]
 
 
@@ -60,6 +61,7 @@ def test_the_walkthrough_runs_as_written(tmp_path: Path) -> None:
     script.append('echo "@@block end $(date +%s.%N)"')
     env = {**os.environ, "SHARED": str(SHARED), "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
     env.pop("OPENFLAME_ORG_CONFIG", None)
+    env["XDG_STATE_HOME"] = str(tmp_path / "xdg-state")  # a newcomer's state: nothing seen before
     log = tmp_path / "walkthrough.log"  # a file, not a pipe: a process that outlives bash must not hang the test
     with open(log, "w") as f:
         proc = subprocess.Popen(

@@ -96,3 +96,44 @@ def test_coredns_does_not_outlive_a_killed_serve(zones: Path, coredns_binary: Pa
     assert _wait(lambda: not _alive(child), 5), f"CoreDNS {child} outlived a killed serve"
     with pytest.raises((dns.exception.Timeout, ConnectionRefusedError)):  # nothing answers on the port any more
         dns.query.udp(dns.message.make_query(APEX + ".", "SOA"), "127.0.0.1", port=port, timeout=0.5)
+
+
+@pytest.mark.parametrize("verbose", [False, True])
+def test_coredns_info_lines_reach_the_terminal_only_when_verbose(zones, coredns_binary, verbose):
+    """A zone reload makes CoreDNS log an [INFO] line (and it prints a start banner): an operator
+    sees them with --verbose; by default only serve's own line, and CoreDNS's warnings and errors."""
+    port = free_port()
+    openflame = Path(sys.executable).with_name("openflame")
+    env = {k: v for k, v in os.environ.items() if k != "OPENFLAME_VERBOSE"}
+    env["OPENFLAME_COREDNS"] = str(coredns_binary)
+    cmd = [str(openflame), "dns", "serve", "--zones", str(zones), "--port", str(port), "--reload", "200ms"]
+    proc = subprocess.Popen([*cmd, *(["--verbose"] if verbose else [])], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)  # fmt: skip
+    apex_file = zones / f"db.{APEX}"
+
+    def soa_serial() -> int | None:
+        try:
+            q = dns.message.make_query(APEX + ".", "SOA")
+            ans = dns.query.udp(q, "127.0.0.1", port=port, timeout=0.3).answer
+            return ans[0][0].serial if ans else None
+        except dns.exception.DNSException:
+            return None
+
+    try:
+        assert _wait(lambda: soa_serial() is not None, 30)
+        old = soa_serial()
+        text = apex_file.read_text()
+        apex_file.write_text(text.replace(f" {old} ", f" {old + 1} ", 1))
+        assert _wait(lambda: soa_serial() == old + 1, 10), "CoreDNS did not reload the zone"
+        time.sleep(0.3)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        err = proc.communicate(timeout=20)[1].decode()
+    assert proc.returncode == 0, err
+    lines = err.splitlines()
+    assert any(ln.startswith("serving ") for ln in lines), err
+    reloaded = [ln for ln in lines if ln.startswith("[INFO]") and "reloaded" in ln]
+    if verbose:
+        assert reloaded and any("CoreDNS-" in ln for ln in lines), err
+    else:
+        assert not reloaded and not any(ln.startswith("[INFO]") or "CoreDNS-" in ln for ln in lines), err

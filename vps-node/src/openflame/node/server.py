@@ -94,6 +94,9 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
         finally:
             if registrar is not None:
                 await anyio.to_thread.run_sync(registrar.stop)
+            from .extractors.sift import shutdown_pools
+
+            await anyio.to_thread.run_sync(shutdown_pools)
 
     app = FastAPI(title="OpenFLAME VPS node", version="0.1.0", lifespan=lifespan)
     # The whole body: the image, the request JSON and the multipart framing. A chunked upload is cut

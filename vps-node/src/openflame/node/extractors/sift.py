@@ -30,6 +30,16 @@ _POOLS_LOCK = threading.Lock()
 _WORKER_SIFT: dict[str, pycolmap.Sift] = {}
 
 
+def shutdown_pools() -> None:
+    """Stop this process's SIFT worker pools (the node server's shutdown): their workers exit and
+    their queues' semaphores are released, so nothing is left for the resource tracker to report."""
+    with _POOLS_LOCK:
+        mine = [key for key, (pid, _) in _POOLS.items() if pid == os.getpid()]
+        pools = [_POOLS.pop(key)[1] for key in mine]
+    for pool in pools:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
 def _make_sift(conf: dict[str, Any]) -> pycolmap.Sift:
     opts = pycolmap.FeatureExtractionOptions()
     opts.num_threads = int(conf["num_threads"])
