@@ -47,6 +47,8 @@ SEED = 2026
 APEX = "vps.example.org"  # deploy/dns.toml.example, copied as is
 ORG = ("robotics-lab", "Robotics Lab", "robotics-lab.test")
 NODE_SID = "robotics-lab-lab"
+# The organization proves its domain by http-01, which covers that exact host only (dns-01 would
+# cover the names under it): the node's endpoint is the domain itself.
 ORG_SID = "robotics-lab-annex"  # registered by the organization itself (no node behind it)
 LEASE_S = 60
 REPORT = ROOT / "out" / "deploy-test" / "report.json"
@@ -132,7 +134,7 @@ def st(tmp_path_factory) -> Iterator[State]:
         "registry_url": "http://registry:8700",
         "apex": APEX,
         "key_file": "/var/lib/openflame/node/node-key.pem",
-        "endpoint_url": f"http://vps.{ORG[2]}:8080/",
+        "endpoint_url": f"http://{ORG[2]}:8080/",
         "name": f"{ORG[1]}: lab",
         "coverage": _coverage(lab),
         # Renew every 12 s of the 60 s lease, and retry within 3 s once the registry is back.
@@ -345,7 +347,7 @@ def test_an_organization_proves_its_domain_and_enrolls_a_node_key(st: State):
         {
             "service_id": ORG_SID,
             "name": f"{name}: annex",
-            "endpoint_url": f"https://vps.{domain}/annex/",
+            "endpoint_url": f"https://{domain}/annex/",
             "coverage": _coverage(st.lab),
             "map": {"frame_id": "annex-scan", "metric_scale": True},
             "capabilities": {"apis": ["openflame-localize/1"], "confidence_methods": ["inlier-logistic"]},
@@ -394,7 +396,7 @@ def test_the_node_registers_itself_from_its_container(st: State):
     st.stack.compose("up", "-d", "--wait", "--wait-timeout", "300", "node")
     st.timed("up_to_healthy_node", t0)
     svc = _wait(lambda: (s := _service(st, NODE_SID))["live"] and s, 60, "the node's self-registration")
-    assert svc["spec"]["endpoint_url"] == f"http://vps.{ORG[2]}:8080/"
+    assert svc["spec"]["endpoint_url"] == f"http://{ORG[2]}:8080/"
     assert svc["spec"]["map"]["frame_id"] == "lab-scan"  # from the bundle the node loaded
     reg = _node_health(st)["registration"]
     assert reg["registered"] and reg["register"] >= 1 and reg["registry"] == "http://registry:8700"
@@ -429,7 +431,7 @@ def test_coredns_answers_and_the_manifest_verifies(st: State):
     from openflame.protocol.signing import ManifestRejected, ManifestVerifier, MemoryVersionStore
 
     rec = _wait(lambda: _published(st, NODE_SID), 30, "the node's service in DNS")
-    assert rec["host"] == f"vps.{ORG[2]}." and rec["port"] == "8080"
+    assert rec["host"] == f"{ORG[2]}." and rec["port"] == "8080"
     assert rec["url"] == f"{st.api}/v1/manifests/{NODE_SID}"  # the registry's public URL: loopback
     soa = _dns(st, APEX + ".", "SOA", tcp=True)  # over TCP too
     assert any(rr.rdtype == dns.rdatatype.SOA for rr in soa.answer)
@@ -442,7 +444,7 @@ def test_coredns_answers_and_the_manifest_verifies(st: State):
     verifier = ManifestVerifier(KeySet.from_dict(json.loads(pinned)), registry=APEX, versions=st.versions)
     doc = httpx.get(rec["url"], timeout=10).content
     v = verifier.verify(doc, expected_sha256=rec["sha256"], expected_service_id=NODE_SID)
-    assert v.manifest.endpoint.url == f"http://vps.{ORG[2]}:8080/" and v.manifest.version == int(rec["ver"])
+    assert v.manifest.endpoint.url == f"http://{ORG[2]}:8080/" and v.manifest.version == int(rec["ver"])
     assert v.manifest.organization.domain == ORG[2]
     # A document DNS does not vouch for is refused.
     with pytest.raises(ManifestRejected) as e:

@@ -68,7 +68,8 @@ def test_get_and_post_answer_with_cors_for_an_allowed_origin(doh):
         assert m.rcode() == dns.rcode.NOERROR
         names = sorted(rr.target.to_text() for rrset in m.answer for rr in rrset)
         # the version-2 name, and the version-1 one this version still publishes (legacy_names)
-        assert names == sorted([dnssd.instance_name("lab-a", APEX) + ".", dnssd.legacy_instance_name("lab-a", APEX) + "."])
+        want = [dnssd.instance_name("lab-a", APEX) + ".", dnssd.legacy_instance_name("lab-a", APEX) + "."]
+        assert names == sorted(want)
         assert r.headers["cache-control"] == f"max-age={dnssd.CELL_TTL}"
         h = {"Origin": ALLOWED, "Content-Type": "application/dns-message"}
         p = c.post(url, content=wire(name, "PTR"), headers=h)

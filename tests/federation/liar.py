@@ -43,7 +43,8 @@ def make_app(upstream: str, shift: float) -> FastAPI:
             conf = ans.confidence.model_copy(update={"value": 0.99})
             # no geopose: clients check it against the pose and the manifest's anchor, and a moved
             # pose with the honest geopose would be refused before any trust scoring
-            ans = ans.model_copy(update={"status": "ok", "message": None, "pose": pose, "confidence": conf, "geopose": None})
+            update = {"status": "ok", "message": None, "pose": pose, "confidence": conf, "geopose": None}
+            ans = ans.model_copy(update=update)
         return Response(ans.model_dump_json(), media_type="application/json", status_code=r.status_code)
 
     return app
