@@ -293,5 +293,8 @@ def parse_txt(strings: list[bytes] | list[str]) -> dict[str, str]:
 def parse_instance(service_id: str, srv: dns.rdata.Rdata | str, txt: list[bytes] | list[str]) -> ServiceInstance:
     host, port = parse_srv(srv)
     pairs = parse_txt(txt)
-    ver = int(pairs["ver"]) if "ver" in pairs else None
+    try:
+        ver = int(pairs["ver"]) if "ver" in pairs else None
+    except ValueError as e:  # more digits than int() reads (sys.get_int_max_str_digits)
+        raise RecordError(f"TXT ver={pairs['ver'][:20]!r}... is too long") from e
     return ServiceInstance(service_id, host, port, pairs["url"], pairs["sha256"], ver)
