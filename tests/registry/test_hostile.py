@@ -313,3 +313,116 @@ def test_the_database_and_its_journal_are_private(backend, client, store, settin
     for p in files:
         assert stat.S_IMODE(p.stat().st_mode) == 0o600, (p.name, oct(p.stat().st_mode))
     assert stat.S_IMODE(settings.data_dir.stat().st_mode) == 0o700
+
+
+def test_http01_failures_read_alike_so_verify_is_no_port_scanner(client, store, settings):
+    """Finding 17.1: 'answered HTTP 302', 'timed out' and connection errors told an organization
+    what listens where. A closed port, a redirect, a 404, an endless body and a wrong token now
+    all give the same words; the details go to the log only."""
+    import socket
+
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        closed = f"http://127.0.0.1:{s.getsockname()[1]}"
+    servers = {
+        "redirect": hostile.RawServer(hostile.redirect_to("http://127.0.0.1:1/")),
+        "missing": hostile.RawServer(lambda c, _s: c.sendall(b"HTTP/1.1 404 Not Found\r\nContent-Length: 0\r\n\r\n")),
+        "endless": hostile.RawServer(hostile.endless),
+        "wrong": hostile.RawServer(hostile.answer(b"not the token")),
+    }
+    try:
+        urls = {"closed": closed, **{k: v.url for k, v in servers.items()}}
+        settings.challenge_http_overrides = {f"{k}.example.org": u for k, u in urls.items()}
+        h = make_org(client, admin(store), "scanner")
+        messages = set()
+        for kind in urls:
+            domain = f"{kind}.example.org"
+            token = _add(client, h, domain)
+            r = client.post(f"/v1/org/domains/{domain}/verify", headers=h)
+            assert r.status_code == 409 and r.json()["error"] == "challenge_failed", (kind, r.text)
+            messages.add(r.json()["message"].replace(domain, "D").replace(token, "T"))
+        assert messages == {"the challenge token was not found at https://D/.well-known/openflame-challenge/T"}
+    finally:
+        for s in servers.values():
+            s.close()
+
+
+def test_a_domain_proof_is_rechecked_and_lapses_with_notice(client, store, settings, dns_server, clock, caplog):
+    """Finding 17.10: a proof was never checked again, so an organization that lost its domain
+    kept publishing under it. Rechecked on a schedule, a failing proof turns 'lapsing' (the
+    organization sees when it lapses), then 'lapsed': the services under it leave, and may not
+    come back until the domain is proven again."""
+    from openflame.registry.challenges import dns_record_name
+
+    settings.lease_seconds, settings.domain_recheck_seconds, settings.domain_grace_seconds = 3600, 100, 150
+    h = make_org(client, admin(store), "lost")
+    prove_domain_dns(client, h, dns_server, "lost.example.org")
+    key = enroll(client, h)
+
+    def register():  # the organization's registration (a node's signed one uses the wall clock)
+        body = spec("hall", "lost.example.org")
+        return client.put("/v1/org/services/hall", json=body, headers=h, params={"node_keyid": key.keyid})
+
+    r = register()
+    assert r.status_code == 200, r.text
+    _wait(lambda: "hall" in _published(settings))
+    proof = dns_server.records.pop(dns_record_name("lost.example.org"))  # the domain changed hands
+
+    def status() -> dict:
+        (d,) = client.get("/v1/org/domains", headers=h).json()
+        return d
+
+    clock.advance(101)  # the recheck thread (every sweep_seconds) finds the proof due, and failing
+    _wait(lambda: status()["status"] == "lapsing")
+    assert status()["lapses_at"] is not None
+    assert any("recheck failed" in rec.getMessage() for rec in caplog.records)
+    assert client.get("/v1/manifests/hall").status_code == 200  # the grace: still published
+    clock.advance(101)  # checked again, still failing, inside the grace
+    _wait(lambda: status()["checked_at"] is not None and status()["checked_at"] >= clock() - 1)
+    assert status()["status"] == "lapsing"
+    clock.advance(101)  # past lapses_at
+    _wait(lambda: status()["status"] == "lapsed")
+    assert client.get("/v1/manifests/hall").status_code == 404
+    _wait(lambda: "hall" not in _published(settings))
+    store.refresh_manifests(all_services=True)  # a re-sign does not bring it back
+    assert client.get("/v1/manifests/hall").status_code == 404
+    r = register()
+    assert r.status_code == 403 and r.json()["error"] == "domain_not_verified", r.text
+    # Proven again: the service may register and is published.
+    dns_server.records[dns_record_name("lost.example.org")] = proof
+    assert client.post("/v1/org/domains/lost.example.org/verify", headers=h).json()["status"] == "verified"
+    r = register()
+    assert r.status_code == 200, r.text
+    _wait(lambda: "hall" in _published(settings))
+
+
+def test_operator_and_organization_tokens_are_compared_in_constant_time(client, store, settings, monkeypatch):
+    """Finding 17.10: the operator token's hash was compared with '=='. Timing is not measured
+    here; the test checks that every token check goes through hmac.compare_digest."""
+    import hmac
+
+    from openflame.registry.routes import deps
+    from openflame.registry.store import orgs
+    from openflame.registry.store.base import hash_secret
+
+    seen: list[tuple[str, str]] = []
+    original = hmac.compare_digest
+
+    def recording(a, b):
+        seen.append((a, b))
+        return original(a, b)
+
+    monkeypatch.setattr(deps.hmac, "compare_digest", recording)
+    settings.admin_token_hash = hash_secret("operator-secret")
+    assert client.get("/v1/admin/organizations", headers=bearer("operator-secret")).status_code == 200
+    assert (hash_secret("operator-secret"), settings.admin_token_hash) in seen
+    seen.clear()
+    assert client.get("/v1/admin/organizations", headers=bearer("operator-guess")).status_code == 401
+    assert seen and all(a != b for a, b in seen)
+    org = make_org(client, admin(store), "timing")
+    token = org["Authorization"].removeprefix("Bearer ")
+    seen.clear()
+    wrong = token[:-1] + ("A" if token[-1] != "A" else "B")  # the right id, a wrong secret
+    assert client.get("/v1/org/domains", headers=bearer(wrong)).status_code == 401
+    assert len(seen) == 2  # the guess met the stored hash, then the operator's, in compare_digest
+    assert orgs.hmac is deps.hmac
