@@ -149,3 +149,33 @@ def test_access_token_vectors():
 def test_public_settings_without_token_need_no_issuer():
     assert NodeSettings().access.mode == "public"
     assert guess_intrinsics(4, 3)["width"] == 4
+
+
+def test_the_token_lifetime_cap_is_a_node_setting(sacre_map):
+    """Finding 17.10: JWTs had no maximum lifetime. A node that allows ten minutes refuses a
+    one-hour token (401, too_long, no work) and lets a five-minute one through to the image
+    checks (here: 422 for a body that is no image)."""
+    s = NodeSettings(
+        map=sacre_map,
+        service_id="lab",
+        access={
+            "mode": "token",
+            "issuer_keys": [ORG_KEY.public_key.public_hex],
+            "issuer": ISSUER,
+            "max_token_lifetime_s": 600,
+        },
+    )
+    with TestClient(create_app(s)) as c:
+
+        def send(ttl_s: float):
+            token = issue_token(ORG_KEY, "lab", issuer=ISSUER, ttl_s=ttl_s)
+            files = {"image": ("q.jpg", b"not an image", "image/jpeg"), "request": (None, "{}")}
+            return c.post("/v1/localize", files=files, headers={"Authorization": f"Bearer {token}"})
+
+        long = send(3600)
+        assert long.status_code == 401 and long.json()["message"].startswith("too_long"), long.text
+        assert send(300).status_code == 422
+        assert pipeline_runs(c) == 0
+    with pytest.raises(ValueError, match="max_token_lifetime_s"):
+        NodeSettings(access={"mode": "token", "issuer_keys": [ORG_KEY.public_key.public_hex],
+                             "max_token_lifetime_s": 1})  # fmt: skip

@@ -332,3 +332,25 @@ def test_a_real_chunked_upload_is_cut_on_the_wire(server):
     assert answer.startswith(b"HTTP/1.1 413") and b'"error":"too_large"' in answer, answer[:300]
     assert sent < 32 << 20, f"the node kept reading: {sent >> 20} MiB sent before its answer"
     assert httpx.get(server + "/health").json()["status"] == "ok"
+
+
+def test_an_unconfigured_node_accepts_what_its_manifest_promises_and_no_more(sacre_map):
+    """Finding 17.10: the node's default max_pixels was twice the manifest's default, so a client
+    that trusted the manifest and an attacker who did not got different limits. One default now:
+    an image one row over the manifest's default cap is refused by a node left at its defaults."""
+    import cv2
+    from fastapi.testclient import TestClient
+
+    from openflame.protocol.manifest import Capabilities
+
+    caps, node = Capabilities(apis=["openflame-localize/1"]), NodeSettings()
+    assert (node.max_pixels, node.max_image_bytes) == (caps.max_pixels, caps.max_image_bytes)
+    w = 4000
+    h = caps.max_pixels // w + 1  # one row over the cap
+    data = cv2.imencode(".jpg", np.full((h, w, 3), 90, np.uint8))[1].tobytes()
+    assert len(data) < caps.max_image_bytes  # small on the wire
+    client = TestClient(create_app(NodeSettings(map=sacre_map)))
+    req = {"intrinsics": guess_intrinsics(w, h)}
+    r = client.post("/v1/localize", files={"image": ("q.jpg", data, "image/jpeg"), "request": (None, json.dumps(req))})
+    assert r.status_code == 413 and r.json()["error"] == "too_large", r.text
+    assert str(caps.max_pixels) in r.json()["message"]
