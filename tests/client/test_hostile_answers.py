@@ -119,3 +119,43 @@ def test_an_endless_http_discovery_answer_is_cut(tmp_path) -> None:
         registry.close()
     assert res.services == [] and any("HTTP discovery failed" in n for n in res.notes), res.notes
     assert sent["bytes"] < 50 * MAX_DISCOVERY_BYTES  # the client hung up long before the end
+
+
+def test_an_endless_manifest_is_cut_at_the_cap(tmp_path) -> None:
+    """A manifest URL under the pinned registry that never stops sending (a compromised or buggy
+    front): the client stops reading one byte past MAX_MANIFEST_BYTES and drops that service as
+    too_large; the other service of the same answer is found."""
+    from openflame.client.discovery import MAX_MANIFEST_BYTES
+
+    good = sign_manifest(_manifest("lab-a", "robotics.example.edu", _room(-79.94380)), [REG])
+    sent = {"bytes": 0}
+
+    def manifest(handler, body):
+        if handler.path.endswith("/lab-a"):
+            return 200, "application/json", good
+        handler.send_response(200)
+        handler.send_header("Content-Type", "application/json")
+        handler.end_headers()
+        try:
+            handler.wfile.write(b'{"signed": {"service_id": "')
+            for _ in range(20_000):  # ~330 MB if read to the end
+                handler.wfile.write(b"x" * 16384)
+                sent["bytes"] += 16384
+        except (BrokenPipeError, ConnectionResetError):
+            pass
+        return None
+
+    registry = HttpServer({("GET", "/v1/manifests/"): manifest})
+    rows = [
+        ("lab-a", f"{registry.url}/v1/manifests/lab-a", manifest_digest(good), "vps.robotics.example.edu"),
+        ("big", f"{registry.url}/v1/manifests/big", "cd" * 32, "vps.robotics.example.edu"),
+    ]
+    dns_server, cfg = _world(rows, registry)
+    try:
+        res = _discover(cfg, tmp_path)
+    finally:
+        dns_server.close()
+        registry.close()
+    assert [s.service_id for s in res.services] == ["lab-a"]
+    assert {d.name: d.reason for d in res.dropped} == {"big": "too_large"}, res.dropped
+    assert sent["bytes"] < 100 * MAX_MANIFEST_BYTES  # the client hung up long before the end

@@ -168,6 +168,10 @@ def test_every_accepted_spec_is_served_and_no_spec_blocks_another_organization(w
     _wait_served(world, "hall", g.json()["manifest_sha256"], "another organization's change")
     if accepted:
         out = r.json()
+        # The SRV target lies under the domain the organization proved (finding 2's second case
+        # rendered one outside it): letters, digits, hyphens and dots only.
+        assert out["host"] == "example.org" or out["host"].endswith(".example.org"), out["host"]
+        assert dnssd.HOST_RE.match(out["host"]), out["host"]
         _wait_served(world, out["service_id"], out["manifest_sha256"], "an accepted spec")
         srv = _query(world["server"], dnssd.instance_name(out["service_id"], APEX), "SRV").answer[0][0]
         assert dnssd.parse_srv(srv) == (out["host"], out["port"])
