@@ -60,6 +60,7 @@ def test_retention_policy_keeps_queries_and_deletes_old_ones(sacre_map, tmp_path
     assert kept[0].with_suffix(".request_id").read_text() == "r1"
     # People's photos: readable by the node's user only, and no temporary file left beside them.
     assert kept[0].stat().st_mode & 0o777 == 0o600 and kept[0].parent.stat().st_mode & 0o777 == 0o700
+    assert kept[0].with_suffix(".request_id").stat().st_mode & 0o777 == 0o600
     assert store_dir.stat().st_mode & 0o777 == 0o700
     assert not [p for p in files(store_dir) if p.name.endswith(".tmp")]
     # Retention honoured: a file older than 2 days goes at the next sweep, a newer one stays.
