@@ -313,6 +313,10 @@ def test_the_database_and_its_journal_are_private(backend, client, store, settin
     for p in files:
         assert stat.S_IMODE(p.stat().st_mode) == 0o600, (p.name, oct(p.stat().st_mode))
     assert stat.S_IMODE(settings.data_dir.stat().st_mode) == 0o700
+    keys = [p for p in (settings.data_dir / "keys").iterdir() if p.is_file()]  # the signing key and keys.json
+    assert {p.suffix for p in keys} >= {".pem", ".json"}
+    for p in keys:
+        assert stat.S_IMODE(p.stat().st_mode) == 0o600, (p.name, oct(p.stat().st_mode))
 
 
 def test_http01_failures_read_alike_so_verify_is_no_port_scanner(client, store, settings):
