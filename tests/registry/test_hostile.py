@@ -430,3 +430,32 @@ def test_operator_and_organization_tokens_are_compared_in_constant_time(client, 
     assert client.get("/v1/org/domains", headers=bearer(wrong)).status_code == 401
     assert len(seen) == 2  # the guess met the stored hash, then the operator's, in compare_digest
     assert orgs.hmac is deps.hmac
+
+
+def test_a_forged_x_forwarded_for_does_not_dodge_the_limit(settings, store):
+    """A client that is no trusted proxy cannot pick its own address: a flood whose every request
+    names a new X-Forwarded-For address is limited as one address. Behind a trusted proxy the
+    last hop names the client, so two clients behind it are limited apart."""
+    from fastapi.testclient import TestClient
+
+    from openflame.registry.api import create_app
+    from openflame.registry.ratelimit import client_address
+
+    settings.rate_per_address, settings.burst_per_address = 1.0, 5.0
+    with TestClient(create_app(settings, store), raise_server_exceptions=False) as c:  # peer: "testclient"
+        codes = [c.get("/v1/discover", params={"lat": 40.44, "lon": -79.94, "radius": 30},
+                       headers={"X-Forwarded-For": f"198.51.100.{i}"}).status_code for i in range(20)]  # fmt: skip
+    assert codes.count(429) >= 14, codes
+    settings.trusted_proxies = ["testclient"]
+    with TestClient(create_app(settings, store), raise_server_exceptions=False) as c:
+
+        def ask(xff: str) -> int:
+            return c.get("/v1/discover", params={"lat": 40.44, "lon": -79.94, "radius": 30},
+                         headers={"X-Forwarded-For": xff}).status_code  # fmt: skip
+
+        flooded = [ask("203.0.113.1, 198.51.100.7") for _ in range(20)]  # spoofed first hop, real last
+        assert flooded.count(429) >= 14, flooded
+        assert ask("198.51.100.8") == 200  # another client behind the same proxy
+    scope = {"client": ("192.0.2.9", 1234), "headers": [(b"x-forwarded-for", b"10.0.0.1")]}
+    assert client_address(scope, frozenset()) == "192.0.2.9"
+    assert client_address(scope, frozenset({"192.0.2.9"})) == "10.0.0.1"
