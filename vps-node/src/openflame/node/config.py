@@ -86,6 +86,14 @@ class AccessSettings(BaseModel):
         ge=60,
         description="tokens living longer (exp - iat, or exp - now without iat) are refused as too_long",
     )
+    write_scope: str = Field(
+        default="waypoints:write",
+        min_length=1,
+        max_length=64,
+        pattern=r"^[!#-\[\]-~]+$",
+        description="scope (in the token's space-separated 'scope' claim) that lets a token from the issuer "
+        "write waypoints; any mode (a public map needs issuer_keys for it)",
+    )
 
     @model_validator(mode="after")
     def _keys(self) -> AccessSettings:
@@ -141,6 +149,39 @@ class RegistrationSettings(BaseModel):
             if missing:
                 raise ValueError(f"registration.registry_url is set but {', '.join(missing)} missing")
         return self
+
+
+class WaypointSettings(BaseModel):
+    """Waypoints tagged on the map (docs/protocol.md §18): where they are kept and how many."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    file: Path | None = Field(
+        default=None, description="the waypoints file (default: beside the map bundle, <map>.waypoints.json)"
+    )
+    max_waypoints: int = Field(default=1000, ge=1, le=100_000, description="most waypoints one map holds")
+    max_body_bytes: int = Field(default=16384, ge=1024, le=1_048_576, description="largest waypoint write body")
+
+
+class WebSettings(BaseModel):
+    """The node page (served at /): its map tiles and the map data it shows."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = Field(default=True, description="serve the node page at / and its map data routes")
+    assets_dir: Path | None = Field(
+        default=None,
+        description="the built pages (client-sdk/ts/dist/web); default $OPENFLAME_WEB_DIR, else the repository's",
+    )
+    tile_url: str | None = Field(
+        default=None,
+        pattern=r"^https?://[^\s]+$",
+        description="map tile URL template ({z}/{x}/{y}) for the coverage map; none: a plain background",
+    )
+    tile_attribution: str = Field(default="", max_length=300, description="attribution shown with the tiles")
+    max_points: int = Field(
+        default=200_000, ge=1000, le=5_000_000, description="most 3D points /v1/map/points sends (evenly thinned)"
+    )
 
 
 class NodeSettings(PartSettings):
@@ -226,10 +267,12 @@ class NodeSettings(PartSettings):
     access: AccessSettings = AccessSettings()
     privacy: PrivacySettings = PrivacySettings()
     registration: RegistrationSettings = RegistrationSettings()
+    waypoints: WaypointSettings = WaypointSettings()
+    web: WebSettings = WebSettings()
     cors_origins: list[str] | None = Field(
         default=None,
-        description="browser origins that may call /v1/localize ('*' = any); default: any for a public map, "
-        "none for a token map",
+        description="browser origins that may call /v1/localize and read /v1/waypoints ('*' = any); default: any "
+        "for a public map, none for a token map",
     )
 
     @field_validator("cors_origins", mode="before")

@@ -23,7 +23,7 @@ from typing import Any
 import httpx
 from pydantic import ValidationError
 
-from openflame.protocol.api import NodeRequestOut
+from openflame.protocol.api import NodeRequestOut, ServiceOut
 from openflame.protocol.keys import SigningKey
 from openflame.protocol.manifest import AccessPolicy, PrivacyPolicy
 from openflame.protocol.registration import ServiceSpec, sign_node_request
@@ -84,6 +84,7 @@ class Registrar:
         self.registered = False
         self.lease_expires_at = 0.0
         self.last_error: str | None = None
+        self.service: ServiceOut | None = None  # what the registry last answered for this service
         self.counts = {"register": 0, "renew": 0, "deregister": 0, "errors": 0}
 
     def status(self) -> dict[str, Any]:
@@ -111,6 +112,7 @@ class Registrar:
         if service is None:
             log.warning("registration: the registry's answer names no lease; assuming %.0f s", self.r.lease_s)
             return time.time() + self.r.lease_s
+        self.service = service  # the node page shows its manifest (web.py)
         return float(service.lease_expires_at)
 
     def step(self) -> float:

@@ -33,6 +33,7 @@ from openflame.protocol.asgi import BodyLimit, BodyTooLarge, error_response, ins
 from openflame.protocol.keys import PublicKey
 from openflame.protocol.localization import LocalizationRequest, LocalizationResponse
 
+from . import web
 from .bundle import MapBundle
 from .config import NodeSettings
 from .images import ImageError, decode_upload
@@ -101,6 +102,7 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
     app.add_middleware(BodyLimit, max_bytes=settings.max_image_bytes + _FRAMING_BYTES)
     install_error_handlers(app)
     app.add_middleware(LocalizeCORS, origins=settings.browser_origins())
+    app.add_middleware(web.WaypointReadCORS, origins=settings.browser_origins())
     registry = CollectorRegistry()
     requests = Counter("openflame_localize_requests", "localization requests by outcome", ["status"], registry=registry)
     pipeline_runs = Counter(
@@ -235,6 +237,8 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
         latency.observe(time.perf_counter() - t0)
         return JSONResponse(resp.model_dump(mode="json", exclude_none=True))
 
+    # The node page, its map data and the waypoints API (web.py, waypoints.py).
+    web.install(app, settings, localizer, registrar)
     return app
 
 
