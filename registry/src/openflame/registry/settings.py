@@ -83,6 +83,16 @@ class RegistrySettings(PartSettings):
     domain_grace_seconds: float = Field(
         3 * 86_400, ge=0, description="a failing proof stays valid this long ('lapsing') before it lapses"
     )
+    explorer: bool = Field(True, description="serve the explorer page at / and GET /v1/explorer/services")
+    explorer_tile_url: str | None = Field(
+        None,
+        pattern=r"^https?://[^\s]+$",
+        description="map tile URL template ({z}/{x}/{y}) for the explorer; none: polygons on a plain background",
+    )
+    explorer_tile_attribution: str = Field("", max_length=300, description="attribution shown with the tiles")
+    explorer_assets_dir: Path | None = Field(
+        None, description="the built pages (client-sdk/ts/dist/web); default $OPENFLAME_WEB_DIR, else the repository's"
+    )
 
     @field_validator("apex")
     @classmethod

@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import re
 import threading
 import time
 from datetime import UTC, datetime
@@ -30,7 +28,7 @@ from typing import Any
 import httpx
 import numpy as np
 from fastapi import FastAPI, Request
-from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.responses import JSONResponse, Response
 from pydantic import ValidationError
 from starlette.middleware.cors import CORSMiddleware
 from starlette.types import ASGIApp, Receive, Scope, Send
@@ -39,6 +37,7 @@ from openflame.protocol.access import AccessDenied, bearer_token, verify_token
 from openflame.protocol.api import ErrorOut, status_error, validation_error
 from openflame.protocol.asgi import BodyTooLarge, error_response
 from openflame.protocol.keys import PublicKey
+from openflame.protocol.webpages import assets_dir, content_security_policy, serve_page
 
 from .config import NodeSettings, configured_coverage
 from .privacy import manifest_policy
@@ -54,58 +53,8 @@ from .waypoints import (
 
 log = logging.getLogger(__name__)
 
-#: The repository's build of the pages (an editable install); ``$OPENFLAME_WEB_DIR`` or the
-#: ``web.assets_dir`` setting name another.
-REPO_WEB = Path(__file__).resolve().parents[4] / "client-sdk" / "ts" / "dist" / "web"
-ASSET_RE = re.compile(r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$")
-TYPES = {
-    ".js": "text/javascript; charset=utf-8", ".css": "text/css; charset=utf-8", ".html": "text/html; charset=utf-8",
-    ".json": "application/json", ".png": "image/png", ".svg": "image/svg+xml", ".txt": "text/plain; charset=utf-8",
-}  # fmt: skip
 #: The manifest the node page shows: fetched from the registry at most this often, this large.
 MANIFEST_TTL_S, MANIFEST_MAX_BYTES, MANIFEST_TIMEOUT_S = 300.0, 262_144, 3.0
-
-
-def assets_dir(settings: NodeSettings) -> Path:
-    if settings.web.assets_dir is not None:
-        return Path(settings.web.assets_dir)
-    if os.environ.get("OPENFLAME_WEB_DIR"):
-        return Path(os.environ["OPENFLAME_WEB_DIR"])
-    return REPO_WEB
-
-
-def content_security_policy(tile_url: str | None = None, connect: tuple[str, ...] = ()) -> str:
-    """The pages' CSP: everything from this origin only (map tiles from the configured tile host)."""
-    img = "'self' data: blob:"
-    if tile_url:
-        m = re.match(r"^(https?://[^/{}]+)", tile_url)
-        if m:
-            img += f" {m.group(1)}"
-    conn = " ".join(("'self'", *connect))
-    return (
-        f"default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src {img}; "
-        f"connect-src {conn}; media-src 'self' blob: mediastream:; worker-src 'self' blob:; object-src 'none'; "
-        "base-uri 'none'; frame-ancestors 'none'; form-action 'none'"
-    )
-
-
-def serve_page(root: Path, name: str, csp: str) -> Response:
-    """``name`` from ``root`` (a built page's folder): only plain file names, only files there."""
-    if not ASSET_RE.match(name):
-        return error_response(404, status_error(404, f"no asset {name[:80]!r}"))
-    path = root / name
-    if not path.is_file():
-        if not (root / "index.html").is_file():
-            return error_response(
-                503, ErrorOut(error="unavailable", message=f"the pages are not built ({root} is missing): run "
-                              "`npm ci && npm run build` in client-sdk/ts, or set web.assets_dir"),
-            )  # fmt: skip
-        return error_response(404, status_error(404, f"no asset {name!r}"))
-    headers = {"Cache-Control": "no-cache", "X-Content-Type-Options": "nosniff"}
-    if path.suffix == ".html":
-        headers["Content-Security-Policy"] = csp
-        headers["Referrer-Policy"] = "no-referrer"
-    return FileResponse(path, media_type=TYPES.get(path.suffix, "application/octet-stream"), headers=headers)
 
 
 async def read_bounded(request: Request, limit: int) -> bytes:
@@ -389,7 +338,7 @@ def _install_page(
     meta, access = bundle.meta, settings.access
     data = MapData(bundle, settings.web.max_points)
     manifests = ManifestCache(registrar)
-    root = assets_dir(settings) / "node"
+    root = assets_dir(settings.web.assets_dir) / "node"
     csp = content_security_policy(settings.web.tile_url)
     refused = {s: {"model": ErrorOut, "description": "refused"} for s in (401, 403)}
 

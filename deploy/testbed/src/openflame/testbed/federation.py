@@ -347,10 +347,12 @@ class LocalFederation:
         command: list[str] | None = None,
         org: tuple[str, str, str] | None = None,
         token: dict[str, str] | None = None,
+        node_settings: dict[str, Any] | None = None,
     ) -> str:
         """Onboard the room's organization (or ``org``: slug, name, domain), start its node (or
         ``command``, which is given ``--port``) and register it with a signed request. With
-        ``token``, the organization is already onboarded."""
+        ``token``, the organization is already onboarded; ``node_settings`` are merged into the
+        node's settings file (waypoints, access, ...)."""
         slug, name, domain = org or ORGS[room.name]
         sid = f"{slug}-{room.name}"
         h = token or self.onboard(slug, name, domain)
@@ -379,6 +381,7 @@ class LocalFederation:
                                 "endpoint_url": spec.endpoint_url,
                                 "coverage": spec.coverage.model_dump(mode="json", exclude_none=True),
                             },
+                            **(node_settings or {}),
                         }
                     }
                 )
@@ -408,6 +411,15 @@ class LocalFederation:
             "domain": domain,
         }
         return sid
+
+    def restart_node(self, sid: str) -> None:
+        """Stop a node (SIGTERM: it deregisters) and start it again with the same settings and port."""
+        old = self.procs[sid]
+        old.stop()
+        node = Proc(old.name, old.args, old.log, old.env).start()
+        self.procs[sid] = node
+        node.wait_http(f"http://127.0.0.1:{self.nodes[sid]['port']}/health", timeout=120)
+        self._wait_registered(sid, self.nodes[sid]["token"])
 
     def _wait_registered(self, sid: str, h: dict[str, str], timeout: float = 60.0) -> dict:
         end = time.time() + timeout

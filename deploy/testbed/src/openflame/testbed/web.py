@@ -1,5 +1,6 @@
 """``openflame web``: serve the TypeScript SDK's WebXR example app (client-sdk/ts/examples/webxr)
-with the SDK's bundle from this machine (no CDN), and its ``config.json``: a client configuration
+and the AR verifier (client-sdk/ts/web/ar, ``/ar.html``) with the SDK's bundle from this machine
+(no CDN), and their ``config.json``: a client configuration
 given with ``--config``, or, with ``--federation``, the demo federation started here (registry,
 CoreDNS with its DoH front, three nodes) and pinned for the app."""
 
@@ -37,7 +38,7 @@ class _Handler(SimpleHTTPRequestHandler):
 def bundle(ts_dir: Path = TS) -> Path:
     """The SDK's browser bundle, built (npm run build) when it is missing."""
     out = ts_dir / "dist" / "openflame.min.js"
-    if not out.is_file():
+    if not out.is_file() or not (ts_dir / "dist" / "web" / "ar" / "ar.html").is_file():
         npm = shutil.which("npm")
         if npm is None or not (ts_dir / "node_modules").is_dir():
             raise RuntimeError(f"{out} is not built: run `npm ci && npm run build` in {ts_dir} (needs Node 20)")
@@ -46,12 +47,15 @@ def bundle(ts_dir: Path = TS) -> Path:
 
 
 def site(root: Path, config: dict, ts_dir: Path = TS) -> Path:
-    """Lay out the app, the bundle and config.json in ``root``."""
+    """Lay out the app, the bundle, the AR verifier (ar.html, built with the bundle) and
+    config.json in ``root``."""
     app = ts_dir / "examples" / "webxr"
     root.mkdir(parents=True, exist_ok=True)
     for f in app.iterdir():
         shutil.copy(f, root / f.name)
     shutil.copy(bundle(ts_dir), root / "openflame.min.js")
+    for f in (ts_dir / "dist" / "web" / "ar").iterdir():
+        shutil.copy(f, root / f.name)
     (root / "config.json").write_text(json.dumps(config, indent=1))
     return root
 
@@ -123,6 +127,7 @@ def web(
         root = site(Path(tempfile.mkdtemp(prefix="openflame-web-")), cfg)
         httpd = ThreadingHTTPServer((host, port), functools.partial(_Handler, directory=str(root)))
         typer.echo(f"openflame web: the WebXR example at http://{host}:{port}/ (Ctrl-C stops)")
+        typer.echo(f"  the AR verifier at http://{host}:{port}/ar.html")
         if fed is not None:
             from openflame.dns.tlscert import spki_sha256_b64
 

@@ -3,6 +3,9 @@ mounts them. Routes are thin: the work is in :mod:`openflame.registry.store`."""
 
 from __future__ import annotations
 
-from . import discovery, health, nodes, operator, organization, services
+from . import discovery, explorer, health, nodes, operator, organization, services
 
-ROUTERS = [health.router, operator.router, organization.router, services.router, nodes.router, discovery.router]
+ROUTERS = [
+    health.router, operator.router, organization.router, services.router, nodes.router, discovery.router,
+    explorer.router,
+]  # fmt: skip

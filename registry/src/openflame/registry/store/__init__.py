@@ -11,13 +11,16 @@ from __future__ import annotations
 from .base import Principal, RegistryError, StoreBase, hash_secret
 from .discovery import DiscoveryMixin
 from .domains import DomainsMixin
+from .explorer import ExplorerMixin
 from .nodekeys import NodeKeysMixin
 from .orgs import OrgsMixin
 from .publication import PublicationMixin
 from .services import ServicesMixin
 
 
-class RegistryStore(OrgsMixin, DomainsMixin, NodeKeysMixin, ServicesMixin, PublicationMixin, DiscoveryMixin, StoreBase):
+class RegistryStore(
+    OrgsMixin, DomainsMixin, NodeKeysMixin, ServicesMixin, PublicationMixin, DiscoveryMixin, ExplorerMixin, StoreBase
+):
     """The registry's state; see the module docstring."""
 
 

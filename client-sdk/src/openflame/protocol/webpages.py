@@ -1,0 +1,70 @@
+"""Serving the built web pages (the node page, the registry explorer): where the build is, the
+pages' Content-Security-Policy, and a file response that serves nothing but plain file names
+from one folder. Only the servers use this module; it imports Starlette lazily.
+
+The pages are built at build time (``npm run build`` in client-sdk/ts writes ``dist/web/<page>/``)
+and load nothing from any other host: the CSP says so to the browser too.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+from typing import Any
+
+from .api import ErrorOut, status_error
+
+#: The repository's build (an editable install); ``$OPENFLAME_WEB_DIR`` or a part's setting name another.
+REPO_WEB = Path(__file__).resolve().parents[4] / "client-sdk" / "ts" / "dist" / "web"
+ASSET_RE = re.compile(r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$")
+TYPES = {
+    ".js": "text/javascript; charset=utf-8", ".css": "text/css; charset=utf-8", ".html": "text/html; charset=utf-8",
+    ".json": "application/json", ".png": "image/png", ".svg": "image/svg+xml", ".txt": "text/plain; charset=utf-8",
+}  # fmt: skip
+
+
+def assets_dir(setting: Path | None = None) -> Path:
+    """The built pages: the part's setting, else ``$OPENFLAME_WEB_DIR``, else the repository's build."""
+    if setting is not None:
+        return Path(setting)
+    if os.environ.get("OPENFLAME_WEB_DIR"):
+        return Path(os.environ["OPENFLAME_WEB_DIR"])
+    return REPO_WEB
+
+
+def content_security_policy(tile_url: str | None = None) -> str:
+    """Everything from this origin only; map tiles also from the configured tile host."""
+    img = "'self' data: blob:"
+    m = re.match(r"^(https?://[^/{}]+)", tile_url or "")
+    if m:
+        img += f" {m.group(1)}"
+    return (
+        f"default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src {img}; "
+        "connect-src 'self'; media-src 'self' blob:; worker-src 'self' blob:; object-src 'none'; "
+        "base-uri 'none'; frame-ancestors 'none'; form-action 'none'"
+    )
+
+
+def serve_page(root: Path, name: str, csp: str) -> Any:
+    """``name`` from ``root`` (one built page's folder): plain file names only, files there only;
+    ErrorOut 404 otherwise, 503 when the pages are not built."""
+    from fastapi.responses import FileResponse
+
+    from .asgi import error_response
+
+    if not ASSET_RE.match(name):
+        return error_response(404, status_error(404, f"no asset {name[:80]!r}"))
+    path = root / name
+    if not path.is_file():
+        if not (root / "index.html").is_file():
+            return error_response(
+                503, ErrorOut(error="unavailable", message=f"the pages are not built ({root} is missing): run "
+                              "`npm ci && npm run build` in client-sdk/ts, or set the part's web assets folder"),
+            )  # fmt: skip
+        return error_response(404, status_error(404, f"no asset {name!r}"))
+    headers = {"Cache-Control": "no-cache", "X-Content-Type-Options": "nosniff"}
+    if path.suffix == ".html":
+        headers["Content-Security-Policy"] = csp
+        headers["Referrer-Policy"] = "no-referrer"
+    return FileResponse(path, media_type=TYPES.get(path.suffix, "application/octet-stream"), headers=headers)

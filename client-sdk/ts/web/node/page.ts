@@ -1,0 +1,389 @@
+/**
+ * The node page (served by the node at /): the service, its coverage on a map, the map's
+ * statistics, access mode and retention; the 3D map with waypoint tagging; try a photo.
+ * Everything comes from this node (same origin): /v1/node, /v1/map, /v1/map/points,
+ * /v1/waypoints, /v1/localize.
+ */
+import "../common.css";
+import "./style.css";
+import { $, ApiError, apiError, expose, fetchJson, fillFacts, fmt, say } from "../common.js";
+import { Map2D, type Geometry } from "../map2d.js";
+import { MapViewer, type MapCamera, type Pick } from "../viewer.js";
+
+interface NodeInfo {
+  service_id: string | null;
+  name: string | null;
+  organization: { name?: string; domain?: string } | null;
+  endpoint_url: string | null;
+  coverage: { geometry?: Geometry; floors?: string[]; altitude?: { min_m: number; max_m: number } } | null;
+  map: MapSummary;
+  access: { mode: string; issuer: string | null; write_scope: string; waypoint_writes: boolean };
+  privacy: { stores_images: boolean; retention_days: number };
+  limits: { max_image_bytes: number; max_pixels: number };
+  registration: { registered: boolean; registry: string; last_error: string | null } | null;
+  manifest: { url: string; version: number } | null;
+  manifest_error: string | null;
+  tiles: { url: string | null; attribution: string };
+  waypoints: { count: number; revision: number; max: number; geojson: boolean };
+}
+
+interface MapSummary {
+  frame_id: string;
+  conf: string;
+  features: string | null;
+  retrieval: string | null;
+  masking: string | null;
+  metric_scale: boolean;
+  geo_anchor: { position: { lat: number; lon: number; h: number } } | null;
+  up: { x: number; y: number; z: number } | null;
+  source: string;
+  created_utc: string;
+  images: number;
+  points3D: number;
+}
+
+interface MapInfo extends MapSummary {
+  points: { url: string; count: number; total: number };
+  cameras: MapCamera[];
+}
+
+interface Waypoint {
+  id: string;
+  name: string;
+  tags: string[];
+  description: string;
+  position: { x: number; y: number; z: number };
+  created: string;
+  updated: string;
+}
+
+interface WaypointDoc {
+  revision: number;
+  frame_id: string;
+  waypoints: Waypoint[];
+}
+
+const state: {
+  info: NodeInfo | null;
+  viewer: MapViewer | null;
+  map2d: Map2D | null;
+  waypoints: Waypoint[];
+  revision: number;
+  editing: string | null; // waypoint id, or "new"
+  pick: Pick | null;
+  ready: boolean;
+  lastPhoto: unknown;
+  errors: string[];
+} = { info: null, viewer: null, map2d: null, waypoints: [], revision: 0, editing: null, pick: null, ready: false, lastPhoto: null, errors: [] };
+expose("node", state);
+
+const TOKEN_KEY = "openflame-node-token";
+
+function token(): string | null {
+  const t = ($("token") as HTMLInputElement).value.trim();
+  return t || null;
+}
+
+function auth(always = false): Record<string, string> {
+  const t = token();
+  const needed = always || state.info?.access.mode === "token";
+  return t && needed ? { Authorization: `Bearer ${t}` } : {};
+}
+
+// ------------------------------------------------------------------ the service
+
+function showInfo(info: NodeInfo): void {
+  $("name").textContent = info.name ?? info.service_id ?? "OpenFLAME node";
+  document.title = `${$("name").textContent} — OpenFLAME node`;
+  const org = info.organization;
+  $("org").textContent = org ? `${org.name ?? ""}${org.domain ? ` (${org.domain})` : ""}` : info.manifest_error ? `organization unknown: ${info.manifest_error}` : "organization not published (no registration)";
+  const reg = info.registration;
+  fillFacts($("service"), [
+    ["service id", info.service_id ?? "—"],
+    ["endpoint", info.endpoint_url ?? location.origin],
+    ["registry", reg ? `${reg.registered ? "registered" : "not registered"} with ${reg.registry}${reg.last_error ? ` (${reg.last_error})` : ""}` : "not configured"],
+    ["manifest", info.manifest ? `version ${info.manifest.version}` : "—"],
+    ["floors", info.coverage?.floors?.join(", ") ?? "—"],
+    ["altitude", info.coverage?.altitude ? `${fmt(info.coverage.altitude.min_m, 1)}–${fmt(info.coverage.altitude.max_m, 1)} m` : "—"],
+  ]);
+  const m = info.map;
+  const anchor = m.geo_anchor ? `${m.geo_anchor.position.lat.toFixed(6)}, ${m.geo_anchor.position.lon.toFixed(6)}, h ${fmt(m.geo_anchor.position.h, 1)} m` : "none (map coordinates only)";
+  fillFacts($("mapstats"), [
+    ["frame", m.frame_id],
+    ["images", String(m.images)],
+    ["points", m.points3D.toLocaleString("en")],
+    ["features", `${m.features ?? "?"}${m.retrieval && m.retrieval !== "none" ? ` + ${m.retrieval} retrieval` : ""}${m.masking ? `, ${m.masking} masking` : ""} (${m.conf})`],
+    ["built", `${m.created_utc} (${m.source})`],
+    ["scale", m.metric_scale ? "metric (1 unit = 1 m)" : "arbitrary (not metric)"],
+    ["geo anchor", anchor],
+  ]);
+  const a = info.access;
+  fillFacts($("access"), [
+    ["access", a.mode === "token" ? `token: a JWT from ${a.issuer ?? "the organization's issuer"}` : "public: anyone may localize"],
+    ["retention", info.privacy.stores_images ? `query photos kept ${info.privacy.retention_days} days` : "query photos are never stored"],
+    ["waypoint writes", a.waypoint_writes ? `a token with scope ${a.write_scope}` : "off on this node"],
+    ["upload limit", `${(info.limits.max_image_bytes / 1048576).toFixed(1)} MiB, ${(info.limits.max_pixels / 1e6).toFixed(1)} Mpx`],
+  ]);
+  ($("wp-geojson") as HTMLAnchorElement).hidden = !info.waypoints.geojson;
+  showCoverage(info);
+}
+
+function showCoverage(info: NodeInfo): void {
+  const el = $("coverage");
+  const map = (state.map2d ??= new Map2D(el, info.tiles));
+  const g = info.coverage?.geometry;
+  if (g) {
+    map.polygon("coverage", g, { color: "#0b6bcb", weight: 2, fillOpacity: 0.15, className: "of-coverage" }, info.name ?? "coverage");
+  }
+  const a = info.map.geo_anchor;
+  if (a) map.dot("anchor", a.position.lat, a.position.lon, { color: "#12263f", radius: 4 }, "map origin (geo anchor)");
+  if (g || a) map.fit();
+  $("coverage-note").textContent = g ? (info.tiles.url ? "" : "No map tiles configured: the polygon on a plain background.") : "This node has no registered coverage.";
+}
+
+// ------------------------------------------------------------------ the 3D map
+
+async function loadMap(): Promise<void> {
+  const st = $("viewer-status");
+  say(st, "loading the map…");
+  const info = await fetchJson<MapInfo>("/v1/map", { headers: auth() }, "map");
+  const r = await fetch(info.points.url, { headers: auth(), cache: "no-cache" });
+  if (!r.ok) throw await apiError(r, "map points");
+  const buf = await r.arrayBuffer();
+  const n = buf.byteLength / 15;
+  if (!Number.isInteger(n)) throw new Error(`map points: ${buf.byteLength} bytes is not 15 bytes a point`);
+  const viewer = (state.viewer ??= new MapViewer($("viewer")));
+  viewer.setPoints(new Float32Array(buf, 0, n * 3), new Uint8Array(buf, n * 12, n * 3));
+  viewer.setCameras(info.cameras, info.up ? [info.up.x, info.up.y, info.up.z] : null);
+  viewer.onPick = onPick;
+  viewer.onPickMarker = (id) => edit(id);
+  $("viewer-note").textContent = `${n.toLocaleString("en")} of ${info.points.total.toLocaleString("en")} points, ${info.cameras.length} cameras`;
+  say(st, "");
+}
+
+// ------------------------------------------------------------------ waypoints
+
+async function loadWaypoints(): Promise<void> {
+  const doc = await fetchJson<WaypointDoc>("/v1/waypoints", { headers: auth() }, "waypoints");
+  state.waypoints = doc.waypoints;
+  state.revision = doc.revision;
+  showWaypoints();
+}
+
+function showWaypoints(): void {
+  const body = $("wp-list");
+  body.replaceChildren();
+  for (const w of state.waypoints) {
+    const tr = document.createElement("tr");
+    tr.dataset["id"] = w.id;
+    if (w.id === state.editing) tr.className = "selected";
+    const p = w.position;
+    for (const text of [w.name, w.tags.join(", "), `${p.x.toFixed(2)}, ${p.y.toFixed(2)}, ${p.z.toFixed(2)}`]) {
+      const td = document.createElement("td");
+      td.textContent = text;
+      tr.append(td);
+    }
+    tr.tabIndex = 0;
+    tr.addEventListener("click", () => edit(w.id));
+    tr.addEventListener("keydown", (e) => { if (e.key === "Enter") edit(w.id); });
+    body.append(tr);
+  }
+  state.viewer?.setWaypoints(state.waypoints.map((w) => ({ id: w.id, name: w.name, position: w.position })), state.editing);
+}
+
+function openForm(title: string, w: Waypoint | null): void {
+  $("wp-form").hidden = false;
+  ($("wp-name") as HTMLInputElement).value = w?.name ?? "";
+  ($("wp-tags") as HTMLInputElement).value = w?.tags.join(", ") ?? "";
+  ($("wp-desc") as HTMLInputElement).value = w?.description ?? "";
+  $("wp-delete").hidden = w === null;
+  state.pick = w ? { ...w.position, kind: "point" } : null;
+  showWhere(title);
+}
+
+function showWhere(title: string): void {
+  const p = state.pick;
+  $("wp-where").textContent = `${title}: ${p ? `x ${p.x.toFixed(3)}, y ${p.y.toFixed(3)}, z ${p.z.toFixed(3)}${p.kind === "plane" ? " (on the floor plane)" : ""}` : "click a point or a spot in the 3D map"}`;
+}
+
+function closeForm(): void {
+  $("wp-form").hidden = true;
+  state.editing = null;
+  state.pick = null;
+  $("wp-add").setAttribute("aria-pressed", "false");
+  showWaypoints();
+}
+
+function edit(id: string): void {
+  const w = state.waypoints.find((x) => x.id === id);
+  if (!w) return;
+  state.editing = id;
+  openForm(`Waypoint ${w.name}`, w);
+  $("wp-add").setAttribute("aria-pressed", "false");
+  showWaypoints();
+}
+
+function onPick(p: Pick): void {
+  if (state.editing === null) {
+    say($("wp-status"), `picked x ${p.x.toFixed(3)}, y ${p.y.toFixed(3)}, z ${p.z.toFixed(3)}: press “Add waypoint” to tag a spot`);
+    return;
+  }
+  state.pick = p;
+  showWhere(state.editing === "new" ? "New waypoint" : "Move to");
+}
+
+async function saveWaypoint(): Promise<void> {
+  const st = $("wp-status");
+  const p = state.pick;
+  if (!p) {
+    say(st, "Click a point or a spot in the 3D map first.", "error");
+    return;
+  }
+  const tags = ($("wp-tags") as HTMLInputElement).value.split(",").map((t) => t.trim()).filter(Boolean);
+  const body = { name: ($("wp-name") as HTMLInputElement).value, tags, description: ($("wp-desc") as HTMLInputElement).value, position: { x: p.x, y: p.y, z: p.z } };
+  const isNew = state.editing === "new";
+  const url = isNew ? "/v1/waypoints" : `/v1/waypoints/${encodeURIComponent(state.editing!)}`;
+  const headers = { ...auth(true), "Content-Type": "application/json", "If-Match": `"r${state.revision}"` };
+  const r = await fetch(url, { method: isNew ? "POST" : "PUT", headers, body: JSON.stringify(body) });
+  if (!r.ok) throw await apiError(r, "the node refused the waypoint");
+  const out = (await r.json()) as { waypoint: Waypoint; revision: number };
+  say(st, `Saved “${out.waypoint.name}” (revision ${out.revision}).`, "ok");
+  closeForm();
+  await loadWaypoints();
+}
+
+async function deleteWaypoint(): Promise<void> {
+  const id = state.editing;
+  if (!id || id === "new") return;
+  const r = await fetch(`/v1/waypoints/${encodeURIComponent(id)}`, { method: "DELETE", headers: { ...auth(true), "If-Match": `"r${state.revision}"` } });
+  if (!r.ok) throw await apiError(r, "the node refused the deletion");
+  say($("wp-status"), "Deleted.", "ok");
+  closeForm();
+  await loadWaypoints();
+}
+
+// ------------------------------------------------------------------ try a photo
+
+function quatToR(q: { x: number; y: number; z: number; w: number }): number[] {
+  const n = Math.hypot(q.x, q.y, q.z, q.w), x = q.x / n, y = q.y / n, z = q.z / n, w = q.w / n;
+  return [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w), 2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w), 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)];
+}
+
+interface LocalizeAnswer {
+  status: string;
+  message?: string;
+  pose?: { position: { x: number; y: number; z: number }; orientation: { x: number; y: number; z: number; w: number }; frame_id: string; camera_axes: string };
+  confidence?: { value: number; method: string };
+  inliers?: { num_inliers: number; num_matches: number };
+  timings_ms?: Record<string, number>;
+  geopose?: { position: { lat: number; lon: number; h: number } };
+}
+
+async function tryPhoto(): Promise<void> {
+  const st = $("photo-status");
+  const file = ($("photo") as HTMLInputElement).files?.[0];
+  if (!file) {
+    say(st, "Choose a photo first.", "error");
+    return;
+  }
+  if (state.info && file.size > state.info.limits.max_image_bytes) {
+    say(st, `The photo is ${(file.size / 1048576).toFixed(1)} MiB; this node takes at most ${(state.info.limits.max_image_bytes / 1048576).toFixed(1)} MiB.`, "error");
+    return;
+  }
+  const bmp = await createImageBitmap(file);
+  const w = bmp.width, h = bmp.height;
+  bmp.close();
+  const focalText = ($("focal") as HTMLInputElement).value.trim();
+  const f = focalText ? Number(focalText) : null;
+  const req: Record<string, unknown> = { camera_axes: "opencv", request_id: `page-${Date.now()}` };
+  if (f !== null && f > 0) req["intrinsics"] = { model: "PINHOLE", width: w, height: h, params: [f, f, w / 2, h / 2] };
+  const form = new FormData();
+  form.append("request", JSON.stringify(req));
+  form.append("image", file, file.name);
+  say(st, `Localizing ${file.name} (${w}×${h})…`);
+  $("photo-result").replaceChildren();
+  const t0 = performance.now();
+  const r = await fetch("/v1/localize", { method: "POST", body: form, headers: auth() });
+  const ms = performance.now() - t0;
+  const body = (await r.json().catch(() => null)) as (LocalizeAnswer & { error?: string }) | null;
+  if (!r.ok && !(body && typeof body.status === "string")) {
+    throw new ApiError(r.status, body?.error ?? `http_${r.status}`, `the node refused the photo: ${body && "message" in body ? body.message : `HTTP ${r.status}`}`);
+  }
+  const a = body as LocalizeAnswer;
+  state.lastPhoto = { answer: a, width: w, height: h, focal: f, elapsed_ms: ms };
+  const rows: [string, string][] = [["status", a.status]];
+  if (a.pose) {
+    const p = a.pose.position, q = a.pose.orientation;
+    rows.push(["position (map)", `x ${p.x.toFixed(3)}, y ${p.y.toFixed(3)}, z ${p.z.toFixed(3)}`]);
+    rows.push(["orientation", `quaternion x ${q.x.toFixed(4)}, y ${q.y.toFixed(4)}, z ${q.z.toFixed(4)}, w ${q.w.toFixed(4)} (camera to map, ${a.pose.camera_axes})`]);
+    const fd = f ?? 1.2 * Math.max(w, h);
+    state.viewer?.setQueryPose({ R: quatToR(q), t: [p.x, p.y, p.z], width: w, height: h, fx: fd, fy: fd, cx: w / 2, cy: h / 2 });
+  }
+  if (a.confidence) rows.push(["confidence", `${a.confidence.value.toFixed(3)} (${a.confidence.method})`]);
+  if (a.inliers) rows.push(["inliers", `${a.inliers.num_inliers} of ${a.inliers.num_matches} matches`]);
+  if (a.geopose) rows.push(["GeoPose", `${a.geopose.position.lat.toFixed(7)}, ${a.geopose.position.lon.toFixed(7)}, h ${a.geopose.position.h.toFixed(2)} m`]);
+  rows.push(["time", `${fmt(a.timings_ms?.["total"] ?? null, 0)} ms at the node, ${ms.toFixed(0)} ms here`]);
+  if (a.message) rows.push(["message", a.message]);
+  fillFacts($("photo-result"), rows);
+  $("photo-result").dataset["answer"] = JSON.stringify(a);
+  if (a.geopose && state.map2d) state.map2d.dot("photo", a.geopose.position.lat, a.geopose.position.lon, { color: "#ff9800" }, "the photo's estimated position");
+  const good = a.status === "ok";
+  say(st, good ? "Localized: the orange camera in the 3D map is the photo's estimated pose." : `Not localized: ${a.status}${a.message ? ` (${a.message})` : ""}`, good ? "ok" : "error");
+}
+
+// ------------------------------------------------------------------ wiring
+
+function guard(el: HTMLElement, f: () => Promise<void>): () => void {
+  return () => {
+    f().catch((e: unknown) => {
+      const msg = e instanceof Error ? e.message : String(e);
+      state.errors.push(msg);
+      say(el, msg, "error");
+    });
+  };
+}
+
+async function main(): Promise<void> {
+  const tok = $("token") as HTMLInputElement;
+  tok.value = sessionStorage.getItem(TOKEN_KEY) ?? "";
+  tok.addEventListener("change", () => {
+    sessionStorage.setItem(TOKEN_KEY, tok.value.trim());
+    if (state.info?.access.mode === "token") guard($("viewer-status"), async () => { await loadMap(); await loadWaypoints(); })();
+  });
+  $("home").addEventListener("click", () => state.viewer?.home());
+  $("wp-add").addEventListener("click", () => {
+    state.editing = "new";
+    $("wp-add").setAttribute("aria-pressed", "true");
+    openForm("New waypoint", null);
+    showWaypoints();
+  });
+  $("wp-cancel").addEventListener("click", closeForm);
+  $("wp-form").addEventListener("submit", (e) => { e.preventDefault(); guard($("wp-status"), saveWaypoint)(); });
+  $("wp-delete").addEventListener("click", guard($("wp-status"), deleteWaypoint));
+  $("photo-form").addEventListener("submit", (e) => { e.preventDefault(); guard($("photo-status"), tryPhoto)(); });
+  ($("show-cameras") as HTMLInputElement).addEventListener("change", (e) => {
+    const v = state.viewer;
+    if (!v) return;
+    v.scene.children.filter((c) => c.type === "LineSegments").forEach((c) => { c.visible = (e.target as HTMLInputElement).checked; });
+    v.requestRender();
+  });
+  const info = await fetchJson<NodeInfo>("/v1/node", {}, "node");
+  state.info = info;
+  showInfo(info);
+  try {
+    await loadMap();
+    await loadWaypoints();
+  } catch (e) {
+    const msg = e instanceof ApiError && e.status === 401 ? `${e.message}. This map needs an access token: paste one above.` : (e as Error).message;
+    say($("viewer-status"), msg, "error");
+    state.errors.push(msg);
+  }
+  state.ready = true;
+}
+
+main().catch((e: unknown) => {
+  const msg = e instanceof Error ? e.message : String(e);
+  state.errors.push(msg);
+  $("org").textContent = msg;
+  state.ready = true;
+});

@@ -1,0 +1,220 @@
+/**
+ * The registry explorer (served by the registry at /): every live service's coverage polygon on a
+ * map; a service's signed manifest, its signature checked in the browser against the registry's
+ * published key set (the SDK's verifier), and its published cells; for a point and a radius, the
+ * query cells a client asks DNS for (the SDK's covering, the same cells `openflame geo cells`
+ * prints) and the services that answer (the registry's HTTP discovery, the answer DNS gives).
+ */
+import "../common.css";
+import "./style.css";
+import { ManifestRejected, ManifestVerifier, covering, geocell, keys } from "../../src/index.js";
+import { $, expose, fetchJson, fillFacts, say } from "../common.js";
+import { L, Map2D, type Geometry } from "../map2d.js";
+
+interface RegistryInfo {
+  apex: string;
+  precision: number;
+  max_query_cells: number;
+  max_publish_cells: number;
+  keys_url: string;
+}
+
+interface ExplorerService {
+  service_id: string;
+  name: string;
+  organization: { slug: string; name: string };
+  coverage: { geometry: Geometry } | null;
+  precision: number;
+  cells: string[];
+  version: number;
+  manifest_url: string;
+  manifest_sha256: string;
+  lease_expires_at: number;
+  host: string;
+  port: number;
+}
+
+interface Discovered {
+  method: string;
+  query_cells: number;
+  truncated: boolean;
+  services: { service_id: string; organization: string; manifest_version: number }[];
+}
+
+const COLORS = ["#0b6bcb", "#c2185b", "#2e7d32", "#ef6c00", "#6a1b9a", "#00838f", "#5d4037", "#283593"];
+
+const state: {
+  ready: boolean;
+  info: RegistryInfo | null;
+  services: ExplorerService[];
+  selected: string | null;
+  verified: Record<string, { ok: boolean; reason: string; keyids?: string[] }>;
+  query: { names: string[]; cells: string[]; answering: string[]; method: string } | null;
+  errors: string[];
+} = { ready: false, info: null, services: [], selected: null, verified: {}, query: null, errors: [] };
+expose("explorer", state);
+
+let map: Map2D;
+let keyset: Awaited<ReturnType<typeof keys.keySetFromDict>> | null = null;
+
+function color(i: number): string {
+  return COLORS[i % COLORS.length]!;
+}
+
+function showServices(): void {
+  const body = $("svc-list");
+  body.replaceChildren();
+  state.services.forEach((s, i) => {
+    if (s.coverage?.geometry) {
+      const layer = map.polygon(`svc:${s.service_id}`, s.coverage.geometry,
+        { color: color(i), weight: 2, fillOpacity: 0.2, className: `of-svc of-svc-${s.service_id}` }, `${s.name} (${s.service_id})`);
+      layer.on("click", (e) => { L.DomEvent.stopPropagation(e); void select(s.service_id); });
+    }
+    const tr = document.createElement("tr");
+    tr.dataset["id"] = s.service_id;
+    tr.tabIndex = 0;
+    for (const text of [s.name, s.organization.name, String(s.cells.length), String(s.version)]) {
+      const td = document.createElement("td");
+      td.textContent = text;
+      tr.append(td);
+    }
+    tr.addEventListener("click", () => { void select(s.service_id); });
+    tr.addEventListener("keydown", (e) => { if (e.key === "Enter") void select(s.service_id); });
+    body.append(tr);
+  });
+  if (state.services.length) map.fit(state.services.map((s) => `svc:${s.service_id}`));
+}
+
+async function select(sid: string): Promise<void> {
+  const s = state.services.find((x) => x.service_id === sid);
+  if (!s || !state.info) return;
+  state.selected = sid;
+  for (const tr of $("svc-list").querySelectorAll("tr")) tr.classList.toggle("selected", (tr as HTMLElement).dataset["id"] === sid);
+  $("svc-hint").hidden = true;
+  const st = $("svc-status");
+  say(st, "checking the manifest's signature…");
+  map.dropPrefix("cell:");
+  s.cells.forEach((c) => {
+    const b = geocell.bounds(c);
+    map.rect(`cell:${c}`, b.minLat, b.minLon, b.maxLat, b.maxLon, { color: "#555", weight: 1, dashArray: "4 3", fillOpacity: 0.04, className: "of-pubcell" }, `published cell ${c}`);
+  });
+  $("svc-cells-box").hidden = false;
+  $("svc-cells-summary").textContent = `Published cells (${s.cells.length}, precision ${s.precision})`;
+  $("svc-cells").replaceChildren(...s.cells.map((c) => {
+    const li = document.createElement("li");
+    li.textContent = `${geocell.cellToName(c, state.info!.apex)}  (${c})`;
+    return li;
+  }));
+  const rows: [string, string][] = [
+    ["name", s.name], ["service id", s.service_id], ["organization", `${s.organization.name} (${s.organization.slug})`],
+    ["endpoint", `${s.host}:${s.port}`], ["lease until", new Date(s.lease_expires_at * 1000).toISOString()],
+    ["manifest", `version ${s.version}, SHA-256 ${s.manifest_sha256.slice(0, 16)}…`],
+  ];
+  let doc: Uint8Array;
+  try {
+    const r = await fetch(s.manifest_url, { cache: "no-cache" });
+    if (!r.ok) throw new Error(`the registry answered HTTP ${r.status} for the manifest`);
+    doc = new Uint8Array(await r.arrayBuffer());
+  } catch (e) {
+    fillFacts($("svc-facts"), rows);
+    say(st, `manifest: ${(e as Error).message}`, "error");
+    return;
+  }
+  $("svc-manifest-box").hidden = false;
+  $("svc-manifest").textContent = JSON.stringify(JSON.parse(new TextDecoder().decode(doc)), null, 1);
+  try {
+    const v = await new ManifestVerifier(keyset!, { registry: state.info.apex }).verify(doc, { sha256: s.manifest_sha256, serviceId: sid });
+    const m = v.manifest;
+    state.verified[sid] = { ok: true, reason: "valid", keyids: v.keyids };
+    rows.push(
+      ["signature", `valid: signed by ${v.keyids.map((k) => k.slice(0, 12)).join(", ")} (this registry's published keys)`],
+      ["verified domain", m.organization.domain], ["expires", m.expires], ["access", m.access?.mode ?? "public"],
+      ["map frame", `${m.map.frame_id}${m.map.metric_scale ? ", metric" : ""}${m.map.geo_anchor ? ", geo-anchored" : ""}`],
+    );
+    fillFacts($("svc-facts"), rows);
+    say(st, "The manifest's signature and digest verify.", "ok");
+  } catch (e) {
+    const reason = e instanceof ManifestRejected ? e.reason : "error";
+    state.verified[sid] = { ok: false, reason };
+    rows.push(["signature", `REJECTED (${reason}): ${(e as Error).message}`]);
+    fillFacts($("svc-facts"), rows);
+    say(st, `The manifest is rejected: ${reason}: ${(e as Error).message}`, "error");
+  }
+}
+
+async function query(lat: number, lon: number, radius: number): Promise<void> {
+  const info = state.info!;
+  const st = $("q-status");
+  map.dropPrefix("q:");
+  map.circle("q:circle", lat, lon, Math.max(radius, 0.5), { color: "#ff9800", weight: 2, fillOpacity: 0.08, className: "of-query-circle" });
+  let plan: covering.QueryPlan | null = null;
+  try {
+    plan = covering.queryCells(lat, lon, radius, info.precision, info.max_query_cells);
+  } catch (e) {
+    say(st, `${(e as Error).message}. A client asks the registry's HTTP discovery instead.`, "error");
+  }
+  const names = plan ? plan.allCells.map((c) => geocell.cellToName(c, info.apex)) : [];
+  if (plan) {
+    for (const c of plan.cells) {
+      const b = geocell.bounds(c);
+      map.rect(`q:${c}`, b.minLat, b.minLon, b.maxLat, b.maxLon, { color: "#ff9800", weight: 1, fillOpacity: 0.12, className: "of-qcell" }, `query cell ${c}`);
+    }
+    $("q-summary").textContent = `DNS names a client asks for (${plan.cells.length} cells at precision ${plan.precision} and ${plan.ancestors.length} ancestors)`;
+    $("q-names").replaceChildren(...names.map((n) => {
+      const li = document.createElement("li");
+      li.textContent = n;
+      return li;
+    }));
+    ($("q-details") as HTMLDetailsElement).open = true;
+  }
+  const d = await fetchJson<Discovered>(`/v1/discover?lat=${lat}&lon=${lon}&radius=${radius}`, {}, "discovery");
+  const list = $("q-services");
+  list.replaceChildren(...(d.services.length ? d.services.map((s) => {
+    const li = document.createElement("li");
+    const name = state.services.find((x) => x.service_id === s.service_id)?.name ?? s.service_id;
+    li.textContent = `${name} (${s.service_id}, ${s.organization}, manifest v${s.manifest_version})`;
+    li.dataset["id"] = s.service_id;
+    return li;
+  }) : [Object.assign(document.createElement("li"), { textContent: "none: no service is published at these cells" })]));
+  state.query = { names, cells: plan?.cells ?? [], answering: d.services.map((s) => s.service_id), method: d.method };
+  if (plan) say(st, `${names.length} DNS names; ${d.services.length} service(s) answer (registry ${d.method} discovery${d.truncated ? ", truncated" : ""}).`, "ok");
+}
+
+async function main(): Promise<void> {
+  const info = await fetchJson<RegistryInfo>("/.well-known/openflame/registry.json", {}, "registry description");
+  state.info = info;
+  $("apex").textContent = `${info.apex} · precision ${info.precision} · at most ${info.max_query_cells} query cells`;
+  const cfg = await fetchJson<{ tiles: { url: string | null; attribution: string } }>("/v1/explorer/config", {}, "explorer settings");
+  map = new Map2D($("map"), cfg.tiles);
+  if (!cfg.tiles.url) say($("map-status"), "No map tiles configured: coverage polygons and geohash cells on a plain background.");
+  keyset = await keys.keySetFromDict(await fetchJson<unknown>(info.keys_url.replace(/^https?:\/\/[^/]+/, ""), {}, "registry keys"));
+  const list = await fetchJson<{ services: ExplorerService[]; truncated: boolean }>("/v1/explorer/services", {}, "services");
+  state.services = list.services;
+  $("counts").textContent = `${list.services.length}${list.truncated ? "+" : ""} live services`;
+  showServices();
+  map.map.on("click", (e) => {
+    ($("q-lat") as HTMLInputElement).value = e.latlng.lat.toFixed(7);
+    ($("q-lon") as HTMLInputElement).value = e.latlng.lng.toFixed(7);
+    $("q-form").dispatchEvent(new Event("submit", { cancelable: true }));
+  });
+  $("q-form").addEventListener("submit", (e) => {
+    e.preventDefault();
+    const lat = Number(($("q-lat") as HTMLInputElement).value), lon = Number(($("q-lon") as HTMLInputElement).value);
+    const r = Number(($("q-radius") as HTMLInputElement).value);
+    if (![lat, lon, r].every(Number.isFinite)) {
+      say($("q-status"), "Enter a latitude, a longitude and a radius.", "error");
+      return;
+    }
+    query(lat, lon, r).catch((err: unknown) => {
+      state.errors.push(String(err));
+      say($("q-status"), (err as Error).message, "error");
+    });
+  });
+  state.ready = true;
+}
+
+main().catch((e: unknown) => {
+  state.errors.push(String(e));
+  say($("map-status"), (e as Error).message, "error");
+  state.ready = true;
+});

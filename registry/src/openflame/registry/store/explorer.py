@@ -1,0 +1,56 @@
+"""What the explorer page draws: every live service with its coverage and published cells."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from sqlalchemy import select
+
+from ..models import Organization, Service, ServiceCell
+from .base import StoreBase
+
+
+class ExplorerMixin(StoreBase):
+    def explorer_services(
+        self, limit: int, bbox: tuple[float, float, float, float] | None = None
+    ) -> tuple[list[dict[str, Any]], bool]:
+        """Live, published services (by service id), at most ``limit``, those whose coverage box
+        meets ``bbox`` (min_lon, min_lat, max_lon, max_lat) when given; and whether more matched."""
+        now = self.clock()
+        with self._read() as s:
+            q = select(Service).where(
+                Service.deregistered_at.is_(None), Service.lease_expires_at > now, Service.manifest_sha256.is_not(None)
+            )
+            if bbox is not None:
+                w, so, e, n = bbox
+                q = q.where(Service.max_lon >= w, Service.min_lon <= e, Service.max_lat >= so, Service.min_lat <= n)
+            rows = list(s.scalars(q.order_by(Service.service_id).limit(limit + 1)))
+            truncated = len(rows) > limit
+            rows = rows[:limit]
+            orgs = {
+                o.id: o for o in s.scalars(select(Organization).where(Organization.id.in_({r.org_id for r in rows})))
+            }
+            cells: dict[int, list[str]] = {r.id: [] for r in rows}
+            pks = list(cells)
+            for i in range(0, len(pks), 500):
+                q2 = select(ServiceCell.service_pk, ServiceCell.cell).where(
+                    ServiceCell.service_pk.in_(pks[i : i + 500])
+                )
+                for pk, cell in s.execute(q2):
+                    cells[pk].append(cell)
+            out = []
+            for r in rows:
+                spec = json.loads(r.spec_json)
+                org = orgs[r.org_id]
+                out.append(
+                    {
+                        "service_id": r.service_id, "name": spec.get("name") or r.service_id,
+                        "organization": {"slug": org.slug, "name": org.name},
+                        "coverage": spec.get("coverage"), "precision": r.precision_used, "cells": sorted(cells[r.id]),
+                        "version": r.version, "manifest_url": self._manifest_url(r.service_id),
+                        "manifest_sha256": r.manifest_sha256, "lease_expires_at": r.lease_expires_at,
+                        "host": r.host, "port": r.port,
+                    }
+                )  # fmt: skip
+            return out, truncated
