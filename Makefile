@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.openflame-setup
 PYTEST_ARGS ?=
 
-.PHONY: docs setup demo test test-ts lint bench bench-dns bench-registry bench-client bench-ts bench-node bench-node-federation bench-federation eval-client vectors schema web clean
+.PHONY: docs setup demo test test-ts deploy-test lint bench bench-dns bench-registry bench-client bench-ts bench-node bench-node-federation bench-federation eval-client vectors schema web clean
 
 setup: $(STAMP)
 
@@ -23,6 +23,10 @@ test: setup
 # The TypeScript SDK's suite alone (make test runs it too, through tests/client/test_ts_sdk.py).
 test-ts: setup
 	cd client-sdk/ts && npm test
+
+# The compose stack end to end (Docker Engine and Compose: deploy/docker-setup.sh).
+deploy-test: setup
+	VENV=$(VENV) PYTEST_ARGS="$(PYTEST_ARGS)" bash deploy/stack-test.sh
 
 lint: setup
 	$(VENV)/bin/ruff check .
