@@ -63,7 +63,7 @@ def rot_err_deg(R: np.ndarray, R_gt: np.ndarray) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(R.T @ R_gt) - 1) / 2))))
 
 
-def quat_to_R(q: dict) -> np.ndarray:
+def quat_to_rot(q: dict) -> np.ndarray:
     x, y, z, w = (q[k] for k in "xyzw")
     n = math.sqrt(x * x + y * y + z * z + w * w)
     x, y, z, w = x / n, y / n, z / n, w / n
@@ -86,8 +86,7 @@ def test_node_page_waypoints_and_try_a_photo(fed, building, tmp_path: Path):
         b.open(viewport=(1280, 1000))
         load = b.goto(f"{base}/")
         b.wait("window.__openflame?.node?.ready === true", timeout=60)
-        st = b.eval("() => ({ errors: window.__openflame.node.errors, points: window.__openflame.node.viewer?.frames })")
-        assert st["errors"] == [], st
+        assert b.eval("() => window.__openflame.node.errors") == []
         # The service as the manifest says, and the map's statistics.
         assert b.call("text", selector="#name") == f"Robotics Lab: {lab.name}"
         assert "Robotics Lab" in b.call("text", selector="#org")
@@ -148,7 +147,8 @@ def test_node_page_waypoints_and_try_a_photo(fed, building, tmp_path: Path):
         a = last["answer"]
         assert a["status"] == "ok", a
         t = np.array([a["pose"]["position"][k] for k in "xyz"])
-        err_m, err_deg = float(np.linalg.norm(t - gt[:3, 3])), rot_err_deg(quat_to_R(a["pose"]["orientation"]), gt[:3, :3])
+        err_m = float(np.linalg.norm(t - gt[:3, 3]))
+        err_deg = rot_err_deg(quat_to_rot(a["pose"]["orientation"]), gt[:3, :3])
         assert err_m < 0.05 and err_deg < 1.0, (err_m, err_deg)
         assert "Localized" in b.call("text", selector="#photo-status")
         b.screenshot(SHOTS / "node-page.png", full_page=True)
@@ -165,7 +165,8 @@ def test_node_page_waypoints_and_try_a_photo(fed, building, tmp_path: Path):
         assert "Fire exit" in b.call("text", selector="#wp-list")
         drawn = b.eval(
             """() => { const v = window.__openflame.node.viewer; v.render();
-            return [v.markers.children.length, [...document.querySelectorAll('.viewer-label')].map((e) => e.textContent)]; }"""
+            const labels = [...document.querySelectorAll('.viewer-label')].map((e) => e.textContent);
+            return [v.markers.children.length, labels]; }"""
         )
         assert drawn == [1, ["Fire exit"]], drawn
         assert_clean(b)
@@ -214,3 +215,138 @@ def test_registry_explorer(fed, building):
         assert shown == expect
         b.screenshot(SHOTS / "registry-explorer.png", full_page=True)
         assert_clean(b)
+
+
+# ----------------------------------------------------------------------------- the AR verifier
+
+CODE_BITS, CODE_ROWS, FPS, FRAMES = 16, 16, 10, 60
+
+
+def frame_code(num: int, width: int) -> np.ndarray:
+    """The frame number as the AR verifier decodes it (web/ar/ar.ts decodeFrame): CODE_BITS blocks
+    across CODE_ROWS rows, dark 0 / light 1, most significant first; the low 4 bits are the
+    number's popcount mod 16."""
+    value = (num << 4) | (bin(num).count("1") % 16)
+    row = np.zeros(width, np.uint8)
+    bw = width / CODE_BITS
+    for b in range(CODE_BITS):
+        if value >> (CODE_BITS - 1 - b) & 1:
+            row[round(b * bw) : round((b + 1) * bw)] = 255
+    return np.repeat(np.repeat(row[None, :, None], CODE_ROWS, 0), 3, 2)
+
+
+def walk(room: bld.Room) -> list[np.ndarray]:
+    """Camera-to-building poses of a slow loop in the room, looking east-north-east."""
+    out = []
+    for i in range(FRAMES):
+        a = 2 * math.pi * i / FRAMES
+        p = np.array([room.centre[0] + 0.6 * math.cos(a), room.centre[1] + 0.6 * math.sin(a), 1.5 + 0.1 * math.sin(a)])
+        out.append(bld.camera_pose(p, 0.3 + 0.25 * math.sin(a)))
+    return out
+
+
+def write_y4m(path: Path, frames: list[np.ndarray]) -> None:
+    """A raw 4:2:0 video (BT.601 studio range, as OpenCV converts) Chromium plays as the camera."""
+    h, w = frames[0].shape[:2]
+    with path.open("wb") as f:
+        f.write(f"YUV4MPEG2 W{w} H{h} F{FPS}:1 Ip A1:1 C420jpeg\n".encode())
+        for rgb in frames:
+            f.write(b"FRAME\n" + cv2.cvtColor(rgb, cv2.COLOR_RGB2YUV_I420).tobytes())
+
+
+def test_ar_verifier_draws_a_known_waypoint(fed, building, tmp_path: Path):
+    import functools
+    import threading
+    from http.server import ThreadingHTTPServer
+
+    from openflame.dns.tlscert import spki_sha256_b64
+    from openflame.testbed import web as tweb
+
+    lab_sid, lab = fed.sids[0], building.rooms[0]
+    T_M_B = np.linalg.inv(lab.T_B_M)
+    # A known waypoint, 3 m ahead of the walk's centre, stored on the lab's node.
+    p_B = np.array([*(lab.centre + 3.0 * np.array([math.cos(0.3), math.sin(0.3)])), 1.2, 1.0])
+    p_M = (T_M_B @ p_B)[:3]
+    r = httpx.post(
+        f"{node_url(fed, lab_sid)}/v1/waypoints",
+        json={"name": "Known mark", "tags": ["test"], "position": dict(zip("xyz", p_M.tolist(), strict=True))},
+        headers={"Authorization": f"Bearer {write_token(lab_sid)}"},
+    )
+    assert r.status_code == 201, r.text
+    known = r.json()["waypoint"]["id"]
+    # The video: the walk rendered, each frame's number coded below the image; and its poses in a
+    # VIO frame of its own (a rotation and an offset from the building's).
+    poses = walk(lab)
+    frames = [np.vstack([building.render(T), frame_code(i, bld.W)]) for i, T in enumerate(poses)]
+    video = tmp_path / "walk.y4m"
+    write_y4m(video, frames)
+    c, s = math.cos(0.7), math.sin(0.7)
+    T_V_B = np.array([[c, -s, 0, 2.0], [s, c, 0, -1.0], [0, 0, 1, 0.3], [0, 0, 0, 1]])
+    lat, lon = geo_of(np.array([*lab.centre, 0.0]))
+    cfg = {
+        **tweb.federation_config(fed),
+        "fallback_fix": {"lat": lat, "lon": lon, "accuracy_m": 5.0},
+        "period_s": 0.5,
+        "timeout_s": 20.0,
+    }
+    root = tweb.site(tmp_path / "site", cfg)
+    (root / "replay.json").write_text(
+        json.dumps(
+            {
+                "poses": [(T_V_B @ T).reshape(-1).tolist() for T in poses],
+                "image": {"width": bld.W, "height": bld.H},
+                "intrinsics": {
+                    "model": "PINHOLE",
+                    "width": bld.W,
+                    "height": bld.H,
+                    "params": [bld.FOCAL, bld.FOCAL, bld.W / 2, bld.H / 2],
+                },
+                "code": {"bits": CODE_BITS, "rows": CODE_ROWS},
+            }
+        )
+    )
+    httpd = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(tweb._Handler, directory=str(root)))
+    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    try:
+        with Browser() as b:
+            b.open(
+                args=[
+                    "--use-fake-ui-for-media-stream", "--use-fake-device-for-media-stream",
+                    f"--use-file-for-fake-video-capture={video}",
+                    f"--ignore-certificate-errors-spki-list={spki_sha256_b64(fed.doh_cert)}",
+                ],
+                viewport=(1280, 900),
+            )  # fmt: skip
+            b.goto(f"http://127.0.0.1:{httpd.server_address[1]}/ar.html?replay=replay.json")
+            b.wait("window.__openflame?.ar?.ready === true", timeout=60)
+            b.click("#start")
+            b.wait(
+                f"(() => {{ const s = window.__openflame.ar, o = s.overlay; return s.selected === '{lab_sid}' && o && "
+                f"o.frame !== null && o.marks.some((m) => m.id === '{known}'); }})()",
+                timeout=150,
+            )
+            # Several overlays, each for the frame it was drawn on: the mark sits on the waypoint's
+            # true projection (ground-truth camera of that frame) within 20 px.
+            errs = []
+            for _ in range(5):
+                o = b.eval("() => window.__openflame.ar.overlay")
+                if o["frame"] is None or o["service"] != lab_sid:
+                    continue
+                mark = next(m for m in o["marks"] if m["id"] == known)
+                T_M_C = T_M_B @ poses[o["frame"]]
+                x, y, z = (np.linalg.inv(T_M_C) @ np.array([*p_M, 1.0]))[:3]
+                u, v = bld.FOCAL * x / z + bld.W / 2, bld.FOCAL * y / z + bld.H / 2
+                errs.append(math.hypot(mark["u"] - u, mark["v"] - v))
+                b.call("eval", js="() => new Promise((r) => setTimeout(r, 300))")
+            assert len(errs) >= 3 and max(errs) < 20.0, errs
+            st = b.eval("() => window.__openflame.ar")
+            assert st["errors"] == [], st["errors"]
+            assert st["answers"][lab_sid]["ok"] >= 3, st["answers"]
+            now = b.call("text", selector="#now")
+            assert lab_sid in now and "cm ATE" in now, now
+            b.screenshot(SHOTS / "ar-verifier.png", full_page=True)
+            b.click("#stop")
+            assert_clean(b)
+            print(f"AR verifier: mark error {max(errs):.2f} px max over {len(errs)} frames; answers {st['answers']}")
+    finally:
+        httpd.shutdown()
