@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.openflame-setup
 PYTEST_ARGS ?=
 
-.PHONY: docs setup demo test test-ts deploy-test lint bench bench-dns bench-registry bench-client bench-ts bench-node bench-node-federation bench-federation eval-client vectors schema web clean
+.PHONY: docs setup demo test test-ts deploy-test lint bench bench-dns bench-registry bench-client bench-ts bench-web bench-node bench-node-federation bench-federation eval-client vectors schema web clean
 
 setup: $(STAMP)
 
@@ -54,6 +54,9 @@ bench-client: setup
 
 bench-ts: setup
 	$(PY) bench/ts_bench.py
+
+bench-web: setup
+	$(PY) bench/web_bench.py
 
 web: setup
 	$(VENV)/bin/openflame web

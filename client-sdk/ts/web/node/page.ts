@@ -72,9 +72,10 @@ const state: {
   editing: string | null; // waypoint id, or "new"
   pick: Pick | null;
   ready: boolean;
+  ready_ms: number | null; // performance.now() once the map and its waypoints are drawn (the benchmark's load time)
   lastPhoto: unknown;
   errors: string[];
-} = { info: null, viewer: null, map2d: null, waypoints: [], revision: 0, editing: null, pick: null, ready: false, lastPhoto: null, errors: [] };
+} = { info: null, viewer: null, map2d: null, waypoints: [], revision: 0, editing: null, pick: null, ready: false, ready_ms: null, lastPhoto: null, errors: [] };
 expose("node", state);
 
 const TOKEN_KEY = "openflame-node-token";
@@ -378,6 +379,9 @@ async function main(): Promise<void> {
     say($("viewer-status"), msg, "error");
     state.errors.push(msg);
   }
+  // The viewer's own frame was asked for first: this callback runs after it, in the same frame.
+  await new Promise((r) => requestAnimationFrame(r));
+  state.ready_ms = performance.now();
   state.ready = true;
 }
 
