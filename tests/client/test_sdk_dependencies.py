@@ -32,7 +32,7 @@ NEVER = {"cv2", "matplotlib", "pycolmap", "tqdm", "fastapi", "sqlalchemy", "onnx
 #: Modules of the SDK's distribution that only the servers (registry, node) import: they may use
 #: what the servers install. No other SDK module may import them (checked below), so an app's
 #: code never reaches them.
-SERVER_ONLY = {"src/openflame/protocol/asgi.py"}
+SERVER_ONLY = {"src/openflame/protocol/asgi.py", "src/openflame/protocol/webpages.py"}
 
 
 def _declared() -> set[str]:
