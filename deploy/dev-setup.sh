@@ -55,3 +55,10 @@ elif [[ ! -f client-sdk/ts/node_modules/.package-lock.json ||
   log "installing the TypeScript SDK's Node packages (npm ci)"
   (cd client-sdk/ts && npm ci --no-audit --no-fund --loglevel=error)
 fi
+# The web pages the node and the registry serve (client-sdk/ts/dist/web: node page, explorer, AR
+# verifier), built with the SDK; the page tests build them again from the sources they test.
+if [[ -d client-sdk/ts/node_modules ]]; then
+  log "building the SDK and the web pages (npm run build in client-sdk/ts)"
+  (cd client-sdk/ts && npm run --silent build >/dev/null) ||
+    log "the web pages did not build (see above): the node page and the explorer answer 503"
+fi
