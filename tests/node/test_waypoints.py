@@ -147,3 +147,21 @@ def test_a_bad_waypoints_file_stops_the_node(tmp_path: Path):
     with pytest.raises(ValueError, match="is for map frame 'kitchen-scan'"):
         make(tmp_path)
     assert "kitchen-scan" in f.read_text()  # left as it was
+
+
+def test_the_node_page_is_served_from_the_build_or_refused_in_words(tmp_path: Path):
+    missing = NodeSettings(service_id="lab", web={"assets_dir": str(tmp_path / "none")})
+    with TestClient(create_app(missing, localizer=StubLocalizer(tmp_path / "map"))) as c:  # type: ignore[arg-type]
+        r = c.get("/")
+        assert r.status_code == 503 and "npm run build" in r.json()["message"]
+    (tmp_path / "web" / "node").mkdir(parents=True)
+    (tmp_path / "web" / "node" / "index.html").write_text("<!doctype html><title>node</title>")
+    ok = NodeSettings(service_id="lab", web={"assets_dir": str(tmp_path / "web"), "tile_url":
+                      "https://tiles.example/{z}/{x}/{y}.png"})  # fmt: skip
+    with TestClient(create_app(ok, localizer=StubLocalizer(tmp_path / "map"))) as c:  # type: ignore[arg-type]
+        r = c.get("/")
+        assert (
+            r.status_code == 200
+            and "img-src 'self' data: blob: https://tiles.example" in (r.headers["content-security-policy"])
+        )
+        assert c.get("/web/..%2F..%2Fetc%2Fpasswd").status_code == 404

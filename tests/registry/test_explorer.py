@@ -1,0 +1,65 @@
+"""The explorer's routes without a browser (the page itself: tests/web/test_pages.py): the page
+and its assets from the built folder with a same-origin CSP, a clear 503 when the pages are not
+built, no path outside the folder, the services list's bbox checked, and the whole explorer off
+with `explorer = false`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fastapi.testclient import TestClient
+
+from openflame.registry.api import create_app
+from openflame.registry.db import migrate
+from openflame.registry.settings import RegistrySettings
+from openflame.registry.store import RegistryStore
+
+
+def make_client(tmp_path: Path, **kw) -> TestClient:
+    s = RegistrySettings(data_dir=tmp_path / "r", apex="vps.test.openflame.example", publisher="none", **kw)
+    st = RegistryStore(s)
+    migrate(st.engine)
+    return TestClient(create_app(s, st), raise_server_exceptions=False)
+
+
+def built(tmp_path: Path) -> Path:
+    web = tmp_path / "web"
+    (web / "registry").mkdir(parents=True)
+    (web / "registry" / "index.html").write_text("<!doctype html><title>x</title>")
+    (web / "registry" / "explorer.js").write_text("export {};")
+    (tmp_path / "secret.txt").write_text("no")
+    return web
+
+
+def test_page_assets_and_csp(tmp_path: Path):
+    with make_client(tmp_path, explorer_assets_dir=built(tmp_path)) as c:
+        r = c.get("/")
+        assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+        csp = r.headers["content-security-policy"]
+        assert "default-src 'self'" in csp and "connect-src 'self'" in csp
+        js = c.get("/explorer/explorer.js")
+        assert js.status_code == 200 and js.headers["content-type"].startswith("text/javascript")
+        for bad in ("/explorer/..%2Fsecret.txt", "/explorer/.hidden", "/explorer/nothing.js"):
+            r = c.get(bad)
+            assert r.status_code == 404 and r.json()["error"] == "not_found", bad
+        assert c.get("/v1/explorer/config").json() == {"tiles": {"url": None, "attribution": ""}}
+        ok = c.get("/v1/explorer/services")
+        assert ok.status_code == 200 and ok.json()["services"] == [] and ok.json()["truncated"] is False
+        for bbox in ("1,2,3", "a,b,c,d", "10,0,-10,1", "0,0,200,1"):
+            r = c.get("/v1/explorer/services", params={"bbox": bbox})
+            assert r.status_code == 422 and r.json()["error"] == "invalid", bbox
+        assert c.get("/v1/explorer/services", params={"bbox": "-80,40,-79,41"}).status_code == 200
+
+
+def test_unbuilt_pages_answer_503_with_the_command(tmp_path: Path):
+    with make_client(tmp_path, explorer_assets_dir=tmp_path / "missing") as c:
+        r = c.get("/")
+        assert r.status_code == 503 and r.json()["error"] == "unavailable"
+        assert "npm run build" in r.json()["message"]
+
+
+def test_explorer_off(tmp_path: Path):
+    with make_client(tmp_path, explorer=False, explorer_assets_dir=built(tmp_path)) as c:
+        for path in ("/", "/explorer/explorer.js", "/v1/explorer/services", "/v1/explorer/config"):
+            r = c.get(path)
+            assert r.status_code == 404 and r.json()["error"] == "not_found", path
