@@ -151,6 +151,8 @@ def test_node_page_waypoints_and_try_a_photo(fed, building, tmp_path: Path):
         err_deg = rot_err_deg(quat_to_rot(a["pose"]["orientation"]), gt[:3, :3])
         assert err_m < 0.05 and err_deg < 1.0, (err_m, err_deg)
         assert "Localized" in b.call("text", selector="#photo-status")
+        shown = b.call("text", selector="#photo-result")
+        assert "inliers" in shown and "confidence" in shown and "GeoPose" in shown, shown
         b.screenshot(SHOTS / "node-page.png", full_page=True)
         assert_clean(b)
         print(f"node page: load {load['ms']} ms, photo error {err_m * 100:.2f} cm / {err_deg:.3f} deg")
@@ -159,9 +161,10 @@ def test_node_page_waypoints_and_try_a_photo(fed, building, tmp_path: Path):
     fed.restart_node(lab_sid)
     assert [x["name"] for x in httpx.get(f"{base}/v1/waypoints").json()["waypoints"]] == ["Fire exit"]
     with Browser() as b:
-        b.open(viewport=(1280, 1000))
+        b.open(viewport=(390, 844))  # a phone's screen: nothing wider than it
         b.goto(f"{base}/")
         b.wait("window.__openflame?.node?.ready === true", timeout=60)
+        assert b.eval("() => document.documentElement.scrollWidth <= window.innerWidth + 1")
         assert "Fire exit" in b.call("text", selector="#wp-list")
         drawn = b.eval(
             """() => { const v = window.__openflame.node.viewer; v.render();
@@ -169,6 +172,13 @@ def test_node_page_waypoints_and_try_a_photo(fed, building, tmp_path: Path):
             return [v.markers.children.length, labels]; }"""
         )
         assert drawn == [1, ["Fire exit"]], drawn
+        b.screenshot(SHOTS / "node-page-phone.png")
+        # Select it in the list and delete it on the page: the API has none left.
+        b.fill("#token", write_token(lab_sid))
+        b.click("#wp-list tr")
+        b.click("#wp-delete")
+        b.wait("window.__openflame.node.waypoints.length === 0")
+        assert httpx.get(f"{base}/v1/waypoints").json()["waypoints"] == []
         assert_clean(b)
 
 
