@@ -5,8 +5,10 @@ node page's load time against a real node serving the demo lab map.
 Frame time: the bench page (client-sdk/ts/web/bench) puts N synthetic points on a room's walls,
 floor and ceiling in the node page's MapViewer (three.js, 1280 px wide canvas) with 20 camera
 frusta, and draws ``--frames`` frames orbiting the map, each finished (a 1-pixel read waits for
-the GPU), after 10 warm-up frames. Headless Chromium here has no GPU: WebGL runs on SwiftShader
-(on the CPU), which the JSON's ``renderer`` names; a phone's or laptop's GPU draws far faster.
+the GPU), after 10 warm-up frames; and as drawn while the view moves (``interactive``: an even
+sample of at most 25 000 points; the whole map is drawn when the motion stops). Headless
+Chromium here has no GPU: WebGL runs on SwiftShader (on the CPU), which the JSON's ``renderer``
+names; a GPU's figure is not measured here.
 
 Load time: navigation to the node page until the map's points and waypoints are drawn
 (``ready_ms``: the page's performance.now() after the first frame with the map), and until the
@@ -118,7 +120,8 @@ def main() -> None:
     wm = out["node_page"]["warm_median"] or loads[0]
     print(
         f"summary: 3D viewer at 100k points {v100['median_ms']:.1f} ms/frame median (p95 {v100['p95_ms']:.1f}; "
-        f"10k: {v10['median_ms']:.1f}) on {out['renderer'][:40]}; node page ({n_points} points) ready in "
+        f"10k: {v10['median_ms']:.1f}), {v100['interactive']['median_ms']:.1f} ms while moving "
+        f"({v100['interactive']['drawn']} drawn) on {out['renderer'][:40]}; node page ({n_points} points) ready in "
         f"{loads[0]['ready_ms']:.0f} ms cold, {wm['ready_ms']:.0f} ms warm (load event {wm['load_event_ms']:.0f} ms); "
         f"{len(problems['errors'])} console errors, {len(problems['outside'])} requests off this host"
     )

@@ -1,7 +1,9 @@
 /**
  * The node page's 3D viewer (three.js, bundled): the map's points with their colours, the map
  * images' camera frusta, waypoints, and a query's estimated camera; orbit controls; rendering on
- * demand (a frame only when something moved). Picking is done in screen space: the point drawn
+ * demand (a frame only when something moved); while the view is being dragged or zoomed it draws
+ * an even sample of at most ``interactivePoints`` points (the points are stored in a shuffled
+ * order, so any prefix is an even sample), and the whole map as soon as the motion ends. Picking is done in screen space: the point drawn
  * nearest the click (within a few pixels, the front-most of those), else the spot where the
  * click's ray meets the horizontal plane through the orbit centre.
  *
@@ -46,6 +48,22 @@ export interface FrameStats {
 
 const PICK_PX = 8;
 
+/** The points in a fixed pseudo-random order (the same map gives the same order every time). */
+function shuffled(xyz: Float32Array, rgb: Uint8Array, n: number): [Float32Array, Uint8Array] {
+  const x = new Float32Array(xyz.subarray(0, 3 * n)), c = new Uint8Array(rgb.subarray(0, 3 * n));
+  let seed = 0x9e3779b9;
+  for (let i = n - 1; i > 0; i--) {
+    seed = (Math.imul(seed ^ (seed >>> 16), 0x45d9f3b) + 0x2545f491) >>> 0;
+    const j = seed % (i + 1);
+    for (let k = 0; k < 3; k++) {
+      const a = 3 * i + k, b = 3 * j + k;
+      const tx = x[a]!; x[a] = x[b]!; x[b] = tx;
+      const tc = c[a]!; c[a] = c[b]!; c[b] = tc;
+    }
+  }
+  return [x, c];
+}
+
 function frustumLines(c: MapCamera, depth: number): number[] {
   const corners = [[0, 0], [c.width, 0], [c.width, c.height], [0, c.height]].map(([u, v]) => {
     const ray = [((u! - c.cx) / c.fx) * depth, ((v! - c.cy) / c.fy) * depth, depth];
@@ -86,6 +104,9 @@ export class MapViewer {
   private pending = false;
   private down: { x: number; y: number } | null = null;
   frames = 0;
+  /** Most points drawn while the view moves (the whole map is drawn when it stops). */
+  interactivePoints = 25_000;
+  private moving = false;
 
   constructor(readonly container: HTMLElement) {
     this.renderer = new THREE.WebGLRenderer({ antialias: false, powerPreference: "high-performance" });
@@ -103,6 +124,8 @@ export class MapViewer {
     this.controls = new OrbitControls(this.camera, this.canvas);
     this.controls.enableDamping = false;
     this.controls.addEventListener("change", () => this.requestRender());
+    this.controls.addEventListener("start", () => { this.moving = true; });
+    this.controls.addEventListener("end", () => { this.moving = false; this.requestRender(); });
     this.scene.add(this.markers);
     this.canvas.addEventListener("pointerdown", (e) => { this.down = { x: e.clientX, y: e.clientY }; });
     this.canvas.addEventListener("pointerup", (e) => this.click(e));
@@ -121,8 +144,9 @@ export class MapViewer {
 
   /** The points: xyz float32 triples and rgb uint8 triples. */
   setPoints(xyz: Float32Array, rgb: Uint8Array): void {
-    this.xyz = xyz;
     this.count = Math.floor(xyz.length / 3);
+    [xyz, rgb] = shuffled(xyz, rgb, this.count);
+    this.xyz = xyz;
     if (this.points) {
       this.scene.remove(this.points);
       this.points.geometry.dispose();
@@ -249,7 +273,8 @@ export class MapViewer {
     });
   }
 
-  render(): void {
+  render(interactive = this.moving): void {
+    this.points?.geometry.setDrawRange(0, interactive ? Math.min(this.count, this.interactivePoints) : Infinity);
     this.renderer.render(this.scene, this.camera);
     this.frames++;
     this.drawLabels();
@@ -316,8 +341,8 @@ export class MapViewer {
   }
 
   /** Frame time: ``frames`` frames orbiting the map, each drawn and finished (a 1-pixel read waits
-   * for the GPU), as the benchmark measures it. */
-  measure(frames: number): FrameStats {
+   * for the GPU), as the benchmark measures it; ``interactive``: as drawn while the view moves. */
+  measure(frames: number, interactive = false): FrameStats {
     const gl = this.renderer.getContext();
     const px = new Uint8Array(4);
     const times: number[] = [];
@@ -327,10 +352,12 @@ export class MapViewer {
       this.camera.position.copy(this.controls.target).add(start.clone().applyAxisAngle(this.up, a));
       this.camera.lookAt(this.controls.target);
       const t0 = performance.now();
+      this.points?.geometry.setDrawRange(0, interactive ? Math.min(this.count, this.interactivePoints) : Infinity);
       this.renderer.render(this.scene, this.camera);
       gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, px);
       times.push(performance.now() - t0);
     }
+    this.points?.geometry.setDrawRange(0, Infinity);
     this.controls.update();
     times.sort((a, b) => a - b);
     const q = (f: number) => times[Math.min(times.length - 1, Math.floor(f * times.length))]!;

@@ -2,7 +2,9 @@
  * The 3D viewer's benchmark page (bench/web_bench.py): the node page's MapViewer with N synthetic
  * points (?points=100000) spread over a room's walls, floor and ceiling with their colours, and
  * 20 map cameras; it draws `frames` frames orbiting the map, each finished on the GPU (a 1-pixel
- * read), after 10 warm-up frames, and exposes the frame times as window.__openflame.bench.
+ * read), after 10 warm-up frames, with every point and then as drawn while the view moves (an
+ * even sample of at most viewer.interactivePoints), and exposes the frame times as
+ * window.__openflame.bench.
  */
 import "../node/style.css";
 import { expose } from "../common.js";
@@ -42,10 +44,12 @@ viewer.setPoints(xyz, rgb);
 viewer.setCameras(cams, [0, 0, 1]);
 viewer.measure(10);
 const stats = viewer.measure(frames);
+const interactive = viewer.measure(frames, true);
 const gl = viewer.renderer.getContext();
 const dbg = gl.getExtension("WEBGL_debug_renderer_info");
 expose("bench", {
   ...stats,
+  interactive: { ...interactive, drawn: Math.min(n, viewer.interactivePoints) },
   canvas: [gl.drawingBufferWidth, gl.drawingBufferHeight],
   renderer: dbg ? String(gl.getParameter(dbg.UNMASKED_RENDERER_WEBGL)) : String(gl.getParameter(gl.RENDERER)),
 });
