@@ -348,6 +348,8 @@ class NodeWorld:
     images: dict[str, bytes]  # variant -> upload bytes
     sizes: dict[str, tuple[int, int]]  # variant -> (width, height) the header says
     served: dict  # the node's own OpenAPI document, as served
+    write_token: str = ""  # a token from the node's issuer with the waypoint write scope
+    inside: tuple[float, float, float] = (0.0, 0.0, 0.0)  # a map point (waypoints must lie near the map)
     session: requests.Session = field(default_factory=requests.Session)
     counts: Counter = field(default_factory=Counter)
     statuses: dict[str, Counter] = field(default_factory=dict)
@@ -411,11 +413,21 @@ def node(tmp_path_factory) -> Iterator[NodeWorld]:
     sizes = {k: (small.shape[1], small.shape[0]) for k in ("png-small", "gray-png", "rgba-png", "gif")}
     sizes |= {k: (q.shape[1], q.shape[0]) for k in ("jpeg", "held-out-jpeg", "truncated-jpeg")}
     sizes |= {"one-pixel": (1, 1), "noise-jpeg": (48, 64), "pixel-bomb": (20_000, 20_000), "empty": (640, 480)}
-    settings = NodeSettings(map=bundle, service_id="fuzz-node", max_image_bytes=2 * 2**20, workers_threads=2)
+    from openflame.protocol.access import issue_token
+
+    issuer = SigningKey.generate()
+    settings = NodeSettings(
+        map=bundle, service_id="fuzz-node", max_image_bytes=2 * 2**20, workers_threads=2,
+        access={"issuer_keys": [issuer.public_key.public_hex], "issuer": "https://id.fuzz.example"},
+        waypoints={"file": str(root / "waypoints.json")},
+    )  # fmt: skip
+    token = issue_token(issuer, "fuzz-node", issuer="https://id.fuzz.example", scope="waypoints:write", ttl_s=7200)
     server = ThreadedServer(create_app(settings))
     try:
         served = httpx.get(server.url + "/openapi.json").json()
-        yield NodeWorld(url=server.url, images=images, sizes=sizes, served=served)
+        lo = httpx.get(server.url + "/v1/map").json()["bounds"]["min"]
+        yield NodeWorld(url=server.url, images=images, sizes=sizes, served=served, write_token=token,
+                        inside=tuple(lo))  # fmt: skip
     finally:
         server.close()
 
@@ -455,6 +467,21 @@ def steer_node(world: NodeWorld, case, data) -> set[str]:
                     "intrinsics": {"model": "PINHOLE", "width": w, "height": h, "params": [f, f, w / 2, h / 2]},
                     "camera_axes": data.draw(st.sampled_from(["opencv", "opengl"]), label="axes"),
                 }
+    if case.operation.path.startswith("/v1/waypoints") and case.operation.method.upper() != "GET":
+        # Writes: often a real write token, a valid body, an existing waypoint's id.
+        if _pick(data, "write token", [True, True], keep_weight=1):
+            case.headers = {**(case.headers or {}), "authorization": f"Bearer {world.write_token}"}
+            steered.add("header")
+        if isinstance(case.body, dict) and _pick(data, "valid waypoint", [True], keep_weight=1):
+            case.body = {"name": "fuzz", "tags": ["t"], "position": dict(zip("xyz", world.inside, strict=True))}
+            steered.add("body")
+        if "waypoint_id" in (case.path_parameters or {}):
+            ids = [w["id"] for w in httpx.get(world.url + "/v1/waypoints").json()["waypoints"]]
+            i = data.draw(st.integers(0, 3), label="waypoint id")  # the same draw whatever exists
+            wid = ids[i % len(ids)] if ids and i < 3 else None
+            if wid is not None:
+                case.path_parameters = {**case.path_parameters, "waypoint_id": wid}
+                steered.add("path")
     junk_q, junk_h = data.draw(JUNK_QUERY, label="junk query"), data.draw(JUNK_HEADERS, label="junk headers")
     if junk_q:
         case.query = {**(case.query or {}), **junk_q}
@@ -480,12 +507,18 @@ def test_node_openapi(case, data, node: NodeWorld):
 def test_node_cases_per_operation(node: NodeWorld):
     """Runs after the node fuzz test: every operation got its cases, and the pipeline ran."""
     ops = {f"{m.upper()} {p}" for p, item in node.served["paths"].items() for m in item}
-    assert ops == {"GET /health", "GET /metrics", "POST /v1/localize"}
+    waypoints = {"GET /v1/waypoints", "GET /v1/waypoints.geojson", "POST /v1/waypoints",
+                 "PUT /v1/waypoints/{waypoint_id}", "DELETE /v1/waypoints/{waypoint_id}"}  # fmt: skip
+    page = {"GET /v1/node", "GET /v1/map", "GET /v1/map/points"}
+    assert ops == {"GET /health", "GET /metrics", "POST /v1/localize", *waypoints, *page}
     report("node", node.counts, node.statuses, localize_answers=dict(node.localize))
     short = {op: node.counts[op] for op in ops if node.counts[op] < MIN_CASES}
     assert not short, f"operations with fewer than {MIN_CASES} cases: {short}"
     assert node.localize["ok"] > 0, f"no pose among the answers {dict(node.localize)}"
     assert {400, 413, 422} & set(node.statuses["POST /v1/localize"])
+    # The steering reached past the token check: writes were stored, moved and deleted.
+    for op in ("POST /v1/waypoints", "PUT /v1/waypoints/{waypoint_id}", "DELETE /v1/waypoints/{waypoint_id}"):
+        assert any(200 <= st < 300 for st in node.statuses[op]), f"{op}: no 2xx among {dict(node.statuses[op])}"
 
 
 def test_node_served_openapi_conforms(node: NodeWorld):
@@ -508,5 +541,5 @@ def test_node_served_openapi_conforms(node: NodeWorld):
             fuzz(op)
         except (FailureGroup, Failure) as e:  # only check failures count: anything else is a test error
             failures[op.label] = str(e)[:3000]
-    assert set(counts) == {"GET /health", "GET /metrics", "POST /v1/localize"}, counts
+    assert set(counts) == {f"{m.upper()} {p}" for p, item in node.served["paths"].items() for m in item}, counts
     assert not failures, "\n\n".join(f"{k}:\n{v}" for k, v in failures.items())

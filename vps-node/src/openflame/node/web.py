@@ -203,6 +203,9 @@ def install(app: FastAPI, settings: NodeSettings, localizer: Any, registrar: Any
     )
     app.state.waypoints = store
     refused = {s: {"model": ErrorOut, "description": "refused"} for s in (401, 403, 404, 409, 412, 413, 422)}
+    # The write routes read their body themselves (bounded before parsing): declare it for OpenAPI.
+    write_body = {"requestBody": {"required": True, "content": {"application/json": {"schema": _inline_schema(
+        WaypointIn.model_json_schema())}}}}  # fmt: skip
 
     def verify(request: Request) -> dict[str, Any]:
         return verify_token(
@@ -283,7 +286,7 @@ def install(app: FastAPI, settings: NodeSettings, localizer: Any, registrar: Any
             headers={"ETag": store.etag(), "Cache-Control": "no-cache"},
         )  # fmt: skip
 
-    @app.post("/v1/waypoints", tags=["waypoints"], status_code=201, responses=refused)
+    @app.post("/v1/waypoints", tags=["waypoints"], status_code=201, responses=refused, openapi_extra=write_body)
     async def create_waypoint(request: Request) -> Any:
         """Add a waypoint (a write token); answers it and the new revision."""
         if (r := may_write(request)) is not None:
@@ -297,7 +300,7 @@ def install(app: FastAPI, settings: NodeSettings, localizer: Any, registrar: Any
             return error_response(422, validation_error(list(e.error.errors())))
         return doc_response(201, {"waypoint": new.model_dump(mode="json"), "revision": doc.revision})
 
-    @app.put("/v1/waypoints/{waypoint_id}", tags=["waypoints"], responses=refused)
+    @app.put("/v1/waypoints/{waypoint_id}", tags=["waypoints"], responses=refused, openapi_extra=write_body)
     async def replace_waypoint(waypoint_id: str, request: Request) -> Any:
         """Rename, retag or move a waypoint (a write token)."""
         if (r := may_write(request)) is not None:
@@ -400,6 +403,23 @@ def _install_page(
             blob, media_type="application/octet-stream",
             headers={"X-OpenFLAME-Points": str(n), "Cache-Control": "private, max-age=60"},
         )  # fmt: skip
+
+
+def _inline_schema(schema: dict[str, Any]) -> dict[str, Any]:
+    """A pydantic JSON schema with its ``$defs`` put in place (OpenAPI resolves no ``#/$defs``)."""
+    defs = schema.pop("$defs", {})
+
+    def walk(x: Any) -> Any:
+        if isinstance(x, dict):
+            ref = x.get("$ref", "")
+            if ref.startswith("#/$defs/"):
+                return walk(defs[ref.removeprefix("#/$defs/")])
+            return {k: walk(v) for k, v in x.items()}
+        if isinstance(x, list):
+            return [walk(v) for v in x]
+        return x
+
+    return walk(schema)
 
 
 class _Invalid(Exception):
