@@ -211,6 +211,12 @@ def test_registry_explorer(fed, building):
         assert b.eval(f"() => window.__openflame.explorer.verified['{lab_sid}'].ok") is True
         n_cells = b.eval("() => document.querySelectorAll('path.of-pubcell').length")
         assert n_cells == fed.nodes[lab_sid]["cells"] > 0
+        # A click on another service's polygon selects that one.
+        office = fed.sids[2]
+        box = b.call("box", selector=f"path.of-svc-{office}")
+        b.call("mouse", x=box["x"] + box["width"] / 2, y=box["y"] + box["height"] / 2)
+        b.wait(f"window.__openflame.explorer.verified['{office}']")
+        assert b.eval("() => window.__openflame.explorer.selected") == office
         # A point in the lab: exactly the names `openflame geo cells` prints, and the lab answers.
         lat, lon = geo_of(np.array([*building.rooms[0].centre, 0.0]))
         b.fill("#q-lat", f"{lat:.7f}")
