@@ -33,6 +33,7 @@ from openflame.testbed import building as bld
 from openflame.testbed.federation import APEX, DEMO_NODE_ENV, LocalFederation, dns_query, geo_of
 from tests import ts_sdk
 from tests.conftest import VECTORS
+from tests.federation.zonetamper import rewrite_zones
 
 CHROMIUM = Path("/usr/bin/chromium")
 
@@ -51,21 +52,17 @@ def serve_dir(root: Path) -> tuple[ThreadingHTTPServer, str]:
 def tamper_in_zone(fed: LocalFederation, changes: dict[str, tuple[str | None, str]]) -> None:
     """Rewrite services' TXT records in the zone, as an attacker who controls it: ``sid -> (url,
     sha256)``, ``url`` None to keep the registry's."""
-    path = fed.zone_dir / f"db.{dnssd.SERVICE_TYPE}.{APEX}"
-    text = path.read_text()
-    serial = int(re.search(r"^; serial: (\d+)$", text, re.M).group(1))
-    lines = []
-    for line in text.splitlines():
+
+    def edit(line: str) -> str:
         sid = line.split(".", 1)[0]
         if sid in changes and " TXT " in line:
             url, digest = changes[sid]
             if url is not None:
                 line = re.sub(r'"url=[^"]*"', f'"url={url}"', line)
             line = re.sub(r'"sha256=[0-9a-f]{64}"', f'"sha256={digest}"', line)
-        elif " SOA " in line:
-            line = line.replace(f" {serial} ", f" {serial + 1} ", 1)
-        lines.append(line)
-    path.write_text("\n".join(lines).replace(f"; serial: {serial}", f"; serial: {serial + 1}") + "\n")
+        return line
+
+    assert rewrite_zones(fed.zone_dir, edit), "no zone file holds the services' TXT records"
     end = time.time() + 15
     while time.time() < end:  # CoreDNS checks the serial every second
         seen = []

@@ -12,6 +12,7 @@ import numpy as np
 from openflame.client.discovery import Discoverer
 from openflame.client.policy import Policy
 from openflame.testbed.federation import geo_of
+from tests.federation.zonetamper import rewrite_zones
 
 
 def test_discovery_finds_exactly_the_covering_services(federation, building, demo_maps, tmp_path):
@@ -82,17 +83,8 @@ def test_dropped_with_reasons_through_real_dns(federation, building, demo_maps, 
     store.put(sid, 99, "0" * 64)
     assert reasons(asyncio.run(go(cfg, version_stores={"vps.test": store})))[sid] == "rollback"
     # DNS vouches for other bytes than the registry serves (a tampered TXT digest in the zone).
-    inst = fed.zone_dir / "db._openflame._tcp.vps.test"
-    text = inst.read_text()
     real = fed.api.get(f"/v1/manifests/{sid}").headers["etag"].strip('"')
-    assert real in text
-    lines = text.splitlines()
-    soa = next(i for i, line in enumerate(lines) if " SOA " in line)
-    parts = lines[soa].split()
-    serial_at = len(parts) - 5
-    parts[serial_at] = str(int(parts[serial_at]) + 1)
-    lines[soa] = " ".join(parts)
-    inst.write_text("\n".join(lines).replace(real, "f" * 64) + "\n")
+    assert rewrite_zones(fed.zone_dir, lambda line: line.replace(real, "f" * 64) if " TXT " in line else line)
     deadline = time.time() + 10
     while True:
         res = asyncio.run(go(fed.client_config(tmp_path / f"d{deadline}")))
