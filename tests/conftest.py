@@ -21,3 +21,26 @@ def load_vectors(name: str) -> Any:
 @pytest.fixture(scope="session")
 def vectors():
     return load_vectors
+
+
+#: The demo building's seed (the demo, the federation and the page tests share its maps).
+DEMO_SEED = 2026
+
+
+@pytest.fixture(scope="session")
+def building():
+    """The demo's generated building."""
+    from openflame.testbed import building as bld
+
+    return bld.Building(DEMO_SEED)
+
+
+@pytest.fixture(scope="session")
+def demo_maps(building) -> dict[str, Path]:
+    """The demo's three room maps (built once into the cache, under a lock per map, then reused)."""
+    import logging
+
+    from openflame.testbed.federation import build_maps, maps_cache
+
+    logging.getLogger("httpx").setLevel(logging.WARNING)
+    return build_maps(building, maps_cache(DEMO_SEED), "sift", DEMO_SEED)

@@ -5,19 +5,16 @@ its waypoints in this run's folder (never beside the cached map)."""
 
 from __future__ import annotations
 
-import logging
 from pathlib import Path
 
 import pytest
 
 from openflame.protocol.access import issue_token
 from openflame.protocol.keys import SigningKey
-from openflame.testbed import building as bld
-from openflame.testbed.federation import DEMO_NODE_ENV, LocalFederation, build_maps, maps_cache
+from openflame.testbed.federation import DEMO_NODE_ENV, LocalFederation
 from tests import ts_sdk
 from tests.browser import CHROMIUM
 
-SEED = 2026
 ROOT = Path(__file__).resolve().parents[2]
 #: Where the tests write the pages' screenshots (linked from docs/node-guide.md and docs/registry.md).
 SHOTS = ROOT / "out" / "web"
@@ -27,17 +24,6 @@ ISSUER_KEY = SigningKey.generate()
 
 def write_token(sid: str, scope: str = "waypoints:write") -> str:
     return issue_token(ISSUER_KEY, sid, issuer=ISSUER, scope=scope)
-
-
-@pytest.fixture(scope="session")
-def building() -> bld.Building:
-    return bld.Building(SEED)
-
-
-@pytest.fixture(scope="session")
-def demo_maps(building) -> dict[str, Path]:
-    logging.getLogger("httpx").setLevel(logging.WARNING)
-    return build_maps(building, maps_cache(SEED), "sift", SEED)
 
 
 @pytest.fixture(scope="session")
