@@ -126,6 +126,11 @@ def start_registry(tmp: Path, database_url: str | None) -> Iterator[RegistryWorl
         sweep_seconds=1.0,
         challenge_resolvers=[dns.address],
         challenge_http_overrides={WEB: web.url},
+        # No rate limits: the fuzzer sends hundreds of requests a second from one address, and
+        # 429s would starve the deep paths this test must reach (the limits have their own tests
+        # in tests/registry/test_hostile.py; the 429 answer is declared on every operation).
+        rate_per_address=0,
+        rate_per_org=0,
     )
     store = RegistryStore(settings)
     migrate(store.engine)

@@ -105,3 +105,16 @@ def test_endpoint_with_a_bad_port_is_refused_not_a_500(client, store, dns_server
     r, _ = node_request(client, key, settings.apex, "register", "room", document=doc)
     assert r.status_code == 422 and r.json()["error"] == "invalid" and "port" in r.json()["message"].lower(), r.text
     assert client.get("/v1/org/services/room", headers=h).status_code == 404
+
+
+def test_every_operation_declares_the_rate_limit_answer(client):
+    """A rate limit sits in front of every route, so every operation documents 429 (ErrorOut with
+    Retry-After): a client generated from the document expects it anywhere."""
+    doc = client.get("/openapi.json").json()
+    ops = [(path, m, op) for path, item in doc["paths"].items() for m, op in item.items() if isinstance(op, dict)]
+    assert len(ops) >= 20
+    for path, method, op in ops:
+        answer = op["responses"].get("429")
+        assert answer is not None, f"{method.upper()} {path} does not declare 429"
+        assert answer["content"]["application/json"]["schema"] == {"$ref": "#/components/schemas/ErrorOut"}
+        assert "Retry-After" in answer["headers"]
