@@ -193,9 +193,12 @@ async function main(): Promise<void> {
         v.font = "600 15px system-ui, sans-serif";
         v.fillStyle = "rgba(0,0,0,0.65)";
         const label = `${w.name} (${s.z.toFixed(1)} m)`;
-        v.fillRect(s.u + 10, s.v - 24, v.measureText(label).width + 10, 20);
+        const width = v.measureText(label).width + 10;
+        // beside the mark, on its left when the right side would run off the picture
+        const x = s.u + 10 + width <= v.canvas.width ? s.u + 10 : Math.max(0, s.u - 10 - width);
+        v.fillRect(x, s.v - 24, width, 20);
         v.fillStyle = "#fff";
-        v.fillText(label, s.u + 15, s.v - 9);
+        v.fillText(label, x + 5, s.v - 9);
       }
     }
     state.overlay = { frame: index, service: sid, marks, at: performance.now() };
@@ -209,7 +212,7 @@ async function main(): Promise<void> {
       const tr = document.createElement("tr");
       if (s.serviceId === state.selected) tr.className = "sel";
       const a = state.answers[s.serviceId];
-      for (const text of [s.serviceId, s.status, fmt(s.ateM, 3), `${a?.ok ?? 0} ok / ${a?.failed ?? 0} not`, fmt(a?.confidence ?? null, 2)]) {
+      for (const text of [s.serviceId, s.status, fmt(s.ateM, 3), `${a?.ok ?? 0} / ${a?.failed ?? 0}`, fmt(a?.confidence ?? null, 2)]) {
         const td = document.createElement("td");
         td.textContent = text;
         tr.append(td);
