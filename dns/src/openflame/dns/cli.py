@@ -129,7 +129,7 @@ def serve(
     log_queries: bool = typer.Option(False, "--log", help="log every query"),
     print_corefile: bool = typer.Option(False, "--print-corefile", help="print the Corefile and exit"),
     verbose: bool = typer.Option(
-        False, "--verbose", "-v", help="show CoreDNS's [INFO] lines (zone reloads) too; also OPENFLAME_VERBOSE=1"
+        False, "--verbose", "-v", help="show CoreDNS's [INFO] lines (zone reloads) too; as `openflame --verbose` does"
     ),
     doh_port: int | None = typer.Option(
         None, "--doh-port", min=1, max=65535, help="also serve DNS over HTTPS (RFC 8484, with CORS) on this port"
@@ -200,11 +200,9 @@ def serve(
     if doh is not None:
         typer.echo(f"DNS over HTTPS for browsers at {doh.url}", err=True)
     what = f"{len(origins)} zones of {min(origins, key=len)} on {bind}:{port}"
-    sys.exit(run_coredns(binary, text, what, verbose=verbose or log_queries or _env_verbose()))
-
-
-def _env_verbose() -> bool:
-    return os.environ.get("OPENFLAME_VERBOSE", "").strip().lower() in ("1", "true", "yes", "on")
+    # `openflame --verbose` sets OPENFLAME_VERBOSE=1 for every part (COLMAP's lines follow it too)
+    verbose = verbose or log_queries or os.environ.get("OPENFLAME_VERBOSE") == "1"
+    sys.exit(run_coredns(binary, text, what, verbose=verbose))
 
 
 def _relay_output(stream, verbose: bool) -> None:
