@@ -132,5 +132,19 @@ def openapi_rate_limited(doc: dict[str, Any]) -> dict[str, Any]:
     return openapi_errors(doc)
 
 
+def complete_openapi_with(app: Any, complete: Callable[[dict[str, Any]], dict[str, Any]]) -> None:
+    """Serve ``complete(FastAPI's generated document)`` as the app's OpenAPI, built once."""
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            from fastapi.openapi.utils import get_openapi
+
+            doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+            app.openapi_schema = complete(doc)
+        return app.openapi_schema
+
+    app.openapi = openapi
+
+
 #: Where :func:`openapi_errors` puts the ErrorOut schema.
 ERROR_REF = "#/components/schemas/ErrorOut"

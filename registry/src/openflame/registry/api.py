@@ -11,7 +11,7 @@ from starlette.middleware.cors import CORSMiddleware
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from openflame.protocol.api import ErrorOut
-from openflame.protocol.asgi import BodyLimit, install_error_handlers, openapi_rate_limited
+from openflame.protocol.asgi import BodyLimit, complete_openapi_with, install_error_handlers, openapi_rate_limited
 
 from .publication import PublicationWorker, load_publisher
 from .ratelimit import Buckets, PerAddressLimit, RateLimited
@@ -115,13 +115,5 @@ def create_app(
     for router in ROUTERS:
         app.include_router(router)
 
-    def openapi() -> dict:
-        if app.openapi_schema is None:
-            from fastapi.openapi.utils import get_openapi
-
-            doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
-            app.openapi_schema = openapi_rate_limited(doc)
-        return app.openapi_schema
-
-    app.openapi = openapi  # type: ignore[method-assign]
+    complete_openapi_with(app, openapi_rate_limited)
     return app

@@ -29,7 +29,13 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 
 from openflame.protocol.access import AccessDenied, bearer_token, verify_token
 from openflame.protocol.api import ErrorOut, status_error
-from openflame.protocol.asgi import BodyLimit, BodyTooLarge, error_response, install_error_handlers
+from openflame.protocol.asgi import (
+    BodyLimit,
+    BodyTooLarge,
+    complete_openapi_with,
+    error_response,
+    install_error_handlers,
+)
 from openflame.protocol.keys import PublicKey
 from openflame.protocol.localization import LocalizationRequest, LocalizationResponse
 
@@ -142,18 +148,9 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
             "registration": registrar.status() if registrar is not None else None,
         }
 
-    def openapi() -> dict:
-        if app.openapi_schema is None:
-            from fastapi.openapi.utils import get_openapi
+    from .openapi import complete_openapi
 
-            from .openapi import complete_openapi
-
-            app.openapi_schema = complete_openapi(
-                get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
-            )
-        return app.openapi_schema
-
-    app.openapi = openapi  # type: ignore[method-assign]
+    complete_openapi_with(app, complete_openapi)
 
     @app.get("/metrics")
     def metrics() -> Response:
