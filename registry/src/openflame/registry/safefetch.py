@@ -17,19 +17,30 @@ for http-01): bounded in every way an attacker could stretch it.
 from __future__ import annotations
 
 import asyncio
+import functools
 import ipaddress
 import logging
 import socket
+import ssl
 import time
 from dataclasses import dataclass
 from urllib.parse import urlsplit, urlunsplit
 
+import certifi
 import dns.asyncresolver
 import dns.exception
 import dns.nameserver
 import httpx
 
 log = logging.getLogger("openflame.registry.fetch")
+
+
+@functools.cache
+def _tls_context() -> ssl.SSLContext:
+    """One verifying TLS context for every fetch. Building one loads the CA bundle (about 30 to
+    90 ms of CPU), and a fetch runs on the event loop: one new context per fetch let 40
+    concurrent domain checks hold the loop for seconds before any of them sent a byte."""
+    return ssl.create_default_context(cafile=certifi.where())
 
 
 class FetchFailed(Exception):
@@ -122,7 +133,9 @@ async def _fetch(url: str, max_bytes: int, timeout_s: float, allow_private: bool
     remaining = max(0.1, deadline - time.monotonic())
     timeout = httpx.Timeout(remaining)
     try:
-        async with httpx.AsyncClient(follow_redirects=False, timeout=timeout, trust_env=False) as client:
+        async with httpx.AsyncClient(
+            follow_redirects=False, timeout=timeout, trust_env=False, verify=_tls_context()
+        ) as client:
             req = client.build_request("GET", target, headers=headers, extensions={"sni_hostname": host})
             resp = await client.send(req, stream=True)
             try:
