@@ -122,7 +122,7 @@ def test_srv_errors():
         dnssd.parse_srv(a)
 
 
-@pytest.mark.parametrize("bad", ["", "-a", "a-", "A_b", "x" * 64, "_tcp"])
+@pytest.mark.parametrize("bad", ["", "-a", "a-", "A_b", "x" * 64, "_tcp", "lab-a\n"])
 def test_bad_service_ids(bad):
     with pytest.raises(dnssd.RecordError, match="one DNS label"):
         dnssd.validate_service_id(bad)
@@ -155,3 +155,12 @@ def test_instance_validation():
     long_url = "https://x.example/" + "m" * 300
     with pytest.raises(dnssd.RecordError, match="255"):
         dnssd.ServiceInstance("a", "h.example.org", 80, long_url, "ab" * 32).txt_strings()
+
+
+@pytest.mark.parametrize("field", ["service_id", "host", "manifest_url", "manifest_sha256"])
+def test_a_trailing_newline_is_refused_everywhere(field):
+    """Python's "$" matches before a final newline: every check of a name, URL or digest that a
+    zone line or a TXT string is made from must refuse one (it would split the zone line)."""
+    good = _instance()
+    with pytest.raises(dnssd.RecordError):
+        dnssd.ServiceInstance(**{**good.__dict__, field: getattr(good, field) + "\n"})

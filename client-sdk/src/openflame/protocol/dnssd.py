@@ -59,7 +59,7 @@ class RecordError(ValueError):
 
 
 def validate_service_id(service_id: str) -> str:
-    if not isinstance(service_id, str) or not SERVICE_ID_RE.match(service_id):
+    if not isinstance(service_id, str) or not SERVICE_ID_RE.fullmatch(service_id):
         raise RecordError(
             f"service id {service_id!r} must be one DNS label: 1-63 of [a-z0-9-], not starting or ending with '-'"
         )
@@ -148,7 +148,7 @@ class ServiceInstance:
         if not isinstance(self.port, int) or not 1 <= self.port <= 65535:
             raise RecordError(f"port {self.port} is outside 1..65535")
         _check_url(self.manifest_url)
-        if not isinstance(self.manifest_sha256, str) or not _SHA256_RE.match(self.manifest_sha256):
+        if not isinstance(self.manifest_sha256, str) or not _SHA256_RE.fullmatch(self.manifest_sha256):
             raise RecordError("manifest sha256 must be 64 lower-case hex characters")
         if self.manifest_version is not None and (
             not isinstance(self.manifest_version, int) or self.manifest_version < 0
@@ -173,7 +173,7 @@ class ServiceInstance:
 
 
 def _txt_escape(s: str) -> str:
-    if _PLAIN_TXT_RE.match(s):
+    if _PLAIN_TXT_RE.fullmatch(s):
         return s
     out = []
     for b in s.encode():
@@ -191,7 +191,7 @@ def check_host(host: str) -> str:
     if not isinstance(host, str):
         raise RecordError(f"host {host!r} is not a string")
     h = host[:-1] if host.endswith(".") else host
-    if not HOST_RE.match(h):
+    if not HOST_RE.fullmatch(h):
         raise RecordError(
             f"host {host[:80]!r} must be a fully qualified DNS name of lower-case letters, digits, hyphens and dots"
         )
@@ -199,7 +199,7 @@ def check_host(host: str) -> str:
 
 
 def _check_url(url: str) -> None:
-    if not isinstance(url, str) or not _URL_CHARS_RE.match(url):
+    if not isinstance(url, str) or not _URL_CHARS_RE.fullmatch(url):
         raise RecordError(f"manifest url {str(url)[:80]!r} must be printable ASCII without spaces")
     try:
         parts = urlsplit(url)
@@ -282,7 +282,7 @@ def parse_txt(strings: list[bytes] | list[str]) -> dict[str, str]:
             raise RecordError(f"TXT lacks '{key}'")
     _check_url(pairs["url"])
     digest = pairs["sha256"].lower()
-    if not _SHA256_RE.match(digest):
+    if not _SHA256_RE.fullmatch(digest):
         raise RecordError("TXT sha256 is not 64 hex characters")
     pairs["sha256"] = digest
     if "ver" in pairs and not (pairs["ver"].isascii() and pairs["ver"].isdigit()):

@@ -58,7 +58,7 @@ def validate_apex(apex: str) -> str:
         raise GeoCellError("apex must be a non-empty DNS name")
     labels = apex.split(".")
     for label in labels:
-        if not _LABEL_RE.match(label):
+        if not _LABEL_RE.fullmatch(label):
             raise GeoCellError(
                 f"apex {apex!r}: label {label!r} must be 1-63 of [a-z0-9-], not starting or ending with '-'"
             )

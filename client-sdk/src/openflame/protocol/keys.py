@@ -40,7 +40,7 @@ class PublicKey:
     def __post_init__(self) -> None:
         if self.keytype != "ed25519" or self.scheme != "ed25519":
             raise KeyFormatError(f"unsupported key type {self.keytype}/{self.scheme}; only ed25519")
-        if not _HEX64.match(self.public_hex):
+        if not _HEX64.fullmatch(self.public_hex):
             raise KeyFormatError("an ed25519 public key is 64 lower-case hex characters")
 
     def to_dict(self) -> dict[str, Any]:

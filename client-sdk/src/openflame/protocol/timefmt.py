@@ -15,6 +15,6 @@ def format_time(t: datetime) -> str:
 
 
 def parse_time(s: str) -> datetime:
-    if not isinstance(s, str) or not TIME_RE.match(s):
+    if not isinstance(s, str) or not TIME_RE.fullmatch(s):
         raise ValueError(f"timestamp {s!r} is not RFC 3339 UTC with whole seconds (YYYY-MM-DDTHH:MM:SSZ)")
     return datetime.strptime(s, "%Y-%m-%dT%H:%M:%SZ").replace(tzinfo=UTC)

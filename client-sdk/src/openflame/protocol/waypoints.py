@@ -77,7 +77,7 @@ class _Fields(BaseModel):
     def _tags(cls, v: list[str]) -> list[str]:
         out: list[str] = []
         for t in v:
-            if not TAG_RE.match(t):
+            if not TAG_RE.fullmatch(t):
                 raise ValueError(f"tag {t[:40]!r}: 1-32 letters, digits, spaces or _ . : - (no spaces at the ends)")
             if t not in out:
                 out.append(t)

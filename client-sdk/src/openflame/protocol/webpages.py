@@ -53,7 +53,7 @@ def serve_page(root: Path, name: str, csp: str) -> Any:
 
     from .asgi import error_response
 
-    if not ASSET_RE.match(name):
+    if not ASSET_RE.fullmatch(name):
         return error_response(404, status_error(404, f"no asset {name[:80]!r}"))
     path = root / name
     if not path.is_file():

@@ -428,7 +428,7 @@ class _Invalid(Exception):
 
 
 def _check_id(wid: str) -> None:
-    if not ID_RE.match(wid):
+    if not ID_RE.fullmatch(wid):
         raise WaypointError(404, "not_found", f"no waypoint {wid[:64]!r} on this map")
 
 

@@ -14,7 +14,7 @@ from .base import DOMAIN_RE, RegistryError, StoreBase
 class DomainsMixin(StoreBase):
     def add_domain(self, org_id: int, name: str, method: str) -> Domain:
         name = name.strip().rstrip(".").lower()
-        if not DOMAIN_RE.match(name):
+        if not DOMAIN_RE.fullmatch(name):
             raise RegistryError(422, "bad_domain", f"{name!r} is not a DNS domain name")
         if method not in ("dns-01", "http-01"):
             raise RegistryError(422, "bad_method", "method must be 'dns-01' or 'http-01'")

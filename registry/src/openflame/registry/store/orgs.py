@@ -15,7 +15,7 @@ from .base import SCOPES, SLUG_RE, Principal, RegistryError, StoreBase, hash_sec
 
 class OrgsMixin(StoreBase):
     def create_org(self, slug: str, name: str) -> Organization:
-        if not SLUG_RE.match(slug):
+        if not SLUG_RE.fullmatch(slug):
             raise RegistryError(422, "bad_slug", "slug must be 1-63 of [a-z0-9-], not starting or ending with '-'")
         try:
             with self._write() as s:
