@@ -18,7 +18,7 @@ demo: setup
 	$(VENV)/bin/openflame demo
 
 test: setup
-	$(PY) -m pytest $(PYTEST_ARGS)
+	$(PY) -m tests.run_groups $(PYTEST_ARGS)
 
 # The TypeScript SDK's suite alone (make test runs it too, through tests/client/test_ts_sdk.py).
 test-ts: setup
