@@ -6,16 +6,15 @@
 #          (`openflame dns init`, settings from $OPENFLAME_DNS_CONFIG); the registry's `dns`
 #          publisher overwrites them with its first snapshot;
 #       2. render the Corefile with the DNS part's own renderer
-#          (`openflame dns serve ... --print-corefile`): one server block per zone file found;
+#          (`openflame dns serve ... --print-corefile`): the ofzones plugin on the zone directory;
 #       3. exec CoreDNS ($OPENFLAME_COREDNS) on it in the foreground, as PID 1, so that
 #          `docker stop` reaches CoreDNS directly.
 #   entrypoint.sh ANY OTHER COMMAND
 #       runs it as is (e.g. `openflame dns keygen --keys /var/lib/openflame/dnskeys`).
 #
-# The set of zones is fixed when the Corefile is rendered, i.e. at container start: the apex,
-# the instance zone _openflame._tcp.<apex> and the 32 geohash shards <g>.<apex> (minus any
-# one-character prefix delegated in the DNS settings). Restart the container after changing the
-# DNS settings. Environment: OPENFLAME_DNS_CONFIG, OPENFLAME_COREDNS, COREFILE (default
+# ofzones serves every zone file the publisher writes in DIR (the apex, the 1 024 shards, the
+# version-1 instance zone, minus delegated prefixes) and rereads the directory at every reload,
+# so a changed zone set needs no restart of this container. Environment: OPENFLAME_DNS_CONFIG, OPENFLAME_COREDNS, COREFILE (default
 # /tmp/Corefile).
 set -eu
 

@@ -141,7 +141,8 @@ def test_coredns_entrypoint_initialises_an_empty_zone_volume_and_serves(layout, 
         zones = sorted(p.name for p in (layout.tmp / "zones").glob("db.*"))
         assert len(zones) == 1026, zones  # apex, 1 024 two-character shards, the version-1 instance zone
         corefile = (layout.tmp / "Corefile").read_text()
-        assert corefile.count("    file ") == 1026 and corefile.count("    ready ") == 1
+        # one block: ofzones serves every zone file of the volume (docs/dns.md, "Serving")
+        assert corefile.count("    ofzones ") == 1 and "    file " not in corefile and corefile.count("    ready ") == 1
         # exec: the entrypoint's process is now CoreDNS itself (PID 1 in the container).
         assert Path(os.readlink(f"/proc/{proc.pid}/exe")).resolve() == coredns_binary.resolve()
         # An empty cell answers NXDOMAIN with the shard's SOA, as the protocol says.

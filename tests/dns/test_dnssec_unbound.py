@@ -186,3 +186,14 @@ def test_a_record_changed_without_re_signing_fails_validation(env: Env):
     env.resolver.restart()
     assert verdict(env.resolver.ask(inst, "SRV"))[0] == "SERVFAIL"
     assert verdict(env.resolver.ask(inst, "TXT")) == ("NOERROR", True)  # the untouched record still validates
+
+
+def test_empty_cells_beside_a_populated_one_are_proven_absent(env: Env):
+    """An empty cell next to a populated one shares its first characters: its closest encloser is an
+    empty non-terminal deep in the shard, and the wildcard there must be proven absent too. Every
+    neighbour of lab-a's cell, from one to six characters in common, is NXDOMAIN with AD."""
+    cell = service("lab-a").cells[0]
+    neighbours = [cell[:k] + ("0" if cell[k] != "0" else "1") + "bcdefg"[: 6 - k] for k in range(1, 7)]
+    assert all(len(c) == 7 and c != cell for c in neighbours)
+    for c in neighbours:
+        assert verdict(env.resolver.ask(browse_name(c, APEX), "PTR")) == ("NXDOMAIN", True), c

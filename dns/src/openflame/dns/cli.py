@@ -17,9 +17,11 @@ from openflame.protocol.files import write_atomic
 from openflame.protocol.publication import PublishedSet
 
 from .coredns import (
+    DEFAULT_BACKEND,
     CoreDnsError,
     CorefileOptions,
     DohOptions,
+    apex_of,
     build_coredns,
     cache_root,
     coredns_env,
@@ -94,16 +96,19 @@ def local_cert(
 
     cert, key = ensure_local_cert(out or cache_root() / "doh")
     typer.echo(f"cert {cert}\nkey {key}\nspki-sha256 {spki_sha256_b64(cert)}")
+
+
 def _check_signed(zones: Path, origins: list[str], keys_dir: Path) -> list[str]:
     """``serve --keys``: whether the zones are signed (by the publisher) with these keys. Warnings
     only: the publisher signs every zone at its first publication, which may come after CoreDNS
     starts (a container's ``dns init`` writes unsigned zones)."""
     tags = {str(k.tag) for k in find_keys(keys_dir)}
+    legacy = legacy_instance_zone(apex_of(origins))
     out = []
     for origin in origins:
         text = (zones / zone_file_name(origin)).read_text(encoding="utf-8", errors="replace")
         if "; resign-after: " not in text[:2000]:
-            if origin != legacy_instance_zone(min(origins, key=len)):  # unsigned by design (docs/dns.md#dnssec)
+            if origin != legacy:  # unsigned by design (docs/dns.md#dnssec)
                 out.append(f"zone {origin} is not signed (yet): the publishing registry signs it when configured "
                            "with the keys (publisher_options.keys)")  # fmt: skip
             continue
@@ -125,6 +130,9 @@ def serve(
         [], "--transfer-to", help="address allowed to AXFR and sent NOTIFY (repeat; ADDR[:PORT]; '*' = any)"
     ),
     reload: str = typer.Option("1s", help="how often each zone file is checked (its mtime)"),
+    backend: str = typer.Option(
+        DEFAULT_BACKEND, "--backend", help="ofzones: one compact index for the directory; file: CoreDNS's file plugin"
+    ),
     ready_port: int | None = typer.Option(None, help="serve CoreDNS's /ready on this port"),
     log_queries: bool = typer.Option(False, "--log", help="log every query"),
     print_corefile: bool = typer.Option(False, "--print-corefile", help="print the Corefile and exit"),
@@ -189,6 +197,7 @@ def serve(
             transfer_to=transfer_to,
             log_queries=log_queries,
             doh=doh,
+            backend=backend,
         )
         text = render_corefile(opts)
         if print_corefile:
@@ -199,7 +208,7 @@ def serve(
         _fail(str(e))
     if doh is not None:
         typer.echo(f"DNS over HTTPS for browsers at {doh.url}", err=True)
-    what = f"{len(origins)} zones of {min(origins, key=len)} on {bind}:{port}"
+    what = f"{len(origins)} zones of {apex_of(origins)} on {bind}:{port}"
     # `openflame --verbose` sets OPENFLAME_VERBOSE=1 for every part (COLMAP's lines follow it too)
     verbose = verbose or log_queries or os.environ.get("OPENFLAME_VERBOSE") == "1"
     sys.exit(run_coredns(binary, text, what, verbose=verbose))

@@ -23,6 +23,7 @@ import subprocess
 import tempfile
 import time
 import urllib.request
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -136,6 +137,12 @@ class DohOptions:
         return f"{'https' if self.cert else 'http'}://{self.listen}/dns-query"
 
 
+#: How zones are served: ``ofzones`` (gobuild/ofzones.go: one server block, every zone file of the
+#: directory in one compact index) or ``file`` (CoreDNS's file plugin, one server block per zone).
+BACKENDS = ("ofzones", "file")
+DEFAULT_BACKEND = "ofzones"
+
+
 @dataclass
 class CorefileOptions:
     zone_dir: Path
@@ -150,39 +157,75 @@ class CorefileOptions:
     cache_seconds: int = 0  # > 0: CoreDNS's cache in front of each zone, answers at most this old
     extra: dict[str, str] = field(default_factory=dict)
     doh: DohOptions | None = None  # a DoH front for browsers, in the apex block
+    backend: str = DEFAULT_BACKEND  # "ofzones" (one index for the directory) or "file" (a block per zone)
+
+
+def apex_of(origins: Sequence[str]) -> str:
+    """The registry's apex among the zones served: the origin with the most zones under it (the
+    shortest among equals), so an operator's own shorter zone beside it is not taken for it."""
+    if not origins:
+        raise CoreDnsError("no zones to serve")
+    under: Counter[str] = Counter()  # name -> how many origins lie below it (one pass over labels)
+    for o in set(origins):
+        labels = o.split(".")
+        for i in range(1, len(labels)):
+            under[".".join(labels[i:])] += 1
+    return max(origins, key=lambda a: (under[a], -len(a), a))
 
 
 def render_corefile(opts: CorefileOptions) -> str:
-    """One server block per zone: CoreDNS finds a block by a map lookup per label (the ``file``
-    and ``auto`` plugins scan their zones linearly), each block reloads its own zone file, and DS
-    queries for a child zone are routed to the apex block that holds the DS. Signed zones are
-    served as they are (the publisher signs them; no ``dnssec`` plugin)."""
+    """The Corefile for the zones of ``opts.zone_dir``. Signed zones are served as they are (the
+    publisher signs them; no ``dnssec`` plugin).
+
+    ``ofzones`` (default): one server block for the apex; the plugin serves every zone file of the
+    publisher in the directory, finds the zone by a map lookup per label, routes a child zone's DS
+    to its parent and checks each file's mtime every ``reload``. Origins outside the apex (zones
+    of the operator's own, not the publisher's) get a ``file`` block each. ``file``: one server block per zone (CoreDNS
+    finds a block by a map lookup per label; the ``file`` and ``auto`` plugins scan their zones
+    linearly), each block reloads its own zone file, and DS queries for a child zone are routed
+    to the apex block that holds the DS."""
     if not opts.origins:
         raise CoreDnsError("no zones to serve")
-    apex = min(opts.origins, key=len)
+    if opts.backend not in BACKENDS:
+        raise CoreDnsError(f"unknown DNS backend {opts.backend!r}; known: {', '.join(BACKENDS)}")
+    apex = apex_of(opts.origins)
     snippet = ["(openflame) {", f"    bind {opts.bind}", "    errors"]
     if opts.log_queries:
         snippet.append("    log")
     snippet.append("}")
     out = ["# Rendered by openflame-dns; regenerate rather than edit.", *snippet, ""]
-    mtime = "\n        reload_by_mtime" if opts.reload_by_mtime else ""
-    for origin in sorted(opts.origins, key=lambda o: (len(o), o)):
-        path = (Path(opts.zone_dir) / zone_file_name(origin)).resolve()
-        out.append(f"{origin}:{opts.port} {{")
-        out.append("    import openflame")
-        if origin == apex and opts.ready_port:
-            out.append(f"    ready {opts.bind}:{opts.ready_port}")
-        if origin == apex and opts.doh is not None:
-            out.append(_doh_block(opts))
-        if opts.cache_seconds > 0:
-            t = opts.cache_seconds
-            body = f"success 20000 {t} {t}\n        denial 20000 {t} {t}\n        keepttl"
-            out.append(f"    cache {t} {{\n        {body}\n    }}")
-        if opts.transfer_to:
-            out.append(f"    transfer {{\n        to {' '.join(opts.transfer_to)}\n    }}")
-        out.append(f"    file {path} {origin} {{\n        reload {opts.reload}{mtime}\n    }}")
-        out.append("}")
+    if opts.backend == "ofzones":
+        out += _block(opts, apex, apex)
+        # Zones outside the apex (an organization's own zone beside the registry's, as in the
+        # demo): the file plugin, a block each, as with the file backend.
+        for origin in sorted(o for o in opts.origins if o != apex and not o.endswith("." + apex)):
+            out += _block(opts, origin, apex, backend="file")
+    else:
+        for origin in sorted(opts.origins, key=lambda o: (len(o), o)):
+            out += _block(opts, origin, apex)
     return "\n".join(out) + "\n"
+
+
+def _block(opts: CorefileOptions, origin: str, apex: str, backend: str | None = None) -> list[str]:
+    out = [f"{origin}:{opts.port} {{", "    import openflame"]
+    if origin == apex and opts.ready_port:
+        out.append(f"    ready {opts.bind}:{opts.ready_port}")
+    if origin == apex and opts.doh is not None:
+        out.append(_doh_block(opts))
+    if opts.cache_seconds > 0:
+        t = opts.cache_seconds
+        body = f"success 20000 {t} {t}\n        denial 20000 {t} {t}\n        keepttl"
+        out.append(f"    cache {t} {{\n        {body}\n    }}")
+    if opts.transfer_to:
+        out.append(f"    transfer {{\n        to {' '.join(opts.transfer_to)}\n    }}")
+    if (backend or opts.backend) == "ofzones":
+        out.append(f"    ofzones {Path(opts.zone_dir).resolve()} {{\n        reload {opts.reload}\n    }}")
+    else:
+        path = (Path(opts.zone_dir) / zone_file_name(origin)).resolve()
+        mtime = "\n        reload_by_mtime" if opts.reload_by_mtime else ""
+        out.append(f"    file {path} {origin} {{\n        reload {opts.reload}{mtime}\n    }}")
+    out.append("}")
+    return out
 
 
 def _doh_block(opts: CorefileOptions) -> str:
@@ -195,6 +238,8 @@ def _doh_block(opts: CorefileOptions) -> str:
     lines.append(f"        origins {' '.join(d.origins)}")
     lines.append("    }")
     return "\n".join(lines)
+
+
 def die_with_parent() -> None:
     """``preexec_fn`` for children: the kernel sends SIGTERM when the parent dies, even by SIGKILL
     (Linux ``PR_SET_PDEATHSIG``), so no CoreDNS outlives the process that started it."""
@@ -250,7 +295,7 @@ class CoreDnsServer:
 
     @property
     def apex(self) -> str:
-        return min(self.opts.origins, key=len)
+        return apex_of(self.opts.origins)
 
     def start(self, timeout: float = 20.0) -> CoreDnsServer:
         corefile = self.workdir / "Corefile"

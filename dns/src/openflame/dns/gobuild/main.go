@@ -35,6 +35,7 @@ var directives = []string{
 	"dnssec",
 	"transfer",
 	"file",
+	"ofzones", // ofzones.go: every zone file of a directory from one compact index
 	"auto",
 	"dohfront", // setup only (a DoH front beside the listener, dohfront.go); never in the query chain
 }
