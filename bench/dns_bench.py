@@ -8,13 +8,14 @@ this machine:
 - **publication** with the registry's path (``ZonePublisher``): the first publication (every
   zone written), one changed service handed over as a change set (a new manifest: its TXT; a
   move: its PTRs and its TXT), with the bytes rewritten, and a restarted publisher on the
-  unchanged set (compares, writes nothing);
+  unchanged set (writes nothing), without and then with the restart state the publisher saves;
 - **serving**: CoreDNS (the project's slim build, the project's Corefile) on those zones, and
   right before it the same build on a one-record zone (the ceiling), both loaded by ``dnsperf``
   (Debian package) with the same settings: queries/s, the ratio, lost queries; CoreDNS's resident
   memory after start and after the load against the bytes of the zone files;
 - **change to answer**: a service moved by a change set at a random moment, until CoreDNS
-  answers its new PTR, over ``--changes`` changes: p50, p95.
+  answers its new PTR, over ``--changes`` changes: p50, p95. The change runs in a thread (as in
+  the registry's publication worker) and the answer is polled from the moment it is handed over.
 
 Services are synthetic: a random point (lat -60..70, lon -180..180) and the precision-7 cells of
 a 100 m box around it (1 to 4 cells, what ``cover_polygon`` gives for a building), so a set of
@@ -36,17 +37,18 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
 import dns.message
 import dns.query
 
-from openflame.dns.coredns import CoreDnsServer, CorefileOptions, build_coredns, free_port
+from openflame.dns.coredns import BACKENDS, DEFAULT_BACKEND, CoreDnsServer, CorefileOptions, build_coredns, free_port
 from openflame.dns.keys import generate_key
 from openflame.dns.settings import DnsSettings
 from openflame.dns.signer import SignatureCache, ZoneSigner
-from openflame.dns.zones import ZonePublisher
+from openflame.dns.zones import RESTART_STATE_FILE, ZONE_MARKER, ZonePublisher
 from openflame.protocol import geocell
 from openflame.protocol.dnssd import ServiceInstance, browse_name
 from openflame.protocol.publication import PublishedChanges, PublishedService, PublishedSet
@@ -167,11 +169,20 @@ def bench_publication(run: Run, changes: int = 20) -> dict:
     flushed = run.pub.maintain(flush=True)  # the version-1 zone the changes left pending
     out["legacy_zone_flush_s"] = round(time.perf_counter() - t, 2)
     out["legacy_zone_flush_bytes"] = flushed.bytes_written if flushed else 0
+    # A restarted publisher on the same set: first without the saved restart state (every zone
+    # rendered and compared with the headers), then with it (the default; what the goal reads).
+    (run.dir / RESTART_STATE_FILE).unlink(missing_ok=True)
+    blind = ZonePublisher(run.dir, run.settings, run.keys)
+    t = time.perf_counter()
+    same = blind.publish(PublishedSet(APEX, run.gen, tuple(run.services), cursor=run.cursor))
+    out["restart_without_saved_state_s"] = round(time.perf_counter() - t, 2)
+    assert same.written == () and not blind.restarted_from_saved_state
     cold = ZonePublisher(run.dir, run.settings, run.keys)
     t = time.perf_counter()
     same = cold.publish(PublishedSet(APEX, run.gen, tuple(run.services), cursor=run.cursor))
     out["restart_same_set_s"] = round(time.perf_counter() - t, 2)
     out["restart_zones_written"] = len(same.written)
+    out["restart_used_saved_state"] = cold.restarted_from_saved_state
     run.pub = cold
     return out
 
@@ -202,9 +213,9 @@ def dnsperf(port: int, queries: list[str], seconds: int, do: bool) -> dict:
     return res
 
 
-def ceiling(binary: Path, base: Path, seconds: int, do: bool, keys) -> dict:
-    """The same CoreDNS build and Corefile shape on a one-record zone (SOA, NS and the one A record
-    asked for; signed like the deployment when it is), under the same load."""
+def ceiling(binary: Path, base: Path, seconds: int, do: bool, keys, backend: str = DEFAULT_BACKEND) -> dict:
+    """The same CoreDNS build and Corefile shape (the same backend) on a one-record zone (SOA, NS
+    and the one A record asked for; signed like the deployment when it is), under the same load."""
     z = base / "one-record"
     z.mkdir(exist_ok=True)
     lines = [
@@ -214,9 +225,11 @@ def ceiling(binary: Path, base: Path, seconds: int, do: bool, keys) -> dict:
     ]
     if keys:
         lines += ZoneSigner(keys).sign(APEX, lines, SignatureCache()).lines
-    (z / f"db.{APEX}").write_text(f"$ORIGIN {APEX}.\n" + "\n".join(lines) + "\n")
+    header = f"{ZONE_MARKER} {APEX}: one record, for the ceiling\n"  # ofzones serves marked files only
+    (z / f"db.{APEX}").write_text(header + f"$ORIGIN {APEX}.\n" + "\n".join(lines) + "\n")
     port = free_port()
-    with CoreDnsServer(CorefileOptions(z, [APEX], port, reload="1s"), binary=binary, workdir=base / "run-one") as srv:
+    opts = CorefileOptions(z, [APEX], port, reload="1s", backend=backend)
+    with CoreDnsServer(opts, binary=binary, workdir=base / f"run-one-{backend}") as srv:
         res = dnsperf(port, [f"ns1.{APEX}. A"], seconds, do)
         res["rss_mb_after_load"] = round(rss_kb(srv.proc.pid) / 1024, 1)
     shutil.rmtree(z, ignore_errors=True)
@@ -240,46 +253,75 @@ def query_mix(run: Run) -> list[str]:
     return out
 
 
-def change_to_answer(run: Run, port: int, changes: int) -> dict:
+def change_to_answer(run: Run, port: int, changes: int, seed: int = 11) -> dict:
     """A service moved by a change set at a random moment (not in step with CoreDNS's 1 s
-    check), until CoreDNS answers its new PTR."""
-    rng = random.Random(11)
-    samples, publish_ms = [], []
+    check), until CoreDNS answers its new PTR. The change runs in a thread, as in the registry's
+    publication worker, and the answer is polled from the moment it is handed over: a change whose
+    publication goes on after its own zones are in place (a version-1 zone that came due) is
+    answered as soon as CoreDNS has loaded them. Each backend gets its own seed, so a later one
+    never finds its moves already in the zones."""
+    rng = random.Random(seed)
+    samples, publish_ms, served = [], [], []
     for k in range(changes):
         idx = rng.randrange(run.n)
-        svc = make_service(idx, rng, 1000 + k)
+        svc = make_service(idx, rng, 1000 + 1000 * seed + k)
         q = dns.message.make_query(browse_name(svc.cells[0], APEX), "PTR")
+        target = run.pub._entries[svc.instance.service_id].target + "."  # the id's shard: unchanged by a move
         time.sleep(rng.uniform(0, 1.0))
+        returned: list[float] = []
+        failed: list[BaseException] = []
+
+        def publish(svc=svc, returned=returned, failed=failed) -> None:
+            try:
+                run.change(svc)
+            except BaseException as e:  # reported by the main thread
+                failed.append(e)
+            returned.append(time.perf_counter())
+
         t = time.perf_counter()
-        run.change(svc)
-        publish_ms.append((time.perf_counter() - t) * 1e3)
-        target = run.pub._entries[svc.instance.service_id].target + "."
+        worker = threading.Thread(target=publish)
+        worker.start()
         while True:
             r = dns.query.udp_with_fallback(q, "127.0.0.1", port=port, timeout=2)[0]
             if any(rd.to_text() == target for rrs in r.answer for rd in rrs):
                 break
+            if failed:
+                raise RuntimeError(f"change {k} failed: {failed[0]}")
             if time.perf_counter() - t > 30:
                 raise RuntimeError(f"change {k} not answered after 30 s")
             time.sleep(0.005)
-        samples.append(time.perf_counter() - t)
+        answered = time.perf_counter()
+        worker.join()
+        if failed:
+            raise RuntimeError(f"change {k} failed: {failed[0]}")
+        samples.append(answered - t)
+        publish_ms.append((returned[0] - t) * 1e3)
+        served.append(max(0.0, answered - returned[0]))
     samples.sort()
+    served.sort()
     return {
         "changes": changes,
         "p50_ms": round(samples[len(samples) // 2] * 1e3, 1),
         "p95_ms": round(samples[max(0, math.ceil(len(samples) * 0.95) - 1)] * 1e3, 1),
         "max_ms": round(samples[-1] * 1e3, 1),
         "publish_ms_median": round(statistics.median(publish_ms), 1),
+        "publish_ms_max": round(max(publish_ms), 1),  # a change that also wrote the version-1 zone
+        # from the publisher's return to the answer (0 when answered before it returned)
+        "written_to_answer_p95_ms": round(served[max(0, math.ceil(len(served) * 0.95) - 1)] * 1e3, 1),
     }
 
 
-def bench_serving(run: Run, binary: Path, base: Path, seconds: int, changes: int, gogc: str | None) -> dict:
-    out: dict = {}
-    out["ceiling"] = ceiling(binary, base, seconds, run.signed, run.keys)
+def bench_serving(
+    run: Run, binary: Path, base: Path, seconds: int, changes: int, gogc: str | None, backend: str = DEFAULT_BACKEND
+) -> dict:
+    out: dict = {"backend": backend}
+    out["ceiling"] = ceiling(binary, base, seconds, run.signed, run.keys, backend)
     port = free_port()
     env = dict(os.environ, **({"GOGC": gogc} if gogc else {}))
-    opts = CorefileOptions(run.dir, run.pub.origins(), port, reload="1s")
+    opts = CorefileOptions(run.dir, run.pub.origins(), port, reload="1s", backend=backend)
     t = time.perf_counter()
-    with CoreDnsServer(opts, binary=binary, workdir=base / f"run-{run.n}-{run.signed}", env=env) as srv:
+    srv = CoreDnsServer(opts, binary=binary, workdir=base / f"run-{run.n}-{run.signed}-{backend}", env=env)
+    with srv.start(timeout=300):  # the file backend takes 20 s and more to load 100k signed
         out["start_to_answer_s"] = round(time.perf_counter() - t, 2)
         out["rss_mb_after_start"] = round(rss_kb(srv.proc.pid) / 1024, 1)
         out["load"] = dnsperf(port, query_mix(run), seconds, run.signed)
@@ -288,7 +330,7 @@ def bench_serving(run: Run, binary: Path, base: Path, seconds: int, changes: int
         total, _, _ = zone_bytes(run.dir)
         out["rss_to_zone_bytes"] = round(rss * 1024 / total, 2)
         out["qps_ratio"] = round(out["load"]["qps"] / out["ceiling"]["qps"], 3)
-        out["change_to_answer"] = change_to_answer(run, port, changes)
+        out["change_to_answer"] = change_to_answer(run, port, changes, seed=11 + BACKENDS.index(backend))
     return out
 
 
@@ -314,7 +356,16 @@ def main() -> None:
     ap.add_argument("--changes", type=int, default=100, help="changes for change-to-answer")
     ap.add_argument("--gogc", default=None, help="GOGC for the CoreDNS under test (default: the project's, 50)")
     ap.add_argument("--quick", action="store_true", help="10k only, 5 s loads, 20 changes")
+    ap.add_argument(
+        "--backends",
+        default=",".join(BACKENDS),
+        help="serving backends measured side by side; the first is judged against the goals "
+        f"(default {','.join(BACKENDS)}; the others' change to answer over at most 20 changes)",
+    )
     args = ap.parse_args()
+    backends = args.backends.split(",")
+    if not set(backends) <= set(BACKENDS):
+        sys.exit(f"--backends: known backends are {', '.join(BACKENDS)}")
     if args.quick:
         args.sizes, args.qps_seconds, args.changes = "10000", 5, 20
     if not shutil.which("dnsperf"):
@@ -335,7 +386,14 @@ def main() -> None:
                 print(f"{n} services, {'signed' if signed else 'unsigned'} ...", file=sys.stderr)
                 run = Run(n, base, signed)
                 res = {"services": n, "signed": signed, "publication": bench_publication(run)}
-                res["serving"] = bench_serving(run, binary, base, args.qps_seconds, args.changes, args.gogc)
+                res["serving"] = bench_serving(
+                    run, binary, base, args.qps_seconds, args.changes, args.gogc, backends[0]
+                )
+                print(json.dumps({"services": n, "signed": signed, "serving": res["serving"]}), file=sys.stderr)
+                res["other_backends"] = {
+                    b: bench_serving(run, binary, base, args.qps_seconds, min(20, args.changes), args.gogc, b)
+                    for b in backends[1:]
+                }
                 res["goals_met"] = verdict(res)
                 out["runs"].append(res)
                 print(json.dumps(res), file=sys.stderr)
@@ -359,10 +417,16 @@ def main() -> None:
             f"lost {s['load'].get('lost')}{ok('qps_ratio')}; first {p['first_publish_s']} s{ok('first_publish')}; "
             f"one change {mv['ms_median']} ms/{mv['bytes_median'] // 1000} KB moved, "
             f"{nm['ms_median']} ms/{nm['bytes_median'] // 1000} KB new manifest{ok('one_change')}; "
-            f"restart {p['restart_same_set_s']} s{ok('restart')}; "
+            f"restart {p['restart_same_set_s']} s{ok('restart')} "
+            f"(without the saved state {p['restart_without_saved_state_s']} s); "
             f"change->answer p50 {c['p50_ms']:.0f} p95 {c['p95_ms']:.0f} ms{ok('change_to_answer')}; "
             f"RSS {s['rss_mb_after_load']:.0f} MB = {s['rss_to_zone_bytes']}x zones "
-            f"{p['zone_bytes'] / 1e6:.1f} MB{ok('rss')}"
+            f"{p['zone_bytes'] / 1e6:.1f} MB{ok('rss')} [{s['backend']}]"
+            + "".join(
+                f"; {b}: qps {o['load']['qps']:.0f} = {o['qps_ratio']:.2f} of {o['ceiling']['qps']:.0f}, "
+                f"RSS {o['rss_to_zone_bytes']}x, change->answer p95 {o['change_to_answer']['p95_ms']:.0f} ms"
+                for b, o in r["other_backends"].items()
+            )
         )
     print("summary: " + " | ".join(parts) + f" ((!) = goal not met; load {out['loadavg_start'][0]:.1f})")
 

@@ -240,19 +240,35 @@ def test_a_service_that_cannot_be_rendered_is_skipped_and_never_blocks_the_other
         PublishedService(service("bad-cell").instance, ("dppn!x",)),
         _unchecked(service("long-txt"), manifest_url="https://reg.example.org/" + "x" * 300),
         _unchecked(service("bad-port"), port=0),
+        # A trailing newline passed every check anchored with "$" (it matches before a final
+        # newline) and split a zone line: CoreDNS then refused the whole shard.
+        _unchecked(service("nl-host"), host="node.example.org\n"),
+        _unchecked(service("nl-sha"), manifest_sha256="ab" * 32 + "\n"),
+        _unchecked(service("nl-url"), manifest_url="https://reg.example.org/m\n"),
+        PublishedService(service("nl-cell").instance, ("dppn\n",)),
         PublishedService(service("lab-a", port=8443).instance, good.cells),  # a second "lab-a"
     ]
     moved = service("museum-b", lat=LAT + 0.02, version=2)  # another organization's change
     result = dns_env.publish([good, moved, *bad])
     skipped = dict(result.skipped)
-    assert set(skipped) == {"spaces", "semicolon", "bad-cell", "long-txt", "bad-port"}  # the first "lab-a" wins
+    assert set(skipped) == {
+        "spaces",
+        "semicolon",
+        "bad-cell",
+        "long-txt",
+        "bad-port",
+        "nl-host",
+        "nl-sha",
+        "nl-url",
+        "nl-cell",
+    }  # the first "lab-a" wins
     assert "letters, digits, hyphens and dots" in skipped["spaces"]
     assert "geohash" in skipped["bad-cell"] and "251" in skipped["long-txt"] and "port" in skipped["bad-port"]
     assert {s["service_id"] for s in dns_env.publisher.status()["skipped"]} == set(skipped)
     # The other organization's change is served; the bad services are not.
     dns_env.wait_for(lambda: ptr_targets(dns_env, moved.cells[0])[1] == both_names("museum-b"))
     dns_env.wait_for(lambda: ptr_targets(dns_env, other.cells[0])[0] == dns.rcode.NXDOMAIN)
-    for sid in ("spaces", "semicolon", "long-txt", "bad-port"):
+    for sid in ("spaces", "semicolon", "long-txt", "bad-port", "nl-host", "nl-sha", "nl-url"):
         assert dns_env.query(instance_name(sid, APEX), "SRV").rcode() == dns.rcode.NXDOMAIN
     for p in dns_env.zone_dir.glob("db.*"):
         text = p.read_text()

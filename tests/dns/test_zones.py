@@ -169,6 +169,49 @@ def test_version_1_ptrs_wait_for_their_instance_records(tmp_path: Path):
     assert len(z.find_rdataset(browse_name(new.cells[0], APEX) + ".", "PTR")) == 2
 
 
+def test_a_change_that_finds_the_version_1_zone_due_is_written_before_it(tmp_path: Path, monkeypatch):
+    """Issue 16 (change to answer): when a change arrives after legacy_interval, its own zones
+    are renamed into place before the version-1 zone is rendered and written, so the version-2
+    answer does not wait for that zone (29 MB at 100k services). At every rename, every PTR of the
+    file put in place points at a name that some file on disk already holds (version 1 or 2)."""
+    import openflame.dns.zones as zones_mod
+
+    now = [1_800_000_000.0]
+    pub = ZonePublisher(tmp_path, make_settings(legacy_interval=30), clock=lambda: now[0])
+    pub.publish(PublishedSet(APEX, 1, (service("lab-a"),), cursor=1))
+    renamed: list[str] = []
+    real = zones_mod.replace_file
+
+    def checked(src: str, dst: Path) -> None:
+        origin = dst.name[3:]
+        z = dns.zone.from_file(src, origin=origin + ".", relativize=False)
+        for name, rds in z.iterate_rdatasets("PTR"):
+            for rd in rds:
+                target = rd.target.to_text().rstrip(".")
+                holder = pub.zone_of(target)
+                if holder == origin:
+                    continue
+                there = _load(tmp_path, holder)
+                assert there.get_rdataset(target + ".", "SRV") is not None, f"{origin}: {name} -> {target}, not written"
+        real(src, dst)
+        renamed.append(origin)
+
+    monkeypatch.setattr(zones_mod, "replace_file", checked)
+    now[0] += 31  # the version-1 zone is due
+    new = service("lab-b", lat=-33.86, lon=151.2)
+    home, ptr = shard_origin(instance_shard("lab-b"), APEX), shard_origin(new.cells[0][:2], APEX)
+    r = pub.apply_changes(PublishedChanges(APEX, 2, 1, 2, (new,)))
+    legacy = legacy_instance_zone(APEX)
+    assert set(r.written) == {home, ptr, legacy} and not r.legacy_pending
+    # home and ptr first (the change), then the version-1 zone, then ptr again with its version-1 PTR
+    assert renamed == [home, ptr, legacy, ptr], renamed
+    z = _load(tmp_path, ptr)
+    assert {x.target.to_text() for x in z.find_rdataset(browse_name(new.cells[0], APEX) + ".", "PTR")} == {
+        instance_name("lab-b", APEX) + ".",
+        legacy_instance_name("lab-b", APEX) + ".",
+    }
+
+
 def test_serials_bump_only_for_changed_zones_and_survive_a_restart(tmp_path: Path):
     settings = make_settings()
     pub = ZonePublisher(tmp_path, settings)
@@ -398,8 +441,11 @@ def test_keys_round_trip_and_bad_key_files(tmp_path: Path):
 
 
 def test_corefile_serves_every_zone_with_its_own_block(tmp_path: Path):
+    """The file backend: a server block per zone (the default, ofzones, is one block: test_ofzones.py)."""
     text = render_corefile(
-        CorefileOptions(tmp_path, [APEX, f"r.d.{APEX}"], 5300, transfer_to=["192.0.2.53"], ready_port=8181)
+        CorefileOptions(
+            tmp_path, [APEX, f"r.d.{APEX}"], 5300, transfer_to=["192.0.2.53"], ready_port=8181, backend="file"
+        )
     )
     assert f"{APEX}:5300 {{" in text and f"r.d.{APEX}:5300 {{" in text
     assert text.count("    file ") == 2 and text.count("reload 1s") == 2 and text.count("reload_by_mtime") == 2
@@ -428,7 +474,11 @@ def test_cli_init_keygen_and_print_corefile(tmp_path: Path):
     args[3] = str(tmp_path / "zs")
     r = runner.invoke(app, [*args, "--print-corefile"])
     assert r.exit_code == 0, r.output
-    assert f"{APEX}:5399" in r.output and "reload_by_mtime" in r.output and "warning" not in r.output
+    assert f"{APEX}:5399" in r.output and "ofzones " in r.output and "warning" not in r.output
+    r = runner.invoke(app, [*args, "--print-corefile", "--backend", "file"])
+    assert r.exit_code == 0 and r.output.count("    file ") == 1 + 1024 + 1 and "reload_by_mtime" in r.output
+    r = runner.invoke(app, [*args, "--print-corefile", "--backend", "auto"])
+    assert r.exit_code != 0 and "unknown DNS backend 'auto'" in r.output
     r = runner.invoke(app, ["dns", "serve", "--zones", str(tmp_path / "missing"), "--port", "5399"])
     assert r.exit_code == 2 and "does not exist" in r.output
     r = runner.invoke(app, ["dns", "init", "--zones", str(tmp_path / "z2"), "--config", str(tmp_path / "nope.json")])
@@ -460,3 +510,107 @@ def test_registry_finds_the_dns_publisher_by_entry_point(tmp_path: Path):
     pub = ep.load()(RegistrySettings(), zone_dir=str(tmp_path / "z"), config=str(cfg))
     pub.publish(PublishedSet(APEX, 1, (service("lab-a"),)))
     assert (tmp_path / "z" / zone_file_name(shard_origin(instance_shard("lab-a"), APEX))).exists()
+
+
+def test_signing_in_worker_processes_writes_the_same_zones(tmp_path: Path):
+    """A first signed publication signs in one worker process per core (the zones are many and
+    their signature caches empty); Ed25519 is deterministic, so the files are byte for byte those
+    signed in the publisher's own process, and a later change is signed in-process as before."""
+    key = generate_key(tmp_path / "keys", APEX)
+    clock = lambda: 1_800_000_000.0  # noqa: E731
+    rng = random.Random(4)
+    services = [service(f"lab-{i}", rng.uniform(-50, 60), rng.uniform(-170, 170)) for i in range(60)]
+    dirs = {}
+    for procs in (1, 2):
+        pub = ZonePublisher(tmp_path / f"z{procs}", make_settings(), [key], clock=clock, sign_processes=procs)
+        first = pub.publish(PublishedSet(APEX, 1, tuple(services)))
+        assert len(first.written) > 900 and first.signatures > 3000  # every zone (shards under "9" delegated)
+        assert pub.zones_signed_in_workers == (len(first.written) - 1 if procs == 2 else 0)  # all but version 1
+        dirs[procs] = pub
+    files = sorted(p.name for p in (tmp_path / "z1").glob("db.*"))
+    assert files == sorted(p.name for p in (tmp_path / "z2").glob("db.*"))
+    assert all((tmp_path / "z1" / f).read_bytes() == (tmp_path / "z2" / f).read_bytes() for f in files)
+    moved = service("lab-0", 10.0, 10.0)
+    for pub in dirs.values():
+        r = pub.publish(PublishedSet(APEX, 2, (moved, *services[1:])))
+        assert 1 <= len(r.written) <= 3 and r.signatures < 60  # a handful, in this process
+        assert pub.zones_signed_in_workers == (0 if pub.sign_processes == 1 else len(first.written) - 1)
+    assert all((tmp_path / "z1" / f).read_bytes() == (tmp_path / "z2" / f).read_bytes() for f in files)
+
+
+def _body_digests(zone_dir: Path) -> dict[str, str]:
+    """Each zone file's body digest (its header says it), by file name."""
+    out = {}
+    for p in sorted(zone_dir.glob("db.*")):
+        head = p.read_text(encoding="utf-8").split("$ORIGIN", 1)[0]
+        out[p.name] = next(line.split()[-1] for line in head.splitlines() if line.startswith("; body-sha256:"))
+    return out
+
+
+def test_a_restarted_publisher_renders_only_what_changed_since_its_saved_state(tmp_path: Path):
+    """Issue 16 (restart): a publisher saves, beside the zones, each service's digest and the
+    zones it touches. A restarted one on the same set renders no zone at all; on a changed set it
+    renders the zones the changes touch, and its files are what a publisher without the saved
+    state writes (compared zone by zone); a zone edited behind its back is rendered again; a torn
+    state file or other settings are not used."""
+    import shutil
+
+    from openflame.dns.zones import RESTART_STATE_FILE
+
+    rng = random.Random(3)
+    places = [(40.44, -79.94), (-33.86, 151.2), (48.85, 2.35), (37.77, -122.42), (35.68, 139.69)]
+    svcs = {f"s{i}": service(f"s{i}", *rng.choice(places)) for i in range(40)}
+    d = tmp_path / "zones"
+    ZonePublisher(d, make_settings()).publish(PublishedSet(APEX, 1, tuple(svcs.values()), cursor=1))
+    assert (d / RESTART_STATE_FILE).is_file()
+
+    def restarted(directory: Path, services, settings=None) -> tuple[ZonePublisher, object, list[str]]:
+        pub = ZonePublisher(directory, settings or make_settings())
+        rendered: list[str] = []
+        real = pub._prepare_zone
+
+        def counting(origin, *a):
+            rendered.append(origin)
+            return real(origin, *a)
+
+        pub._prepare_zone = counting
+        return pub, pub.publish(PublishedSet(APEX, 2, tuple(services), cursor=2)), rendered
+
+    pub, r, rendered = restarted(d, svcs.values())
+    assert pub.restarted_from_saved_state and r.written == () and rendered == []
+
+    # While it was down: one service moved, one left, one came.
+    changed = dict(svcs)
+    changed["s3"] = service("s3", -33.0, 151.0, version=2)
+    del changed["s7"]
+    changed["new"] = service("new", 48.85, 2.35)
+    touched = {shard_origin(instance_shard(sid), APEX) for sid in ("s3", "s7", "new")} | {
+        shard_origin(c[:2], APEX) for s in (svcs["s3"], changed["s3"], svcs["s7"], changed["new"]) for c in s.cells
+    }
+    cold = tmp_path / "cold"
+    shutil.copytree(d, cold)
+    (cold / RESTART_STATE_FILE).unlink()
+    pub, r, rendered = restarted(d, changed.values())
+    assert pub.restarted_from_saved_state
+    assert set(rendered) == touched | {legacy_instance_zone(APEX)}, set(rendered) ^ touched
+    assert set(r.written) == touched | {legacy_instance_zone(APEX)}
+    cpub, cr, crendered = restarted(cold, changed.values())
+    assert not cpub.restarted_from_saved_state and len(crendered) == len(cpub.origins())
+    assert set(cr.written) == set(r.written)
+    assert _body_digests(d) == _body_digests(cold)  # the same records in every zone
+
+    # A zone edited behind the publisher's back (still with our header) is rendered again.
+    victim = d / zone_file_name(shard_origin("dp", APEX))
+    victim.write_text(victim.read_text().replace("IN PTR", "IN PTR ", 1).replace("body-sha256: ", "body-sha256: 0", 1))
+    pub, r, rendered = restarted(d, changed.values())
+    assert pub.restarted_from_saved_state and rendered == [shard_origin("dp", APEX)]
+    assert _body_digests(d) == _body_digests(cold)
+
+    # A torn state file, or other settings: every zone rendered, and the same files.
+    state = d / RESTART_STATE_FILE
+    state.write_bytes(state.read_bytes()[:1000])
+    pub, r, rendered = restarted(d, changed.values())
+    assert not pub.restarted_from_saved_state and len(rendered) == len(pub.origins()) and r.written == ()
+    pub, r, rendered = restarted(d, changed.values(), make_settings(legacy_interval=5))
+    assert not pub.restarted_from_saved_state and len(rendered) == len(pub.origins())
+    assert _body_digests(d) == _body_digests(cold)

@@ -114,6 +114,12 @@ class DnsSettings(PartSettings):
     resign_days: float = Field(
         7.0, ge=1.0, description="DNSSEC: a signature with less than this left is made again (days)"
     )
+    sign_processes: int = Field(
+        0,
+        ge=0,
+        le=64,
+        description="DNSSEC: worker processes that sign a first publication or new keys (0: one per core)",
+    )
 
     @field_validator("apex")
     @classmethod

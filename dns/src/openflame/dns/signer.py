@@ -20,7 +20,12 @@ from __future__ import annotations
 
 import base64
 import hashlib
+import pickle
+import queue
 import struct
+import subprocess
+import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -267,9 +272,10 @@ class ZoneSigner:
             self._last_origin = (origin, name_wire(origin))
         return self._last_origin[1]
 
-    def sign(self, origin: str, lines: Sequence[str], cache: SignatureCache) -> SignedZone:
-        """Sign one zone given its unsigned lines (SOA included). Updates ``cache`` in place."""
-        now = int(self.clock())
+    def sign(self, origin: str, lines: Sequence[str], cache: SignatureCache, now: float | None = None) -> SignedZone:
+        """Sign one zone given its unsigned lines (SOA included), at ``now`` (default: the
+        signer's clock). Updates ``cache`` in place."""
+        now = int(self.clock() if now is None else now)
         jitter = int.from_bytes(hashlib.sha256(origin.encode()).digest()[:4], "big") % DAY
         inception, expiration = now - INCEPTION_SKEW, now + self.validity + jitter
         times = (inception, expiration, f"{_time_text(expiration)} {_time_text(inception)}")
@@ -334,3 +340,85 @@ class ZoneSigner:
         cache.entries = kept
         cache.loaded = True
         return SignedZone(extra, earliest - self.refresh, made)
+
+
+# Signing many zones on every core (the publisher's first publication, a key change): worker
+# processes (`python -m openflame.dns.signer`, so nothing of the caller's main module runs in
+# them) each hold a ZoneSigner made from the same key files, and receive zones to sign over a
+# pipe. Ed25519 signatures are deterministic, so a zone signed in a worker is byte for byte the
+# zone signed in the publisher.
+
+
+def _send(stream, obj: object) -> None:
+    data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    stream.write(struct.pack(">Q", len(data)) + data)
+    stream.flush()
+
+
+def _recv(stream) -> object:
+    head = stream.read(8)
+    if len(head) < 8:
+        raise EOFError("signing worker closed its pipe")
+    (n,) = struct.unpack(">Q", head)
+    data = stream.read(n)
+    if len(data) < n:
+        raise EOFError("signing worker closed its pipe")
+    return pickle.loads(data)  # our own child process, not outside input
+
+
+def _worker_main() -> None:
+    """A signing worker: the signer's settings, then zones until the pipe closes."""
+    stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
+    keys, validity_days, refresh_days, dnskey_ttl = _recv(stdin)
+    signer = ZoneSigner(keys, validity_days=validity_days, refresh_days=refresh_days, dnskey_ttl=dnskey_ttl)
+    while True:
+        try:
+            origin, lines, cache, now = _recv(stdin)
+        except EOFError:
+            return
+        _send(stdout, (signer.sign(origin, lines, cache, now), cache))
+
+
+def sign_many(
+    signer: ZoneSigner, jobs: Sequence[tuple[str, Sequence[str], SignatureCache]], now: float, processes: int
+) -> list[tuple[SignedZone, SignatureCache]]:
+    """Sign several zones at ``now`` in ``processes`` worker processes; the results in the order of
+    ``jobs``, each with its updated cache. Raises RuntimeError if a worker fails."""
+    init = (signer.keys, signer.validity / DAY, signer.refresh / DAY, signer.dnskey_ttl)
+    todo: queue.SimpleQueue[int] = queue.SimpleQueue()
+    for i in range(len(jobs)):
+        todo.put(i)
+    results: list[tuple[SignedZone, SignatureCache] | None] = [None] * len(jobs)
+    errors: list[str] = []
+
+    def feed() -> None:
+        cmd = [sys.executable, "-c", "from openflame.dns.signer import _worker_main; _worker_main()"]
+        proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        try:
+            _send(proc.stdin, init)
+            while not errors:
+                try:
+                    i = todo.get_nowait()
+                except queue.Empty:
+                    break
+                origin, lines, cache = jobs[i]
+                _send(proc.stdin, (origin, list(lines), cache, now))
+                results[i] = _recv(proc.stdout)  # type: ignore[assignment]
+        except (OSError, EOFError, pickle.PickleError) as e:
+            errors.append(f"signing worker {proc.pid}: {e}")
+        finally:
+            proc.stdin.close()
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+    threads = [threading.Thread(target=feed, daemon=True) for _ in range(max(1, min(processes, len(jobs))))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors or any(r is None for r in results):
+        raise RuntimeError("; ".join(errors) or "a signing worker stopped")
+    return results  # type: ignore[return-value]

@@ -28,7 +28,9 @@ from __future__ import annotations
 
 import ctypes
 import fcntl
+import gc
 import hashlib
+import json
 import logging
 import os
 import re
@@ -46,13 +48,13 @@ import dns.name
 import dns.rdata
 import dns.rdataclass
 import dns.rdatatype
-from openflame.protocol import dnssd, geocell
+from openflame.protocol import dnssd, geocell, publication
 from openflame.protocol.dnssd import CELL_TTL, INSTANCE_TTL, NEGATIVE_TTL, SERVICE_TYPE
 from openflame.protocol.publication import PublishedChanges, PublishedService, PublishedSet
 
 from .keys import ZoneKey
 from .settings import DnsSettings, NameServer, SettingsError
-from .signer import SignatureCache, ZoneSigner, signatures_from_text
+from .signer import SignatureCache, SignedZone, ZoneSigner, signatures_from_text
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +64,12 @@ _SERIAL_RE = re.compile(r"^; serial: (\d+)$", re.M)
 _BODY_RE = re.compile(r"^; body-sha256: ([0-9a-f]{64})$", re.M)
 _RESIGN_RE = re.compile(r"^; resign-after: (\d+)$", re.M)
 LOCK_FILE = ".openflame-publisher.lock"
+#: What a publisher left for its successor (see ``_save_restart_state``): a cache, never trusted
+#: beyond what the zone files' own headers confirm.
+RESTART_STATE_FILE = ".openflame-publisher.state.json"
+RESTART_STATE_FORMAT = 2
+#: The state is saved at most this often while changes flow (and after every version-1 write).
+RESTART_STATE_INTERVAL_S = 10.0
 _URL_RE = re.compile(r"^https?://[!-~]+$")
 _SHA_RE = re.compile(r"^[0-9a-f]{64}$")
 _CELL_RE = re.compile(r"^[0-9b-hjkmnp-z]{1,12}$")
@@ -69,6 +77,9 @@ _PLAIN_URL_RE = re.compile(r"^[!#-\[\]-~]+$")  # no '"' or '\\': nothing to esca
 _BROWSE_PREFIX = SERVICE_TYPE + "."
 #: A publication writing more files than this syncs the file system once instead of each file.
 SYNCFS_BATCH = 8
+#: Zones needing all their signatures made (first publication, new keys) from which the
+#: publisher signs in worker processes, one per core (``sign_processes``).
+PARALLEL_SIGNING_MIN_ZONES = 64
 
 
 class RenderError(ValueError):
@@ -85,6 +96,49 @@ class PublisherBusy(RuntimeError):
 
 def zone_file_name(origin: str) -> str:
     return f"db.{origin}"
+
+
+def _service_digest(svc: PublishedService) -> str:
+    """A digest of everything a service's records are rendered from. A new field of the instance
+    or the service changes the protocol's source, and with it the saved state's fingerprint."""
+    i = svc.instance
+    text = (
+        f"{i.service_id}\0{i.host}\0{i.port!r}\0{i.manifest_url}\0{i.manifest_sha256}\0{i.manifest_version!r}"
+        f"\0{svc.cells!r}"
+    )
+    return hashlib.blake2b(text.encode(), digest_size=12).hexdigest()
+
+
+def _canonical_cells(cells: tuple[str, ...]) -> tuple[str, ...]:
+    """A service's cells sorted and without repeats (as the registry hands them, almost always)."""
+    if type(cells) is not tuple or list(cells) != sorted(set(cells)):
+        return tuple(sorted(set(cells)))
+    return cells
+
+
+@contextmanager
+def _collector_paused() -> Iterator[None]:
+    """No garbage-collector passes while hundreds of thousands of small objects are made at once
+    (they were half the time of a restart state's save at 100k services)."""
+    collecting = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if collecting:
+            gc.enable()
+
+
+def _code_fingerprint() -> str:
+    """The renderer's own source (this module and the record formats): a new version of the code
+    never trusts zones an older one rendered."""
+    h = hashlib.sha256()
+    for path in (__file__, dnssd.__file__, publication.__file__):
+        try:
+            h.update(Path(path).read_bytes())
+        except OSError:
+            h.update(os.urandom(16))  # cannot tell: never trust the saved state
+    return h.hexdigest()
 
 
 def legacy_instance_zone(apex: str) -> str:
@@ -117,12 +171,19 @@ class PublishResult:
 class _Entry:
     """One published service as this publisher lays it out."""
 
-    __slots__ = ("dropped", "ptr_cells", "shard_zone", "svc", "target", "zones")
+    __slots__ = ("digest", "dropped", "ptr_cells", "shard_zone", "svc", "target", "zones")
 
     def __init__(
-        self, svc: PublishedService, shard_zone: str, target: str, ptr_cells: dict[str, tuple[str, ...]], dropped: int
+        self,
+        svc: PublishedService,
+        shard_zone: str,
+        target: str,
+        ptr_cells: dict[str, tuple[str, ...]],
+        dropped: int,
+        digest: str | None = None,
     ) -> None:
         self.svc = svc
+        self.digest = digest if digest is not None else _service_digest(svc)
         self.shard_zone = shard_zone  # where its SRV/TXT live
         self.target = target  # its instance name (version 2), without the dot
         self.ptr_cells = ptr_cells  # zone -> cells whose PTR lives there
@@ -143,6 +204,20 @@ class _Pending:
     data: bytes
     state: _ZoneState
     signatures: int
+
+
+@dataclass
+class _Prepared:
+    """A zone rendered but not yet signed or written."""
+
+    origin: str
+    body_lines: list[str]
+    body: str
+    digest: str
+    serial: int
+    soa: str
+    cache: SignatureCache | None  # None: not signed
+    signed: SignedZone | None = None
 
 
 @dataclass
@@ -179,7 +254,7 @@ def _syncfs(directory: Path) -> None:
 def _txt(inst: dnssd.ServiceInstance, txtvers: str) -> str:
     """TXT rdata text; the common case (nothing to escape) without the protocol's general path."""
     url = inst.manifest_url
-    if not _PLAIN_URL_RE.match(url):
+    if not _PLAIN_URL_RE.fullmatch(url):
         return inst.txt_text(txtvers)
     ver = "" if inst.manifest_version is None else f' "ver={inst.manifest_version}"'
     return f'"txtvers={txtvers}" "url={url}" "sha256={inst.manifest_sha256}"{ver}'
@@ -214,8 +289,14 @@ class ZonePublisher:
         settings: DnsSettings,
         keys: Iterable[ZoneKey] = (),
         clock: Callable[[], float] = time.time,
+        sign_processes: int | None = None,
     ) -> None:
         self.zone_dir = Path(zone_dir)
+        #: worker processes for signing many zones at once (default: one per core; 1: in this process)
+        if sign_processes is None:
+            sign_processes = settings.sign_processes or os.cpu_count() or 1
+        self.sign_processes = max(1, sign_processes)
+        self.zones_signed_in_workers = 0  # since this publisher started (logged; tests read it)
         self.settings = settings
         self.apex = settings.apex
         self.keys = tuple(keys)
@@ -248,6 +329,10 @@ class ZonePublisher:
         )
         # Part of every body digest: a change of keys re-signs every zone.
         self._sign_tag = ("keys " + " ".join(str(t) for t in sorted(self.signer.tags)) + "\n") if self.signer else ""
+        #: What a saved restart state must have been written under (format, settings, keys, code).
+        self._fingerprint = hashlib.sha256(
+            f"{RESTART_STATE_FORMAT}\n{settings.model_dump_json()}\n{self._sign_tag}\n{_code_fingerprint()}".encode()
+        ).hexdigest()
         for ns in settings.nameservers:
             # Glue for the apex's own servers must sit in the apex zone, above every child's cut.
             if ns.name.endswith(self._apex_suffix) and self.zone_of(ns.name) != self.apex:
@@ -286,6 +371,8 @@ class ZonePublisher:
         self._rendered: dict[str, str] = {}  # origin -> digest of the body last rendered
         self._sigs: dict[str, SignatureCache] = {}
         self._legacy = _Legacy()
+        self._state_saved_at = float("-inf")
+        self.restarted_from_saved_state = False  # the last first publication used the saved state
         self.cursor: int | None = None
         self.generation: int | None = None
         self.last: PublishResult | None = None
@@ -376,33 +463,45 @@ class ZonePublisher:
         try:
             inst = svc.instance
             sid = inst.service_id
-            if not isinstance(sid, str) or not dnssd.SERVICE_ID_RE.match(sid):
+            if not isinstance(sid, str) or not dnssd.SERVICE_ID_RE.fullmatch(sid):
                 return f"service id {str(sid)[:80]!r} is not one DNS label of [a-z0-9-]"
             host = inst.host
-            if not isinstance(host, str) or not dnssd.HOST_RE.match(host):
+            if not isinstance(host, str) or not dnssd.HOST_RE.fullmatch(host):
                 return f"endpoint host {str(host)[:80]!r} is not a DNS name of letters, digits, hyphens and dots"
             if type(inst.port) is not int or not 1 <= inst.port <= 65535:
                 return f"port {inst.port!r} is outside 1..65535"
             url = inst.manifest_url
-            if not isinstance(url, str) or not _URL_RE.match(url) or len(url) > 251:
+            if not isinstance(url, str) or not _URL_RE.fullmatch(url) or len(url) > 251:
                 return f"manifest url {str(url)[:80]!r} is not a printable absolute http(s) URL of at most 251 bytes"
-            if not isinstance(inst.manifest_sha256, str) or not _SHA_RE.match(inst.manifest_sha256):
+            if not isinstance(inst.manifest_sha256, str) or not _SHA_RE.fullmatch(inst.manifest_sha256):
                 return "manifest sha256 is not 64 lower-case hex characters"
             ver = inst.manifest_version
             if ver is not None and (type(ver) is not int or not 0 <= ver < 10**240):
                 return f"manifest version {str(ver)[:40]!r} is not a non-negative integer"
-            cells = svc.cells
-            if type(cells) is not tuple or list(cells) != sorted(set(cells)):
-                cells = tuple(sorted(set(cells)))
+            cells = _canonical_cells(svc.cells)
             for c in cells:
-                if not isinstance(c, str) or not _CELL_RE.match(c):
+                if not isinstance(c, str) or not _CELL_RE.fullmatch(c):
                     return f"cell {str(c)[:20]!r} is not a lower-case geohash of 1 to 12 characters"
         except (TypeError, AttributeError) as e:
             return f"not a published service: {e}"
-        shard = self.instance_shard(sid)
-        if shard is None:
-            return "every shard of its id lies in a delegated prefix"
-        target = f"{sid}.{SERVICE_TYPE}.{self._shards[shard]}"
+        return self._layout(svc, sid, cells)
+
+    def _layout(
+        self,
+        svc: PublishedService,
+        sid: str,
+        cells: tuple[str, ...],
+        digest: str | None = None,
+        shard_zone: str | None = None,
+    ) -> _Entry | str:
+        """Where a service's records go (no checks of its values: :meth:`_entry` made them).
+        ``shard_zone``: its instance shard's zone, when already known (a restart's saved state)."""
+        if shard_zone is None:
+            shard = self.instance_shard(sid)
+            if shard is None:
+                return "every shard of its id lies in a delegated prefix"
+            shard_zone = self._shards[shard]
+        target = f"{sid}.{SERVICE_TYPE}.{shard_zone}"
         if len(target) > 253 or (self._long_apex and cells and len(self._browse(max(cells, key=len))) > 253):
             return "its names are longer than 253 characters under this apex"
         ptr: dict[str, list[str]] = {}
@@ -417,7 +516,7 @@ class ZonePublisher:
                 dropped += 1  # the other registry answers for this cell; a record here would be occluded
                 continue
             ptr.setdefault(z, []).append(c)
-        return _Entry(svc, self._shards[shard], target, {z: tuple(cs) for z, cs in ptr.items()}, dropped)
+        return _Entry(svc, shard_zone, target, {z: tuple(cs) for z, cs in ptr.items()}, dropped, digest)
 
     def _browse(self, cell: str) -> str:
         return _BROWSE_PREFIX + ".".join(cell[::-1]) + self._apex_suffix
@@ -538,6 +637,11 @@ class ZonePublisher:
                                     snapshot.generation)  # fmt: skip
                     continue
                 incoming[sid] = svc
+            if self._state is None:  # a (re)started publisher: trust what the disk confirms
+                fast = self._restart(incoming, snapshot.generation, skipped)
+                if fast is not None:
+                    self.cursor = snapshot.cursor
+                    return fast
             upserts = [svc for sid, svc in incoming.items() if self._changed(sid, svc)]
             removed = [sid for sid in (self._entries.keys() | self._skipped.keys()) if sid not in incoming]
             result = self._apply(upserts, removed, snapshot.generation, extra_skips=skipped)
@@ -572,6 +676,144 @@ class ZonePublisher:
                 return None
             with self._directory_lock():
                 return self._write(due & self._served, self.generation or 0)
+
+    # -- restart ------------------------------------------------------------------------------
+    def _save_restart_state(self, now: float) -> None:
+        """Leave the next publisher what it needs to restart without rendering every zone: each
+        service's digest and the zones it touches, and each zone's body digest. Saved only when
+        the files say exactly what is in memory (nothing pending, the version-1 zone current).
+        A cache: written atomically but not synced; lost, torn or stale, it is simply not used."""
+        if self._state is None or (self.legacy_zone is not None and self._legacy.dirty):
+            return
+        if any(self._rendered.get(o) != getattr(self._state.get(o), "digest", None) for o in self._served):
+            return
+        names = sorted(self._served)
+        index = {o: i for i, o in enumerate(names)}
+        with _collector_paused():
+            data = self._restart_state_json(names, index)
+        path = self.zone_dir / RESTART_STATE_FILE
+        fd, tmp = tempfile.mkstemp(dir=self.zone_dir, prefix=f"{RESTART_STATE_FILE}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                f.write(data)
+            os.replace(tmp, path)
+        except OSError as e:
+            log.warning("could not save the publisher's restart state (%s); a restart renders every zone", e)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        self._state_saved_at = now
+
+    def _restart_state_json(self, names: list[str], index: dict[str, int]) -> str:
+        doc = {
+            "format": RESTART_STATE_FORMAT,
+            "fingerprint": self._fingerprint,
+            "names": names,
+            "zones": [self._state[o].digest for o in names],
+            "services": {
+                sid: [e.digest, sorted(index[z] for z in e.zones), index[e.shard_zone]]
+                for sid, e in self._entries.items()
+            },
+        }
+        return json.dumps(doc, separators=(",", ":"))  # json.dump would use the slow pure-Python encoder
+
+    def _read_restart_state(self) -> tuple[list[str], dict[str, str], dict[str, list]] | None:
+        """(zone names, zone digests, services) of a saved state this publisher may use, or None.
+        A service is ``[digest, indices of its zones in names, index of its instance shard]``."""
+        try:
+            doc = json.loads((self.zone_dir / RESTART_STATE_FILE).read_bytes())
+            if doc.get("format") != RESTART_STATE_FORMAT or doc.get("fingerprint") != self._fingerprint:
+                return None
+            names, digests, services = doc["names"], doc["zones"], doc["services"]
+            if names != sorted(self._served) or len(digests) != len(names) or not isinstance(services, dict):
+                return None
+            for rec in services.values():
+                if not (isinstance(rec, list) and len(rec) == 3 and isinstance(rec[0], str)):
+                    return None
+                if not isinstance(rec[1], list) or type(rec[2]) is not int or not 0 <= rec[2] < len(names):
+                    return None
+                if not all(type(i) is int and 0 <= i < len(names) for i in rec[1]):
+                    return None
+            return names, dict(zip(names, digests, strict=True)), services
+        except (OSError, ValueError, TypeError, KeyError, AttributeError):
+            return None
+
+    def _restart(
+        self, incoming: dict[str, PublishedService], generation: int, extra_skips: dict[str, str]
+    ) -> PublishResult | None:
+        """A first publication that renders only what changed since the saved state: a service
+        whose digest equals the saved one is laid out without its checks (they passed when it was
+        rendered), and a zone whose file's body digest equals the saved one is not rendered, unless
+        a service that changed, came or went touches it. None: no usable state, the caller renders
+        everything."""
+        with _collector_paused():
+            return self._restart_from(incoming, generation, extra_skips)
+
+    def _restart_from(
+        self, incoming: dict[str, PublishedService], generation: int, extra_skips: dict[str, str]
+    ) -> PublishResult | None:
+        saved = self._read_restart_state()
+        if saved is None:
+            return None
+        names, zone_digests, services = saved
+        try:
+            state = self._load_state()
+            dirty = {o for o in self._served if state.get(o) is None or state[o].digest != zone_digests.get(o)}
+            first: set[str] = set()
+            skips = dict(extra_skips)
+            legacy: dict[str, dnssd.ServiceInstance] = {}
+            changed = 0
+            for sid, svc in incoming.items():
+                rec = services.get(sid)
+                try:
+                    digest = _service_digest(svc)
+                except Exception:  # a field that cannot be formatted: checked the long way
+                    digest = None
+                e: _Entry | str | None = None
+                if rec is not None and rec[0] == digest:
+                    e = self._layout(svc, sid, _canonical_cells(svc.cells), digest, names[rec[2]])
+                if not isinstance(e, _Entry):
+                    if rec is not None:
+                        dirty |= {names[i] for i in rec[1]}
+                    e = self._entry(svc)
+                    if isinstance(e, str):  # skipped (as it was, when it is not in the saved state)
+                        changed += rec is not None
+                        skips[sid] = e
+                        continue
+                    changed += 1
+                    dirty |= e.zones
+                    first.add(e.shard_zone)
+                self._entries[sid] = e
+                self._dropped += e.dropped
+                for z in e.zones:
+                    self._members[z].add(sid)
+                if rec is not None:
+                    legacy[sid] = e.svc.instance  # the version-1 zone on disk holds its name
+            for sid, rec in services.items():
+                if sid not in incoming:
+                    changed += 1
+                    dirty |= {names[i] for i in rec[1]}
+            for sid, why in skips.items():
+                log.warning("service %r cannot be published and is skipped: %s", sid, why)
+                self._skipped[sid] = why
+        except Exception:  # never worse than no saved state: render everything
+            log.exception("restart from the saved state failed; rendering every zone")
+            self.reset()
+            return None
+        self._state = state
+        for o in self._served - dirty:
+            self._rendered[o] = state[o].digest
+        self._legacy.written = legacy
+        self._legacy.dirty = changed > 0
+        self._legacy.last_write = float("-inf")
+        self.restarted_from_saved_state = True
+        if not changed and not dirty:
+            self._state_saved_at = self.clock()  # the saved state still says what the files hold
+        log.info(
+            "restart: %d services, %d changed since the saved state, %d zones to render", len(incoming), changed,
+            len(dirty),
+        )  # fmt: skip
+        return self._write(dirty & self._served, generation, first)
 
     def _check_apex(self, apex: str) -> None:
         try:
@@ -632,7 +874,8 @@ class ZonePublisher:
     def _write(self, dirty: set[str], generation: int, first: set[str] = frozenset()) -> PublishResult:
         self.generation = generation
         now = self.clock()
-        if self._state is None:
+        initial = self._state is None
+        if initial:
             self._state = self._load_state()
             dirty = set(self._served)  # first call: compare every zone with what is on disk
             self._legacy.dirty = True
@@ -641,32 +884,46 @@ class ZonePublisher:
         dirty |= {o for o in self._served if self._rendered.get(o) != getattr(self._state.get(o), "digest", None)}
         dirty |= {o for o, st in self._state.items() if st.resign_after is not None and st.resign_after <= now}
         dirty &= self._served
-        pending: list[_Pending] = []
-        # The version-1 zone first (so a version-1 PTR never points at a name not yet written),
-        # then the shards whose version-1 PTRs come or go with it.
-        if self.legacy_zone is not None and (self._legacy.dirty or self.legacy_zone in dirty):
-            if self._legacy_ready(now) or (self.legacy_zone in dirty and not self._legacy.dirty):
-                before = self._legacy.written
-                after = {sid: e.svc.instance for sid, e in self._entries.items()}
-                self._legacy.written = after
-                for sid in before.keys() ^ after.keys():
-                    if sid in self._entries:
-                        dirty |= set(self._entries[sid].ptr_cells)
-                p = self._render_zone(self.legacy_zone, generation, now)
-                if p is not None:
-                    pending.append(p)
-                self._legacy.dirty = False
-                self._legacy.last_write = now
+        legacy_now = (
+            self.legacy_zone is not None
+            and (self._legacy.dirty or self.legacy_zone in dirty)
+            and (self._legacy_ready(now) or (self.legacy_zone in dirty and not self._legacy.dirty))
+        )
+        if self.legacy_zone is not None:
             dirty.discard(self.legacy_zone)
-        # Shards gaining instance records before those holding PTRs: a new PTR should find its
-        # SRV/TXT already written.
-        for origin in sorted(dirty, key=lambda o: (o not in first, o == self.apex, o)):
-            p = self._render_zone(origin, generation, now)
+        written: list[str] = []
+        nbytes = sigs = 0
+        if legacy_now and not initial and dirty:
+            # A change that finds the version-1 zone due: the change's own zones first, so its
+            # answer does not wait for the version-1 zone (29 MB at 100k services). These shards keep
+            # the version-1 PTRs they had, which point at names the version-1 zone already holds.
+            pending = self._render_shards(dirty, first, generation, now)
+            written += self._commit(pending)
+            nbytes += sum(len(p.data) for p in pending)
+            sigs += sum(p.signatures for p in pending)
+            dirty = set()
+        pending = []
+        # The version-1 zone before the shards whose version-1 PTRs come with it (so a version-1
+        # PTR never points at a name not yet written).
+        if legacy_now:
+            before = self._legacy.written
+            after = {sid: e.svc.instance for sid, e in self._entries.items()}
+            self._legacy.written = after
+            for sid in before.keys() ^ after.keys():
+                if sid in self._entries:
+                    dirty |= set(self._entries[sid].ptr_cells)
+            p = self._render_zone(self.legacy_zone, generation, now)
             if p is not None:
                 pending.append(p)
-        written = self._commit(pending)
-        nbytes = sum(len(p.data) for p in pending)
-        sigs = sum(p.signatures for p in pending)
+            self._legacy.dirty = False
+            self._legacy.last_write = now
+        pending += self._render_shards(dirty, first, generation, now)
+        written += self._commit(pending)
+        written = list(dict.fromkeys(written))  # a shard may be written in both steps
+        nbytes += sum(len(p.data) for p in pending)
+        sigs += sum(p.signatures for p in pending)
+        if initial or legacy_now or now - self._state_saved_at >= RESTART_STATE_INTERVAL_S:
+            self._save_restart_state(now)
         removed = []
         for origin in sorted(self._stale):  # zones no longer served (found when the state was loaded)
             try:
@@ -691,8 +948,23 @@ class ZonePublisher:
         )
         return self.last
 
+    def _render_shards(self, dirty: set[str], first: set[str], generation: int, now: float) -> list[_Pending]:
+        """Render (and sign) the zones in ``dirty`` that changed; shards gaining instance records
+        come before those holding PTRs, so a new PTR finds its SRV/TXT already written."""
+        order = sorted(dirty, key=lambda o: (o not in first, o == self.apex, o))
+        preps = [p for p in (self._prepare_zone(o, generation, now) for o in order) if p is not None]
+        self._sign_prepared(preps, now)
+        return [self._finish_zone(p, generation) for p in preps]
+
     def _render_zone(self, origin: str, generation: int, now: float) -> _Pending | None:
         """Render one zone; None if its records (and due signatures) are what the disk holds."""
+        prep = self._prepare_zone(origin, generation, now)
+        if prep is None:
+            return None
+        self._sign_prepared([prep], now)
+        return self._finish_zone(prep, generation)
+
+    def _prepare_zone(self, origin: str, generation: int, now: float) -> _Prepared | None:
         body_lines = self._lines(origin)
         body = "\n".join(body_lines) + "\n"
         signed = self.signer is not None and origin != self.legacy_zone
@@ -702,25 +974,57 @@ class ZonePublisher:
         if prev is not None and prev.digest == digest and (prev.resign_after is None or prev.resign_after > now):
             return None
         serial = self.next_serial(prev.serial if prev else None)
-        soa = self._soa(origin, serial)
-        tail, resign, made = "", None, 0
+        cache = None
         if signed:
             cache = self._sigs.get(origin)
             if cache is None or not cache.loaded:
                 cache = self._sigs[origin] = self._cache_from_disk(origin, prev)
-            z = self.signer.sign(origin, [soa, *body_lines], cache)
-            tail = "; signed\n" + "\n".join(z.lines) + "\n"
-            resign, made = z.resign_after, z.signatures_made
+        return _Prepared(origin, body_lines, body, digest, serial, self._soa(origin, serial), cache)
+
+    def _sign_prepared(self, preps: list[_Prepared], now: float) -> None:
+        """Sign the prepared zones that need it: in worker processes when many zones need many
+        new signatures (a first publication, new keys), in this process otherwise."""
+        todo = [p for p in preps if p.cache is not None]
+        if not todo:
+            return
+        assert self.signer is not None
+        fresh = sum(1 for p in todo if not p.cache.entries)
+        if self.sign_processes > 1 and fresh >= PARALLEL_SIGNING_MIN_ZONES:
+            from .signer import sign_many
+
+            t0 = time.monotonic()
+            jobs = [(p.origin, [p.soa, *p.body_lines], p.cache) for p in todo]
+            try:
+                done = sign_many(self.signer, jobs, now, self.sign_processes)
+            except (RuntimeError, OSError) as e:  # signed here instead; the files are the same
+                log.warning("signing in worker processes failed (%s); signing in this process", e)
+            else:
+                for p, (z, cache) in zip(todo, done, strict=True):
+                    p.signed, p.cache = z, cache
+                    self._sigs[p.origin] = cache
+                self.zones_signed_in_workers += len(todo)
+                log.info(
+                    "signed %d zones in %d processes in %.1f s", len(todo), self.sign_processes, time.monotonic() - t0
+                )
+                return
+        for p in todo:
+            p.signed = self.signer.sign(p.origin, [p.soa, *p.body_lines], p.cache, now)
+
+    def _finish_zone(self, p: _Prepared, generation: int) -> _Pending:
+        tail, resign, made = "", None, 0
+        if p.signed is not None:
+            tail = "; signed\n" + "\n".join(p.signed.lines) + "\n"
+            resign, made = p.signed.resign_after, p.signed.signatures_made
         header = (
-            f"{ZONE_MARKER} {origin}: written by the registry, do not edit\n"
+            f"{ZONE_MARKER} {p.origin}: written by the registry, do not edit\n"
             f"; generation: {generation} by {self.writer}\n"
-            f"; serial: {serial}\n"
-            f"; body-sha256: {digest}\n"
+            f"; serial: {p.serial}\n"
+            f"; body-sha256: {p.digest}\n"
             + (f"; resign-after: {resign}\n" if resign is not None else "; unsigned\n")
-            + f"$ORIGIN {origin}.\n"
+            + f"$ORIGIN {p.origin}.\n"
         )
-        data = (header + soa + "\n" + body + tail).encode()
-        return _Pending(origin, data, _ZoneState(serial, digest, resign), made)
+        data = (header + p.soa + "\n" + p.body + tail).encode()
+        return _Pending(p.origin, data, _ZoneState(p.serial, p.digest, resign), made)
 
     def _commit(self, pending: list[_Pending]) -> list[str]:
         """Write rendered zones atomically, in order: every file is whole (old or new) at every
