@@ -9,9 +9,11 @@ VENV=${VENV:-.venv}
 # Debian packages the test suite needs: PostgreSQL + PostGIS (the registry's production backend,
 # which the tests start as a throwaway cluster on a spare loopback port); unbound, the validating
 # resolver the DNSSEC test runs in front of CoreDNS (its own instance on a high port, never the
-# system's); dnsperf, the load generator of `make bench-dns`; Debian's Chromium, which the
-# TypeScript SDK's browser tests and the page tests drive headless (playwright-core).
-APT_PACKAGES=(postgresql-15 postgresql-15-postgis-3 unbound dnsperf chromium)
+# system's); dnsperf, the load generator of `make bench-dns`; BIND's tools (named-checkzone,
+# dnssec-verify; bind9-utils has no daemon), which the DNS tests run on the publisher's zone files;
+# Debian's Chromium, which the TypeScript SDK's browser tests and the page tests drive headless
+# (playwright-core).
+APT_PACKAGES=(postgresql-15 postgresql-15-postgis-3 unbound dnsperf bind9-utils chromium)
 
 log() { printf '[setup] %s\n' "$*" >&2; }
 

@@ -168,9 +168,11 @@ def test_a_record_changed_without_re_signing_fails_validation(env: Env):
     inst = instance_name("lab-a", APEX)
     path = env.zone_dir / zone_file_name(shard_origin(dnssd.instance_shard("lab-a"), APEX))
     text = path.read_text()
-    assert f"{inst}. 300 IN SRV 0 0 443 " in text
+    # The file writes the owner relative to its $ORIGIN (docs/dns.md, "Zone files").
+    srv = f"\n{inst.split('.', 1)[0]}._openflame._tcp 300 IN SRV 0 0 443 "
+    assert srv in text
     serial = re.search(r" SOA \S+ \S+ (\d+) ", text).group(1)
-    tampered = text.replace(f"{inst}. 300 IN SRV 0 0 443 ", f"{inst}. 300 IN SRV 0 0 4443 ")
+    tampered = text.replace(srv, srv.replace(" 443 ", " 4443 "))
     tampered = tampered.replace(f" {serial} ", f" {int(serial) + 1} ", 1)
     path.write_text(tampered)
 

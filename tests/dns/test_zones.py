@@ -6,6 +6,8 @@ import dataclasses
 import json
 import os
 import random
+import shutil
+import subprocess
 from pathlib import Path
 
 import dns.name
@@ -18,7 +20,9 @@ from openflame.cli.main import app
 from openflame.dns.coredns import CorefileOptions, render_corefile, served_origins
 from openflame.dns.keys import KeyFileError, find_keys, generate_key, load_key
 from openflame.dns.settings import SettingsError, load_settings
+from openflame.dns.signer import expand_lines
 from openflame.dns.zones import (
+    RESTART_STATE_FILE,
     StaleChanges,
     ZonePublisher,
     legacy_instance_zone,
@@ -287,6 +291,95 @@ def test_a_restarted_signing_publisher_reuses_its_signatures(tmp_path: Path):
     assert set(r.written) == {shard_origin(instance_shard("s3"), APEX), legacy_instance_zone(APEX)}
     # The TXT, the SOA: signatures read back from the file are used for everything else.
     assert 0 < r.signatures <= 3
+
+
+def test_zone_files_write_each_owner_once_and_every_signature_validates(tmp_path: Path):
+    """The files are compact (docs/dns.md, "Zone files"): owners relative to $ORIGIN, each written
+    once, its records on the lines after it. dnspython's own parser and DNSSEC validator, not the
+    publisher's code, read them: every RRset of every signed zone validates with the zone's DNSKEY."""
+    import dns.dnssec
+
+    key = generate_key(tmp_path / "keys", APEX)
+    svcs = [service(f"s{i}", lat=40.44 + i * 0.0007, lon=-79.94 + i * 0.0011) for i in range(30)]
+    pub = ZonePublisher(tmp_path / "z", make_settings(), [key], clock=lambda: 1_800_000_000.0)
+    pub.publish(PublishedSet(APEX, 1, tuple(svcs)))
+    validated = 0
+    for origin in pub.origins():
+        path = tmp_path / "z" / zone_file_name(origin)
+        body, _, signed = path.read_text().partition("\n; signed\n")
+        for part in (body, signed):  # one group per owner in each (the origin: SOA first, then sorted)
+            explicit = [ln.split(" ", 1)[0] for ln in part.splitlines() if ln and ln[0] not in " ;$"]
+            others = [o for o in explicit if o != "@"]
+            assert len(others) == len(set(others)) and explicit.count("@") <= 2, origin
+            assert not any(o.endswith("." + origin + ".") for o in explicit), origin  # relative, never absolute
+        z = _load(tmp_path / "z", origin)
+        if origin == legacy_instance_zone(APEX):
+            assert z.get_rdataset(origin + ".", "DNSKEY") is None  # unsigned by design
+            continue
+        keys = {dns.name.from_text(origin + "."): z.find_rdataset(origin + ".", "DNSKEY")}
+        for name, node in z.nodes.items():
+            for rds in node.rdatasets:
+                sig = node.get_rdataset(dns.rdataclass.IN, dns.rdatatype.RRSIG, rds.rdtype)
+                if rds.rdtype != dns.rdatatype.RRSIG and sig is not None:
+                    dns.dnssec.validate((name, rds), (name, sig), keys, now=1_800_000_000)
+                    validated += 1
+    # SOA, NS, DNSKEY and NSEC in each signed zone, and the services' SRV, TXT and PTR sets
+    assert validated > 4 * (len(pub.origins()) - 1) + 2 * len(svcs)
+    # A previous version's files (every record in full form) are read back as well: a restarted
+    # publisher reuses their signatures and writes the zone it changes compactly again.
+    home = tmp_path / "z" / zone_file_name(shard_origin(instance_shard("s3"), APEX))
+    text = home.read_text()
+    head = [ln for ln in text.splitlines() if ln.startswith((";", "$"))]
+    home.write_text("\n".join(head + list(expand_lines(text))) + "\n")
+    (tmp_path / "z" / RESTART_STATE_FILE).unlink()
+    again = ZonePublisher(tmp_path / "z", make_settings(), [key], clock=lambda: 1_800_000_100.0)
+    assert again.publish(PublishedSet(APEX, 2, tuple(svcs))).written == ()
+    svcs[3] = service("s3", lat=40.4421, lon=-79.9367, version=2)  # a new manifest: its TXT only
+    r = again.publish(PublishedSet(APEX, 3, tuple(svcs)))
+    assert home.name[3:] in r.written and r.signatures <= 3  # TXT, SOA (and the NSEC it may shift)
+    assert not any(ln.split(" ", 1)[0].endswith(f".{home.name[3:]}.") for ln in home.read_text().splitlines())
+    z = _load(tmp_path / "z", home.name[3:])
+    keys = {dns.name.from_text(home.name[3:] + "."): z.find_rdataset(home.name[3:] + ".", "DNSKEY")}
+    for name, node in z.nodes.items():
+        for rds in node.rdatasets:
+            sig = node.get_rdataset(dns.rdataclass.IN, dns.rdatatype.RRSIG, rds.rdtype)
+            if rds.rdtype != dns.rdatatype.RRSIG and sig is not None:
+                dns.dnssec.validate((name, rds), (name, sig), keys, now=1_800_000_100)
+
+
+@pytest.mark.parametrize("signed", [False, True])
+def test_bind_and_nsd_load_the_files_and_bind_verifies_every_signature(tmp_path: Path, signed: bool):
+    """Parsers we did not write read the publisher's files: BIND's zone checker (bind9-utils, which
+    the set-up installs) loads each populated zone, an empty shard, the apex (with its delegations,
+    DS records and the glue of a delegated name server) and the version-1 zone, and so does NSD's
+    where the nsd package is installed; BIND's dnssec-verify checks every RRSIG and that the NSEC
+    chain is complete (-z: our one key signs everything)."""
+    tools = {t: shutil.which(t) for t in ("named-checkzone", "dnssec-verify")}
+    missing = [t for t, path in tools.items() if path is None]
+    if missing:
+        pytest.fail(f"{missing} not installed (deploy/dev-setup.sh installs bind9-utils)")
+    checkers = [[tools["named-checkzone"], "-i", "local"]]
+    if shutil.which("nsd-checkzone"):  # optional: the nsd package brings a daemon the set-up leaves out
+        checkers.append([shutil.which("nsd-checkzone")])
+    keys = [generate_key(tmp_path / "keys", APEX)] if signed else []
+    svcs = [service(f"s{i}", lat=40.44 + i * 0.0009, lon=-79.94 + i * 0.0013) for i in range(25)]
+    svcs.append(service("far", lat=-33.87, lon=151.21))
+    pub = ZonePublisher(tmp_path / "z", make_settings(), keys)
+    pub.publish(PublishedSet(APEX, 1, tuple(svcs)))
+    populated = {o for o in pub.origins() if " PTR " in (tmp_path / "z" / zone_file_name(o)).read_text()}
+    populated |= {shard_origin(instance_shard(s.instance.service_id), APEX) for s in svcs}
+    chosen = sorted(populated | {APEX, legacy_instance_zone(APEX), shard_origin("zz", APEX)})
+    assert len(chosen) > 10
+    for origin in chosen:
+        path = str(tmp_path / "z" / zone_file_name(origin))
+        for checker in checkers:
+            cmd = [*checker, origin, path]
+            run = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+            assert run.returncode == 0, (cmd, run.stdout, run.stderr)
+        if signed and origin != legacy_instance_zone(APEX):
+            cmd = [tools["dnssec-verify"], "-z", "-o", origin, path]
+            run = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+            assert run.returncode == 0 and "Zone fully signed" in run.stderr + run.stdout, (cmd, run.stderr)
 
 
 def test_signatures_are_renewed_before_they_expire(tmp_path: Path):

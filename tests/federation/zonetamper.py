@@ -9,16 +9,22 @@ import re
 from collections.abc import Callable
 from pathlib import Path
 
+from openflame.dns.signer import expand_lines
+
 
 def rewrite_zones(zone_dir: Path, edit: Callable[[str], str]) -> list[Path]:
-    """Apply ``edit`` to every record line of every ``db.*`` file; returns the files it changed."""
+    """Apply ``edit`` to every record of every ``db.*`` file, each record as one line in full form
+    (``<owner>. <ttl> IN <type> <rdata>``: the files write each owner once, relative to their
+    ``$ORIGIN``); a changed file is written back in that form. Returns the files it changed."""
     changed = []
     for path in sorted(zone_dir.glob("db.*")):
         text = path.read_text()
-        lines = text.splitlines()
-        out = [ln if ln.startswith((";", "$")) or " SOA " in ln else edit(ln) for ln in lines]
-        if out == lines:
+        head = [ln for ln in text.splitlines() if ln.startswith((";", "$"))]
+        lines = list(expand_lines(text))
+        edited = [ln if " SOA " in ln else edit(ln) for ln in lines]
+        if edited == lines:
             continue
+        out = head + edited
         m = re.search(r"^; serial: (\d+)$", text, re.M)
         for i, ln in enumerate(out):
             if " SOA " in ln and " RRSIG " not in ln:

@@ -15,6 +15,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from openflame.dns.signer import expand_lines
 from openflame.protocol import dnssd
 from openflame.protocol.keys import SigningKey
 from openflame.testbed.onboarding import bearer, spec
@@ -51,7 +52,7 @@ def zone_state(zone_dir: Path) -> dict:
         gen = re.search(r"^; generation: \d+ by (\S+)$", text, re.M)
         serial = re.search(r"^; serial: (\d+)$", text, re.M)
         zones[p.name] = (int(serial.group(1)), gen.group(1))
-        for line in text.splitlines():
+        for line in expand_lines(text):  # each record in full form (a file writes each owner once)
             parts = line.split(" ", 4)
             if len(parts) == 5 and parts[3] in ("SRV", "TXT"):
                 inst.setdefault(parts[0].rstrip("."), []).append(f"{parts[3]} {parts[4]}")

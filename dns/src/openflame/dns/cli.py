@@ -112,7 +112,9 @@ def _check_signed(zones: Path, origins: list[str], keys_dir: Path) -> list[str]:
                 out.append(f"zone {origin} is not signed (yet): the publishing registry signs it when configured "
                            "with the keys (publisher_options.keys)")  # fmt: skip
             continue
-        found = {line.split()[10] for line in text.splitlines() if " IN RRSIG SOA " in line}
+        # RRSIG SOA <alg> <labels> <ttl> <expiration> <inception> <key tag> (the owner may be left out)
+        marker = " IN RRSIG SOA "
+        found = {line.split(marker, 1)[1].split()[5] for line in text.splitlines() if marker in line}
         if not tags <= found:
             out.append(f"zone {origin} is signed with key tags {sorted(found)}, not {sorted(tags)}")
     return out

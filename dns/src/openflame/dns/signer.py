@@ -14,6 +14,10 @@ Everything is built here from the zone-file lines the publisher renders
 (``<owner>. <ttl> IN <type> <rdata>``): the RFC 4034 canonical wire form of the types the
 publisher writes in bulk (PTR, SRV, TXT, NSEC) is encoded directly; the rest (SOA, NS, A, AAAA,
 DS, DNSKEY; a few per zone) goes through dnspython.
+
+The signed lines are written compactly (docs/dns.md, "Zone files"): each owner once, relative to
+the zone's ``$ORIGIN``, its NSEC first and then every RRSIG of its RRsets on lines that begin with
+a blank (RFC 1035 §5.1: the previous record's owner), the signer name as ``@``.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 
@@ -139,28 +143,81 @@ RRsetKey = tuple[str, str, int, tuple[str, ...]]  # owner, type, ttl, sorted rda
 class SignatureCache:
     """RRSIG lines of one zone's RRsets, by RRset; entries not used by the last signing are dropped."""
 
-    entries: dict[RRsetKey, tuple[tuple[str, ...], int]] = field(default_factory=dict)  # -> (lines, expires)
+    # -> (RRSIG lines without their owner, each beginning with a blank; expiry of the earliest)
+    entries: dict[RRsetKey, tuple[tuple[str, ...], int]] = field(default_factory=dict)
     loaded: bool = False  # read back from the file on disk (or known to be empty)
 
 
-def signatures_from_text(text: str, tags: Sequence[int]) -> SignatureCache:
+def relative_name(name: str, origin: str) -> str:
+    """``name`` (absolute, without its final dot) as written under ``$ORIGIN origin.``."""
+    if name == origin:
+        return "@"
+    if name.endswith(origin) and name[-len(origin) - 1] == ".":
+        return name[: -len(origin) - 1]
+    return name + "."
+
+
+def absolute_name(name: str, origin: str) -> str:
+    """A name as written under ``$ORIGIN origin.``, absolute, with its final dot."""
+    if name == "@":
+        return origin + "."
+    return name if name.endswith(".") else f"{name}.{origin}."
+
+
+def expand_lines(text: str) -> Iterator[str]:
+    """The records of a zone file the publisher wrote, one line each in full form:
+    ``<owner>. <ttl> IN <type> <rdata>``, the owner absolute and on every line (a file writes each
+    owner once, relative to its ``$ORIGIN``). Names inside the rdata stay as written. Comments,
+    directives and blank lines are left out."""
+    origin = "."
+    prev = ""
+    for line in text.splitlines():
+        if not line or line[0] == ";":
+            continue
+        if line[0] == "$":
+            if line.startswith("$ORIGIN "):
+                origin = line[8:].strip()
+            continue
+        if line[0] in " \t":
+            if prev:
+                yield prev + " " + line.lstrip(" \t")
+            continue
+        sp = line.find(" ")
+        if sp <= 0:
+            continue
+        owner = line[:sp]
+        if owner == "@":
+            owner = origin
+        elif not owner.endswith("."):
+            owner = f"{owner}.{origin}"
+        prev = owner
+        yield owner + line[sp:]
+
+
+def signatures_from_text(text: str, origin: str, tags: Sequence[int]) -> SignatureCache:
     """The signature cache of a signed zone file the publisher wrote, keyed by its RRsets.
 
-    Only RRsets signed by every key in ``tags`` are kept; anything else is simply signed again."""
+    Only RRsets signed by every key in ``tags`` with ``origin`` as the signer are kept; anything
+    else is simply signed again. Reads the compact form and the full one (older publishers)."""
     rrsets: dict[tuple[str, str], list[str]] = {}
     ttls: dict[tuple[str, str], int] = {}
     sigs: dict[tuple[str, str], list[tuple[int, int, str]]] = {}
-    for line in text.splitlines():
-        if not line or line[0] in ";$":
-            continue
+    signer_names = ("@", origin + ".")
+    for line in expand_lines(text):
         parts = line.split(" ", 4)
         if len(parts) != 5:
             continue
         owner, ttl, _cls, rtype, rdata = parts
         if rtype == "RRSIG":
             f = rdata.split(" ", 8)
-            sigs.setdefault((owner, f[0]), []).append((int(f[6]), _parse_time(f[4]), line))
+            if len(f) != 9 or f[7] not in signer_names:
+                continue
+            tail = f" {ttl} IN RRSIG {' '.join(f[:7])} @ {f[8]}"
+            sigs.setdefault((owner, f[0]), []).append((int(f[6]), _parse_time(f[4]), tail))
         else:
+            if rtype == "NSEC":  # the next name as the publisher renders it: absolute
+                nxt, _, bitmap = rdata.partition(" ")
+                rdata = f"{absolute_name(nxt, origin)} {bitmap}"
             rrsets.setdefault((owner, rtype), []).append(rdata)
             ttls[(owner, rtype)] = int(ttl)
     cache = SignatureCache(loaded=True)
@@ -175,7 +232,7 @@ def signatures_from_text(text: str, tags: Sequence[int]) -> SignatureCache:
 
 @dataclass(frozen=True)
 class SignedZone:
-    lines: list[str]  # DNSKEY, NSEC and RRSIG lines to append to the unsigned body
+    lines: list[str]  # DNSKEY, NSEC and RRSIG lines to append to the body (compact: see the module)
     resign_after: int  # when the earliest signature needs renewing
     signatures_made: int
 
@@ -237,10 +294,9 @@ class ZoneSigner:
         for tag, priv in self._signers:
             head = struct.pack(">HBBIIIH", code, int(ALGORITHM), labels, ttl, expiration, inception, tag)
             sig = priv.sign(head + signer_w + body)
-            out.append(
-                f"{owner}. {ttl} IN RRSIG {rtype} {int(ALGORITHM)} {labels} {ttl} {when} {tag} {origin}. "
-                + base64.b64encode(sig).decode()
-            )
+            # Without the owner (the line comes right after the owner's NSEC); the signer is the origin.
+            b64 = base64.b64encode(sig).decode()
+            out.append(f" {ttl} IN RRSIG {rtype} {int(ALGORITHM)} {labels} {ttl} {when} {tag} @ {b64}")
         return out
 
     def _nsec_types(self, rtypes: tuple[str, ...]) -> tuple[str, bytes]:
@@ -292,7 +348,7 @@ class ZoneSigner:
             raise ValueError(f"zone {origin} has no SOA")
         f = soa[0].split()
         neg_ttl = min(ttls[(origin, "SOA")], int(f[6]))
-        extra = [f"{origin}. {self.dnskey_ttl} IN DNSKEY {k.dnskey.to_text()}" for k in self.keys]
+        extra = [f"@ {self.dnskey_ttl} IN DNSKEY {k.dnskey.to_text()}" for k in self.keys]
         rrsets[(origin, "DNSKEY")] = [k.dnskey.to_text() for k in self.keys]
         ttls[(origin, "DNSKEY")] = self.dnskey_ttl
         # Zone cuts (NS below the origin) and the names below them (glue): not signed, glue not chained.
@@ -313,6 +369,8 @@ class ZoneSigner:
             return False
 
         names = sorted((o for o in types if not occluded(o)), key=self._canonical_key)
+        nsec_lines: dict[str, str] = {}
+        cut = len(origin) + 1
         for i, owner in enumerate(names):
             nxt = names[(i + 1) % len(names)]
             bitmap_text, bitmap_wire = self._nsec_types(tuple(types[owner]))
@@ -321,8 +379,16 @@ class ZoneSigner:
                 self._wire_cache[("NSEC", text)] = self._name_wire(nxt) + bitmap_wire
             rrsets[(owner, "NSEC")] = [text]
             ttls[(owner, "NSEC")] = neg_ttl
-            extra.append(f"{owner}. {neg_ttl} IN NSEC {text}")
+            # Relative names (relative_name, inlined: every owner and next name is in the zone); the
+            # origin's NSEC follows its DNSKEY lines, so its owner is left out.
+            if owner.endswith(suffix):
+                rel_owner = owner[:-cut]
+            else:
+                rel_owner = "" if owner == origin else relative_name(owner, origin)
+            rel_next = nxt[:-cut] if nxt.endswith(suffix) else relative_name(nxt, origin)
+            nsec_lines[owner] = f"{rel_owner} {neg_ttl} IN NSEC {rel_next} {bitmap_text}"
         kept: dict[RRsetKey, tuple[tuple[str, ...], int]] = {}
+        sigs_of: dict[str, list[str]] = {}
         made = 0
         earliest = expiration
         for (owner, rtype), rdatas in rrsets.items():
@@ -336,7 +402,15 @@ class ZoneSigner:
                 made += 1
             kept[key] = hit
             earliest = min(earliest, hit[1])
-            extra.extend(hit[0])
+            got = sigs_of.get(owner)
+            if got is None:
+                sigs_of[owner] = list(hit[0])
+            else:
+                got.extend(hit[0])
+        # Each owner once: its NSEC, then the signatures of all its RRsets (owner left out).
+        for owner in names:
+            extra.append(nsec_lines[owner])
+            extra.extend(sigs_of.get(owner, ()))
         cache.entries = kept
         cache.loaded = True
         return SignedZone(extra, earliest - self.refresh, made)

@@ -265,6 +265,34 @@ def replace_file(src: str, dst: Path) -> None:
     os.replace(src, dst)
 
 
+def compact_lines(lines: Iterable[str], origin: str) -> list[str]:
+    """Full-form record lines (``<owner>. <ttl> IN <type> <rdata>``) as the file writes them: the
+    owner relative to ``$ORIGIN`` (``@`` for the origin), and left out, the line beginning with a
+    blank (RFC 1035 §5.1), when it is the previous line's. Names inside the rdata are unchanged.
+    A third fewer bytes in a signed zone with the signer's compact lines; every master-file
+    parser reads it (CoreDNS, dnspython, NSD, BIND)."""
+    full = origin + "."
+    tail = "." + full
+    n = len(tail)
+    out: list[str] = []
+    append = out.append
+    prev = None
+    for ln in lines:
+        sp = ln.find(" ")
+        owner = ln[:sp]
+        if owner == prev:
+            append(ln[sp:])
+            continue
+        prev = owner
+        if owner.endswith(tail):
+            append(owner[:-n] + ln[sp:])
+        elif owner == full:
+            append("@" + ln[sp:])
+        else:
+            append(ln)  # not under the origin (never rendered): as it is
+    return out
+
+
 def _line(owner: str, ttl: int, rdtype: str, rdata: str) -> str:
     return f"{owner}. {ttl} IN {rdtype} {rdata}"
 
@@ -1023,7 +1051,8 @@ class ZonePublisher:
             + (f"; resign-after: {resign}\n" if resign is not None else "; unsigned\n")
             + f"$ORIGIN {p.origin}.\n"
         )
-        data = (header + p.soa + "\n" + p.body + tail).encode()
+        # The digest is of the full-form body (what the publisher renders); the file is compact.
+        data = (header + "\n".join(compact_lines([p.soa, *p.body_lines], p.origin)) + "\n" + tail).encode()
         return _Pending(p.origin, data, _ZoneState(p.serial, p.digest, resign), made)
 
     def _commit(self, pending: list[_Pending]) -> list[str]:
@@ -1067,7 +1096,7 @@ class ZonePublisher:
             text = (self.zone_dir / zone_file_name(origin)).read_text(encoding="utf-8")
         except (OSError, UnicodeDecodeError):
             return SignatureCache(loaded=True)
-        return signatures_from_text(text, self.signer.tags)
+        return signatures_from_text(text, origin, self.signer.tags)
 
     def status(self) -> dict:
         """What /health shows about DNS publication."""
