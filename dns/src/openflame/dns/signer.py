@@ -125,7 +125,7 @@ def _bitmap(codes: Iterable[int]) -> bytes:
 
 def canonical_key(owner: str) -> tuple[bytes, ...]:
     """Sort key for RFC 4034 §6.1 canonical name order (labels compared from the right)."""
-    return tuple(label.encode() for label in reversed(owner.rstrip(".").lower().split(".")))
+    return tuple(owner.rstrip(".").lower().encode().split(b".")[::-1])
 
 
 def _time_text(t: int) -> str:
@@ -370,13 +370,13 @@ class ZoneSigner:
 
         names = sorted((o for o in types if not occluded(o)), key=self._canonical_key)
         nsec_lines: dict[str, str] = {}
+        nsec_next: dict[str, tuple[str, bytes]] = {}  # owner -> (next name, type bitmap): the wire when signed
         cut = len(origin) + 1
         for i, owner in enumerate(names):
             nxt = names[(i + 1) % len(names)]
             bitmap_text, bitmap_wire = self._nsec_types(tuple(types[owner]))
             text = f"{nxt}. {bitmap_text}"
-            if ("NSEC", text) not in self._wire_cache:
-                self._wire_cache[("NSEC", text)] = self._name_wire(nxt) + bitmap_wire
+            nsec_next[owner] = (nxt, bitmap_wire)
             rrsets[(owner, "NSEC")] = [text]
             ttls[(owner, "NSEC")] = neg_ttl
             # Relative names (relative_name, inlined: every owner and next name is in the zone); the
@@ -394,9 +394,12 @@ class ZoneSigner:
         for (owner, rtype), rdatas in rrsets.items():
             if owner not in types or occluded(owner) or (owner in cuts and rtype not in ("DS", "NSEC")):
                 continue
-            key = (owner, rtype, ttls[(owner, rtype)], tuple(sorted(rdatas)))
+            key = (owner, rtype, ttls[(owner, rtype)], (rdatas[0],) if len(rdatas) == 1 else tuple(sorted(rdatas)))
             hit = cache.entries.get(key)
             if hit is None or hit[1] - now < self.refresh:
+                if rtype == "NSEC" and ("NSEC", rdatas[0]) not in self._wire_cache:
+                    nxt, bitmap_wire = nsec_next[owner]
+                    self._wire_cache[("NSEC", rdatas[0])] = self._name_wire(nxt) + bitmap_wire
                 sig_lines = self._sign_rrset(origin, owner, rtype, key[2], rdatas, times)
                 hit = (tuple(sig_lines), expiration)
                 made += 1
