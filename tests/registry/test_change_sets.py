@@ -4,8 +4,12 @@ applied on top of a snapshot they always equal a fresh snapshot."""
 
 from __future__ import annotations
 
+import time
+
+import pytest
+
 from openflame.protocol.publication import PublishedChanges, PublishedSet
-from openflame.registry.publication import PublisherLease
+from openflame.registry.publication import LeaseLost, PublisherLease
 from openflame.testbed.onboarding import admin, enroll, make_org, prove_domain_dns, spec
 
 
@@ -79,3 +83,24 @@ def test_one_publisher_lease_per_data_directory(settings, store):
     assert second.try_acquire()
     second.check()
     second.release()
+
+
+@pytest.mark.parametrize("backend", ["postgis"])  # the SQLite lease is a lock file: no session to time out
+def test_a_long_publication_keeps_the_lease_and_a_stuck_one_loses_it(backend, settings, store):
+    """On PostGIS the lease's session ends after ``publisher_lease_seconds`` idle (that is how a hung
+    publisher loses it). A publication that runs longer than a lease without checking the lease (a
+    first one at 100k signed services) keeps it: the heartbeat keeps the session busy. A publication
+    thread that has not checked the lease for the busy limit is taken for stuck and loses it."""
+    settings = settings.model_copy(update={"publisher_lease_seconds": 1.0})
+    busy, standby = PublisherLease(store, settings), PublisherLease(store, settings)
+    assert busy.try_acquire()
+    time.sleep(3.5)  # "publishing": no check() for three and a half leases
+    busy.check()  # still held: the heartbeat kept the session from timing out
+    assert not standby.try_acquire()
+    busy.busy_limit = 0.5  # from now on, a check more than half a second ago means stuck
+    time.sleep(3.5)
+    with pytest.raises(LeaseLost):
+        busy.check()
+    assert standby.try_acquire()  # the server ended the stuck holder's session, and its lock
+    standby.release()
+    busy.release()

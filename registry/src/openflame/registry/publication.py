@@ -8,7 +8,10 @@ database closes its session); one that hangs loses it after ``publisher_lease_se
 server's ``idle_session_timeout`` on that connection). The others poll for it and take over;
 the new publisher starts from a snapshot, so nothing its predecessor did or missed is lost or
 doubled. The lease is checked again inside the zone directory's write lock, before every write
-(the publisher's ``fence``), so two processes never write zones at once.
+(the publisher's ``fence``), so two processes never write zones at once. While held, a heartbeat
+thread keeps the lease's session busy, so a long publication (a first one at 100k signed services
+takes longer than a lease) does not lose it; a stopped process stops its heartbeat too, and one
+whose publication thread has not checked the lease for ``BUSY_LIMIT_LEASES`` leases lets it go.
 
 **Change sets.** The publishing process wakes on its own changes (:meth:`PublicationWorker.notify`)
 and polls the store's change cursor every ``poll_seconds`` for those made by other processes;
@@ -51,6 +54,11 @@ class LeaseLost(RuntimeError):
     """This process no longer holds the right to publish."""
 
 
+#: A publication thread that has not checked the lease for this many leases (and at least ten
+#: minutes) is taken for stuck: the heartbeat stops, and the server ends the session after a lease.
+BUSY_LIMIT_LEASES = 40
+
+
 class PublisherLease:
     """The right to publish, held by at most one registry process per apex and database."""
 
@@ -66,6 +74,23 @@ class PublisherLease:
         self._fd: int | None = None
         self._mutex = threading.Lock()
         self.held = False
+        self._last_check = time.monotonic()
+        self._beat: threading.Thread | None = None
+        self.busy_limit = max(600.0, BUSY_LIMIT_LEASES * self.seconds)
+
+    def _heartbeat(self, conn: object) -> None:
+        """Keep the lease's session from ``idle_session_timeout`` while this process holds it."""
+        while True:
+            time.sleep(self.seconds / 4)
+            with self._mutex:
+                if not self.held or self._conn is not conn:
+                    return  # released or dropped (a new lease starts its own heartbeat)
+                if time.monotonic() - self._last_check > self.busy_limit:
+                    continue  # the publication thread looks stuck: let the server end the session
+                try:
+                    self._conn.execute(text("SELECT 1"))
+                except Exception:
+                    continue  # check() reports it and drops the lease
 
     def try_acquire(self) -> bool:
         with self._mutex:
@@ -73,6 +98,12 @@ class PublisherLease:
                 return True
             try:
                 self.held = self._acquire_pg() if self.postgis else self._acquire_file()
+                if self.held and self.postgis:
+                    self._last_check = time.monotonic()
+                    self._beat = threading.Thread(
+                        target=self._heartbeat, args=(self._conn,), name="openflame-lease-heartbeat", daemon=True
+                    )
+                    self._beat.start()
             except Exception as e:  # the database is away: stay standby, try again later
                 log.warning("cannot reach the database to take the publisher lease: %s", e)
                 self._drop()
@@ -111,6 +142,7 @@ class PublisherLease:
         with self._mutex:
             if not self.held:
                 raise LeaseLost("this process is not the publisher")
+            self._last_check = time.monotonic()
             if not self.postgis:
                 return
             try:
