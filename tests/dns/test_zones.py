@@ -10,7 +10,9 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import dns.dnssec
 import dns.name
+import dns.rdataclass
 import dns.rdatatype
 import dns.zone
 import pytest
@@ -293,12 +295,23 @@ def test_a_restarted_signing_publisher_reuses_its_signatures(tmp_path: Path):
     assert 0 < r.signatures <= 3
 
 
+def _validate_every_rrset(z: dns.zone.Zone, origin: str, now: float) -> int:
+    """Validate every signed RRset of a zone with dnspython's validator and its DNSKEY; how many."""
+    keys = {dns.name.from_text(origin + "."): z.find_rdataset(origin + ".", "DNSKEY")}
+    count = 0
+    for name, node in z.nodes.items():
+        for rds in node.rdatasets:
+            sig = node.get_rdataset(dns.rdataclass.IN, dns.rdatatype.RRSIG, rds.rdtype)
+            if rds.rdtype != dns.rdatatype.RRSIG and sig is not None:
+                dns.dnssec.validate((name, rds), (name, sig), keys, now=now)
+                count += 1
+    return count
+
+
 def test_zone_files_write_each_owner_once_and_every_signature_validates(tmp_path: Path):
     """The files are compact (docs/dns.md, "Zone files"): owners relative to $ORIGIN, each written
     once, its records on the lines after it. dnspython's own parser and DNSSEC validator, not the
     publisher's code, read them: every RRset of every signed zone validates with the zone's DNSKEY."""
-    import dns.dnssec
-
     key = generate_key(tmp_path / "keys", APEX)
     svcs = [service(f"s{i}", lat=40.44 + i * 0.0007, lon=-79.94 + i * 0.0011) for i in range(30)]
     pub = ZonePublisher(tmp_path / "z", make_settings(), [key], clock=lambda: 1_800_000_000.0)
@@ -316,13 +329,7 @@ def test_zone_files_write_each_owner_once_and_every_signature_validates(tmp_path
         if origin == legacy_instance_zone(APEX):
             assert z.get_rdataset(origin + ".", "DNSKEY") is None  # unsigned by design
             continue
-        keys = {dns.name.from_text(origin + "."): z.find_rdataset(origin + ".", "DNSKEY")}
-        for name, node in z.nodes.items():
-            for rds in node.rdatasets:
-                sig = node.get_rdataset(dns.rdataclass.IN, dns.rdatatype.RRSIG, rds.rdtype)
-                if rds.rdtype != dns.rdatatype.RRSIG and sig is not None:
-                    dns.dnssec.validate((name, rds), (name, sig), keys, now=1_800_000_000)
-                    validated += 1
+        validated += _validate_every_rrset(z, origin, now=1_800_000_000)
     # SOA, NS, DNSKEY and NSEC in each signed zone, and the services' SRV, TXT and PTR sets
     assert validated > 4 * (len(pub.origins()) - 1) + 2 * len(svcs)
     # A previous version's files (every record in full form) are read back as well: a restarted
@@ -338,13 +345,7 @@ def test_zone_files_write_each_owner_once_and_every_signature_validates(tmp_path
     r = again.publish(PublishedSet(APEX, 3, tuple(svcs)))
     assert home.name[3:] in r.written and r.signatures <= 3  # TXT, SOA (and the NSEC it may shift)
     assert not any(ln.split(" ", 1)[0].endswith(f".{home.name[3:]}.") for ln in home.read_text().splitlines())
-    z = _load(tmp_path / "z", home.name[3:])
-    keys = {dns.name.from_text(home.name[3:] + "."): z.find_rdataset(home.name[3:] + ".", "DNSKEY")}
-    for name, node in z.nodes.items():
-        for rds in node.rdatasets:
-            sig = node.get_rdataset(dns.rdataclass.IN, dns.rdatatype.RRSIG, rds.rdtype)
-            if rds.rdtype != dns.rdatatype.RRSIG and sig is not None:
-                dns.dnssec.validate((name, rds), (name, sig), keys, now=1_800_000_100)
+    assert _validate_every_rrset(_load(tmp_path / "z", home.name[3:]), home.name[3:], now=1_800_000_100) > 0
 
 
 @pytest.mark.parametrize("signed", [False, True])

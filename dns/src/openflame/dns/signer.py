@@ -148,6 +148,12 @@ class SignatureCache:
     loaded: bool = False  # read back from the file on disk (or known to be empty)
 
 
+def _rrsig_line(ttl: object, fields: str, signature_b64: str) -> str:
+    """An RRSIG as the signed part writes it: without its owner (the line follows the owner's NSEC),
+    the signer (always the zone's origin) as ``@``. ``fields``: type covered to key tag."""
+    return f" {ttl} IN RRSIG {fields} @ {signature_b64}"
+
+
 def relative_name(name: str, origin: str) -> str:
     """``name`` (absolute, without its final dot) as written under ``$ORIGIN origin.``."""
     if name == origin:
@@ -212,7 +218,7 @@ def signatures_from_text(text: str, origin: str, tags: Sequence[int]) -> Signatu
             f = rdata.split(" ", 8)
             if len(f) != 9 or f[7] not in signer_names:
                 continue
-            tail = f" {ttl} IN RRSIG {' '.join(f[:7])} @ {f[8]}"
+            tail = _rrsig_line(ttl, " ".join(f[:7]), f[8])
             sigs.setdefault((owner, f[0]), []).append((int(f[6]), _parse_time(f[4]), tail))
         else:
             if rtype == "NSEC":  # the next name as the publisher renders it: absolute
@@ -294,9 +300,8 @@ class ZoneSigner:
         for tag, priv in self._signers:
             head = struct.pack(">HBBIIIH", code, int(ALGORITHM), labels, ttl, expiration, inception, tag)
             sig = priv.sign(head + signer_w + body)
-            # Without the owner (the line comes right after the owner's NSEC); the signer is the origin.
-            b64 = base64.b64encode(sig).decode()
-            out.append(f" {ttl} IN RRSIG {rtype} {int(ALGORITHM)} {labels} {ttl} {when} {tag} @ {b64}")
+            fields = f"{rtype} {int(ALGORITHM)} {labels} {ttl} {when} {tag}"
+            out.append(_rrsig_line(ttl, fields, base64.b64encode(sig).decode()))
         return out
 
     def _nsec_types(self, rtypes: tuple[str, ...]) -> tuple[str, bytes]:
@@ -379,8 +384,9 @@ class ZoneSigner:
             nsec_next[owner] = (nxt, bitmap_wire)
             rrsets[(owner, "NSEC")] = [text]
             ttls[(owner, "NSEC")] = neg_ttl
-            # Relative names (relative_name, inlined: every owner and next name is in the zone); the
-            # origin's NSEC follows its DNSKEY lines, so its owner is left out.
+            # Relative names (relative_name, inlined: with two calls per owner a signed move at 100k
+            # measured slower, CPU median 33-47 ms against 29 ms, noisy); the origin's NSEC follows
+            # its DNSKEY lines, so its owner is left out.
             if owner.endswith(suffix):
                 rel_owner = owner[:-cut]
             else:

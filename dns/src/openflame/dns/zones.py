@@ -212,7 +212,6 @@ class _Prepared:
 
     origin: str
     body_lines: list[str]
-    body: str
     digest: str
     serial: int
     soa: str
@@ -1007,7 +1006,7 @@ class ZonePublisher:
             cache = self._sigs.get(origin)
             if cache is None or not cache.loaded:
                 cache = self._sigs[origin] = self._cache_from_disk(origin, prev)
-        return _Prepared(origin, body_lines, body, digest, serial, self._soa(origin, serial), cache)
+        return _Prepared(origin, body_lines, digest, serial, self._soa(origin, serial), cache)
 
     def _sign_prepared(self, preps: list[_Prepared], now: float) -> None:
         """Sign the prepared zones that need it: in worker processes when many zones need many

@@ -75,7 +75,6 @@ class PublisherLease:
         self._mutex = threading.Lock()
         self.held = False
         self._last_check = time.monotonic()
-        self._beat: threading.Thread | None = None
         self.busy_limit = max(600.0, BUSY_LIMIT_LEASES * self.seconds)
 
     def _heartbeat(self, conn: object) -> None:
@@ -100,10 +99,9 @@ class PublisherLease:
                 self.held = self._acquire_pg() if self.postgis else self._acquire_file()
                 if self.held and self.postgis:
                     self._last_check = time.monotonic()
-                    self._beat = threading.Thread(
+                    threading.Thread(
                         target=self._heartbeat, args=(self._conn,), name="openflame-lease-heartbeat", daemon=True
-                    )
-                    self._beat.start()
+                    ).start()
             except Exception as e:  # the database is away: stay standby, try again later
                 log.warning("cannot reach the database to take the publisher lease: %s", e)
                 self._drop()
