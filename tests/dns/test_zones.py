@@ -6,6 +6,7 @@ import dataclasses
 import json
 import os
 import random
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -346,6 +347,15 @@ def test_zone_files_write_each_owner_once_and_every_signature_validates(tmp_path
     assert home.name[3:] in r.written and r.signatures <= 3  # TXT, SOA (and the NSEC it may shift)
     assert not any(ln.split(" ", 1)[0].endswith(f".{home.name[3:]}.") for ln in home.read_text().splitlines())
     assert _validate_every_rrset(_load(tmp_path / "z", home.name[3:]), home.name[3:], now=1_800_000_100) > 0
+    # A file edited behind the publisher's back into nonsense (an RRSIG time that is no time) costs
+    # its signatures, not the publication: the zone is signed afresh.
+    home.write_text(re.sub(r" RRSIG (\S+ \S+ \S+ \S+) \d{14} ", r" RRSIG \1 2026xx ", home.read_text(), count=1))
+    (tmp_path / "z" / RESTART_STATE_FILE).unlink()
+    third = ZonePublisher(tmp_path / "z", make_settings(), [key], clock=lambda: 1_800_000_200.0)
+    svcs[3] = service("s3", lat=40.4421, lon=-79.9367, version=3)
+    r = third.publish(PublishedSet(APEX, 4, tuple(svcs)))
+    assert home.name[3:] in r.written and r.signatures > 3  # every RRset of that zone signed again
+    assert _validate_every_rrset(_load(tmp_path / "z", home.name[3:]), home.name[3:], now=1_800_000_200) > 0
 
 
 @pytest.mark.parametrize("signed", [False, True])

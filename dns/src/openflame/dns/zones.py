@@ -1093,9 +1093,10 @@ class ZonePublisher:
             return SignatureCache(loaded=True)
         try:
             text = (self.zone_dir / zone_file_name(origin)).read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError):
+            return signatures_from_text(text, origin, self.signer.tags)
+        except (OSError, UnicodeDecodeError, ValueError) as e:  # unreadable or edited: sign it afresh
+            log.warning("zone %s: its signatures cannot be read back (%s); signing it afresh", origin, e)
             return SignatureCache(loaded=True)
-        return signatures_from_text(text, origin, self.signer.tags)
 
     def status(self) -> dict:
         """What /health shows about DNS publication."""
