@@ -10,9 +10,11 @@ this machine:
   move: its PTRs and its TXT), with the bytes rewritten, and a restarted publisher on the
   unchanged set (writes nothing), without and then with the restart state the publisher saves;
 - **serving**: CoreDNS (the project's slim build, the project's Corefile) on those zones, and
-  right before it the same build on a one-record zone (the ceiling), both loaded by ``dnsperf``
-  (Debian package) with the same settings: queries/s, the ratio, lost queries; CoreDNS's resident
-  memory after start and after the load against the bytes of the zone files;
+  the same build on a one-record zone (the ceiling), both loaded by ``dnsperf`` (Debian package)
+  with the same settings, alternately (``--qps-rounds``, the ceiling right before each deployment
+  load, both servers up): queries/s, the median round's ratio and the rounds' range, lost queries
+  over every round; CoreDNS's resident memory after start and after the loads against the bytes
+  of the zone files;
 - **change to answer**: a service moved by a change set at a random moment, until CoreDNS
   answers its new PTR, over ``--changes`` changes: p50, p95. The change runs in a thread (as in
   the registry's publication worker) and the answer is polled from the moment it is handed over.
@@ -213,27 +215,39 @@ def dnsperf(port: int, queries: list[str], seconds: int, do: bool) -> dict:
     return res
 
 
-def ceiling(binary: Path, base: Path, seconds: int, do: bool, keys, backend: str = DEFAULT_BACKEND) -> dict:
+class Ceiling:
     """The same CoreDNS build and Corefile shape (the same backend) on a one-record zone (SOA, NS
     and the one A record asked for; signed like the deployment when it is), under the same load."""
-    z = base / "one-record"
-    z.mkdir(exist_ok=True)
-    lines = [
-        f"{APEX}. 60 IN SOA ns1.{APEX}. hostmaster.{APEX}. 1 300 60 604800 60",
-        f"{APEX}. 3600 IN NS ns1.{APEX}.",
-        f"ns1.{APEX}. 3600 IN A 127.0.0.1",
-    ]
-    if keys:
-        lines += ZoneSigner(keys).sign(APEX, lines, SignatureCache()).lines
-    header = f"{ZONE_MARKER} {APEX}: one record, for the ceiling\n"  # ofzones serves marked files only
-    (z / f"db.{APEX}").write_text(header + f"$ORIGIN {APEX}.\n" + "\n".join(lines) + "\n")
-    port = free_port()
-    opts = CorefileOptions(z, [APEX], port, reload="1s", backend=backend)
-    with CoreDnsServer(opts, binary=binary, workdir=base / f"run-one-{backend}") as srv:
-        res = dnsperf(port, [f"ns1.{APEX}. A"], seconds, do)
-        res["rss_mb_after_load"] = round(rss_kb(srv.proc.pid) / 1024, 1)
-    shutil.rmtree(z, ignore_errors=True)
-    return res
+
+    def __init__(self, binary: Path, base: Path, do: bool, keys, backend: str = DEFAULT_BACKEND) -> None:
+        self.do = do
+        self.zdir = base / f"one-record-{backend}"
+        self.zdir.mkdir(exist_ok=True)
+        lines = [
+            f"{APEX}. 60 IN SOA ns1.{APEX}. hostmaster.{APEX}. 1 300 60 604800 60",
+            f"{APEX}. 3600 IN NS ns1.{APEX}.",
+            f"ns1.{APEX}. 3600 IN A 127.0.0.1",
+        ]
+        if keys:
+            lines += ZoneSigner(keys).sign(APEX, lines, SignatureCache()).lines
+        header = f"{ZONE_MARKER} {APEX}: one record, for the ceiling\n"  # ofzones serves marked files only
+        (self.zdir / f"db.{APEX}").write_text(header + f"$ORIGIN {APEX}.\n" + "\n".join(lines) + "\n")
+        self.port = free_port()
+        opts = CorefileOptions(self.zdir, [APEX], self.port, reload="1s", backend=backend)
+        self.srv = CoreDnsServer(opts, binary=binary, workdir=base / f"run-one-{backend}")
+
+    def __enter__(self) -> Ceiling:
+        self.srv.__enter__()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.srv.__exit__(*exc)
+        shutil.rmtree(self.zdir, ignore_errors=True)
+
+    def measure(self, seconds: int) -> dict:
+        res = dnsperf(self.port, [f"ns1.{APEX}. A"], seconds, self.do)
+        res["rss_mb_after_load"] = round(rss_kb(self.srv.proc.pid) / 1024, 1)
+        return res
 
 
 def query_mix(run: Run) -> list[str]:
@@ -312,25 +326,45 @@ def change_to_answer(run: Run, port: int, changes: int, seed: int = 11) -> dict:
 
 
 def bench_serving(
-    run: Run, binary: Path, base: Path, seconds: int, changes: int, gogc: str | None, backend: str = DEFAULT_BACKEND
+    run: Run,
+    binary: Path,
+    base: Path,
+    seconds: int,
+    changes: int,
+    gogc: str | None,
+    backend: str = DEFAULT_BACKEND,
+    rounds: int = 3,
 ) -> dict:
+    """Queries/s of the deployment against the ceiling, measured alternately ``rounds`` times (the
+    ceiling right before each deployment load): the ratio is the median of the rounds' ratios, so
+    one slow moment of this shared machine moves one round, not the result."""
     out: dict = {"backend": backend}
-    out["ceiling"] = ceiling(binary, base, seconds, run.signed, run.keys, backend)
     port = free_port()
     env = dict(os.environ, **({"GOGC": gogc} if gogc else {}))
     opts = CorefileOptions(run.dir, run.pub.origins(), port, reload="1s", backend=backend)
-    t = time.perf_counter()
-    srv = CoreDnsServer(opts, binary=binary, workdir=base / f"run-{run.n}-{run.signed}-{backend}", env=env)
-    with srv.start(timeout=300):  # the file backend takes 20 s and more to load 100k signed
-        out["start_to_answer_s"] = round(time.perf_counter() - t, 2)
-        out["rss_mb_after_start"] = round(rss_kb(srv.proc.pid) / 1024, 1)
-        out["load"] = dnsperf(port, query_mix(run), seconds, run.signed)
-        rss = rss_kb(srv.proc.pid)
-        out["rss_mb_after_load"] = round(rss / 1024, 1)
-        total, _, _ = zone_bytes(run.dir)
-        out["rss_to_zone_bytes"] = round(rss * 1024 / total, 2)
-        out["qps_ratio"] = round(out["load"]["qps"] / out["ceiling"]["qps"], 3)
-        out["change_to_answer"] = change_to_answer(run, port, changes, seed=11 + BACKENDS.index(backend))
+    queries = query_mix(run)
+    with Ceiling(binary, base, run.signed, run.keys, backend) as top:
+        t = time.perf_counter()
+        srv = CoreDnsServer(opts, binary=binary, workdir=base / f"run-{run.n}-{run.signed}-{backend}", env=env)
+        with srv.start(timeout=300):  # the file backend takes 20 s and more to load 100k signed
+            out["start_to_answer_s"] = round(time.perf_counter() - t, 2)
+            out["rss_mb_after_start"] = round(rss_kb(srv.proc.pid) / 1024, 1)
+            pairs = []
+            for _ in range(rounds):
+                c = top.measure(seconds)
+                d = dnsperf(port, queries, seconds, run.signed)
+                pairs.append({"ceiling": c, "load": d, "ratio": round(d["qps"] / c["qps"], 3)})
+            mid = sorted(pairs, key=lambda p: p["ratio"])[(len(pairs) - 1) // 2]  # the median round
+            out["rounds"] = pairs
+            out["ceiling"], out["load"] = dict(mid["ceiling"]), dict(mid["load"])
+            out["load"]["lost"] = sum(p["load"].get("lost", 1) for p in pairs)  # every round's
+            out["qps_ratio"] = mid["ratio"]
+            out["qps_ratio_min_max"] = [min(p["ratio"] for p in pairs), max(p["ratio"] for p in pairs)]
+            rss = rss_kb(srv.proc.pid)
+            out["rss_mb_after_load"] = round(rss / 1024, 1)
+            total, _, _ = zone_bytes(run.dir)
+            out["rss_to_zone_bytes"] = round(rss * 1024 / total, 2)
+            out["change_to_answer"] = change_to_answer(run, port, changes, seed=11 + BACKENDS.index(backend))
     return out
 
 
@@ -352,7 +386,10 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", default="10000,100000")
     ap.add_argument("--signing", default="off,on", help="off, on or both (off,on)")
-    ap.add_argument("--qps-seconds", type=int, default=10)
+    ap.add_argument("--qps-seconds", type=int, default=5, help="seconds of each dnsperf load")
+    ap.add_argument(
+        "--qps-rounds", type=int, default=3, help="ceiling and deployment loads, alternately; the median round counts"
+    )
     ap.add_argument("--changes", type=int, default=100, help="changes for change-to-answer")
     ap.add_argument("--gogc", default=None, help="GOGC for the CoreDNS under test (default: the project's, 50)")
     ap.add_argument("--quick", action="store_true", help="10k only, 5 s loads, 20 changes")
@@ -367,7 +404,7 @@ def main() -> None:
     if not set(backends) <= set(BACKENDS):
         sys.exit(f"--backends: known backends are {', '.join(BACKENDS)}")
     if args.quick:
-        args.sizes, args.qps_seconds, args.changes = "10000", 5, 20
+        args.sizes, args.qps_seconds, args.qps_rounds, args.changes = "10000", 3, 2, 20
     if not shutil.which("dnsperf"):
         sys.exit("dnsperf is missing: deploy/dev-setup.sh installs it (Debian package dnsperf)")
     binary = build_coredns(log=lambda m: print(m, file=sys.stderr))
@@ -387,11 +424,13 @@ def main() -> None:
                 run = Run(n, base, signed)
                 res = {"services": n, "signed": signed, "publication": bench_publication(run)}
                 res["serving"] = bench_serving(
-                    run, binary, base, args.qps_seconds, args.changes, args.gogc, backends[0]
+                    run, binary, base, args.qps_seconds, args.changes, args.gogc, backends[0], args.qps_rounds
                 )
                 print(json.dumps({"services": n, "signed": signed, "serving": res["serving"]}), file=sys.stderr)
                 res["other_backends"] = {
-                    b: bench_serving(run, binary, base, args.qps_seconds, min(20, args.changes), args.gogc, b)
+                    b: bench_serving(
+                        run, binary, base, args.qps_seconds, min(20, args.changes), args.gogc, b, args.qps_rounds
+                    )
                     for b in backends[1:]
                 }
                 res["goals_met"] = verdict(res)
@@ -413,7 +452,8 @@ def main() -> None:
 
         parts.append(
             f"{r['services'] // 1000}k {'signed' if r['signed'] else 'unsigned'}: "
-            f"qps {s['load']['qps']:.0f} = {s['qps_ratio']:.2f} of ceiling {s['ceiling']['qps']:.0f}, "
+            f"qps {s['load']['qps']:.0f} = {s['qps_ratio']:.2f} of ceiling {s['ceiling']['qps']:.0f} "
+            f"(rounds {s['qps_ratio_min_max'][0]:.2f}-{s['qps_ratio_min_max'][1]:.2f}), "
             f"lost {s['load'].get('lost')}{ok('qps_ratio')}; first {p['first_publish_s']} s{ok('first_publish')}; "
             f"one change {mv['ms_median']} ms/{mv['bytes_median'] // 1000} KB moved, "
             f"{nm['ms_median']} ms/{nm['bytes_median'] // 1000} KB new manifest{ok('one_change')}; "

@@ -50,7 +50,8 @@ def main() -> None:
             if not legacy:
                 variants = [("version-1 names off, GOGC 50", 0, "50")]
             for name, cache, gogc in variants:
-                ceiling = bb.ceiling(binary, base, args.seconds, False, [])
+                with bb.Ceiling(binary, base, False, []) as top:
+                    ceiling = top.measure(args.seconds)
                 port = free_port()
                 env = dict(os.environ, GOGC=gogc)
                 opts = CorefileOptions(run.dir, run.pub.origins(), port, reload="1s", cache_seconds=cache)

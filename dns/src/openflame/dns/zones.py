@@ -860,6 +860,12 @@ class ZonePublisher:
     def _apply(
         self, upserts: list[PublishedService], removed: list[str], generation: int, extra_skips: dict | None = None
     ) -> PublishResult:
+        with _collector_paused():  # 100k entries made at once: the collector's passes were a third of it
+            return self._apply_paused(upserts, removed, generation, extra_skips)
+
+    def _apply_paused(
+        self, upserts: list[PublishedService], removed: list[str], generation: int, extra_skips: dict | None
+    ) -> PublishResult:
         dirty: set[str] = set()
         first: set[str] = set()  # zones that gain instance records: written before the PTRs
         skips = dict(extra_skips or {})
