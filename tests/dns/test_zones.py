@@ -718,3 +718,36 @@ def test_a_restarted_publisher_renders_only_what_changed_since_its_saved_state(t
     pub, r, rendered = restarted(d, changed.values(), make_settings(legacy_interval=5))
     assert not pub.restarted_from_saved_state and len(rendered) == len(pub.origins())
     assert _body_digests(d) == _body_digests(cold)
+
+
+def test_a_publication_pauses_the_collector_and_gives_it_back_even_when_a_write_fails(tmp_path: Path, monkeypatch):
+    """The publisher renders with the cyclic collector paused (docs/decisions.md): it is paused
+    while zones are written, and enabled again after a publication, after a change set and after a
+    write that raised, so a failed publication never leaves the registry's process without it."""
+    import gc
+
+    import openflame.dns.zones as zones_mod
+
+    assert gc.isenabled()
+    seen: list[bool] = []
+    real = zones_mod.replace_file
+
+    def watched(src: str, dst: Path) -> None:
+        seen.append(gc.isenabled())
+        real(src, dst)
+
+    monkeypatch.setattr(zones_mod, "replace_file", watched)
+    pub = ZonePublisher(tmp_path, make_settings())
+    pub.publish(PublishedSet(APEX, 1, (service("lab-a"),), cursor=1))
+    assert seen and not any(seen) and gc.isenabled()
+
+    def broken(src: str, dst: Path) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(zones_mod, "replace_file", broken)
+    with pytest.raises(OSError):
+        pub.apply_changes(PublishedChanges(APEX, 2, 1, 2, (service("lab-b", lat=-33.86, lon=151.2),)))
+    assert gc.isenabled()
+    monkeypatch.setattr(zones_mod, "replace_file", real)
+    r = pub.publish(PublishedSet(APEX, 3, (service("lab-a"), service("lab-b", lat=-33.86, lon=151.2)), cursor=2))
+    assert shard_origin(instance_shard("lab-b"), APEX) in r.written and gc.isenabled()
