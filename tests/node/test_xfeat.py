@@ -65,3 +65,23 @@ def test_multi_scale_keypoints_are_in_the_input_image_pixels(warped_pairs) -> No
     # Some keypoints come from the half-scale pass: not at any full-scale keypoint.
     d = np.linalg.norm(multi.keypoints[:, None] - one.keypoints[None], axis=2).min(axis=1)
     assert np.sum(d > 2.0) > 50
+
+
+def test_subpixel_offsets_recover_a_gaussian_peak_inside_and_stay_bounded_at_the_edges() -> None:
+    """The log-parabola fit is exact for a Gaussian peak; at the map's edge (the edge value
+    repeated beyond it) the offsets stay finite and within half a pixel."""
+    from openflame.node.extractors.xfeat import _subpixel
+
+    h, w = 40, 60
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    peaks = [(10.3, 20.0 - 0.2), (30.0 + 0.45, 5.0 - 0.4)]
+    full = np.zeros((h, w), np.float64)
+    for px, py in peaks:
+        full = np.maximum(full, np.exp(-((xx - px) ** 2 + (yy - py) ** 2) / (2 * 1.5**2)))
+    full = full.astype(np.float32)
+    xs, ys = np.array([10, 30]), np.array([20, 5])
+    off = _subpixel(full, xs, ys)
+    assert np.allclose(off, [[0.3, -0.2], [0.45, -0.4]], atol=1e-3), off
+    corners_x, corners_y = np.array([0, w - 1, 0, w - 1, 17]), np.array([0, 0, h - 1, h - 1, 0])
+    edge = _subpixel(full, corners_x, corners_y)
+    assert np.isfinite(edge).all() and (np.abs(edge) <= 0.5).all()

@@ -56,12 +56,16 @@ def _score_map(logits: np.ndarray) -> np.ndarray:
 
 
 def _subpixel(full: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
-    """Offsets [n, 2] in (-0.5, 0.5) of the peaks at (xs, ys): a parabola through log-scores per axis."""
-    v = np.log(np.maximum(np.pad(full, 1, mode="edge"), 1e-12))
-    xs, ys = xs + 1, ys + 1
-    c = v[ys, xs]
+    """Offsets [n, 2] in (-0.5, 0.5) of the peaks at (xs, ys): a parabola through log-scores per axis
+    (the map's edge repeated beyond it). Logarithms of the five scores per peak only, not of the map."""
+    h, w = full.shape
+
+    def v(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+        return np.log(np.maximum(full[np.clip(y, 0, h - 1), np.clip(x, 0, w - 1)], 1e-12))
+
+    c = v(ys, xs)
     out = []
-    for lo, hi in ((v[ys, xs - 1], v[ys, xs + 1]), (v[ys - 1, xs], v[ys + 1, xs])):
+    for lo, hi in ((v(ys, xs - 1), v(ys, xs + 1)), (v(ys - 1, xs), v(ys + 1, xs))):
         curv = lo - 2 * c + hi
         ok = curv < -1e-9  # a maximum along this axis (not flat)
         out.append(np.where(ok, 0.5 * (lo - hi) / np.where(ok, curv, -1.0), 0.0).clip(-0.5, 0.5))
