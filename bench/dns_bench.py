@@ -354,10 +354,12 @@ def bench_serving(
                 c = top.measure(seconds)
                 d = dnsperf(port, queries, seconds, run.signed)
                 pairs.append({"ceiling": c, "load": d, "ratio": round(d["qps"] / c["qps"], 3)})
-            mid = sorted(pairs, key=lambda p: p["ratio"])[(len(pairs) - 1) // 2]  # the median round
+            mid = sorted(pairs, key=lambda p: p["ratio"])[(len(pairs) - 1) // 2]  # the median (lower) round
             out["rounds"] = pairs
             out["ceiling"], out["load"] = dict(mid["ceiling"]), dict(mid["load"])
-            out["load"]["lost"] = sum(p["load"].get("lost", 1) for p in pairs)  # every round's
+            # Lost queries over every round (the deployment's: what the goal reads; the ceiling's beside).
+            out["lost_all_rounds"] = sum(p["load"].get("lost", 1) for p in pairs)
+            out["ceiling_lost_all_rounds"] = sum(p["ceiling"].get("lost", 1) for p in pairs)
             out["qps_ratio"] = mid["ratio"]
             out["qps_ratio_min_max"] = [min(p["ratio"] for p in pairs), max(p["ratio"] for p in pairs)]
             rss = rss_kb(srv.proc.pid)
@@ -372,7 +374,7 @@ def verdict(res: dict) -> dict:
     s, p = res["serving"], res["publication"]
     worst = p["one_change"]["moved"]
     return {
-        "qps_ratio": s["qps_ratio"] >= GOALS["qps_ratio_min"] and s["load"].get("lost", 1) == 0,
+        "qps_ratio": s["qps_ratio"] >= GOALS["qps_ratio_min"] and s["lost_all_rounds"] == 0,
         "first_publish": p["first_publish_s"] < GOALS["first_publish_s_max"],
         "one_change": worst["ms_median"] < GOALS["one_change_ms_max"]
         and worst["bytes_median"] < GOALS["one_change_bytes_max"],
@@ -388,11 +390,15 @@ def main() -> None:
     ap.add_argument("--signing", default="off,on", help="off, on or both (off,on)")
     ap.add_argument("--qps-seconds", type=int, default=5, help="seconds of each dnsperf load")
     ap.add_argument(
-        "--qps-rounds", type=int, default=3, help="ceiling and deployment loads, alternately; the median round counts"
+        "--qps-rounds",
+        type=int,
+        default=3,
+        help="ceiling and deployment loads, alternately; the median round's ratio counts "
+        "(with an even number, the lower of the two middle rounds)",
     )
     ap.add_argument("--changes", type=int, default=100, help="changes for change-to-answer")
     ap.add_argument("--gogc", default=None, help="GOGC for the CoreDNS under test (default: the project's, 50)")
-    ap.add_argument("--quick", action="store_true", help="10k only, 5 s loads, 20 changes")
+    ap.add_argument("--quick", action="store_true", help="10k only, two rounds of 3 s loads, 20 changes")
     ap.add_argument(
         "--backends",
         default=",".join(BACKENDS),
@@ -454,7 +460,7 @@ def main() -> None:
             f"{r['services'] // 1000}k {'signed' if r['signed'] else 'unsigned'}: "
             f"qps {s['load']['qps']:.0f} = {s['qps_ratio']:.2f} of ceiling {s['ceiling']['qps']:.0f} "
             f"(rounds {s['qps_ratio_min_max'][0]:.2f}-{s['qps_ratio_min_max'][1]:.2f}), "
-            f"lost {s['load'].get('lost')}{ok('qps_ratio')}; first {p['first_publish_s']} s{ok('first_publish')}; "
+            f"lost {s['lost_all_rounds']}{ok('qps_ratio')}; first {p['first_publish_s']} s{ok('first_publish')}; "
             f"one change {mv['ms_median']} ms/{mv['bytes_median'] // 1000} KB moved, "
             f"{nm['ms_median']} ms/{nm['bytes_median'] // 1000} KB new manifest{ok('one_change')}; "
             f"restart {p['restart_same_set_s']} s{ok('restart')} "

@@ -67,9 +67,9 @@ def test_multi_scale_keypoints_are_in_the_input_image_pixels(warped_pairs) -> No
     assert np.sum(d > 2.0) > 50
 
 
-def test_subpixel_offsets_recover_a_gaussian_peak_inside_and_stay_bounded_at_the_edges() -> None:
-    """The log-parabola fit is exact for a Gaussian peak; at the map's edge (the edge value
-    repeated beyond it) the offsets stay finite and within half a pixel."""
+def test_subpixel_offsets_recover_a_gaussian_peak_and_repeat_the_edge_beyond_the_map() -> None:
+    """The log-parabola fit is exact for a Gaussian peak, and at the map's edge it reads the edge
+    value repeated beyond it."""
     from openflame.node.extractors.xfeat import _subpixel
 
     h, w = 40, 60
@@ -82,6 +82,19 @@ def test_subpixel_offsets_recover_a_gaussian_peak_inside_and_stay_bounded_at_the
     xs, ys = np.array([10, 30]), np.array([20, 5])
     off = _subpixel(full, xs, ys)
     assert np.allclose(off, [[0.3, -0.2], [0.45, -0.4]], atol=1e-3), off
-    corners_x, corners_y = np.array([0, w - 1, 0, w - 1, 17]), np.array([0, 0, h - 1, h - 1, 0])
-    edge = _subpixel(full, corners_x, corners_y)
-    assert np.isfinite(edge).all() and (np.abs(edge) <= 0.5).all()
+    # Against the fit on the map padded with its edge (how it was written first), on random maps
+    # with peaks on the borders and in the corners: the same offsets to the bit.
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        m = rng.random((int(rng.integers(1, 30)), int(rng.integers(1, 30)))).astype(np.float32)
+        mh, mw = m.shape
+        ys, xs = np.nonzero(np.ones_like(m, bool))  # every pixel, borders and corners included
+        v = np.log(np.maximum(np.pad(m, 1, mode="edge"), 1e-12))
+        c = v[ys + 1, xs + 1]
+        ref = []
+        for lo, hi in ((v[ys + 1, xs], v[ys + 1, xs + 2]), (v[ys, xs + 1], v[ys + 2, xs + 1])):
+            curv = lo - 2 * c + hi
+            ok = curv < -1e-9
+            ref.append(np.where(ok, 0.5 * (lo - hi) / np.where(ok, curv, -1.0), 0.0).clip(-0.5, 0.5))
+        got = _subpixel(m, xs, ys)
+        assert got.dtype == np.float32 and np.array_equal(got, np.stack(ref, axis=1).astype(np.float32)), (mh, mw)
