@@ -409,6 +409,8 @@ def main() -> None:
     backends = args.backends.split(",")
     if not set(backends) <= set(BACKENDS):
         sys.exit(f"--backends: known backends are {', '.join(BACKENDS)}")
+    if args.qps_rounds < 1 or args.qps_seconds < 1:
+        sys.exit("--qps-rounds and --qps-seconds must be at least 1")
     if args.quick:
         args.sizes, args.qps_seconds, args.qps_rounds, args.changes = "10000", 3, 2, 20
     if not shutil.which("dnsperf"):
