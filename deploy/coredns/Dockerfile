@@ -26,12 +26,8 @@ WORKDIR /src
 COPY constraints.txt ./
 COPY client-sdk/ client-sdk/
 COPY dns/ dns/
-# The services never plot (only `openflame demo` and `openflame eval` do, never in these images):
-# the plotting stack that openflame-sdk requires is left out (the registry image: 443 -> 341 MB),
-# and the build fails if a service's command no longer loads without it.
 RUN python3 -m venv /opt/openflame/venv \
  && /opt/openflame/venv/bin/pip install -q -c constraints.txt ./client-sdk ./dns \
- && /opt/openflame/venv/bin/pip uninstall -q -y matplotlib fonttools kiwisolver contourpy cycler pyparsing pillow \
  && /opt/openflame/venv/bin/pip uninstall -q -y pip setuptools \
  && find /opt/openflame/venv -depth -type d \( -name tests -o -name test \) -path '*/site-packages/*' \
         ! -path '*/openflame/*' -exec rm -rf {} +

@@ -1,3 +1,7 @@
+import json
+import os
+import subprocess
+import sys
 from collections import Counter
 
 import dns.rdata
@@ -60,7 +64,23 @@ def test_shards_are_balanced_and_stable():
     assert len(counts) == 32**2
     mean = 100_000 / 1024
     assert max(counts.values()) < 1.5 * mean and min(counts.values()) > 0.6 * mean
-    assert dnssd.instance_shard("svc-7") == dnssd.instance_shard("svc-7")
+
+
+def test_shards_do_not_depend_on_the_process():
+    """A shard is a function of the id alone: another interpreter with another hash seed agrees."""
+    ids = [f"svc-{i}" for i in range(50)]
+    code = (
+        "import json, sys; from openflame.protocol import dnssd; "
+        "print(json.dumps([dnssd.instance_shard(i) for i in json.loads(sys.argv[1])]))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, json.dumps(ids)],
+        env={**os.environ, "PYTHONHASHSEED": "12345"},
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    assert json.loads(out) == [dnssd.instance_shard(i) for i in ids]
 
 
 @pytest.mark.parametrize("case", V["instance_names"], ids=lambda c: c["name"][:40])

@@ -1,7 +1,7 @@
 import json
 import math
 
-from tests.conftest import VECTORS
+from tests.conftest import ROOT, VECTORS
 from tests.vectors.generate import build_all, render
 
 #: Floats may differ in their last bits between CPUs and numpy/BLAS builds (CI's machine and this
@@ -55,3 +55,11 @@ def test_the_comparison_catches_a_real_change():
         {"p": [1.0, 2.5], "n": 3},
     ):
         assert list(_differences(base, changed)), changed
+
+
+def test_protocol_version_is_the_documents():
+    """``PROTOCOL_VERSION`` is the version docs/protocol.md's heading states."""
+    from openflame.protocol import PROTOCOL_VERSION
+
+    heading = (ROOT / "docs" / "protocol.md").read_text(encoding="utf-8").splitlines()[0]
+    assert heading.endswith(f"version {PROTOCOL_VERSION}"), heading

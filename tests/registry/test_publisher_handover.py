@@ -220,7 +220,8 @@ def test_a_hung_publisher_is_replaced_and_writes_nothing_when_it_wakes(two_regis
         for name, (serial, writer) in state["zones"].items():
             if writer == me_a:  # a file a wrote before it hung, untouched since: a wrote nothing after waking
                 assert before_stop[name] == (serial, writer), name
-        assert _health(a)["published"] == _health(a)["published"]  # a answers the API again
+        health = _health(a)  # a answers the API again, as a standby that publishes nothing
+        assert health["role"] == "standby", health
     finally:
         ca.close()
         cb.close()

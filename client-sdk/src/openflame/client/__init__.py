@@ -1,6 +1,9 @@
 """The OpenFLAME client SDK: discovery, policy, fan-out, selector, stitcher, session, trajectories.
 
-See docs/app-guide.md. Modules: :mod:`trajectory` (TUM/EuRoC, ATE), :mod:`geometry` (Umeyama,
-rotation averaging), :mod:`selector`, :mod:`stitcher`, :mod:`discovery`, :mod:`policy`,
-:mod:`fanout`, :mod:`session`, :mod:`simulator`, :mod:`evaluation`.
+See docs/app-guide.md. Modules: :mod:`config` (trusted registries, resolver), :mod:`discovery`
+(DNS-SD, manifest fetch and verification), :mod:`policy`, :mod:`fanout`, :mod:`selector`,
+:mod:`stitcher`, :mod:`session`, :mod:`timing` (time offsets), :mod:`trajectory` (TUM/EuRoC, ATE),
+:mod:`resolve` (a development resolver override), :mod:`cli` (``openflame discover``). The
+geometry (Umeyama, rotation averages) is :mod:`openflame.protocol.geometry`; the simulator and
+evaluation are in the testbed (:mod:`openflame.testbed`).
 """

@@ -6,4 +6,5 @@ Modules: :mod:`geocell` (geohash cells and DNS names), :mod:`coverage` (GeoJSON 
 :mod:`localization`. The normative text is ``docs/protocol.md``.
 """
 
-PROTOCOL_VERSION = "1.0"
+#: The version of docs/protocol.md this package implements (its heading; tests/protocol checks it).
+PROTOCOL_VERSION = "1.1"
