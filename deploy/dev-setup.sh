@@ -12,8 +12,9 @@ VENV=${VENV:-.venv}
 # system's); dnsperf, the load generator of `make bench-dns`; BIND's tools (named-checkzone,
 # dnssec-verify; bind9-utils has no daemon), which the DNS tests run on the publisher's zone files;
 # Debian's Chromium, which the TypeScript SDK's browser tests and the page tests drive headless
-# (playwright-core).
-APT_PACKAGES=(postgresql-15 postgresql-15-postgis-3 unbound dnsperf bind9-utils chromium)
+# (playwright-core); ffmpeg (libx265), with which the Stray Scanner import test writes rgb.mp4 as
+# the app does (HEVC; OpenCV's own FFmpeg can decode HEVC but not encode it).
+APT_PACKAGES=(postgresql-15 postgresql-15-postgis-3 unbound dnsperf bind9-utils chromium ffmpeg)
 
 log() { printf '[setup] %s\n' "$*" >&2; }
 

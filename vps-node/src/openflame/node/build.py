@@ -23,6 +23,8 @@ from .images import exif_focal_px, list_images, read_size
 from .kapture import read_colmap_model, read_kapture
 
 log = logging.getLogger(__name__)
+
+
 def _exif_cameras(
     image_dir: Path, names: list[str], cameras: dict[str, pycolmap.Camera] | None
 ) -> tuple[dict[str, pycolmap.Camera] | None, str | None]:
@@ -85,6 +87,8 @@ def build(
     num_pairs: int = 20,
     masking: dict | None = None,
     log_dir: Path | None = None,
+    up: tuple[float, float, float] | None = None,
+    extra_notes: list[str] | None = None,
 ) -> Path:
     """Build a bundle at ``out``. With ``poses`` the poses are kept and points triangulated.
 
@@ -125,7 +129,8 @@ def build(
     else:
         rec = reconstruction.incremental_sfm(db, image_dir, sfm_dir / "models", seed)
         metric = False
-    notes = [f"{rec.num_reg_images()} of {len(names)} images registered, {rec.num_points3D()} points"]
+    notes = list(extra_notes or [])
+    notes.append(f"{rec.num_reg_images()} of {len(names)} images registered, {rec.num_points3D()} points")
     if focal_note:
         notes.append(focal_note)
     anchor = None
@@ -139,6 +144,7 @@ def build(
         conf=conf,
         metric_scale=metric,
         geo_anchor=anchor,
+        up=None if up is None else {"x": float(up[0]), "y": float(up[1]), "z": float(up[2])},
         source=source or ("posed" if poses else "sfm"),
         notes=notes,
     )
@@ -167,6 +173,71 @@ def build_from_kapture(out: Path, kapture_dir: Path, conf_name: str = "sift", **
         source="posed",
         **kw,
     )
+
+
+def build_from_capture(
+    out: Path,
+    capture: Path,
+    conf_name: str = "sift",
+    *,
+    capture_format: str | None = None,
+    up: tuple[float, float, float] | None = None,
+    max_frames: int = 400,
+    zip_limits: dict | None = None,
+    **kw,
+) -> Path:
+    """A metric map from a phone app's posed capture (Polycam, Stray Scanner, Record3D,
+    nerfstudio, kapture: :mod:`.captures`), the capture's poses kept and its world's up axis
+    (gravity) written to ``metadata.json`` (``up`` overrides it). Dense captures are thinned by
+    motion to at most ``max_frames`` frames."""
+    from .captures import CaptureError, open_capture, select_by_motion
+
+    out = Path(out)
+    work_dir = Path(kw.pop("work_dir", None) or out.with_name(out.name + ".work"))
+    cap = open_capture(capture, work_dir, capture_format, zip_limits=zip_limits, max_frames=max_frames)
+    if cap.video is None and len(cap.frames) > max_frames:
+        cap.frames = select_by_motion(cap.frames, max_frames=max_frames)
+    names = kw.pop("names", None)
+    if names is not None:
+        by = {f.name: f for f in cap.frames}
+        if missing := [n for n in names if n not in by]:
+            raise CaptureError(f"{capture}: no frame named {missing[0]}")
+        cap.frames = [by[n] for n in names]
+    if up is None and cap.up is not None:
+        up = tuple(float(v) for v in cap.up)
+    if up is not None:
+        u = np.asarray(up, float)
+        if u.shape != (3,) or not np.all(np.isfinite(u)) or np.linalg.norm(u) < 1e-9:
+            raise CaptureError(f"up {up!r} is not a direction")
+        up = tuple(float(v) for v in u / np.linalg.norm(u))
+    return build(
+        out,
+        cap.image_dir,
+        conf_name,
+        names=[f.name for f in cap.frames],
+        work_dir=work_dir,
+        cameras=cap.cameras(),
+        poses=cap.poses(),
+        gnss={n: g for n, g in cap.gnss.items() if n in {f.name for f in cap.frames}} or None,
+        metric=kw.pop("metric", True),
+        source="posed",
+        up=up,
+        extra_notes=cap.notes + ([f"up {tuple(round(v, 4) for v in up)} from the capture"] if up else []),
+        **kw,
+    )
+
+
+def build_from_video(out: Path, video: Path, conf_name: str = "sift", *, max_frames: int = 300, **kw) -> Path:
+    """A map from a plain video: frames chosen by sharpness and overlap (decoded as a stream
+    into the work directory, resumable), then incremental SfM as for photos (not metric)."""
+    from .captures.video import select_frames
+
+    out = Path(out)
+    work_dir = Path(kw.pop("work_dir", None) or out.with_name(out.name + ".work"))
+    frame_dir = work_dir / "video_frames"
+    names = select_frames(video, frame_dir, max_frames=max_frames)
+    note = f"video {Path(video).name}: {len(names)} frames kept (sharpness and overlap)"
+    return build(out, frame_dir, conf_name, names=names, work_dir=work_dir, extra_notes=[note], **kw)
 
 
 def build_from_colmap(out: Path, model_dir: Path, image_dir: Path, conf_name: str = "sift", **kw) -> Path:

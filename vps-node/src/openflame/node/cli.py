@@ -18,6 +18,15 @@ def build_cmd(
     images: Path | None = typer.Option(None, help="folder of unposed images (incremental SfM)"),
     kapture: Path | None = typer.Option(None, help="posed capture in kapture 1.1 form (triangulation, metric)"),
     colmap: Path | None = typer.Option(None, help="existing COLMAP model folder (re-triangulated); needs --images"),
+    capture: Path | None = typer.Option(
+        None, help="posed capture of a phone app: Polycam, Stray Scanner, Record3D, nerfstudio, kapture (folder or zip)"
+    ),
+    capture_format: str | None = typer.Option(
+        None, help="force the capture's format: polycam, stray, record3d, nerfstudio, kapture"
+    ),
+    video: Path | None = typer.Option(None, help="a plain video: frames chosen by sharpness and overlap, then SfM"),
+    max_frames: int = typer.Option(400, help="--capture/--video: at most this many frames go into the map"),
+    up: str | None = typer.Option(None, help="--capture: the world's up axis X,Y,Z (default: the app's gravity axis)"),
     conf: str = typer.Option("sift", help="named configuration: sift, sift-gem, xfeat, xfeat-800"),
     frame_id: str | None = typer.Option(None, help="map frame id (default: the bundle's folder name)"),
     work_dir: Path | None = typer.Option(None, help="intermediate files (default OUT.work); re-runs resume"),
@@ -31,13 +40,17 @@ def build_cmd(
     mask_min_score: float = typer.Option(0.3, help="detections below this score are ignored"),
     as_json: bool = typer.Option(False, "--json", help="print the bundle's metadata.json instead of a summary"),
 ) -> None:
-    """Build a map bundle from photos (incremental SfM), a posed capture or a COLMAP model.
+    """Build a map bundle from photos (incremental SfM), a posed capture, a video or a COLMAP model.
+
+    --capture reads the exports of Polycam, Stray Scanner, Record3D (.r3d or folder), nerfstudio
+    (transforms.json) and kapture, detected from their files: poses kept, metric, and `up` from
+    the app's gravity axis (docs/node-guide.md, "Captures from phone apps").
 
     Photos without an EXIF focal length start from 1.2 x the long side, and bundle adjustment
     estimates every focal length; the summary says how many. COLMAP's own log goes to
     OUT.work/logs, not the terminal.
     """
-    from .build import build, build_from_colmap, build_from_kapture
+    from .build import build, build_from_capture, build_from_colmap, build_from_kapture, build_from_video
 
     kw = {"frame_id": frame_id, "work_dir": work_dir, "seed": seed}
     if mask:
@@ -46,7 +59,30 @@ def build_cmd(
             mconf["model"] = mask_model
         kw["masking"] = {"name": mask, "conf": mconf}
     try:
-        if kapture:
+        if sum(x is not None for x in (images, kapture, capture, video)) > 1 and not (colmap and images):
+            raise typer.BadParameter("give one of --images, --kapture, --capture, --video")
+        if capture:
+            up_axis = None
+            if up:
+                try:
+                    up_axis = tuple(float(v) for v in up.split(","))
+                except ValueError:
+                    raise typer.BadParameter(f"--up {up!r}: three numbers X,Y,Z") from None
+                if len(up_axis) != 3:
+                    raise typer.BadParameter(f"--up {up!r}: three numbers X,Y,Z")
+            path = build_from_capture(
+                out,
+                capture,
+                conf,
+                capture_format=capture_format,
+                up=up_axis,
+                max_frames=max_frames,
+                metric=True if metric is None else metric,
+                **kw,
+            )
+        elif video:
+            path = build_from_video(out, video, conf, max_frames=max_frames, **kw)
+        elif kapture:
             path = build_from_kapture(out, kapture, conf, metric=True if metric is None else metric, **kw)
         elif colmap:
             if images is None:
@@ -55,7 +91,7 @@ def build_cmd(
         elif images:
             path = build(out, images, conf, **kw)
         else:
-            raise typer.BadParameter("give --images, --kapture or --colmap")
+            raise typer.BadParameter("give --images, --kapture, --capture, --video or --colmap")
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         typer.echo(f"openflame node build: {e}", err=True)
         raise typer.Exit(2) from None
