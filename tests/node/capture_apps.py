@@ -29,7 +29,7 @@ GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 UP_A = np.array([0.0, 1.0, 0.0])
 
 
-def K() -> np.ndarray:
+def K() -> np.ndarray:  # noqa: N802
     return np.array([[F, 0, CX], [0, F, CY], [0, 0, 1.0]])
 
 
@@ -47,16 +47,14 @@ def T_A_B(seed: int = 5) -> np.ndarray:  # noqa: N802
 
 @dataclass
 class Shot:
-    T_B_C: np.ndarray  # noqa: N815
+    T_B_C: np.ndarray
     image: np.ndarray  # RGB
 
     def T_A_C(self, T_ab: np.ndarray) -> np.ndarray:  # noqa: N802
         return T_ab @ self.T_B_C
 
 
-def path_poses(
-    n: int, radius: float = 1.2, phase: float = 0.0, seed: int = 1, jitter: float = 1.0
-) -> list[np.ndarray]:
+def path_poses(n: int, radius: float = 1.2, phase: float = 0.0, seed: int = 1, jitter: float = 1.0) -> list[np.ndarray]:
     """A walk round the lab, 1.2 m from its centre, looking outward at its walls."""
     rng = np.random.default_rng(seed)
     b = Building()
@@ -74,7 +72,7 @@ def path_poses(
 _BUILDING: Building | None = None
 
 
-def render(T_B_C: np.ndarray) -> np.ndarray:  # noqa: N803
+def render(T_B_C: np.ndarray) -> np.ndarray:
     global _BUILDING
     if _BUILDING is None:
         _BUILDING = Building()
@@ -154,7 +152,7 @@ def write_r3d(path: Path, shots_, T_ab, flip=None) -> Path:
     with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
         z.writestr("metadata", json.dumps(record3d_metadata(shots_, T_ab, flip)))
         for i, s in enumerate(shots_):
-            ok, buf = cv2.imencode(".jpg", cv2.cvtColor(s.image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
+            _ok, buf = cv2.imencode(".jpg", cv2.cvtColor(s.image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
             z.writestr(f"rgbd/{i}.jpg", buf.tobytes())
             z.writestr(f"rgbd/{i}.depth", b"\x00" * 16)  # LZFSE depth: not read
     return path

@@ -190,7 +190,7 @@ def test_polycam_uses_the_corrected_poses(scene, tmp_path):
     assert cap.image_dir.name == "images" and pose_errors(cap, scene, "polycam")[:, 0].max() > 0.01
 
 
-def test_nerfstudio_up_given_by_the_operator(scene, tmp_path, maps):
+def test_nerfstudio_up_given_by_the_operator(scene, tmp_path):
     """nerfstudio's file has no gravity: --up names it, and it goes into metadata.json."""
     src = ca.write_nerfstudio(tmp_path / "ns", scene["map"][:8], scene["T_ab"])
     out = build_from_capture(tmp_path / "map", src, "sift", work_dir=tmp_path / "work", up=(0, 2.0, 0))
