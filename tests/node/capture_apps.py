@@ -54,7 +54,9 @@ class Shot:
         return T_ab @ self.T_B_C
 
 
-def path_poses(n: int, radius: float = 1.2, phase: float = 0.0, seed: int = 1, jitter: float = 1.0) -> list[np.ndarray]:
+def path_poses(
+    n: int, radius: float = 1.2, phase: float = 0.0, seed: int = 1, jitter: float = 1.0, arc: float = 2 * math.pi
+) -> list[np.ndarray]:
     """A walk round the lab, 1.2 m from its centre, looking outward at its walls."""
     rng = np.random.default_rng(seed)
     b = Building()
@@ -62,7 +64,7 @@ def path_poses(n: int, radius: float = 1.2, phase: float = 0.0, seed: int = 1, j
     cx, cy = lab.centre
     out = []
     for i in range(n):
-        a = 2 * math.pi * (i + phase) / n
+        a = arc * (i + phase) / n
         z = 1.5 + jitter * rng.uniform(-0.1, 0.1)
         p = np.array([cx + radius * math.cos(a), cy + radius * math.sin(a), z])
         out.append(camera_pose(p, a + jitter * rng.uniform(-0.15, 0.15), jitter * rng.uniform(-0.12, 0.08) - 0.02))

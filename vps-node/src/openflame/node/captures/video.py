@@ -99,41 +99,55 @@ def _small_gray(bgr: np.ndarray, width: int = 320) -> np.ndarray:
     return g
 
 
-def _overlap(ref_gray: np.ndarray, ref_pts: np.ndarray, gray: np.ndarray) -> float:
-    """Share of the reference frame's corners still seen in ``gray`` (tracked by pyramidal LK,
-    forward-backward checked, landing inside the frame): the overlap of the two views."""
-    if len(ref_pts) == 0:
+_ORB = None
+
+
+def _features(gray: np.ndarray):
+    global _ORB
+    if _ORB is None:
+        _ORB = cv2.ORB_create(600)
+    return _ORB.detectAndCompute(gray, None)
+
+
+def _overlap(ref, gray: np.ndarray) -> float:
+    """Share of the reference frame's ORB features found again in ``gray`` (ratio-tested matches
+    that agree with one epipolar geometry, RANSAC): the overlap of the two views. Descriptors,
+    not optical flow: a fast turn moves the view by tens of pixels between frames."""
+    k0, d0 = ref
+    if d0 is None or len(k0) < 8:
         return 0.0
-    p1, st, _ = cv2.calcOpticalFlowPyrLK(ref_gray, gray, ref_pts, None, winSize=(21, 21), maxLevel=3)
-    p0b, st2, _ = cv2.calcOpticalFlowPyrLK(gray, ref_gray, p1, None, winSize=(21, 21), maxLevel=3)
-    h, w = gray.shape
-    good = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm(ref_pts - p0b, axis=2).ravel() < 1.0)
-    inside = (p1[:, 0, 0] >= 0) & (p1[:, 0, 0] < w) & (p1[:, 0, 1] >= 0) & (p1[:, 0, 1] < h)
-    return float((good & inside).sum()) / len(ref_pts)
-
-
-def _corners(gray: np.ndarray) -> np.ndarray:
-    p = cv2.goodFeaturesToTrack(gray, maxCorners=300, qualityLevel=0.01, minDistance=8)
-    return p.astype(np.float32) if p is not None else np.zeros((0, 1, 2), np.float32)
+    k1, d1 = _features(gray)
+    if d1 is None or len(k1) < 8:
+        return 0.0
+    pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(d0, d1, k=2)
+    m = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.8 * p[1].distance]
+    if len(m) < 8:
+        return 0.0
+    p0 = np.float32([k0[a.queryIdx].pt for a in m])
+    p1 = np.float32([k1[a.trainIdx].pt for a in m])
+    _, mask = cv2.findFundamentalMat(p0, p1, cv2.FM_RANSAC, 2.0, 0.999)
+    return min(1.0, np.count_nonzero(mask) / len(k0)) if mask is not None else 0.0
 
 
 def select_frames(
     path: Path,
     out_dir: Path,
     *,
-    min_overlap: float = 0.6,
+    min_overlap: float = 0.3,
     max_frames: int = 300,
-    min_sharpness_ratio: float = 0.5,
+    min_sharpness_ratio: float = 0.6,
     progress: bool = True,
 ) -> list[str]:
     """Decode ``path`` as a stream and write the kept frames to ``out_dir`` as JPEG; return their names.
 
-    A frame becomes a candidate while its overlap with the last kept frame is at least
-    ``min_overlap``; the sharpest candidate is kept when the overlap falls below it (so the kept
-    frames overlap by about ``min_overlap``). Frames less sharp than ``min_sharpness_ratio`` x the
-    running median are not candidates (motion blur). At most ``max_frames`` are kept (evenly
-    thinned). Resumable: a finished selection (``selection.json``, with the video's size and
-    time) is reused as it is.
+    The overlap of a frame with the last kept one is the share of that frame's ORB features found
+    again (ratio test, one epipolar geometry). Frames whose overlap is in [``min_overlap``,
+    2 ``min_overlap``) are candidates; when the overlap falls below ``min_overlap`` the sharpest
+    candidate (variance of the Laplacian) is kept and the search starts again from it. Frames
+    less sharp than ``min_sharpness_ratio`` x the running median (of the last 7: the same view)
+    are never kept (motion blur; after 30 in a row, one is). One candidate is held at a time: memory does
+    not grow. At most ``max_frames`` are kept (evenly thinned). Resumable: a finished selection
+    (``selection.json``, with the video's size and time) is reused as it is.
     """
     path, out_dir = Path(path), Path(out_dir)
     st = path.stat()
@@ -151,39 +165,47 @@ def select_frames(
     tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.tmp"))
     try:
         kept: list[tuple[int, float]] = []
-        ref_gray = ref_pts = None
+        ref = None
         best: tuple[float, int, np.ndarray, np.ndarray] | None = None  # sharpness, index, frame, gray
         recent: list[float] = []
         n = 0
 
         def keep(s: float, i: int, img: np.ndarray, g: np.ndarray) -> None:
-            nonlocal ref_gray, ref_pts
+            nonlocal ref
             cv2.imwrite(str(tmp / f"{i:06d}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 95])
             kept.append((i, s))
-            ref_gray, ref_pts = g, _corners(g)
+            ref = _features(g)
 
+        blur_run = 0  # blurred frames in a row
         for i, img in frames(path, "decoding " + path.name if progress else None):
             n = i + 1
             g = _small_gray(img)
             s = sharpness(g)
-            recent = [*recent, s][-61:]
-            sharp_enough = s >= min_sharpness_ratio * float(np.median(recent))
-            if ref_gray is None:
-                if sharp_enough or len(recent) > 30:
-                    keep(s, i, img, g)
+            recent = [*recent, s][-7:]
+            if s < min_sharpness_ratio * float(np.median(recent)) and blur_run < 30:
+                blur_run += 1  # a blurred frame is never kept, and its overlap says nothing
                 continue
-            if _overlap(ref_gray, ref_pts, g) >= min_overlap:
-                if sharp_enough and (best is None or s > best[0]):
-                    best = (s, i, img, g)
-                continue
-            # The view moved on: keep the sharpest frame that still overlapped, else this one.
-            if best is not None:
-                keep(*best)
-                best = None
-                if _overlap(ref_gray, ref_pts, g) >= min_overlap and sharp_enough:
-                    best = (s, i, img, g)
-            else:
+            blur_run = 0
+            if ref is None:
                 keep(s, i, img, g)
+                continue
+            ov = _overlap(ref, g)
+            if ov >= min_overlap:
+                # Candidates: the frames of the band [min_overlap, 2 min_overlap); the sharpest wins.
+                if ov < 2 * min_overlap and (best is None or s > best[0]):
+                    best = (s, i, img, g)
+                continue
+            # The view moved on: keep the sharpest candidate, then look again from it.
+            if best is None:
+                keep(s, i, img, g)
+                continue
+            keep(*best)
+            best = None
+            ov = _overlap(ref, g)
+            if ov < min_overlap:
+                keep(s, i, img, g)
+            elif ov < 2 * min_overlap:
+                best = (s, i, img, g)
         if best is not None:
             keep(*best)
         if n == 0:
