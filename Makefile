@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.openflame-setup
 PYTEST_ARGS ?=
 
-.PHONY: docs setup demo test test-ts deploy-test lint bench bench-dns bench-registry bench-client bench-ts bench-web bench-node bench-node-federation bench-federation eval-client vectors schema web clean
+.PHONY: docs setup demo test test-ts deploy-test lint bench bench-dns bench-registry bench-client bench-ts bench-web bench-capture bench-node bench-node-federation bench-federation eval-client vectors schema web clean
 
 setup: $(STAMP)
 
@@ -57,6 +57,10 @@ bench-ts: setup
 
 bench-web: setup
 	$(PY) bench/web_bench.py
+
+# Importing a 2-minute 60 fps phone capture (Stray Scanner, generated), and half of it.
+bench-capture: setup
+	$(PY) bench/capture_bench.py
 
 web: setup
 	$(VENV)/bin/openflame web
