@@ -108,7 +108,24 @@ def child(mode: str, capture: Path, work: Path, max_frames: int) -> None:
     for m in ("openflame.node.captures.stray", "openflame.node.captures.video"):  # before the baseline
         importlib.import_module(m)
 
+    import threading
+
+    page_mb = resource.getpagesize() / (1 << 20)
+
+    def rss_mb() -> float:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * page_mb
+
     base_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    start_rss = rss_mb()
+    high = [start_rss]
+    stop = threading.Event()
+
+    def sample() -> None:  # the resident set while the import runs, every 20 ms
+        while not stop.wait(0.02):
+            high[0] = max(high[0], rss_mb())
+
+    threading.Thread(target=sample, daemon=True).start()
     t0 = time.perf_counter()
     if mode == "posed":
         from openflame.node.captures import open_capture
@@ -123,6 +140,8 @@ def child(mode: str, capture: Path, work: Path, max_frames: int) -> None:
         kept, note = len(names), ""
         total = json.loads((work / "video_frames" / "selection.json").read_text())["decoded"]
     dt = time.perf_counter() - t0
+    stop.set()
+    high[0] = max(high[0], rss_mb())
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(
         json.dumps(
@@ -132,6 +151,8 @@ def child(mode: str, capture: Path, work: Path, max_frames: int) -> None:
                 "seconds": round(dt, 2),
                 "peak_rss_mb": round(peak_mb, 1),
                 "after_imports_mb": round(base_mb, 1),
+                "rss_before_mb": round(start_rss, 1),
+                "rss_high_during_mb": round(high[0], 1),
                 "decoded": total,
                 "note": note,
             }
@@ -177,7 +198,7 @@ def main() -> None:
             }
             h, f = res[mode]["half"], res[mode]["full"]
             res[mode]["memory_full_over_half"] = round(f["peak_rss_mb"] / h["peak_rss_mb"], 3)
-            grow_h, grow_f = h["peak_rss_mb"] - h["after_imports_mb"], f["peak_rss_mb"] - f["after_imports_mb"]
+            grow_h, grow_f = h["rss_high_during_mb"] - h["rss_before_mb"], f["rss_high_during_mb"] - f["rss_before_mb"]
             res[mode]["growth_mb"] = {"half": round(grow_h, 1), "full": round(grow_f, 1)}
             res[mode]["time_full_over_half"] = round(f["seconds"] / max(h["seconds"], 1e-9), 3)
     out = {
@@ -192,9 +213,9 @@ def main() -> None:
         f"summary: {full['frames']} frames ({full['codec']}, {full['size'][0]}x{full['size'][1]}): "
         f"posed import kept {p['full']['kept']} in {p['full']['seconds']} s, peak {p['full']['peak_rss_mb']} MB "
         f"(half capture {p['half']['peak_rss_mb']} MB: x{p['memory_full_over_half']}; "
-        f"above the imports {p['growth_mb']['half']} -> {p['growth_mb']['full']} MB); "
+        f"resident set grew {p['growth_mb']['half']} -> {p['growth_mb']['full']} MB during the import); "
         f"--video kept {v['full']['kept']} in {v['full']['seconds']} s, peak {v['full']['peak_rss_mb']} MB "
-        f"(x{v['memory_full_over_half']} of the half)"
+        f"(x{v['memory_full_over_half']} of the half; grew {v['growth_mb']['half']} -> {v['growth_mb']['full']} MB)"
     )
 
 

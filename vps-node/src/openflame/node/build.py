@@ -89,6 +89,7 @@ def build(
     log_dir: Path | None = None,
     up: tuple[float, float, float] | None = None,
     extra_notes: list[str] | None = None,
+    refine: bool = False,
 ) -> Path:
     """Build a bundle at ``out``. With ``poses`` the poses are kept and points triangulated.
 
@@ -126,6 +127,18 @@ def build(
     if poses:
         rec = reconstruction.triangulate(skeleton, db, image_dir, sfm_dir / "model", seed)
         metric = bool(metric) if metric is not None else True
+        if refine:
+            from .captures.refine import refine as refine_with_priors
+
+            centres = {n: -(p.rotation.matrix().T @ p.translation) for n, p in poses.items()}
+            rec, rep = refine_with_priors(rec, centres)
+            refine_note = (
+                f"refinement (bundle adjustment, capture positions as priors): reprojection error "
+                f"{rep['reprojection_error_before_px']} -> {rep['reprojection_error_after_px']} px, "
+                f"cameras moved up to {rep['max_camera_move_m']} m; kept the {rep['kept']}"
+            )
+            log.info(refine_note)
+            extra_notes = [*(extra_notes or []), refine_note]
     else:
         rec = reconstruction.incremental_sfm(db, image_dir, sfm_dir / "models", seed)
         metric = False
@@ -184,12 +197,14 @@ def build_from_capture(
     up: tuple[float, float, float] | None = None,
     max_frames: int = 400,
     zip_limits: dict | None = None,
+    refine: bool = False,
     **kw,
 ) -> Path:
     """A metric map from a phone app's posed capture (Polycam, Stray Scanner, Record3D,
     nerfstudio, kapture: :mod:`.captures`), the capture's poses kept and its world's up axis
     (gravity) written to ``metadata.json`` (``up`` overrides it). Dense captures are thinned by
-    motion to at most ``max_frames`` frames."""
+    motion to at most ``max_frames`` frames. ``refine``: bundle adjustment with the capture's
+    positions as priors, kept when it lowers the reprojection error (:mod:`.captures.refine`)."""
     from .captures import CaptureError, open_capture, select_by_motion
 
     out = Path(out)
@@ -223,6 +238,7 @@ def build_from_capture(
         source="posed",
         up=up,
         extra_notes=cap.notes + ([f"up {tuple(round(v, 4) for v in up)} from the capture"] if up else []),
+        refine=refine,
         **kw,
     )
 

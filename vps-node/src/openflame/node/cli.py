@@ -27,6 +27,9 @@ def build_cmd(
     video: Path | None = typer.Option(None, help="a plain video: frames chosen by sharpness and overlap, then SfM"),
     max_frames: int = typer.Option(400, help="--capture/--video: at most this many frames go into the map"),
     up: str | None = typer.Option(None, help="--capture: the world's up axis X,Y,Z (default: the app's gravity axis)"),
+    refine: bool = typer.Option(
+        False, help="--capture: bundle adjustment with the capture's positions as priors (kept if it helps)"
+    ),
     conf: str = typer.Option("sift", help="named configuration: sift, sift-gem, xfeat, xfeat-800"),
     frame_id: str | None = typer.Option(None, help="map frame id (default: the bundle's folder name)"),
     work_dir: Path | None = typer.Option(None, help="intermediate files (default OUT.work); re-runs resume"),
@@ -77,6 +80,7 @@ def build_cmd(
                 capture_format=capture_format,
                 up=up_axis,
                 max_frames=max_frames,
+                refine=refine,
                 metric=True if metric is None else metric,
                 **kw,
             )

@@ -246,9 +246,7 @@ class NodeSettings(PartSettings):
         default=2048, ge=64, description="local features kept per query, best first (None: the configuration's)"
     )
     query_options: dict[str, dict[str, Any]] = Field(
-        default_factory=lambda: {
-            "sift": {"first_octave": 0, "upsample_below": 800, "processes": "auto"}
-        },
+        default_factory=lambda: {"sift": {"first_octave": 0, "upsample_below": 800, "processes": "auto"}},
         description="per extractor, options merged over the map configuration's query options",
     )
     query_retry: bool = Field(
