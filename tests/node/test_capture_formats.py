@@ -20,6 +20,7 @@ from openflame.node.captures import CaptureError, detect, open_capture
 from openflame.node.config import NodeSettings
 from openflame.node.localizer import Localizer
 from openflame.protocol.localization import LocalizationRequest
+from openflame.protocol.manifest import MapFrame
 from openflame.protocol.pose import RigidPose
 
 from . import capture_apps as ca
@@ -161,6 +162,9 @@ def test_map_from_capture_localizes_rendered_queries(fmt, maps, scene):
         assert meta.up is None
     else:
         assert np.allclose([meta.up.x, meta.up.y, meta.up.z], ca.UP_A)
+        # What the node publishes as the manifest's map.up (registration.service_spec copies it).
+        frame = MapFrame.model_validate({"frame_id": meta.frame_id, "metric_scale": True, "up": meta.up.model_dump()})
+        assert frame.up_axis() == pytest.approx(tuple(ca.UP_A))
     e = localize_errors(bundle, scene)
     print(f"\n{fmt}: {meta.num_images} images, {meta.num_points3D} points; query errors (m, deg) {e.round(4).tolist()}")
     assert np.isfinite(e).all()
