@@ -260,3 +260,22 @@ def test_cli_bad_capture_one_line_and_no_map(tmp_path):
     assert "Traceback" not in r.stderr
     assert not (tmp_path / "map").exists()
     assert not any(p.name.startswith(".map.tmp") for p in tmp_path.iterdir())
+
+
+def test_cli_builds_a_polycam_zip_and_a_forced_wrong_format_is_refused(tmp_path, shots, T_ab):
+    """The path of docs/node-guide.md: Polycam's raw-data zip (one top folder) to a map bundle."""
+    ca.write_polycam(tmp_path / "scan" / "capture-2026", shots, T_ab)
+    z = tmp_path / "scan.zip"
+    with zipfile.ZipFile(z, "w", zipfile.ZIP_DEFLATED) as out:
+        for p in sorted((tmp_path / "scan").rglob("*")):
+            if p.is_file():
+                out.write(p, p.relative_to(tmp_path / "scan").as_posix())
+    cmd = [sys.executable, "-m", "openflame.cli", "node", "build", str(tmp_path / "lab"), "--capture", str(z)]
+    r = subprocess.run([*cmd, "--capture-format", "record3d"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "not a Record3D capture" in r.stderr and not (tmp_path / "lab").exists()
+    r = subprocess.run([*cmd, "--json"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    meta = json.loads(r.stdout)
+    assert meta["source"] == "posed" and meta["metric_scale"] and meta["num_images"] == len(shots)
+    assert meta["up"] == {"x": 0.0, "y": 1.0, "z": 0.0}
+    assert any(n.startswith("Polycam: 6 keyframes, corrected poses") for n in meta["notes"])
