@@ -222,3 +222,18 @@ def test_stray_portrait_rotation_tag_is_not_applied(scene, tmp_path):
 
     with Image.open(cap.image_dir / cap.frames[0].name) as im:
         assert im.size == (w, h)
+
+
+@needs_hevc
+def test_stray_per_frame_intrinsics_columns(scene, tmp_path):
+    """odometry.csv with fx, fy, cx, cy columns after the pose (named by the header): they win
+    over camera_matrix.csv."""
+    root = ca.write_stray(tmp_path / "s", scene["dense"][:8], scene["T_ab"])
+    rows = (root / "odometry.csv").read_text().splitlines()
+    out = [rows[0] + ", fx, fy, cx, cy"] + [
+        r + f", {ca.F + i}, {ca.F + i + 0.5}, {ca.CX}, {ca.CY}" for i, r in enumerate(rows[1:])
+    ]
+    (root / "odometry.csv").write_text("\n".join(out) + "\n")
+    cap = open_capture(root, tmp_path / "work", max_frames=8)
+    for f in cap.frames:
+        assert (f.fx, f.fy) == (ca.F + f.index, ca.F + f.index + 0.5)
