@@ -81,3 +81,31 @@ def test_map_from_video(video, tmp_path):
     assert b.meta.source == "sfm" and not b.meta.metric_scale
     # 14 of 19 here: the focal length starts 54 % off (no EXIF, no container intrinsics).
     assert b.meta.num_images >= max(10, 0.6 * kept)
+
+
+def test_container_focal_length_starts_the_map(video, tmp_path):
+    """The 35 mm equivalent focal length in the container's QuickTime metadata (written here by
+    ffmpeg's mp4 muxer with use_metadata_tags, the key iPhones write) is the starting focal."""
+    import shutil
+    import subprocess
+
+    from openflame.node.captures.mp4meta import focal_35mm
+
+    if not shutil.which("ffmpeg"):
+        pytest.skip("ffmpeg (deploy/dev-setup.sh)")
+    path, _ = video
+    f35 = ca.F / ca.W * 36.0  # the renderer's focal length as a 35 mm equivalent: 28.125
+    tagged = tmp_path / "tagged.mp4"
+    tag = f"com.apple.quicktime.camera.focal_length.35mm_equivalent={f35}"
+    cmd = ["ffmpeg", "-hide_banner", "-loglevel", "error", "-y", "-i", str(path), "-c", "copy"]
+    subprocess.run(
+        [*cmd, "-movflags", "use_metadata_tags", "-metadata", tag, str(tagged)],
+        check=True,
+    )
+    assert focal_35mm(tagged) == pytest.approx(f35) and focal_35mm(path) is None
+    b = MapBundle(build_from_video(tmp_path / "map", tagged, "sift", work_dir=tmp_path / "work"))
+    kept = len(list((tmp_path / "work" / "video_frames").glob("*.jpg")))
+    print(f"\nvideo map with the container's focal: {b.meta.num_images} of {kept}; {b.meta.notes}")
+    assert any("from the container's" in n for n in b.meta.notes)
+    # 19 of 19 here (14 of 19 from the 1.2 x long side guess: test_map_from_video).
+    assert b.meta.num_images >= 0.9 * kept

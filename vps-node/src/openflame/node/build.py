@@ -245,15 +245,26 @@ def build_from_capture(
 
 def build_from_video(out: Path, video: Path, conf_name: str = "sift", *, max_frames: int = 300, **kw) -> Path:
     """A map from a plain video: frames chosen by sharpness and overlap (decoded as a stream
-    into the work directory, resumable), then incremental SfM as for photos (not metric)."""
-    from .captures.video import select_frames
+    into the work directory, resumable), then incremental SfM as for photos (not metric). The
+    focal length starts from the container's 35 mm equivalent (QuickTime metadata, as iPhones
+    write it) when present; bundle adjustment refines it either way."""
+    from .captures.mp4meta import FOCAL_KEY, focal_35mm
+    from .captures.video import select_frames, video_size
 
     out = Path(out)
     work_dir = Path(kw.pop("work_dir", None) or out.with_name(out.name + ".work"))
     frame_dir = work_dir / "video_frames"
     names = select_frames(video, frame_dir, max_frames=max_frames)
-    note = f"video {Path(video).name}: {len(names)} frames kept (sharpness and overlap)"
-    return build(out, frame_dir, conf_name, names=names, work_dir=work_dir, extra_notes=[note], **kw)
+    notes = [f"video {Path(video).name}: {len(names)} frames kept (sharpness and overlap)"]
+    cameras = None
+    f35 = focal_35mm(Path(video))
+    if f35 is not None:
+        w, h = video_size(Path(video))
+        f = f35 / 36.0 * max(w, h)
+        cam = pycolmap.Camera(model="SIMPLE_RADIAL", width=w, height=h, params=[f, w / 2, h / 2, 0.0])
+        cameras = dict.fromkeys(names, cam)
+        notes.append(f"focal length {f:.1f} px from the container's {FOCAL_KEY} ({f35:g} mm)")
+    return build(out, frame_dir, conf_name, names=names, work_dir=work_dir, cameras=cameras, extra_notes=notes, **kw)
 
 
 def build_from_colmap(out: Path, model_dir: Path, image_dir: Path, conf_name: str = "sift", **kw) -> Path:
