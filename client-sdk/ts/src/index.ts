@@ -6,11 +6,20 @@ export * from "./protocol/index.js";
 export { parseLocalizationResponse, checkIntrinsics, type Intrinsics, type GpsFix, type LocalizationResponse } from "./protocol/localization.js";
 export { Policy, isLoopback, type PolicyOptions } from "./client/policy.js";
 export { DohClient, DnsCache, DnsUnavailable, type DnsAnswer, type ResolverConfig } from "./client/doh.js";
+export { HttpError, type FailureKind, type FetchLike } from "./client/http.js";
+export { vioPoseRowMajor, frameSeconds, FrameError, type FrameInput, type PoseInput, type XRRigidTransformLike, type CameraAxesName } from "./client/frame.js";
 export { encodeQuery, decodeMessage, base64url } from "./client/dnswire.js";
-export { Discoverer, manifestUrlOk, registryBaseUrl, serviceSummary, coverageDistance, type DiscoveredService, type DiscoveryResult, type Dropped, type RegistryPin } from "./client/discovery.js";
-export { fanOut, buildRequest, openglToOpencv, type Frame, type Reply, type Target } from "./client/fanout.js";
+export {
+  Discoverer, manifestUrlOk, registryBaseUrl, serviceSummary, coverageDistance,
+  type DiscoveredService, type DiscoveryResult, type Dropped, type DropReason, type DiscoveryError, type DiscoveryStage,
+  type DiscoveryMethod, type DiscoverOptions, type DiscovererOptions, type RegistryPin,
+} from "./client/discovery.js";
+export { fanOut, buildRequest, openglToOpencv, parseRetryAfter, MAX_RETRY_AFTER_MS, type Frame, type Reply, type Target, type FanOutOptions } from "./client/fanout.js";
 export { Selector, DEFAULT_QUARANTINE, type TrustScore, type QuarantineRule } from "./client/selector.js";
 export { Stitcher, FrameGraph } from "./client/stitcher.js";
-export { Session, type CycleReport, type SessionOptions } from "./client/session.js";
+export {
+  Session, type CycleReport, type CycleStatus, type LocalizeResult, type SessionOptions, type SessionEventMap, type SessionEventDetails,
+  type SessionError, type SummaryState, type WarningKind, type WaitOptions,
+} from "./client/session.js";
 export { IndexedDbVersionStore } from "./client/store.js";
 export { configFromDict, createDiscoverer, ConfigError, type ClientConfig } from "./client/config.js";

@@ -131,7 +131,7 @@ test("DoH: answers cached for their TTL, NXDOMAIN for the SOA's negative TTL, fa
   // a server that never answers: a timeout, not a hang
   const hang = await serve(() => undefined);
   const t0 = performance.now();
-  await assert.rejects(new DohClient({ doh: [`${hang}/dns-query`], timeoutS: 0.3 }).query("a.vps.test", "TXT"), /timeout/);
+  await assert.rejects(new DohClient({ doh: [`${hang}/dns-query`], timeoutMs: 300 }).query("a.vps.test", "TXT"), /timeout/);
   assert.ok(performance.now() - t0 < 3000);
 });
 
@@ -204,6 +204,7 @@ test("fan-out: deadlines, refusals, and a request that carries neither VIO nor (
     if (req.url === "/b/v1/localize") return res.writeHead(500).end("boom");
     if (req.url === "/c/v1/localize") return res.writeHead(200).end(JSON.stringify({ ...ok, vio_prior: {} }));
     if (req.url === "/d/v1/localize") return res.writeHead(200).end(JSON.stringify(ok)); // names service a
+    if (req.url === "/f/v1/localize") return res.writeHead(503, { "retry-after": "7" }).end("busy");
     // e: never answers
   });
   const frame: Frame = {
@@ -211,13 +212,23 @@ test("fan-out: deadlines, refusals, and a request that carries neither VIO nor (
     vioPose: [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1], timestamp: 12.5, gps: { lat: 40, lon: -79, accuracy_m: 5 },
   };
   const t0 = performance.now();
-  const reps = await fanOut(frame, ["a", "b", "c", "d", "e"].map((s) => ({ serviceId: s, endpoint: `${base}/${s}/` })), { timeoutS: 0.5, concurrency: 2 });
+  const reps = await fanOut(frame, ["a", "b", "c", "d", "e", "f"].map((s) => ({ serviceId: s, endpoint: `${base}/${s}/` })), { timeoutMs: 500, concurrency: 2 });
   assert.ok(performance.now() - t0 < 2500, "a hanging service must not delay the others past the deadline");
-  assert.deepEqual(reps.map((r) => r.ok), [true, false, false, false, false]);
+  assert.deepEqual(reps.map((r) => r.ok), [true, false, false, false, false, false]);
+  assert.deepEqual(reps.map((r) => r.errorKind), [null, "http_status", "bad_answer", "bad_answer", "timeout", "http_status"]);
+  assert.deepEqual(reps.map((r) => r.retryAfterMs), [null, null, null, null, null, 7000], "a 503's Retry-After, in ms");
   assert.match(reps[1]!.error!, /^HTTP 500: boom/);
   assert.match(reps[2]!.error!, /^invalid answer/);
   assert.match(reps[3]!.error!, /names service 'a'/);
-  assert.match(reps[4]!.error!, /^timeout after 0.50 s/);
+  assert.match(reps[4]!.error!, /^timeout after 500 ms/);
+  // the caller's AbortSignal: a hanging request ends at once, as aborted
+  const ctl = new AbortController();
+  const t1 = performance.now();
+  const pending = fanOut(frame, [{ serviceId: "e", endpoint: `${base}/e/` }], { timeoutMs: 10_000, signal: ctl.signal });
+  setTimeout(() => ctl.abort(), 50);
+  const [aborted] = await pending;
+  assert.equal(aborted!.errorKind, "aborted");
+  assert.ok(performance.now() - t1 < 2000);
   await fanOut(frame, [{ serviceId: "a", endpoint: `${base}/a` }]);
   assert.match(seen, /name="image"/);
   const req = JSON.parse(/name="request"\r\n\r\n(.*)\r\n/.exec(seen)![1]!);

@@ -69,14 +69,14 @@ test("issue 12 replayed: two scored services stop (one failing, one departed); t
     });
   };
   const services = ids.map(service);
-  const discoverer = { discover: async () => ({ services, dropped: [], partial: false, methods: {}, namesQueried: 0, dnsSent: 0, elapsedMs: 0, notes: [] }) } as unknown as Discoverer;
+  const discoverer = { discover: async () => ({ services, dropped: [], partial: false, errors: [], methods: {}, namesQueried: 0, dnsSent: 0, elapsedMs: 0, notes: [] }) } as unknown as Discoverer;
   const nextFrame = async (): Promise<Frame> => ({
     image: new Uint8Array([0xff, 0xd8]), intrinsics: { model: "PINHOLE", width: 640, height: 480, params: [500, 500, 320, 240] },
     vioPose: vio(cycle), timestamp: cycle, gps: { lat: 40.44335, lon: -79.94355, accuracy_m: 5 },
   });
-  const session = new Session({ discoverer, nextFrame, endpointFor: (s) => `http://x/${s.serviceId}/`, fetch: fetchStub as typeof fetch, periodS: 0 });
+  const session = new Session({ discoverer, nextFrame, endpointFor: (s) => `http://x/${s.serviceId}/`, fetch: fetchStub as typeof fetch, periodMs: 0 });
   const events: string[] = [];
-  for (const k of ["discovered", "selected", "trust_lost", "quarantined"]) session.addEventListener(k, (e) => events.push(`${k}:${(e as CustomEvent).detail.serviceId ?? ""}`));
+  for (const k of ["discovered", "selected", "trustLost", "quarantined"]) session.addEventListener(k, (e) => events.push(`${k}:${(e as CustomEvent).detail.serviceId ?? ""}`));
   const selected: (string | null)[] = [];
   for (cycle = 1; cycle <= 16; cycle++) {
     sent.push([]);
@@ -95,7 +95,7 @@ test("issue 12 replayed: two scored services stop (one failing, one departed); t
   assert.ok(firstGood > 0);
   const when = selected.findIndex((s, i) => i + 1 >= firstGood && s === "c-office") + 1;
   assert.ok(when >= firstGood && when <= firstGood + 2, `c-office selected at cycle ${when} (selected: ${selected})`);
-  assert.ok(events.includes(`trust_lost:${keeper}`) && events.includes("selected:c-office"), events.join(" "));
+  assert.ok(events.includes(`trustLost:${keeper}`) && events.includes("selected:c-office"), events.join(" "));
   assert.ok(!events.some((e) => e.startsWith("quarantined")), "an honest service with one bad answer is not quarantined");
   assert.equal(session.selector.score("c-office").leftOut, firstGood - 1, "the wrong first answer is the one left out");
 });

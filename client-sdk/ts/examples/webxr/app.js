@@ -52,7 +52,7 @@ async function makeSession(cfgJson, nextFrame) {
       ...r.dropped.map((d) => `✗ ${d.name}: ${d.reason}`)].join("\n");
   });
   session.addEventListener("selected", (e) => { $("selected").textContent = e.detail.serviceId; log(`selected ${e.detail.serviceId}`); });
-  session.addEventListener("trust_lost", (e) => log(`trust lost: ${e.detail.serviceId}`));
+  session.addEventListener("trustLost", (e) => log(`trust lost: ${e.detail.serviceId}`));
   session.addEventListener("quarantined", (e) => log(`quarantined ${e.detail.serviceId}: ${e.detail.reason}`));
   session.addEventListener("error", (e) => log(`error: ${e.detail.message}`));
   session.addEventListener("pose", (e) => { showPose(e.detail.report); showTrust(session.selector); });

@@ -71,7 +71,7 @@ export async function configFromDict(raw: unknown): Promise<ClientConfig> {
   if (typeof timeout !== "number" || !(timeout > 0)) throw new ConfigError("resolver.timeout_s must be a positive number");
   const method = res["method"] ?? "GET";
   if (method !== "GET" && method !== "POST") throw new ConfigError("resolver.method must be GET or POST");
-  return { registries: pins, resolver: { doh: doh as string[], timeoutS: timeout, method } };
+  return { registries: pins, resolver: { doh: doh as string[], timeoutMs: timeout * 1000, method } };
 }
 
 /** The discoverer of a configuration; ``versionStore`` gives each registry's rollback store. */

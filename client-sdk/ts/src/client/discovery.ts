@@ -19,9 +19,9 @@ import type { KeySet } from "../protocol/keys.js";
 import { parseDiscoveryAnswer, parseDiscoveryRow } from "../protocol/localization.js";
 import { coverageShape, endpointHost, MAX_MANIFEST_BYTES, type ServiceManifest } from "../protocol/manifest.js";
 import { parseTime } from "../protocol/timefmt.js";
-import { ManifestRejected, ManifestVerifier, MemoryVersionStore, type VersionStore } from "../protocol/verify.js";
+import { ManifestRejected, ManifestVerifier, MemoryVersionStore, type RejectReason, type VersionStore } from "../protocol/verify.js";
 import { DnsUnavailable, DohClient, type DnsAnswer } from "./doh.js";
-import { fetchWithDeadline, HttpError, readLimited, Semaphore, type FetchLike } from "./http.js";
+import { fetchWithDeadline, HttpError, readLimited, Semaphore, type FailureKind, type FetchLike } from "./http.js";
 import { Policy } from "./policy.js";
 
 export interface RegistryPin {
@@ -67,18 +67,52 @@ export interface DiscoveredService {
   via: "dns" | "http";
 }
 
+/** Why a discovered service was left out: a verifier reason (docs/protocol.md §9), or one of
+ * discovery's own, or the app's policy (``policy: <what>``). */
+export type DropReason =
+  | RejectReason
+  | "bad_records" // a PTR, SRV or TXT that does not parse, or a manifest URL outside the pinned registry
+  | "out_of_range" // the coverage does not meet the error circle
+  | "endpoint_mismatch" // the SRV host is not the manifest's endpoint
+  | "fetch_failed" // the manifest could not be fetched (see ``kind``)
+  | "dns_failed" // the instance's SRV / TXT could not be resolved (see ``kind``)
+  | `policy: ${string}`;
+
 export interface Dropped {
   name: string;
   registry: string;
-  reason: string; // a verifier reason, or bad_records, out_of_range, endpoint_mismatch, fetch_failed, dns_failed, policy: ...
+  reason: DropReason;
   message: string;
+  /** For fetch_failed and dns_failed: how the request failed. */
+  kind?: FailureKind;
+  cause?: unknown;
 }
+
+/** Where a discovery failed: a step that produced no answer (not a service left out for cause). */
+export type DiscoveryStage = "dns" | "http_discovery" | "manifest" | "instance";
+
+/** One failure of a discovery: which registry, which step, how (``kind``), and the underlying
+ * error (``cause``: a TypeError of fetch, an HttpError, a DnsUnavailable ...). */
+export interface DiscoveryError {
+  apex: string;
+  stage: DiscoveryStage;
+  kind: FailureKind;
+  message: string;
+  /** The DNS name or URL concerned, when there is one. */
+  name?: string;
+  cause?: unknown;
+}
+
+export type DiscoveryMethod = "dns" | "http" | "dns-clamped" | "failed";
 
 export interface DiscoveryResult {
   services: DiscoveredService[];
   dropped: Dropped[];
+  /** Something did not answer (see ``errors``): what was found is not all there is. */
   partial: boolean;
-  methods: Record<string, "dns" | "http" | "dns-clamped" | "failed">;
+  /** Every failure of this discovery, structured (``notes`` has them as text too). */
+  errors: DiscoveryError[];
+  methods: Record<string, DiscoveryMethod>;
   namesQueried: number;
   dnsSent: number;
   elapsedMs: number;
@@ -101,9 +135,24 @@ export interface DiscovererOptions {
   versionStore?: (apex: string) => VersionStore;
   fetch?: FetchLike;
   concurrency?: number;
+  /** Per HTTP request (HTTP discovery, a manifest), milliseconds; default 5000. */
+  httpTimeoutMs?: number;
+  /** @deprecated seconds; use ``httpTimeoutMs``. */
   httpTimeoutS?: number;
   clock?: () => Date;
 }
+
+/** Options of one ``discover`` call: ``signal`` aborts it (the promise then rejects with
+ * ``signal.reason``); ``deadlineMs`` bounds the whole call (what answered by then is returned,
+ * marked partial, with ``timeout`` errors for the rest). */
+export interface DiscoverOptions {
+  policy?: Policy;
+  signal?: AbortSignal;
+  deadlineMs?: number;
+}
+
+const kindOf = (e: unknown): FailureKind =>
+  e instanceof HttpError || e instanceof DnsUnavailable ? e.kind : "unreachable";
 
 /** The largest HTTP discovery answer read (the registry lists at most 1000 services of ~300 bytes). */
 const MAX_DISCOVERY_BYTES = 1 << 20;
@@ -123,7 +172,7 @@ function prefer(name: string, current: string, sid: string, apex: string): boole
 export class Discoverer {
   readonly registries: RegistryPin[];
   readonly dns: DohClient;
-  readonly httpTimeoutS: number;
+  readonly httpTimeoutMs: number;
   private sem: Semaphore;
   private fetchFn: FetchLike;
   private verifiers = new Map<string, ManifestVerifier>();
@@ -134,7 +183,7 @@ export class Discoverer {
   constructor(o: DiscovererOptions) {
     this.registries = o.registries;
     this.dns = o.dns;
-    this.httpTimeoutS = o.httpTimeoutS ?? 5.0;
+    this.httpTimeoutMs = o.httpTimeoutMs ?? (o.httpTimeoutS !== undefined ? o.httpTimeoutS * 1000 : 5000);
     this.sem = new Semaphore(o.concurrency ?? 32);
     this.fetchFn = o.fetch ?? globalThis.fetch.bind(globalThis);
     this.storeFor = o.versionStore ?? (() => new MemoryVersionStore());
@@ -150,11 +199,37 @@ export class Discoverer {
     return v;
   }
 
-  async discover(lat: number, lon: number, radiusM: number, policy?: Policy): Promise<DiscoveryResult> {
+  /**
+   * The services whose coverage meets the circle (lat, lon, radiusM), from every pinned registry.
+   * Never rejects for a network failure: those are in ``errors`` (and ``partial``); rejects only
+   * when ``signal`` aborts. ``policy`` may be given as the fourth argument (the older form).
+   */
+  async discover(lat: number, lon: number, radiusM: number, options?: Policy | DiscoverOptions): Promise<DiscoveryResult> {
+    const o: DiscoverOptions = options instanceof Policy ? { policy: options } : (options ?? {});
+    const policy = o.policy;
+    o.signal?.throwIfAborted();
     const t0 = performance.now();
     const sent0 = this.dns.sent;
-    const res: DiscoveryResult = { services: [], dropped: [], partial: false, methods: {}, namesQueried: 0, dnsSent: 0, elapsedMs: 0, notes: [] };
-    for (const pin of this.registries) await this.discoverOne(pin, lat, lon, radiusM, res);
+    const res: DiscoveryResult = { services: [], dropped: [], partial: false, errors: [], methods: {}, namesQueried: 0, dnsSent: 0, elapsedMs: 0, notes: [] };
+    // one signal for the whole call: the caller's, and the deadline's
+    const ctl = new AbortController();
+    const onAbort = (): void => ctl.abort(o.signal!.reason);
+    o.signal?.addEventListener("abort", onAbort, { once: true });
+    const timer = o.deadlineMs !== undefined ? setTimeout(() => ctl.abort(new HttpError(`deadline of ${o.deadlineMs} ms passed`, undefined, "timeout")), Math.max(1, o.deadlineMs)) : null;
+    try {
+      for (const pin of this.registries) await this.discoverOne(pin, lat, lon, radiusM, res, ctl.signal);
+    } finally {
+      if (timer !== null) clearTimeout(timer);
+      o.signal?.removeEventListener("abort", onAbort);
+    }
+    o.signal?.throwIfAborted();
+    if (ctl.signal.aborted) {
+      // the deadline: what failed for it is already an error; say so once more for the call
+      res.partial = true;
+      res.notes.push(`deadline of ${o.deadlineMs} ms passed; results are partial`);
+      for (const e of res.errors) if (e.kind === "aborted") e.kind = "timeout";
+      for (const d of res.dropped) if (d.kind === "aborted") d.kind = "timeout";
+    }
     const pol = policy ?? new Policy(); // the defaults apply too (httpsOnly)
     const keep: DiscoveredService[] = [];
     for (const s of res.services) {
@@ -169,27 +244,32 @@ export class Discoverer {
     return res;
   }
 
-  private async discoverOne(pin: RegistryPin, lat: number, lon: number, r: number, res: DiscoveryResult): Promise<void> {
+  private fail(res: DiscoveryResult, err: DiscoveryError): void {
+    res.errors.push(err);
+    res.partial = true;
+  }
+
+  private async discoverOne(pin: RegistryPin, lat: number, lon: number, r: number, res: DiscoveryResult, signal: AbortSignal): Promise<void> {
     let plan: covering.QueryPlan;
     try {
       plan = covering.queryCells(lat, lon, r, pin.precision, pin.maxQueryCells);
     } catch (e) {
       if (!(e instanceof QueryTooLarge)) throw e;
       res.notes.push(`${pin.apex}: ${e.message}`);
-      if (await this.httpDiscovery(pin, lat, lon, r, res)) return;
+      if (await this.httpDiscovery(pin, lat, lon, r, res, signal)) return;
       plan = this.clampedPlan(pin, lat, lon, r);
       res.partial = true;
       res.methods[pin.apex] = "dns-clamped";
       res.notes.push(`${pin.apex}: HTTP discovery unavailable; DNS radius clamped, results are partial`);
     }
     try {
-      await this.dnsDiscovery(pin, plan, lat, lon, r, res);
+      await this.dnsDiscovery(pin, plan, lat, lon, r, res, signal);
       if (!(pin.apex in res.methods)) res.methods[pin.apex] = "dns";
     } catch (e) {
       if (!(e instanceof DnsUnavailable)) throw e;
       res.notes.push(`${pin.apex}: DNS unavailable (${e.message})`);
-      if (!(await this.httpDiscovery(pin, lat, lon, r, res))) {
-        res.partial = true;
+      this.fail(res, { apex: pin.apex, stage: "dns", kind: e.kind, message: e.message, cause: e.cause ?? e });
+      if (!(await this.httpDiscovery(pin, lat, lon, r, res, signal))) {
         res.methods[pin.apex] = "failed";
       }
     }
@@ -211,20 +291,21 @@ export class Discoverer {
     return best;
   }
 
-  private q(name: string, type: "PTR" | "SRV" | "TXT"): Promise<DnsAnswer> {
-    return this.sem.with(() => this.dns.query(name, type));
+  private q(name: string, type: "PTR" | "SRV" | "TXT", signal: AbortSignal): Promise<DnsAnswer> {
+    return this.sem.with(() => this.dns.query(name, type, signal));
   }
 
-  private async dnsDiscovery(pin: RegistryPin, plan: covering.QueryPlan, lat: number, lon: number, r: number, res: DiscoveryResult): Promise<void> {
+  private async dnsDiscovery(pin: RegistryPin, plan: covering.QueryPlan, lat: number, lon: number, r: number, res: DiscoveryResult, signal: AbortSignal): Promise<void> {
     const names = plan.allCells.map((c) => dnssd.browseName(c, pin.apex));
     res.namesQueried += names.length;
-    const answers = await Promise.allSettled(names.map((n) => this.q(n, "PTR")));
+    const answers = await Promise.allSettled(names.map((n) => this.q(n, "PTR", signal)));
     const failed = answers.filter((a): a is PromiseRejectedResult => a.status === "rejected");
     for (const f of failed) if (!(f.reason instanceof DnsUnavailable)) throw f.reason;
     if (failed.length && failed.length === answers.length) throw failed[0]!.reason;
     if (failed.length) {
-      res.partial = true;
       res.notes.push(`${pin.apex}: ${failed.length} of ${names.length} PTR queries failed; results are partial`);
+      const e = failed[0]!.reason as DnsUnavailable;
+      this.fail(res, { apex: pin.apex, stage: "dns", kind: e.kind, message: `${failed.length} of ${names.length} PTR queries failed: ${e.message}`, cause: e.cause ?? e });
     }
     // PTR targets of either version (docs/protocol.md §6): one instance name per service id,
     // the version-2 (sharded) name when both are published.
@@ -247,23 +328,23 @@ export class Discoverer {
       }
     }
     const ids = [...targets.keys()];
-    const found = await Promise.all(ids.map((sid) => this.instance(pin, sid, targets.get(sid)!, res)));
+    const found = await Promise.all(ids.map((sid) => this.instance(pin, sid, targets.get(sid)!, res, signal)));
     const entries: [string, dnssd.ServiceInstance][] = [];
     ids.forEach((sid, i) => {
       if (found[i]) entries.push([sid, found[i]!]);
     });
-    await this.verifyAll(pin, entries, lat, lon, r, "dns", res);
+    await this.verifyAll(pin, entries, lat, lon, r, "dns", res, signal);
   }
 
-  private async instance(pin: RegistryPin, sid: string, name: string, res: DiscoveryResult): Promise<dnssd.ServiceInstance | null> {
+  private async instance(pin: RegistryPin, sid: string, name: string, res: DiscoveryResult, signal: AbortSignal): Promise<dnssd.ServiceInstance | null> {
     res.namesQueried += 2;
     let srv: DnsAnswer, txt: DnsAnswer;
     try {
-      [srv, txt] = await Promise.all([this.q(name, "SRV"), this.q(name, "TXT")]);
+      [srv, txt] = await Promise.all([this.q(name, "SRV", signal), this.q(name, "TXT", signal)]);
     } catch (e) {
       if (!(e instanceof DnsUnavailable)) throw e;
-      res.dropped.push({ name: sid, registry: pin.apex, reason: "dns_failed", message: e.message });
-      res.partial = true;
+      res.dropped.push({ name: sid, registry: pin.apex, reason: "dns_failed", message: e.message, kind: e.kind, cause: e.cause ?? e });
+      this.fail(res, { apex: pin.apex, stage: "instance", kind: e.kind, name, message: e.message, cause: e.cause ?? e });
       return null;
     }
     if (!srv.records.length || !txt.records.length) {
@@ -279,7 +360,7 @@ export class Discoverer {
     }
   }
 
-  private async httpDiscovery(pin: RegistryPin, lat: number, lon: number, r: number, res: DiscoveryResult): Promise<boolean> {
+  private async httpDiscovery(pin: RegistryPin, lat: number, lon: number, r: number, res: DiscoveryResult, signal: AbortSignal): Promise<boolean> {
     if (!pin.discoveryUrl) return false;
     let body;
     try {
@@ -287,15 +368,17 @@ export class Discoverer {
       u.searchParams.set("lat", String(lat));
       u.searchParams.set("lon", String(lon));
       u.searchParams.set("radius", String(r));
-      const raw = await fetchWithDeadline(this.fetchFn, u.toString(), { redirect: "error" }, this.httpTimeoutS, async (resp) => {
-        if (!resp.ok) throw new HttpError(`HTTP ${resp.status}`, resp.status);
+      const raw = await fetchWithDeadline(this.fetchFn, u.toString(), { redirect: "error" }, this.httpTimeoutMs, async (resp) => {
+        if (!resp.ok) throw new HttpError(`HTTP ${resp.status}`, resp.status, "http_status");
         const b = await readLimited(resp, MAX_DISCOVERY_BYTES);
-        if (b.length > MAX_DISCOVERY_BYTES) throw new HttpError(`answer is larger than ${MAX_DISCOVERY_BYTES} bytes`);
+        if (b.length > MAX_DISCOVERY_BYTES) throw new HttpError(`answer is larger than ${MAX_DISCOVERY_BYTES} bytes`, resp.status, "too_large");
         return b;
-      });
+      }, signal);
       body = parseDiscoveryAnswer(strictParse(raw));
     } catch (e) {
-      res.notes.push(`${pin.apex}: HTTP discovery failed: ${(e as Error).message.split("\n")[0]}`);
+      const message = (e as Error).message.split("\n")[0]!;
+      res.notes.push(`${pin.apex}: HTTP discovery failed: ${message}`);
+      this.fail(res, { apex: pin.apex, stage: "http_discovery", kind: e instanceof HttpError ? e.kind : "bad_answer", name: pin.discoveryUrl, message, cause: e });
       return false;
     }
     if (body.truncated) res.notes.push(`${pin.apex}: HTTP discovery listed only the first ${body.services.length} services (truncated)`);
@@ -313,25 +396,34 @@ export class Discoverer {
       }
     }
     res.methods[pin.apex] = "http";
-    await this.verifyAll(pin, entries, lat, lon, r, "http", res);
+    await this.verifyAll(pin, entries, lat, lon, r, "http", res, signal);
     return true;
   }
 
-  private async verifyAll(pin: RegistryPin, entries: [string, dnssd.ServiceInstance][], lat: number, lon: number, r: number, via: "dns" | "http", res: DiscoveryResult): Promise<void> {
-    const out = await Promise.all(entries.map(([sid, inst]) => this.verify(pin, sid, inst, lat, lon, r, via)));
-    for (const item of out) ("manifest" in item ? res.services : res.dropped).push(item as never);
+  private async verifyAll(pin: RegistryPin, entries: [string, dnssd.ServiceInstance][], lat: number, lon: number, r: number, via: "dns" | "http", res: DiscoveryResult, signal: AbortSignal): Promise<void> {
+    const out = await Promise.all(entries.map(([sid, inst]) => this.verify(pin, sid, inst, lat, lon, r, via, signal)));
+    for (const item of out) {
+      if ("manifest" in item) {
+        res.services.push(item);
+        continue;
+      }
+      res.dropped.push(item);
+      if (item.reason === "fetch_failed") {
+        this.fail(res, { apex: pin.apex, stage: "manifest", kind: item.kind ?? "unreachable", name: item.name, message: item.message, cause: item.cause });
+      }
+    }
   }
 
-  private fetchManifest(url: string): Promise<Uint8Array> {
+  private fetchManifest(url: string, signal: AbortSignal): Promise<Uint8Array> {
     return this.sem.with(() =>
-      fetchWithDeadline(this.fetchFn, url, { redirect: "error" }, this.httpTimeoutS, async (resp) => {
-        if (!resp.ok) throw new HttpError(`HTTP ${resp.status}`, resp.status);
+      fetchWithDeadline(this.fetchFn, url, { redirect: "error" }, this.httpTimeoutMs, async (resp) => {
+        if (!resp.ok) throw new HttpError(`HTTP ${resp.status}`, resp.status, "http_status");
         return readLimited(resp, MAX_MANIFEST_BYTES); // the verifier reports too_large
-      }),
+      }, signal),
     );
   }
 
-  private async verify(pin: RegistryPin, sid: string, inst: dnssd.ServiceInstance, lat: number, lon: number, r: number, via: "dns" | "http"): Promise<DiscoveredService | Dropped> {
+  private async verify(pin: RegistryPin, sid: string, inst: dnssd.ServiceInstance, lat: number, lon: number, r: number, via: "dns" | "http", signal: AbortSignal): Promise<DiscoveredService | Dropped> {
     const key = `${pin.apex}|${sid}`;
     const cached = this.manifests.get(key);
     let manifest: ServiceManifest | null = null;
@@ -347,9 +439,9 @@ export class Discoverer {
       }
       let doc: Uint8Array;
       try {
-        doc = await this.fetchManifest(inst.manifestUrl);
+        doc = await this.fetchManifest(inst.manifestUrl, signal);
       } catch (e) {
-        return { name: sid, registry: pin.apex, reason: "fetch_failed", message: `${inst.manifestUrl}: ${(e as Error).message}` };
+        return { name: sid, registry: pin.apex, reason: "fetch_failed", message: `${inst.manifestUrl}: ${(e as Error).message}`, kind: kindOf(e), cause: e };
       }
       try {
         const v = await this.verifier(pin).verify(doc, { sha256: inst.manifestSha256, serviceId: sid });

@@ -8,10 +8,16 @@
  * no caching); SERVFAIL and timeouts are not cached.
  */
 import { base64url, decodeMessage, encodeQuery, type RR, type RRType } from "./dnswire.js";
-import { fetchWithDeadline, HttpError, readLimited, type FetchLike } from "./http.js";
+import { fetchWithDeadline, HttpError, readLimited, type FailureKind, type FetchLike } from "./http.js";
 
+/** No DoH endpoint answered: ``kind`` is the last endpoint's failure, ``cause`` its error. */
 export class DnsUnavailable extends Error {
   override name = "DnsUnavailable";
+  readonly kind: FailureKind;
+  constructor(message: string, kind: FailureKind = "unreachable", options?: { cause?: unknown }) {
+    super(message, options);
+    this.kind = kind;
+  }
 }
 
 export interface DnsAnswer {
@@ -57,6 +63,9 @@ export class DnsCache {
 export interface ResolverConfig {
   /** DoH endpoints tried in order, e.g. ["https://dns.example.org/dns-query"]. */
   doh: string[];
+  /** Per query and endpoint, in milliseconds (default 2000). */
+  timeoutMs?: number;
+  /** @deprecated seconds; use ``timeoutMs``. */
   timeoutS?: number;
   method?: "GET" | "POST";
 }
@@ -65,17 +74,18 @@ const MAX_MESSAGE = 65535;
 
 export class DohClient {
   sent = 0; // queries that went to the network
-  readonly timeoutS: number;
+  readonly timeoutMs: number;
   readonly method: "GET" | "POST";
 
   constructor(readonly cfg: ResolverConfig, readonly cache: DnsCache = new DnsCache(), private readonly fetchFn: FetchLike = globalThis.fetch.bind(globalThis)) {
     if (!cfg.doh.length) throw new DnsUnavailable("no DoH endpoints configured");
     for (const u of cfg.doh) if (!/^https?:\/\//.test(u)) throw new DnsUnavailable(`DoH endpoint '${u}' must be an http(s) URL`);
-    this.timeoutS = cfg.timeoutS ?? 2.0;
+    this.timeoutMs = cfg.timeoutMs ?? (cfg.timeoutS !== undefined ? cfg.timeoutS * 1000 : 2000);
     this.method = cfg.method ?? "GET";
   }
 
-  async query(name: string, type: RRType): Promise<DnsAnswer> {
+  /** One lookup, cached; rejects with DnsUnavailable (``kind``, ``cause``) when no endpoint answers. */
+  async query(name: string, type: RRType, signal?: AbortSignal | null): Promise<DnsAnswer> {
     name = name.replace(/\.+$/, "").toLowerCase() + ".";
     const hit = this.cache.get(name, type);
     if (hit) return hit;
@@ -89,15 +99,16 @@ export class DohClient {
           ? { method: "GET", headers: { accept: "application/dns-message" } }
           : { method: "POST", headers: { accept: "application/dns-message", "content-type": "application/dns-message" }, body: q as BufferSource };
         const target = this.method === "GET" ? `${url}${url.includes("?") ? "&" : "?"}dns=${base64url(q)}` : url;
-        body = await fetchWithDeadline(this.fetchFn, target, { ...init, redirect: "error" }, this.timeoutS, async (r) => {
-          if (!r.ok) throw new HttpError(`HTTP ${r.status}`, r.status);
+        body = await fetchWithDeadline(this.fetchFn, target, { ...init, redirect: "error" }, this.timeoutMs, async (r) => {
+          if (!r.ok) throw new HttpError(`HTTP ${r.status}`, r.status, "http_status");
           const ct = (r.headers.get("content-type") ?? "").split(";")[0]!.trim().toLowerCase();
-          if (ct !== "application/dns-message") throw new HttpError(`content type '${ct}' is not application/dns-message`);
+          if (ct !== "application/dns-message") throw new HttpError(`content type '${ct}' is not application/dns-message`, r.status, "bad_content_type");
           const b = await readLimited(r, MAX_MESSAGE);
-          if (b.length > MAX_MESSAGE) throw new HttpError("answer is larger than 65535 bytes");
+          if (b.length > MAX_MESSAGE) throw new HttpError("answer is larger than 65535 bytes", r.status, "too_large");
           return b;
-        });
+        }, signal);
       } catch (e) {
+        if (e instanceof HttpError && e.kind === "aborted") throw new DnsUnavailable(`${name} ${type}: aborted`, "aborted", { cause: e });
         last = e;
         continue;
       }
@@ -105,11 +116,11 @@ export class DohClient {
       try {
         msg = decodeMessage(body);
       } catch (e) {
-        last = e;
+        last = new HttpError(`${url}: ${(e as Error).message}`, undefined, "bad_answer", { cause: e });
         continue;
       }
       if (msg.rcode !== "NOERROR" && msg.rcode !== "NXDOMAIN") {
-        last = new DnsUnavailable(`${url} answered ${msg.rcode} for ${name} ${type}`);
+        last = new DnsUnavailable(`${url} answered ${msg.rcode} for ${name} ${type}`, "servfail");
         continue;
       }
       const rrs = msg.answer.filter((rr) => rr.type === type && rr.name === name);
@@ -123,6 +134,7 @@ export class DohClient {
       this.cache.put(name, type, ans);
       return ans;
     }
-    throw new DnsUnavailable(`no DoH endpoint answered ${name} ${type}: ${last instanceof Error ? last.message : String(last)}`);
+    const kind: FailureKind = last instanceof HttpError || last instanceof DnsUnavailable ? last.kind : "unreachable";
+    throw new DnsUnavailable(`no DoH endpoint answered ${name} ${type}: ${last instanceof Error ? last.message : String(last)}`, kind, { cause: last });
   }
 }

@@ -1,9 +1,22 @@
-/** fetch with a deadline (AbortController) and a bound on the body's bytes. */
+/** fetch with a deadline (AbortController), the caller's AbortSignal, and a bound on the body's bytes. */
+
+/** Why a request failed, as a stable string an app can switch on. */
+export type FailureKind =
+  | "timeout" // the deadline passed
+  | "aborted" // the caller's AbortSignal fired
+  | "unreachable" // no answer at all (connection refused, TLS, CORS, offline): the fetch itself failed
+  | "http_status" // an HTTP status other than the expected one
+  | "bad_content_type" // an answer of the wrong media type
+  | "too_large" // a body past its byte cap
+  | "bad_answer" // a body that does not parse
+  | "servfail"; // a DNS answer other than NOERROR / NXDOMAIN
 
 export class HttpError extends Error {
   override name = "HttpError";
-  constructor(message: string, readonly status?: number) {
-    super(message);
+  readonly kind: FailureKind;
+  constructor(message: string, readonly status?: number, kind?: FailureKind, options?: { cause?: unknown }) {
+    super(message, options);
+    this.kind = kind ?? (status !== undefined ? "http_status" : "bad_answer");
   }
 }
 
@@ -41,21 +54,30 @@ export async function readLimited(res: Response, limit: number): Promise<Uint8Ar
   return out;
 }
 
-/** ``fetch`` that fails after ``timeoutS`` (the whole exchange, body included, via ``read``). */
+/** ``fetch`` that fails after ``timeoutMs`` (the whole exchange, body included, via ``read``) or
+ * when ``signal`` aborts; the error says which (``kind``) and keeps the underlying one (``cause``). */
 export async function fetchWithDeadline<T>(
-  f: FetchLike, url: string, init: RequestInit, timeoutS: number, read: (r: Response) => Promise<T>,
+  f: FetchLike, url: string, init: RequestInit, timeoutMs: number, read: (r: Response) => Promise<T>, signal?: AbortSignal | null,
 ): Promise<T> {
+  if (signal?.aborted) throw new HttpError("aborted", undefined, "aborted", { cause: signal.reason });
   const ctl = new AbortController();
-  const timer = setTimeout(() => ctl.abort(), Math.max(1, timeoutS * 1000));
+  let timedOut = false;
+  const timer = setTimeout(() => { timedOut = true; ctl.abort(); }, Math.max(1, timeoutMs));
+  const onAbort = (): void => ctl.abort();
+  signal?.addEventListener("abort", onAbort, { once: true });
   try {
     const res = await f(url, { ...init, signal: ctl.signal });
     return await read(res);
   } catch (e) {
-    if (ctl.signal.aborted) throw new HttpError(`timeout after ${timeoutS.toFixed(2)} s`);
+    if (timedOut) throw new HttpError(`timeout after ${Math.round(timeoutMs)} ms`, undefined, "timeout", { cause: e });
+    if (signal?.aborted) throw new HttpError("aborted", undefined, "aborted", { cause: signal.reason });
     if (e instanceof HttpError) throw e;
-    throw new HttpError(`${(e as Error).name}: ${(e as Error).message}`);
+    const cause = (e as { cause?: unknown }).cause;
+    const why = cause instanceof Error ? ` (${cause.message})` : "";
+    throw new HttpError(`${(e as Error).name}: ${(e as Error).message}${why}`, undefined, "unreachable", { cause: e });
   } finally {
     clearTimeout(timer);
+    signal?.removeEventListener("abort", onAbort);
   }
 }
 

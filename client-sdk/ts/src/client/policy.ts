@@ -70,7 +70,7 @@ export class Policy {
   }
 
   /** null when the service may be used, else the reason it may not. */
-  check(serviceId: string, domain: string, host: string, scheme = "https"): string | null {
+  check(serviceId: string, domain: string, host: string, scheme = "https"): `policy: ${string}` | null {
     if (this.quarantined.has(serviceId)) return "policy: quarantined";
     if (this.httpsOnly && scheme !== "https" && !isLoopback(host)) return "policy: plain-http endpoint (set https_only=False to allow)";
     for (const name of new Set([norm(domain), norm(host)])) {

@@ -1,46 +1,98 @@
 /**
- * The session loop (paper §5), as openflame.client.session: every ``periodS`` (1 s) a cycle
- * rediscovers when the fix moved past the last discovery's radius, keeps sending to the selected
- * service alone while it stays usable (else fans out to a policy-chosen subset), feeds ``ok``
- * answers to the selector and the stitcher, selects the best usable service, links it into the
- * frame graph and emits the app pose, the map pose and a GeoPose when the map is geo-registered.
+ * The session loop (paper §5), as openflame.client.session: every ``periodMs`` (1000 ms) a cycle
+ * rediscovers when the fix moved past the last discovery's radius, or when the last discovery
+ * failed or was partial (after 1, 2, 4 ... cycles, at most ``maxDiscoveryBackoffCycles``), keeps
+ * sending to the selected service alone while it stays usable (else fans out to a policy-chosen
+ * subset), feeds ``ok`` answers to the selector and the stitcher, selects the best usable service,
+ * links it into the frame graph and emits the app pose, the map pose and a GeoPose when the map
+ * is geo-registered.
  *
  * Usable: discovered now, not quarantined (selector or policy), fewer than
  * ``maxConsecutiveFailures`` failed answers in a row, and a score that is ok, fresh and within
  * ``trustAteM``. An ``ok`` answer whose GeoPose disagrees with its pose and the manifest's signed
- * anchor by more than 0.1 m or 0.5° is dropped. ``shareGps`` is off by default.
+ * anchor by more than 0.1 m or 0.5° is dropped. A node's 503 with Retry-After benches it for that
+ * long (at most 300 s). ``shareGps`` is off by default.
  *
- * Events (an EventTarget; ``event.detail`` holds the data): discovered, answer, selected,
- * trust_lost, quarantined, pose, error.
+ * Events (typed: ``SessionEventMap``; ``event.detail`` holds the data): discovered, answer,
+ * selected, trustLost, quarantined, pose, summary, warning, error.
+ *
+ * Times in the public API are milliseconds (``FrameInput.time``, ``periodMs``, ``timeoutMs``);
+ * the selector and the wire keep seconds inside.
  */
 import { mapUpAxis } from "../protocol/manifest.js";
 import { distanceM, mapPoseToGeoPose, poseFromWire, poseMatrix, withCameraAxes, type GeoPose } from "../protocol/pose.js";
 import type { GpsFix } from "../protocol/localization.js";
-import { coverageDistance, type DiscoveredService, type Discoverer, type DiscoveryResult } from "./discovery.js";
-import { fanOut, type Frame, type Reply, type Target } from "./fanout.js";
+import { coverageDistance, type DiscoveredService, type Discoverer, type DiscoveryError, type DiscoveryResult } from "./discovery.js";
+import { fanOut, type Reply, type Target } from "./fanout.js";
+import { frameSeconds, looksTransposed, vioPoseRowMajor, type FrameInput } from "./frame.js";
 import type { FetchLike } from "./http.js";
 import { Policy } from "./policy.js";
 import { Selector, type TrustScore } from "./selector.js";
 import { FrameGraph, Stitcher } from "./stitcher.js";
 
+export type CycleStatus = "ok" | "not_yet" | "no_services";
+
 export interface CycleReport {
   cycle: number;
+  /** The frame's time, milliseconds. */
+  time: number;
   sentTo: string[];
   replies: Reply[];
   selected: string | null;
-  appPose: number[] | null; // 4x4 camera-to-app frame
-  mapPose: number[] | null; // 4x4 camera-to-map of the selected service
+  appPose: number[] | null; // 4x4 row-major camera-to-app frame, OpenCV camera axes
+  mapPose: number[] | null; // 4x4 row-major camera-to-map of the selected service
   geopose: GeoPose | null;
   rediscovered: boolean;
-  status: "ok" | "not_yet" | "no_services";
+  status: CycleStatus;
 }
+
+/** What ``Session.localize`` answers for one frame. */
+export interface LocalizeResult extends CycleReport {
+  /** The selected service's answer to this frame (null: not asked this cycle, or none selected). */
+  answer: Reply | null;
+}
+
+/** What an app's UI can show: a service found and trusted, found but not (yet) trusted, none
+ * here (a complete discovery found nothing), or still searching (no fix yet, or discovery failed
+ * and is being retried). */
+export type SummaryState = "trusted" | "poor" | "none" | "searching";
+
+export type WarningKind = "time_unit" | "pose_layout";
+
+export type SessionError =
+  | { source: "discovery"; message: string; errors: DiscoveryError[]; result: DiscoveryResult; retryInCycles: number }
+  | { source: "cycle"; message: string; cause: unknown };
+
+export interface SessionEventDetails {
+  discovered: { result: DiscoveryResult };
+  answer: { reply: Reply };
+  selected: { serviceId: string; score: TrustScore };
+  trustLost: { serviceId: string; score: TrustScore };
+  quarantined: { serviceId: string; reason: string };
+  pose: { report: CycleReport };
+  summary: { state: SummaryState; serviceId: string | null; services: number };
+  warning: { kind: WarningKind; message: string };
+  error: SessionError;
+}
+
+/** The session's events, for ``addEventListener`` (each a ``CustomEvent`` with a typed ``detail``). */
+export type SessionEventMap = { [K in keyof SessionEventDetails]: CustomEvent<SessionEventDetails[K]> };
 
 export interface SessionOptions {
   discoverer: Discoverer;
-  nextFrame: () => Promise<Frame>;
+  /** For ``run()``: where each cycle's frame comes from (``localize(frame)`` needs none). */
+  nextFrame?: () => Promise<FrameInput>;
   policy?: Policy;
+  /** Between the starts of two cycles of ``run()``, milliseconds; default 1000. */
+  periodMs?: number;
+  /** Per localization request, milliseconds; default 1000. */
+  timeoutMs?: number;
+  /** @deprecated seconds; use ``periodMs``. */
   periodS?: number;
+  /** @deprecated seconds; use ``timeoutMs``. */
   timeoutS?: number;
+  /** The longest wait between two tries of a failed discovery, in cycles; default 30. */
+  maxDiscoveryBackoffCycles?: number;
   concurrency?: number;
   trustAteM?: number;
   maxConsecutiveFailures?: number;
@@ -52,14 +104,26 @@ export interface SessionOptions {
   selector?: Selector;
   stitcher?: Stitcher;
   fetch?: FetchLike;
+  /** The wall clock the time-unit check compares frame times with (ms); default performance.now. */
+  now?: () => number;
 }
+
+/** Options of a call that waits: ``signal`` aborts it (it rejects with ``signal.reason``);
+ * ``deadlineMs`` bounds its network waits (what has not answered by then counts as a timeout). */
+export interface WaitOptions {
+  signal?: AbortSignal;
+  deadlineMs?: number;
+}
+
+type Listener<E> = ((ev: E) => void) | { handleEvent(ev: E): void };
 
 export class Session extends EventTarget {
   readonly discoverer: Discoverer;
-  readonly nextFrame: () => Promise<Frame>;
+  readonly nextFrame: (() => Promise<FrameInput>) | null;
   readonly policy: Policy;
-  readonly periodS: number;
-  readonly timeoutS: number;
+  readonly periodMs: number;
+  readonly timeoutMs: number;
+  readonly maxDiscoveryBackoffCycles: number;
   readonly concurrency: number;
   readonly trustAteM: number;
   readonly maxConsecutiveFailures: number;
@@ -74,21 +138,30 @@ export class Session extends EventTarget {
   discovery: DiscoveryResult | null = null;
   selected: string | null = null;
   cycle = 0;
+  /** The cycle at which a failed or partial discovery is tried again (null: none pending). */
+  discoveryRetryAt: number | null = null;
+  private discoveryFailures = 0;
   private fix: GpsFix | null = null;
   private stopped = false;
   private quarantineSeen = new Set<string>();
   private failures = new Map<string, number>();
+  private benchedUntil = new Map<string, number>();
   private distance = new Map<string, number>();
   private endpointFor: (s: DiscoveredService) => string;
   private fetchFn: FetchLike | undefined;
+  private now: () => number;
+  private lastTimes: { frameMs: number; wallMs: number } | null = null;
+  private warned = new Set<WarningKind>();
+  private lastSummary: string | null = null;
 
   constructor(o: SessionOptions) {
     super();
     this.discoverer = o.discoverer;
-    this.nextFrame = o.nextFrame;
+    this.nextFrame = o.nextFrame ?? null;
     this.policy = o.policy ?? new Policy();
-    this.periodS = o.periodS ?? 1.0;
-    this.timeoutS = o.timeoutS ?? 1.0;
+    this.periodMs = o.periodMs ?? (o.periodS !== undefined ? o.periodS * 1000 : 1000);
+    this.timeoutMs = o.timeoutMs ?? (o.timeoutS !== undefined ? o.timeoutS * 1000 : 1000);
+    this.maxDiscoveryBackoffCycles = o.maxDiscoveryBackoffCycles ?? 30;
     this.concurrency = o.concurrency ?? 4;
     this.trustAteM = o.trustAteM ?? 0.5;
     this.maxConsecutiveFailures = o.maxConsecutiveFailures ?? 2;
@@ -101,9 +174,32 @@ export class Session extends EventTarget {
     this.stitcher = o.stitcher ?? new Stitcher();
     this.graph = new FrameGraph(this.stitcher);
     this.fetchFn = o.fetch;
+    this.now = o.now ?? (() => performance.now());
   }
 
-  private emit(kind: string, detail: Record<string, unknown>): void {
+  /** @deprecated seconds; ``periodMs``. */
+  get periodS(): number {
+    return this.periodMs / 1000;
+  }
+
+  /** @deprecated seconds; ``timeoutMs``. */
+  get timeoutS(): number {
+    return this.timeoutMs / 1000;
+  }
+
+  override addEventListener<K extends keyof SessionEventMap>(type: K, listener: Listener<SessionEventMap[K]> | null, options?: boolean | AddEventListenerOptions): void;
+  override addEventListener(type: string, listener: EventListenerOrEventListenerObject | null, options?: boolean | AddEventListenerOptions): void;
+  override addEventListener(type: string, listener: EventListenerOrEventListenerObject | null, options?: boolean | AddEventListenerOptions): void {
+    super.addEventListener(type, listener, options);
+  }
+
+  override removeEventListener<K extends keyof SessionEventMap>(type: K, listener: Listener<SessionEventMap[K]> | null, options?: boolean | EventListenerOptions): void;
+  override removeEventListener(type: string, listener: EventListenerOrEventListenerObject | null, options?: boolean | EventListenerOptions): void;
+  override removeEventListener(type: string, listener: EventListenerOrEventListenerObject | null, options?: boolean | EventListenerOptions): void {
+    super.removeEventListener(type, listener, options);
+  }
+
+  private emit<K extends keyof SessionEventDetails>(kind: K, detail: SessionEventDetails[K]): void {
     this.dispatchEvent(new CustomEvent(kind, { detail }));
   }
 
@@ -111,18 +207,30 @@ export class Session extends EventTarget {
     this.stopped = true;
   }
 
-  /** Run cycles every periodS until stop() (or ``cycles`` cycles). */
-  async run(cycles?: number): Promise<void> {
+  /** Run cycles every periodMs until stop(), ``signal`` aborts, or ``cycles`` cycles ran. */
+  async run(o: number | { cycles?: number; signal?: AbortSignal } = {}): Promise<void> {
+    const { cycles, signal } = typeof o === "number" ? { cycles: o, signal: undefined } : o;
+    if (!this.nextFrame) throw new TypeError("run() needs the nextFrame option; or call localize(frame) per frame");
     this.stopped = false;
-    while (!this.stopped && (cycles === undefined || this.cycle < cycles)) {
+    const sleep = (ms: number): Promise<void> => new Promise((r) => {
+      const t = setTimeout(done, ms);
+      function done(): void {
+        clearTimeout(t);
+        signal?.removeEventListener("abort", done);
+        r();
+      }
+      signal?.addEventListener("abort", done, { once: true });
+    });
+    while (!this.stopped && !signal?.aborted && (cycles === undefined || this.cycle < cycles)) {
       const t0 = performance.now();
       try {
-        await this.step();
+        await this.step(signal ? { signal } : {});
       } catch (e) {
-        this.emit("error", { message: `${(e as Error).name}: ${(e as Error).message}` });
+        if (signal?.aborted) break;
+        this.emit("error", { source: "cycle", message: `${(e as Error).name}: ${(e as Error).message}`, cause: e });
       }
-      const delay = this.periodS * 1000 - (performance.now() - t0);
-      if (delay > 0 && !this.stopped) await new Promise((r) => setTimeout(r, delay));
+      const delay = this.periodMs - (performance.now() - t0);
+      if (delay > 0 && !this.stopped) await sleep(delay);
     }
   }
 
@@ -153,44 +261,112 @@ export class Session extends EventTarget {
     return distanceM(fix.lat, fix.lon, f.lat, f.lon) > Math.max(f.accuracy_m, 1.0);
   }
 
-  async step(): Promise<CycleReport> {
+  /** One cycle with the next frame of ``nextFrame``. */
+  async step(o: WaitOptions = {}): Promise<CycleReport> {
+    if (!this.nextFrame) throw new TypeError("step() needs the nextFrame option; or call localize(frame)");
+    return this.cycleWith(await this.nextFrame(), o);
+  }
+
+  /**
+   * The common case in one call: hand a frame (image, VIO pose, time in ms), get the selected
+   * service's answer and the stitched pose. Discovery runs (and reruns) as the session needs it.
+   */
+  async localize(frame: FrameInput, o: WaitOptions = {}): Promise<LocalizeResult> {
+    const r = await this.cycleWith(frame, o);
+    return { ...r, answer: r.selected !== null ? (r.replies.find((x) => x.serviceId === r.selected) ?? null) : null };
+  }
+
+  private warnOnce(kind: WarningKind, message: string): void {
+    if (this.warned.has(kind)) return;
+    this.warned.add(kind);
+    this.emit("warning", { kind, message });
+  }
+
+  /** A frame's clock against the wall clock: 1000x apart is a time in the wrong unit. */
+  private checkTime(frame: FrameInput, frameMs: number): void {
+    const wall = this.now();
+    const last = this.lastTimes;
+    this.lastTimes = { frameMs, wallMs: wall };
+    if (!last) return;
+    const df = frameMs - last.frameMs, dw = wall - last.wallMs;
+    if (dw < 50 || df <= 0) return;
+    const ratio = df / dw;
+    const field = frame.time !== undefined ? "time (milliseconds)" : "timestamp (seconds)";
+    if (ratio > 30) this.warnOnce("time_unit", `frame ${field} advanced ${df.toFixed(0)} ms in ${dw.toFixed(0)} ms of wall time: is it in ${frame.time !== undefined ? "microseconds" : "milliseconds"}? Give \`time\` in milliseconds (XRFrame time, performance.now())`);
+    else if (ratio < 1 / 30) this.warnOnce("time_unit", `frame ${field} advanced ${df.toFixed(3)} ms in ${dw.toFixed(0)} ms of wall time: is it in seconds? Give \`time\` in milliseconds (XRFrame time, performance.now())`);
+  }
+
+  private async discover(fix: GpsFix, o: WaitOptions): Promise<void> {
+    this.discovery = await this.discoverer.discover(fix.lat, fix.lon, fix.accuracy_m, {
+      policy: this.policy, ...(o.signal ? { signal: o.signal } : {}), ...(o.deadlineMs !== undefined ? { deadlineMs: o.deadlineMs } : {}),
+    });
+    this.services = new Map(this.discovery.services.map((s) => [s.serviceId, s]));
+    this.distance = new Map([...this.services].map(([sid, s]) => [sid, coverageDistance(s, fix.lat, fix.lon)]));
+    this.fix = fix;
+    this.emit("discovered", { result: this.discovery });
+    if (this.discovery.partial) {
+      // failed or partial: try again after 1, 2, 4 ... cycles, whether or not the device moves
+      this.discoveryFailures++;
+      const wait = Math.min(2 ** (this.discoveryFailures - 1), this.maxDiscoveryBackoffCycles);
+      this.discoveryRetryAt = this.cycle + wait;
+      const errors = this.discovery.errors;
+      const first = errors[0];
+      const message = first ? `discovery ${this.discovery.services.length ? "partial" : "failed"}: ${first.apex} ${first.stage} ${first.kind}: ${first.message}${errors.length > 1 ? ` (and ${errors.length - 1} more)` : ""}` : `discovery partial: ${this.discovery.notes.join("; ")}`;
+      this.emit("error", { source: "discovery", message, errors, result: this.discovery, retryInCycles: wait });
+    } else {
+      this.discoveryFailures = 0;
+      this.discoveryRetryAt = null;
+    }
+  }
+
+  private async cycleWith(frame: FrameInput, o: WaitOptions): Promise<CycleReport> {
+    o.signal?.throwIfAborted();
     this.cycle++;
-    const frame = await this.nextFrame();
-    this.selector.advance(frame.timestamp);
+    const seconds = frameSeconds(frame);
+    const vio = vioPoseRowMajor(frame.vioPose, frame.vioAxes);
+    if (looksTransposed(vio)) this.warnOnce("pose_layout", "vioPose has a translation in its bottom row: a column-major matrix given as number[]? number[] is row-major; pass WebXR's Float32Array or XRRigidTransform as is");
+    this.checkTime(frame, seconds * 1000);
+    this.selector.advance(seconds);
     let rediscovered = false;
     const fix = frame.gps ?? null;
-    if (fix && (this.discovery === null || this.fix === null || this.moved(fix))) {
-      this.discovery = await this.discoverer.discover(fix.lat, fix.lon, fix.accuracy_m, this.policy);
-      this.services = new Map(this.discovery.services.map((s) => [s.serviceId, s]));
-      this.distance = new Map([...this.services].map(([sid, s]) => [sid, coverageDistance(s, fix.lat, fix.lon)]));
-      this.fix = fix;
+    const retry = this.discoveryRetryAt !== null && this.cycle >= this.discoveryRetryAt;
+    if (fix && (this.discovery === null || this.fix === null || retry || this.moved(fix))) {
+      await this.discover(fix, o);
       rediscovered = true;
-      this.emit("discovered", { result: this.discovery });
     }
+    const base = { cycle: this.cycle, time: seconds * 1000, rediscovered };
     if (!this.services.size) {
-      return this.report({ cycle: this.cycle, sentTo: [], replies: [], selected: null, appPose: null, mapPose: null, geopose: null, rediscovered, status: "no_services" });
+      return this.report({ ...base, sentTo: [], replies: [], selected: null, appPose: null, mapPose: null, geopose: null, status: "no_services" });
     }
+    const wall = this.now();
+    const benched = (sid: string): boolean => (this.benchedUntil.get(sid) ?? -Infinity) > wall;
     let chosen: string[];
-    if (this.usable(this.selected)) {
+    if (this.usable(this.selected) && !benched(this.selected!)) {
       chosen = [this.selected!];
     } else {
       const trust = new Map<string, number>();
       for (const s of this.selector.ranking()) if (s.status === "ok" && s.ateM !== null) trust.set(s.serviceId, s.ateM);
-      const cands = [...this.services.keys()].filter((s) => !this.selector.isQuarantined(s));
+      const cands = [...this.services.keys()].filter((s) => !this.selector.isQuarantined(s) && !benched(s));
       chosen = this.policy.choose(cands, { trust, distanceM: this.distance });
     }
     const targets: Target[] = chosen.map((s) => ({ serviceId: s, endpoint: this.endpointFor(this.services.get(s)!), token: this.tokens[s] ?? null }));
-    let replies = await fanOut(frame, targets, { timeoutS: this.timeoutS, concurrency: this.concurrency, shareGps: this.shareGps, ...(this.fetchFn ? { fetch: this.fetchFn } : {}) });
+    const wireFrame: FrameInput = { ...frame, vioPose: vio, vioAxes: "opencv" };
+    let replies = await fanOut(wireFrame, targets, {
+      timeoutMs: o.deadlineMs !== undefined ? Math.min(o.deadlineMs, this.timeoutMs) : this.timeoutMs, concurrency: this.concurrency, shareGps: this.shareGps,
+      ...(this.fetchFn ? { fetch: this.fetchFn } : {}), ...(o.signal ? { signal: o.signal } : {}),
+    });
+    o.signal?.throwIfAborted();
     replies = replies.map((r) => this.checkGeopose(r));
     for (const rep of replies) {
       this.emit("answer", { reply: rep });
       this.failures.set(rep.serviceId, rep.ok ? 0 : (this.failures.get(rep.serviceId) ?? 0) + 1);
+      if (rep.retryAfterMs != null) this.benchedUntil.set(rep.serviceId, wall + rep.retryAfterMs);
       if (!rep.ok) continue;
       const r = rep.response!;
       const pose = poseMatrix(withCameraAxes(poseFromWire(r.pose!), "opencv"));
       const mf = this.services.get(rep.serviceId)!.manifest.map;
-      this.selector.add(rep.serviceId, frame.timestamp, frame.vioPose, pose, r.confidence!.value, { metricScale: mf.metric_scale });
-      this.stitcher.add(rep.serviceId, frame.vioPose, pose, { metricScale: mf.metric_scale, mapUp: mapUpAxis(mf) });
+      this.selector.add(rep.serviceId, seconds, vio, pose, r.confidence!.value, { metricScale: mf.metric_scale });
+      this.stitcher.add(rep.serviceId, vio, pose, { metricScale: mf.metric_scale, mapUp: mapUpAxis(mf) });
     }
     for (const [sid, why] of this.selector.quarantined) {
       if (!this.quarantineSeen.has(sid)) {
@@ -199,7 +375,7 @@ export class Session extends EventTarget {
       }
     }
     if (this.selected !== null && !this.usable(this.selected)) {
-      this.emit("trust_lost", { serviceId: this.selected, score: this.selector.score(this.selected) });
+      this.emit("trustLost", { serviceId: this.selected, score: this.selector.score(this.selected) });
       this.selected = null;
     }
     if (this.selected === null) {
@@ -211,10 +387,10 @@ export class Session extends EventTarget {
     }
     let appPose: number[] | null = null, mapPose: number[] | null = null, geo: GeoPose | null = null;
     if (this.selected !== null) {
-      appPose = this.graph.appPose(frame.vioPose);
+      appPose = this.graph.appPose(vio);
       const X = this.stitcher.mapFromVio(this.selected);
       if (X) {
-        mapPose = X.applyPose(frame.vioPose);
+        mapPose = X.applyPose(vio);
         const mf = this.services.get(this.selected)!.manifest.map;
         if (mf.geo_anchor) {
           const R = [mapPose[0]!, mapPose[1]!, mapPose[2]!, mapPose[4]!, mapPose[5]!, mapPose[6]!, mapPose[8]!, mapPose[9]!, mapPose[10]!];
@@ -222,11 +398,18 @@ export class Session extends EventTarget {
         }
       }
     }
-    return this.report({ cycle: this.cycle, sentTo: chosen, replies, selected: this.selected, appPose, mapPose, geopose: geo, rediscovered, status: appPose ? "ok" : "not_yet" });
+    return this.report({ ...base, sentTo: chosen, replies, selected: this.selected, appPose, mapPose, geopose: geo, status: appPose ? "ok" : "not_yet" });
   }
 
   private report(r: CycleReport): CycleReport {
     this.emit("pose", { report: r });
+    const searched = this.discovery !== null && !this.discovery.partial;
+    const state: SummaryState = r.selected !== null ? "trusted" : this.services.size ? "poor" : searched ? "none" : "searching";
+    const key = `${state}|${r.selected ?? ""}`;
+    if (key !== this.lastSummary) {
+      this.lastSummary = key;
+      this.emit("summary", { state, serviceId: r.selected, services: this.services.size });
+    }
     return r;
   }
 }

@@ -279,7 +279,7 @@ async function main(): Promise<void> {
       log(`selected ${sid}`);
       loadWaypoints(sid).catch((err: unknown) => { state.errors.push(String(err)); say($("msg"), (err as Error).message, "error"); });
     });
-    session.addEventListener("trust_lost", (e) => { log(`trust lost: ${(e as CustomEvent).detail.serviceId}`); state.selected = null; });
+    session.addEventListener("trustLost", (e) => { log(`trust lost: ${(e as CustomEvent).detail.serviceId}`); state.selected = null; });
     session.addEventListener("quarantined", (e) => log(`quarantined ${(e as CustomEvent).detail.serviceId}: ${(e as CustomEvent).detail.reason}`));
     session.addEventListener("error", (e) => { const m = (e as CustomEvent).detail.message as string; log(`error: ${m}`); say($("msg"), m, "error"); });
     session.addEventListener("pose", (e) => {
