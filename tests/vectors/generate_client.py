@@ -786,10 +786,78 @@ def checks_vectors() -> dict:
     }
 
 
+def manifest_url_vectors() -> dict:
+    """The manifest-URL rule (docs/protocol.md §12), case by case, each verdict written by hand from
+    the rule (not computed by an implementation): both clients are checked against these."""
+    R, B, M = "https://r.example", "https://r.example/openflame", "/v1/manifests/lab-a"
+    cases = [
+        (R, "https://r.example/v1/manifests/lab-a", True, "the plain case"),
+        (R, "https://r.example:443/v1/manifests/lab-a", True, "3: the default port written out"),
+        ("https://r.example:443", "https://r.example/v1/manifests/lab-a", True, "3: the default port in the base"),
+        (R, "HTTPS://R.EXAMPLE/v1/manifests/lab-a", True, "3: scheme and host compare case-insensitively"),
+        (R, "https://r.example/v1/manifests/lab.a_b~c-9", True, "4: unreserved characters"),
+        (R, "https://r.example:8443/v1/manifests/lab-a", False, "3: another port"),
+        (R, "http://r.example/v1/manifests/lab-a", False, "3: another scheme"),
+        (R, "http://r.example:443/v1/manifests/lab-a", False, "3: another scheme on the same port"),
+        (R, "ftp://r.example/v1/manifests/lab-a", False, "1: not http(s)"),
+        (R, "https://r.example.evil/v1/manifests/lab-a", False, "3: another host"),
+        (R, "https://r.example./v1/manifests/lab-a", False, "3: a host written differently (trailing dot)"),
+        (R, "https://r.example:/v1/manifests/lab-a", False, "3: an empty port"),
+        (R, "https://r.example:0443/v1/manifests/lab-a", False, "3: a port with a leading zero"),
+        (R, "https://r.example:65536/v1/manifests/lab-a", False, "3: a port past 65535"),
+        (R, "https://user@r.example/v1/manifests/lab-a", False, "2: user-info"),
+        (R, "https://r.example@evil.example" + M, False, "2: user-info naming the registry, another host"),
+        (R, "https://r.example:443@evil.example/v1/manifests/lab-a", False, "2: user-info with a port"),
+        (R, "https://r.example/V1/manifests/lab-a", False, "4: the path compares case-sensitively"),
+        (R, "https://r.example/v1/manifests/../v1/keys", False, "4: a dot segment leaving /v1/manifests/"),
+        (R, "https://r.example/v1/manifests/../manifests/lab-a", False, "4: a dot segment that comes back"),
+        (R, "https://r.example/v1/manifests/./lab-a", False, "4: a dot segment"),
+        (R, "https://r.example/v1/manifests/..", False, "4: the segment '..'"),
+        (R, "https://r.example/v1/manifests/.", False, "4: the segment '.'"),
+        (R, "https://r.example/v1/x/../manifests/lab-a", False, "4: a dot segment before the prefix"),
+        (R, "https://r.example/v1/manifests/%2e%2e/keys", False, "4: percent-encoded dots"),
+        (R, "https://r.example/v1/manifests/%2E%2E", False, "4: percent-encoded dots, upper case"),
+        (R, "https://r.example/v1/manifests/lab%2Da", False, "4: percent-encoding of an unreserved character"),
+        (R, "https://r.example/v1/manifests/a%2fb", False, "4: a percent-encoded slash"),
+        (R, "https://r.example/v1%2fmanifests/lab-a", False, "4: a percent-encoded slash in the prefix"),
+        (R, "https://r.example/v1/manifests/lab-a/extra", False, "4: more than one segment"),
+        (R, "https://r.example/v1/manifests//lab-a", False, "4: an empty segment"),
+        (R, "https://r.example/v1/manifests/", False, "4: no segment"),
+        (R, "https://r.example", False, "4: no path"),
+        (R, "https://r.example/v1/manifests\\lab-a", False, "4: a backslash"),
+        (R, "https://r.example/v1/manifests/lab-a?x=1", False, "2: a query"),
+        (R, "https://r.example/v1/manifests/lab-a?", False, "2: an empty query"),
+        (R, "https://r.example/v1/manifests/lab-a#top", False, "2: a fragment"),
+        (R, "https://r.example/v1/manifests/lab a", False, "1: a space"),
+        (R, "https://r.example/v1/manifests/l\u00e4b", False, "1: not ASCII"),
+        (R, " https://r.example/v1/manifests/lab-a", False, "1: a leading space"),
+        (R, "//r.example/v1/manifests/lab-a", False, "1: no scheme"),
+        (B + "/", B + M, True, "4: the base's path, its trailing slash dropped"),
+        (B, R + M, False, "4: outside the base's path"),
+        (B, B + "/.." + M, False, "4: a dot segment out of the base's path"),
+        (B, B + "x" + M, False, "4: a path that only starts like the base's"),
+        ("http://127.0.0.1:8080", "http://127.0.0.1:8080/v1/manifests/lab-a", True, "3: a loopback registry"),
+        ("http://127.0.0.1:8080", "http://127.0.0.1/v1/manifests/lab-a", False, "3: port 80 is not 8080"),
+        ("http://localhost", "http://localhost:80/v1/manifests/lab-a", True, "3: http's default port written out"),
+        ("http://[::1]:8080", "http://[::1]:8080/v1/manifests/lab-a", True, "3: an IPv6 literal"),
+        ("http://[::1]:8080", "http://[0::1]:8080/v1/manifests/lab-a", False, "3: an IPv6 literal written differently"),
+        (R + "/a/../b", R + "/a/../b" + M, False, "4: a base path with a dot segment"),
+        ("https://r.example/?x=1", "https://r.example/v1/manifests/lab-a", False, "2: a base with a query"),
+        ("https://u@r.example", "https://u@r.example/v1/manifests/lab-a", False, "2: user-info in the base"),
+    ]
+    return {
+        "description": "the manifest-URL rule of docs/protocol.md §12: may the client fetch 'url' for the registry "
+        "whose public base URL is 'base'? 'ok' and the clause of the rule that decides ('why'); verdicts written "
+        "by hand from the rule, so an implementation that follows its URL parser fails",
+        "cases": [{"base": b, "url": u, "ok": ok, "why": why} for b, u, ok, why in cases],
+    }
+
+
 def build_client() -> dict[str, dict]:
     return {
         "client_geometry.json": geometry_vectors(),
         "client_selector.json": selector_vectors(),
         "client_stitcher.json": stitcher_vectors(),
         "client_checks.json": checks_vectors(),
+        "manifest_urls.json": manifest_url_vectors(),
     }

@@ -10,7 +10,7 @@ export { HttpError, type FailureKind, type FetchLike } from "./client/http.js";
 export { vioPoseRowMajor, frameSeconds, FrameError, type FrameInput, type PoseInput, type XRRigidTransformLike, type CameraAxesName } from "./client/frame.js";
 export { encodeQuery, decodeMessage, base64url } from "./client/dnswire.js";
 export {
-  Discoverer, manifestUrlOk, registryBaseUrl, serviceSummary, coverageDistance,
+  Discoverer, manifestUrlOk, manifestUrlUnder, registryBaseUrl, serviceSummary, coverageDistance,
   type DiscoveredService, type DiscoveryResult, type Dropped, type DropReason, type DiscoveryError, type DiscoveryStage,
   type DiscoveryMethod, type DiscoverOptions, type DiscovererOptions, type RegistryPin,
 } from "./client/discovery.js";

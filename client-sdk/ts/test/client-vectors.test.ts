@@ -17,6 +17,7 @@ import { Selector, type TrustScore } from "../src/client/selector.js";
 import { FrameGraph, Stitcher } from "../src/client/stitcher.js";
 import { Policy } from "../src/client/policy.js";
 import { Session } from "../src/client/session.js";
+import { manifestUrlOk, manifestUrlUnder } from "../src/client/discovery.js";
 import type { Reply } from "../src/client/fanout.js";
 import { parseManifest } from "../src/protocol/manifest.js";
 import { assertAllChecked, bytes, close, closeArr, hex, mark, vector } from "./helpers.js";
@@ -240,6 +241,17 @@ test("client checks: policy", () => {
     const chosen = p.choose(["lab-a", "lab-b", "lab-c", "lab-d", "lab-e"], { trust: new Map(Object.entries(c.trust)), distanceM: new Map(Object.entries(c.distance_m)) });
     assert.deepEqual(chosen, c.chosen, JSON.stringify(o));
     mark(F, "policy", i);
+  });
+});
+
+test("the manifest-URL rule (docs/protocol.md §12): every case of manifest_urls.json, as the Python client", () => {
+  const V = vector("manifest_urls.json");
+  V.cases.forEach((c: { base: string; url: string; ok: boolean; why: string }, i: number) => {
+    assert.equal(manifestUrlUnder(c.base, c.url), c.ok, `${c.why}: ${c.base} / ${c.url}`);
+    // through a pin: its base URL, or the base of its discovery URL
+    const pin = { apex: "vps.example.org", keys: null as never, precision: 7, maxQueryCells: 256, discoveryUrl: `${c.base.replace(/\/+$/, "")}/v1/discover`, url: null };
+    if (!c.base.includes("?")) assert.equal(manifestUrlOk(pin, c.url), c.ok, `pin: ${c.why}`);
+    mark("manifest_urls.json", "cases", i);
   });
 });
 

@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-from urllib.parse import urlsplit
 
 from openflame.protocol import covering, geocell
 from openflame.protocol.files import write_atomic
@@ -53,13 +53,64 @@ class RegistryPin:
         return None
 
     def manifest_url_ok(self, manifest_url: str) -> bool:
-        """Whether a TXT ``url=`` lies under this registry's ``/v1/manifests/``."""
-        base = self.base_url
-        if base is None:
-            return False
-        b, m = urlsplit(base), urlsplit(manifest_url)
-        same_origin = (b.scheme, b.hostname, b.port) == (m.scheme, m.hostname, m.port)
-        return same_origin and m.path.startswith(b.path.rstrip("/") + "/v1/manifests/") and not m.query
+        """Whether a TXT ``url=`` lies under this registry's ``/v1/manifests/`` (the rule of
+        docs/protocol.md §12; vectors: tests/vectors/manifest_urls.json)."""
+        return self.base_url is not None and manifest_url_ok(self.base_url, manifest_url)
+
+
+_URL = re.compile(r"([A-Za-z][A-Za-z0-9+.-]*)://([^/?#]*)([^?#]*)(\?[^#]*)?(#.*)?")  # RFC 3986 appendix B
+_PORT = re.compile(r"[1-9][0-9]{0,4}")
+_SEGMENT = re.compile(r"[A-Za-z0-9._~-]+")
+_DEFAULT_PORT = {"http": 80, "https": 443}
+
+
+def _split_url(u: str) -> tuple[str, str, int, str, bool] | None:
+    """(scheme, host, port, path, has query or fragment) of an http(s) URL as written, or None."""
+    if not u or any(not 0x21 <= ord(c) <= 0x7E for c in u):
+        return None
+    m = _URL.fullmatch(u)
+    if m is None:
+        return None
+    scheme, authority, path, query, fragment = m.groups()
+    scheme = scheme.lower()
+    if scheme not in _DEFAULT_PORT or "@" in authority:
+        return None
+    if authority.startswith("["):
+        end = authority.find("]")
+        if end < 0:
+            return None
+        host, rest = authority[: end + 1], authority[end + 1 :]
+    else:
+        host, sep, port_s = authority.partition(":")
+        rest = sep + port_s
+    if rest:
+        if not rest.startswith(":") or not _PORT.fullmatch(rest[1:]) or int(rest[1:]) > 65535:
+            return None
+        port = int(rest[1:])
+    else:
+        port = _DEFAULT_PORT[scheme]
+    if not host:
+        return None
+    return scheme, host.lower(), port, path, query is not None or fragment is not None
+
+
+def manifest_url_ok(base: str, manifest_url: str) -> bool:
+    """Whether ``manifest_url`` may be fetched for the registry whose public base URL is ``base``:
+    the same origin (default ports equal), the path ``<base path>/v1/manifests/<one unreserved
+    segment>``, no query, fragment, user-info, percent-encoding or dot segment (docs/protocol.md §12)."""
+    b, m = _split_url(base), _split_url(manifest_url)
+    if b is None or m is None or b[4] or m[4]:
+        return False
+    if b[:3] != m[:3]:
+        return False
+    base_path = b[3]
+    if "\\" in base_path or any(seg in (".", "..") for seg in base_path.split("/")):
+        return False
+    prefix = base_path.rstrip("/") + "/v1/manifests/"
+    if not m[3].startswith(prefix):
+        return False
+    rest = m[3][len(prefix) :]
+    return bool(_SEGMENT.fullmatch(rest)) and rest not in (".", "..")
 
 
 @dataclass(frozen=True)

@@ -41,21 +41,57 @@ export function registryBaseUrl(pin: RegistryPin): string | null {
   return d && d.endsWith("/v1/discover") ? d.slice(0, -"/v1/discover".length) : null;
 }
 
-const defaultPort = (u: URL): string => u.port || (u.protocol === "https:" ? "443" : u.protocol === "http:" ? "80" : "");
+const URL_PARTS = /^([A-Za-z][A-Za-z0-9+.-]*):\/\/([^/?#]*)([^?#]*)(\?[^#]*)?(#.*)?$/; // RFC 3986 appendix B
+const DEFAULT_PORT: Record<string, number> = { http: 80, https: 443 };
 
-/** Whether a TXT url= lies under the pinned registry's /v1/manifests/ (same origin, no query). */
+/** (scheme, host, port, path, has a query or fragment) of an http(s) URL as written, or null. */
+function splitUrl(u: string): [string, string, number, string, boolean] | null {
+  if (!u || !/^[\x21-\x7e]+$/.test(u)) return null;
+  const m = URL_PARTS.exec(u);
+  if (!m) return null;
+  const scheme = m[1]!.toLowerCase(), authority = m[2]!, path = m[3]!;
+  if (!(scheme in DEFAULT_PORT) || authority.includes("@")) return null;
+  let host: string, rest: string;
+  if (authority.startsWith("[")) {
+    const end = authority.indexOf("]");
+    if (end < 0) return null;
+    host = authority.slice(0, end + 1);
+    rest = authority.slice(end + 1);
+  } else {
+    const i = authority.indexOf(":");
+    host = i < 0 ? authority : authority.slice(0, i);
+    rest = i < 0 ? "" : authority.slice(i);
+  }
+  let port = DEFAULT_PORT[scheme]!;
+  if (rest) {
+    if (!/^:[1-9][0-9]{0,4}$/.test(rest) || Number(rest.slice(1)) > 65535) return null;
+    port = Number(rest.slice(1));
+  }
+  if (!host) return null;
+  return [scheme, host.toLowerCase(), port, path, m[4] !== undefined || m[5] !== undefined];
+}
+
+/**
+ * Whether ``manifestUrl`` may be fetched for the registry whose public base URL is ``base``
+ * (docs/protocol.md §12, vectors in tests/vectors/manifest_urls.json): the same origin (default
+ * ports equal), the path ``<base path>/v1/manifests/<one unreserved segment>``, compared as
+ * written: no query, fragment, user-info, percent-encoding or dot segment.
+ */
+export function manifestUrlUnder(base: string, manifestUrl: string): boolean {
+  const b = splitUrl(base), m = splitUrl(manifestUrl);
+  if (!b || !m || b[4] || m[4]) return false;
+  if (b[0] !== m[0] || b[1] !== m[1] || b[2] !== m[2]) return false;
+  if (b[3].includes("\\") || b[3].split("/").some((seg) => seg === "." || seg === "..")) return false;
+  const prefix = b[3].replace(/\/+$/, "") + "/v1/manifests/";
+  if (!m[3].startsWith(prefix)) return false;
+  const rest = m[3].slice(prefix.length);
+  return /^[A-Za-z0-9._~-]+$/.test(rest) && rest !== "." && rest !== "..";
+}
+
+/** Whether a TXT url= lies under the pinned registry's /v1/manifests/ (``manifestUrlUnder``). */
 export function manifestUrlOk(pin: RegistryPin, manifestUrl: string): boolean {
   const base = registryBaseUrl(pin);
-  if (base === null) return false;
-  let b: URL, m: URL;
-  try {
-    b = new URL(base);
-    m = new URL(manifestUrl);
-  } catch {
-    return false;
-  }
-  const sameOrigin = b.protocol === m.protocol && b.hostname === m.hostname && defaultPort(b) === defaultPort(m);
-  return sameOrigin && m.pathname.startsWith(b.pathname.replace(/\/+$/, "") + "/v1/manifests/") && !m.search;
+  return base !== null && manifestUrlUnder(base, manifestUrl);
 }
 
 export interface DiscoveredService {
