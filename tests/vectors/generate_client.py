@@ -571,8 +571,12 @@ def localization_answers() -> list[dict]:
         },
         "failed": {"status": "failed", "message": "no pose"},
         # A pose the node does not stand behind: parsed, carried, never used as an ok answer.
-        "uncertain": {**ok, "status": "uncertain", "confidence": {"value": 0.18, "method": "inlier-logistic"},
-                      "message": "confidence 0.18 (inlier-logistic) is below this node's floor of 0.50"},
+        "uncertain": {
+            **ok,
+            "status": "uncertain",
+            "confidence": {"value": 0.18, "method": "inlier-logistic"},
+            "message": "confidence 0.18 (inlier-logistic) is below this node's floor of 0.50",
+        },
         "uncertain_without_pose": {"status": "uncertain", "message": "x"},
         "ok_without_pose": {k: v for k, v in ok.items() if k != "pose"},
         "failed_with_pose": {"status": "failed", "pose": pose_w},
@@ -853,6 +857,107 @@ def manifest_url_vectors() -> dict:
     }
 
 
+def _rotating(stamps: np.ndarray, rng: np.random.Generator, noise_rad: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and [x, y, z, w] quaternions of a camera that turns and walks (a smooth path)."""
+    from openflame.protocol.pose import matrix_to_quat
+
+    qs, ps = [], []
+    for t in stamps:
+        yaw, pitch, roll = 0.9 * math.sin(0.7 * t), 0.3 * math.sin(1.3 * t + 0.4), 0.2 * math.sin(2.1 * t)
+        cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
+        cr, sr = math.cos(roll), math.sin(roll)
+        Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+        Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+        Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+        R = Rz @ Ry @ Rx
+        if noise_rad:
+            R = R @ _rot(rng, noise_rad)
+        qs.append(matrix_to_quat(R))
+        ps.append([0.6 * t, 0.3 * math.sin(t), 1.5 + 0.05 * math.cos(2 * t)])
+    return np.array(ps), np.array(qs)
+
+
+def timing_vectors() -> dict:
+    """PoseBuffer and the time-offset estimate (openflame.client.timing), for other clients."""
+    from openflame.client.timing import PoseBuffer, estimate_time_offset
+    from openflame.client.trajectory import Trajectory
+    from openflame.protocol.pose import quat_to_matrix
+
+    rng = np.random.default_rng(30)
+    offsets = []
+    for name, offset, ref_hz, est_hz, noise in [
+        ("est 30 Hz, ref 50 Hz, est ahead 37 ms", 0.037, 50.0, 30.0, 0.0),
+        ("est 60 Hz, ref 20 Hz, est behind 120 ms, noisy", -0.120, 20.0, 60.0, 0.002),
+        ("same rate, no offset", 0.0, 30.0, 30.0, 0.001),
+    ]:
+        t_ref = np.arange(0.0, 5.0, 1.0 / ref_hz)
+        t_est = np.arange(0.3, 4.5, 1.0 / est_hz) + offset  # est pose stamped t belongs to ref time t - offset
+        p_ref, q_ref = _rotating(t_ref, rng)
+        p_est, q_est = _rotating(t_est - offset, rng, noise)
+        ref, est = Trajectory(t_ref, p_ref, q_ref), Trajectory(t_est, p_est, q_est)
+        r = estimate_time_offset(ref, est)
+        offsets.append(
+            {
+                "name": name,
+                "ref": {"stamps": t_ref.tolist(), "quats_xyzw": q_ref.tolist()},
+                "est": {"stamps": t_est.tolist(), "quats_xyzw": q_est.tolist()},
+                "true_offset_s": offset,
+                "result": {"offset_s": r.offset_s, "residual_deg": r.residual_deg, "samples": r.samples},
+            }
+        )
+    for name, t_est, still in [
+        ("too few poses", np.arange(0.0, 0.2, 0.05), False),
+        ("no shared time", np.arange(20.0, 25.0, 0.05), False),
+        ("turns too little", np.arange(0.0, 4.0, 0.05), True),
+    ]:
+        t_ref = np.arange(0.0, 4.0, 0.02)
+        p_ref, q_ref = _rotating(t_ref, rng)
+        if still:
+            q_ref = np.tile([0.0, 0.0, 0.0, 1.0], (len(t_ref), 1))
+            q_e = np.tile([0.0, 0.0, 0.0, 1.0], (len(t_est), 1))
+        else:
+            q_e = _rotating(t_est, rng)[1]
+        try:
+            estimate_time_offset(Trajectory(t_ref, p_ref, q_ref), Trajectory(t_est, np.zeros((len(t_est), 3)), q_e))
+            raise AssertionError(name)
+        except ValueError as e:
+            offsets.append(
+                {
+                    "name": name,
+                    "ref": {"stamps": t_ref.tolist(), "quats_xyzw": q_ref.tolist()},
+                    "est": {"stamps": t_est.tolist(), "quats_xyzw": q_e.tolist()},
+                    "error": str(e),
+                }
+            )
+    # PoseBuffer: VIO poses at 30 Hz, queried at camera times with an offset
+    t = np.arange(0.0, 3.0, 1.0 / 30.0)
+    p, q = _rotating(t, rng)
+    poses = []
+    for k in range(len(t)):
+        T = np.eye(4)
+        T[:3, :3] = quat_to_matrix(q[k])
+        T[:3, 3] = p[k]
+        poses.append(T)
+    buffers = []
+    for offset_s, keep_s in [(0.0, 5.0), (0.045, 5.0), (-0.02, 1.0)]:
+        b = PoseBuffer(offset_s, keep_s)
+        for k in range(len(t)):
+            b.add(float(t[k]), poses[k])
+        queries = []
+        for ft in [-0.5, 0.0, 0.004, 0.5, 1.23456, 2.0 - offset_s, 2.95, 2.99, 3.5, float(t[-1] - offset_s)]:
+            at = b.at(ft)
+            queries.append({"frame_time": ft, "pose": None if at is None else at.reshape(-1).tolist()})
+        buffers.append({"offset_s": offset_s, "keep_s": keep_s, "queries": queries})
+    return {
+        "description": "openflame.client.timing: the constant clock offset of an estimate against a reference "
+        "from the angles turned over 0.2 s (grid of 5 ms over +-0.5 s, then golden section; est's pose stamped t "
+        "belongs to ref time t - offset_s), the cases it refuses (the message), and PoseBuffer: VIO poses "
+        "(4x4 camera-to-VIO, row-major) added at 'stamps', queried at frame_time + offset_s (null: outside)",
+        "offsets": offsets,
+        "pose_buffer": {"stamps": t.tolist(), "poses": [T.reshape(-1).tolist() for T in poses], "buffers": buffers},
+    }
+
+
 def build_client() -> dict[str, dict]:
     return {
         "client_geometry.json": geometry_vectors(),
@@ -860,4 +965,5 @@ def build_client() -> dict[str, dict]:
         "client_stitcher.json": stitcher_vectors(),
         "client_checks.json": checks_vectors(),
         "manifest_urls.json": manifest_url_vectors(),
+        "client_timing.json": timing_vectors(),
     }

@@ -21,5 +21,6 @@ export {
   Session, type CycleReport, type CycleStatus, type LocalizeResult, type SessionOptions, type SessionEventMap, type SessionEventDetails,
   type SessionError, type SummaryState, type WarningKind, type WaitOptions,
 } from "./client/session.js";
+export { PoseBuffer, estimateTimeOffset, TimeOffsetError, type TimeOffset, type RotationStream } from "./client/timing.js";
 export { IndexedDbVersionStore } from "./client/store.js";
 export { configFromDict, createDiscoverer, ConfigError, type ClientConfig } from "./client/config.js";

@@ -18,6 +18,7 @@ import { FrameGraph, Stitcher } from "../src/client/stitcher.js";
 import { Policy } from "../src/client/policy.js";
 import { Session } from "../src/client/session.js";
 import { manifestUrlOk, manifestUrlUnder } from "../src/client/discovery.js";
+import { estimateTimeOffset, PoseBuffer, TimeOffsetError } from "../src/client/timing.js";
 import type { Reply } from "../src/client/fanout.js";
 import { parseManifest } from "../src/protocol/manifest.js";
 import { assertAllChecked, bytes, close, closeArr, hex, mark, vector } from "./helpers.js";
@@ -253,6 +254,35 @@ test("the manifest-URL rule (docs/protocol.md §12): every case of manifest_urls
     if (!c.base.includes("?")) assert.equal(manifestUrlOk(pin, c.url), c.ok, `pin: ${c.why}`);
     mark("manifest_urls.json", "cases", i);
   });
+});
+
+test("timing: the time-offset estimate and PoseBuffer, as the Python SDK's (times in ms at the API)", () => {
+  const F = "client_timing.json";
+  const V = vector(F);
+  const ms = (s: { stamps: number[]; quats_xyzw: number[][] }) => ({ timesMs: s.stamps.map((t) => t * 1000), quatsXyzw: s.quats_xyzw });
+  V.offsets.forEach((c: any, i: number) => {
+    if (c.error) {
+      const key = /share no time span|too few poses|turns too little/.exec(c.error)![0];
+      assert.throws(() => estimateTimeOffset(ms(c.ref), ms(c.est)), (e: Error) => e instanceof TimeOffsetError && e.message.includes(key), c.name);
+    } else {
+      const r = estimateTimeOffset(ms(c.ref), ms(c.est));
+      close(r.offsetMs, c.result.offset_s * 1000, 1e-4, `${c.name}: offset`);
+      close(r.residualDeg, c.result.residual_deg, 1e-6, `${c.name}: residual`);
+      assert.equal(r.samples, c.result.samples, c.name);
+    }
+    mark(F, "offsets", i);
+  });
+  const pb = V.pose_buffer;
+  for (const b of pb.buffers) {
+    const buf = new PoseBuffer(b.offset_s * 1000, b.keep_s * 1000);
+    pb.stamps.forEach((t: number, k: number) => buf.add(t * 1000, pb.poses[k]));
+    for (const q of b.queries) {
+      const got = buf.at(q.frame_time * 1000);
+      if (q.pose === null) assert.equal(got, null, `at ${q.frame_time}`);
+      else closeArr(got!, q.pose, 1e-9, `offset ${b.offset_s} at ${q.frame_time}`);
+    }
+  }
+  mark(F, "pose_buffer", 0);
 });
 
 test("every case of the client vector files is checked here (runs last)", () => {

@@ -50,6 +50,7 @@ export const OWNERS: Record<string, string> = {
   "client_stitcher.json": "client-vectors.test.js",
   "client_checks.json": "client-vectors.test.js",
   "manifest_urls.json": "client-vectors.test.js",
+  "client_timing.json": "client-vectors.test.js",
 };
 
 export const NOT_CLIENT: Record<string, string> = {
