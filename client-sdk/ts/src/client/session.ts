@@ -115,7 +115,7 @@ export interface WaitOptions {
   deadlineMs?: number;
 }
 
-type Listener<E> = ((ev: E) => void) | { handleEvent(ev: E): void };
+export type Listener<E> = ((ev: E) => void) | { handleEvent(ev: E): void };
 
 export class Session extends EventTarget {
   readonly discoverer: Discoverer;

@@ -11,7 +11,7 @@ import { EARTH_RADIUS_M, effectiveRadiusM } from "./covering.js";
 
 export const MAX_COVERAGE_VERTICES = 4096;
 
-type Pt = [number, number];
+export type Pt = [number, number];
 export type Ring = Pt[];
 export type PolygonRings = Ring[]; // shell first, then holes
 /** A parsed coverage: polygons in (lon, lat) degrees. */
