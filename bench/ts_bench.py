@@ -1,7 +1,13 @@
 """The TypeScript SDK: selector + stitcher time per cycle (5 and 20 services, window 10) in Node
 and in headless Chromium, side by side with the Python SDK on the same answers in the same run;
 discovery time cold and warm against the demo federation's local DoH front, in Node and in the
-browser; and the bundle's size, minified and gzipped.
+browser; and the bundle's size, minified and gzipped: the whole bundle, and tree-shaken for an app
+that only discovers (``configFromDict`` + ``createDiscoverer``) or runs a session
+(client-sdk/ts/scripts/sizes.mjs, esbuild as a bundler uses the package).
+
+``--against REV``: the same sizes and the Node per-cycle times for the SDK at commit REV (its
+client-sdk/ts from ``git archive``, this checkout's node_modules), built and run in the same run on
+the same machine, side by side (ratios this / REV).
 
 Goals (issue 14): per cycle for 5 services and window 10 under 1 ms (the paper's phone: 1.43 ms
 selector + 0.03 ms stitcher); bundle under 60 KB gzipped.
@@ -12,7 +18,7 @@ fetched again while their digest is unchanged). Node trusts the DoH front's self
 through NODE_EXTRA_CA_CERTS, Chromium through its SPKI hash.
 
 Prints one JSON object and a ``summary:`` line.
-Usage: .venv/bin/python bench/ts_bench.py [--cycles N] [--repeats R] [--no-federation]
+Usage: .venv/bin/python bench/ts_bench.py [--cycles N] [--repeats R] [--no-federation] [--against REV]
 """
 
 from __future__ import annotations
@@ -108,21 +114,54 @@ def federation_discovery(work: Path):
     return fed, job
 
 
+def sizes(sdk: Path) -> dict:
+    r = subprocess.run(["node", str(TS / "scripts" / "sizes.mjs"), str(sdk)], cwd=TS, capture_output=True, text=True)
+    if r.returncode != 0:
+        sys.exit(f"ts_bench: sizes of {sdk} failed: {r.stderr[-2000:]}")
+    return json.loads(r.stdout)
+
+
+def base_tree(rev: str, work: Path) -> Path:
+    """client-sdk/ts at ``rev``, compiled (tsc), with this checkout's node_modules."""
+    work.mkdir(parents=True, exist_ok=True)
+    arch = subprocess.run(["git", "archive", rev, "client-sdk/ts"], cwd=ROOT, capture_output=True, check=True)
+    subprocess.run(["tar", "-x", "-C", str(work)], input=arch.stdout, check=True)
+    sdk = work / "client-sdk" / "ts"
+    (sdk / "node_modules").symlink_to(TS / "node_modules")
+    subprocess.run([str(TS / "node_modules" / ".bin" / "tsc"), "-p", "tsconfig.json"], cwd=sdk, check=True)
+    return sdk
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cycles", type=int, default=60, help="steady-state cycles per run")
     ap.add_argument("--repeats", type=int, default=7, help="runs per configuration (best kept)")
     ap.add_argument("--no-federation", action="store_true", help="skip the discovery benchmark")
+    ap.add_argument("--against", metavar="REV", help="also measure the SDK at this commit, side by side")
     args = ap.parse_args()
     npm = shutil.which("npm")
     if npm is None:
         sys.exit("ts_bench: npm (Node 20) is needed")
     subprocess.run([npm, "run", "--silent", "build"], cwd=TS, check=True, stdout=subprocess.DEVNULL)
     size = json.loads((TS / "dist" / "bundle-size.json").read_text())
+    size["tree_shaken"] = sizes(TS)
     jobs, datas = cycle_jobs(args.cycles)
     work = Path(tempfile.mkdtemp(prefix="openflame-ts-bench-"))
     fed = httpd = None
+    against = None
     try:
+        if args.against:
+            base = base_tree(args.against, work / "base")
+            runs = {"this": [], "base": []}
+            for _ in range(3):  # alternate, so that machine load falls on both alike
+                for who, cwd in (("this", TS), ("base", base)):
+                    r = subprocess.run(["node", "dist/bench/node.js"], cwd=cwd, input=json.dumps({"cycles": jobs}),
+                                       capture_output=True, text=True, timeout=900, check=True)  # fmt: skip
+                    runs[who].append(json.loads(r.stdout)["cycles"])
+            best = {w: [min((run[i] for run in rs), key=lambda x: x["total_ms"]) for i in range(len(jobs))]
+                    for w, rs in runs.items()}  # fmt: skip
+            against = {"rev": args.against, "sizes": sizes(base), "node_cycles": best["base"],
+                       "node_cycles_this": best["this"]}  # fmt: skip
         job: dict = {"cycles": jobs}
         env = dict(os.environ)
         spki = None
@@ -181,6 +220,7 @@ def main() -> None:
         "bundle": size,
         "per_cycle": {"node": node_out["cycles"], "browser": br_out["result"]["cycles"], "python": python},
         "discovery": {"node": node_out.get("discovery"), "browser": br_out["result"].get("discovery")},
+        "against": against,
         "timer": "wall clock, best of runs (Node: performance.now; Chromium: performance.now, 0.1 ms resolution "
         "without cross-origin isolation, summed over the cycles); Python: process CPU time",
     }
@@ -203,6 +243,22 @@ def main() -> None:
                 f"discovery {where}: cold {d['cold_ms_median']:.1f} ms, warm {d['warm_ms_median']:.1f} ms "
                 f"({d['dns_queries_cold']} -> {d['dns_queries_warm']} DoH queries, {len(d['services'])} services)"
             )
+    tsz = size["tree_shaken"]
+    parts.append(
+        f"tree-shaken: discovery only {tsz['discovery_only']['gzip_bytes'] / 1024:.1f} KB gz, "
+        f"session {tsz['session']['gzip_bytes'] / 1024:.1f} KB gz"
+    )
+    if against:
+        kb = lambda d, k: d[k]["gzip_bytes"] / 1024  # noqa: E731
+        b = against["sizes"]
+        a5 = [next(r for r in against[k] if r["services"] == 5) for k in ("node_cycles_this", "node_cycles")]
+        parts.append(
+            f"vs {against['rev']} (same run, this / then): whole {kb(tsz, 'whole'):.1f} / {kb(b, 'whole'):.1f} KB gz "
+            f"({kb(tsz, 'whole') / kb(b, 'whole'):.2f}x), discovery only {kb(tsz, 'discovery_only'):.1f} / "
+            f"{kb(b, 'discovery_only'):.1f} KB gz ({kb(tsz, 'discovery_only') / kb(b, 'discovery_only'):.2f}x), "
+            f"Node per cycle at 5 services {a5[0]['total_ms']:.3f} / {a5[1]['total_ms']:.3f} ms "
+            f"({a5[0]['total_ms'] / a5[1]['total_ms']:.2f}x)"
+        )
     print("summary: " + "; ".join(parts))
 
 
