@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parent.parent
 GROUP_A = ("tests/e2e", "tests/registry", "tests/dns")
 #: Files of tests/client that go to group ``b`` with the browser tests: they build the TypeScript
 #: SDK into client-sdk/ts/dist, which the pages under test are served from.
-CLIENT_IN_B = ("test_ts_sdk.py", "test_web_example.py", "test_ts_package.py")
+CLIENT_IN_B = ("test_ts_sdk.py", "test_web_example.py", "test_ts_package.py", "test_webxr_iwer.py")
 NO_TESTS = 5
 
 

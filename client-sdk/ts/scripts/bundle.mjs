@@ -19,6 +19,11 @@ await build({
   entryPoints: ["bench/core.ts"], bundle: true, minify: true, format: "esm", platform: "browser",
   target: ["es2022"], outfile: "dist/bench.min.js", logLevel: "warning",
 });
+// The emulated WebXR device of tests/client/test_webxr_iwer.py (iwer): a test asset, not the SDK.
+await build({
+  entryPoints: ["browser/xr-harness.js"], bundle: true, minify: true, format: "esm", platform: "browser",
+  target: ["es2022"], outfile: "dist/xr-harness.min.js", logLevel: "warning",
+});
 const raw = readFileSync("dist/openflame.min.js");
 const gz = gzipSync(raw, { level: 9 }).length;
 writeFileSync("dist/bundle-size.json", JSON.stringify({ minified_bytes: raw.length, gzip_bytes: gz }) + "\n");
