@@ -221,3 +221,22 @@ test("frames in WebXR's units: XRRigidTransform / column-major Float32Array acce
   await s2.localize({ image: new Uint8Array([0xff, 0xd8]), vioPose: Array.from(colMajor), vioAxes: "opengl", time: 5, gps: { lat: LAT, lon: LON, accuracy_m: 5 } });
   assert.deepEqual(w2, ["pose_layout"]);
 });
+
+test("a node's 503 with Retry-After is not asked again before then; then it is", async () => {
+  const { discoverer } = await world();
+  let wall = 0, asked = 0;
+  const fetchStub = async (): Promise<Response> => {
+    asked++;
+    return new Response("busy", { status: 503, headers: { "retry-after": "3" } });
+  };
+  const session = new Session({ discoverer, endpointFor: () => "http://node.invalid/", fetch: fetchStub as typeof fetch, now: () => wall });
+  const sent: string[][] = [];
+  for (let k = 1; k <= 6; k++) {
+    const r = await session.localize({ image: new Uint8Array([0xff, 0xd8]), vioPose: vio(k), time: 1000 * k, gps: { lat: LAT, lon: LON, accuracy_m: 5 } });
+    sent.push(r.sentTo);
+    wall += 1000; // one second per cycle
+  }
+  // asked at 0 s (told: 3 s), benched at 1 and 2 s, asked again at 3 s, benched at 4 and 5 s
+  assert.deepEqual(sent.map((s) => s.length), [1, 0, 0, 1, 0, 0]);
+  assert.equal(asked, 2);
+});
