@@ -240,3 +240,23 @@ test("a node's 503 with Retry-After is not asked again before then; then it is",
   assert.deepEqual(sent.map((s) => s.length), [1, 0, 0, 1, 0, 0]);
   assert.equal(asked, 2);
 });
+
+test("localize(frame, {deadlineMs}) bounds the whole call; {signal} aborts it", async () => {
+  const { discoverer } = await world();
+  const hang = await serve(() => undefined);
+  const slow = new Discoverer({ registries: discoverer.registries, dns: new DohClient({ doh: [`${hang}/dns-query`], timeoutMs: 30_000 }), clock: () => parseTime(V.now) });
+  const session = new Session({ discoverer: slow, endpointFor: () => hang, timeoutMs: 30_000 });
+  const errors: SessionError[] = [];
+  session.addEventListener("error", (e) => errors.push(e.detail));
+  const frame = { image: new Uint8Array([0xff, 0xd8]), vioPose: vio(1), time: 1000, gps: { lat: LAT, lon: LON, accuracy_m: 5 } };
+  const t0 = performance.now();
+  const r = await session.localize(frame, { deadlineMs: 300 });
+  assert.ok(performance.now() - t0 < 3000, "the deadline bounds the call");
+  assert.equal(r.status, "no_services");
+  assert.equal(errors.length, 1);
+  assert.ok(errors[0]!.source === "discovery" && errors[0]!.errors.every((e) => e.kind === "timeout"), JSON.stringify(errors[0]!.message));
+  const ctl = new AbortController();
+  const p = session.localize({ ...frame, time: 2000 }, { signal: ctl.signal });
+  setTimeout(() => ctl.abort(new Error("left the page")), 50);
+  await assert.rejects(p, /left the page/);
+});

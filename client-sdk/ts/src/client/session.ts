@@ -109,7 +109,8 @@ export interface SessionOptions {
 }
 
 /** Options of a call that waits: ``signal`` aborts it (it rejects with ``signal.reason``);
- * ``deadlineMs`` bounds its network waits (what has not answered by then counts as a timeout). */
+ * ``deadlineMs`` bounds the whole call, discovery and localization requests together (what has
+ * not answered by then counts as a timeout). */
 export interface WaitOptions {
   signal?: AbortSignal;
   deadlineMs?: number;
@@ -321,6 +322,7 @@ export class Session extends EventTarget {
 
   private async cycleWith(frame: FrameInput, o: WaitOptions): Promise<CycleReport> {
     o.signal?.throwIfAborted();
+    const started = performance.now();
     this.cycle++;
     const seconds = frameSeconds(frame);
     const vio = vioPoseRowMajor(frame.vioPose, frame.vioAxes);
@@ -352,7 +354,9 @@ export class Session extends EventTarget {
     const targets: Target[] = chosen.map((s) => ({ serviceId: s, endpoint: this.endpointFor(this.services.get(s)!), token: this.tokens[s] ?? null }));
     const wireFrame: FrameInput = { ...frame, vioPose: vio, vioAxes: "opencv" };
     let replies = await fanOut(wireFrame, targets, {
-      timeoutMs: o.deadlineMs !== undefined ? Math.min(o.deadlineMs, this.timeoutMs) : this.timeoutMs, concurrency: this.concurrency, shareGps: this.shareGps,
+      // what is left of the call's deadline after discovery, at most the per-request timeout
+      timeoutMs: o.deadlineMs !== undefined ? Math.max(1, Math.min(o.deadlineMs - (performance.now() - started), this.timeoutMs)) : this.timeoutMs,
+      concurrency: this.concurrency, shareGps: this.shareGps,
       ...(this.fetchFn ? { fetch: this.fetchFn } : {}), ...(o.signal ? { signal: o.signal } : {}),
     });
     o.signal?.throwIfAborted();
