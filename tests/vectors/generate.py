@@ -483,8 +483,86 @@ def parse_vector_time(s: str):
     return parse_time(s)
 
 
+def waypoint_vectors() -> dict:
+    """The waypoint document with landmarks (protocol section 18): documents every reader accepts,
+    ones it refuses (with a word of the reason), and landmark positions placed in an app frame."""
+    from openflame.protocol.geometry import Sim3
+    from openflame.protocol.waypoints import LandmarkError, landmark_position, parse_document
+
+    t = "2026-06-01T12:00:00.000000Z"
+
+    def wp(i, name, kind, x, y, z, **kw):
+        d = {"id": i, "name": name, "tags": kw.pop("tags", []), "description": kw.pop("description", ""),
+             "position": {"x": x, "y": y, "z": z}, "created": t, "updated": t}  # fmt: skip
+        if kind is not None:
+            d["kind"] = kind
+        return d | kw
+
+    doc = {
+        "format": "openflame-waypoints/1", "service_id": "lab.example.org", "frame_id": "lab-scan", "revision": 7,
+        "updated": t,
+        "waypoints": [
+            wp("door-main", "Main door", "door", 3.5, -0.2, 0.0, tags=["entrance"]),
+            wp("wp-0a1b2c3d4e5f", "Poster", None, 1.25, 2.0, 1.5),
+            wp("lift-2", "Lift", "elevator", -4.0, 1.0, 0.0),
+            wp("stairs_b", "Stairs B", "stairs", 0.0, 5.5, -0.25),
+            wp("exit-n", "North exit", "exit", 2.0, 6.0, 0.0),
+            wp("room-101", "Room 101", "room", -1.0, -3.0, 0.0),
+            wp("kiosk", "Kiosk", "custom", 0.5, 0.5, 0.0, description="tickets"),
+        ],
+    }  # fmt: skip
+    plain = {"format": "openflame-waypoints/1", "frame_id": "f", "waypoints": [wp("a", "A", None, 0, 0, 0)]}
+    documents = [{"document": doc}, {"document": plain}, {"document": {"frame_id": "empty", "waypoints": []}}]
+    for d in documents:
+        d["landmarks"] = [w.id for w in parse_document(d["document"]).waypoints if w.kind is not None]
+    bad = [
+        ({**plain, "format": "openflame-waypoints/2"}, "format"),
+        ({**plain, "waypoints": [wp("a", "A", "window", 0, 0, 0)]}, "kind"),
+        ({**plain, "waypoints": [wp("a b", "A", "door", 0, 0, 0)]}, "id"),
+        ({**plain, "waypoints": [wp("a", "A", "door", 0, 0, 0), wp("a", "B", None, 1, 0, 0)]}, "twice"),
+        ({k: v for k, v in plain.items() if k != "frame_id"}, "frame_id"),
+        ({**plain, "waypoints": [{**wp("a", "A", "door", 0, 0, 0), "position": {"x": 0, "y": 0}}]}, "position"),
+        ({**plain, "extra": 1}, "extra"),
+    ]
+    bad_documents = []
+    for d, word in bad:
+        try:
+            parse_document(d)
+        except ValueError as e:
+            assert word in str(e), (word, str(e))
+            bad_documents.append({"document": d, "error": word})
+        else:  # pragma: no cover
+            raise AssertionError(f"accepted: {d}")
+    rng = np.random.default_rng(18)
+    positions = []
+    parsed = parse_document(doc)
+    for i, lid in enumerate(["door-main", "lift-2", "stairs_b", "kiosk", "wp-0a1b2c3d4e5f"]):
+        q = rng.normal(size=4)
+        R = pose.quat_to_matrix(q / np.linalg.norm(q))
+        T = Sim3(R, rng.uniform(-10, 10, 3), float(rng.uniform(0.5, 2.0)) if i % 2 else 1.0)
+        p = landmark_position(parsed, lid, T, frame_id="lab-scan")
+        positions.append({"landmark": lid, "frame_id": "lab-scan", "app_from_map": {
+            "R": T.R.reshape(-1).tolist(), "t": T.t.tolist(), "s": T.s}, "app_position": p.tolist()})  # fmt: skip
+    errors = []
+    for lid, frame, word in [("nope", "lab-scan", "no landmark"), ("door-main", "other-frame", "frame")]:
+        try:
+            landmark_position(parsed, lid, Sim3(), frame_id=frame)
+        except LandmarkError as e:
+            assert word in str(e)
+            errors.append({"landmark": lid, "frame_id": frame, "error": word})
+    return {
+        "description": "waypoint documents with landmarks (section 18): accepted, refused, landmarks placed "
+        "in an app frame (app_position = s R position + t; R row-major)",
+        "documents": documents,
+        "bad_documents": bad_documents,
+        "landmark_positions": [{"document": 0, **p} for p in positions],
+        "landmark_errors": [{"document": 0, **e} for e in errors],
+    }
+
+
 def build_all() -> dict[str, dict]:
     return {
+        "waypoints.json": waypoint_vectors(),
         "geocell_names.json": geocell_vectors(),
         "query_cells.json": query_vectors(),
         "coverings.json": covering_vectors(),

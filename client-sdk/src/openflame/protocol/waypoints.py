@@ -6,6 +6,11 @@ app read them.
 A waypoint is a named point in the map's own coordinates (the frame the node's poses are in),
 with tags and an optional description; the document carries a ``revision`` that every write
 increments (the answer's ETag is ``"r<revision>"``).
+
+A waypoint with a ``kind`` (door, elevator, stairs, exit, room, custom) is a *landmark*: its id is
+stable across the map's versions (``openflame node update`` keeps the frame, ``align`` moves the
+positions with the alignment and keeps the ids), so an app anchors content to the id and
+:func:`landmark_position` places it in the app's frame through the service it uses (§18.4).
 """
 
 from __future__ import annotations
@@ -13,7 +18,7 @@ from __future__ import annotations
 import re
 import time
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -27,6 +32,9 @@ TAG_RE = re.compile(r"^[\w.:-](?:[\w .:-]{0,30}[\w.:-])?$")
 MAX_NAME = 80
 MAX_TAGS = 16
 MAX_DESCRIPTION = 500
+#: What a landmark is (§18.4); a waypoint without a kind is a plain waypoint.
+LANDMARK_KINDS = ("door", "elevator", "stairs", "exit", "room", "custom")
+LandmarkKind = Literal["door", "elevator", "stairs", "exit", "room", "custom"]
 
 
 def now_utc() -> str:
@@ -88,6 +96,7 @@ class WaypointIn(_Fields):
     """What a writer sends (``POST /v1/waypoints``, ``PUT /v1/waypoints/{id}``)."""
 
     name: str = Field(min_length=1, max_length=MAX_NAME)
+    kind: LandmarkKind | None = Field(default=None, description="a landmark's kind (§18.4); none: a plain waypoint")
     tags: list[str] = Field(default_factory=list, max_length=MAX_TAGS)
     description: str = Field(default="", max_length=MAX_DESCRIPTION)
     position: Position
@@ -98,6 +107,7 @@ class Waypoint(_Fields):
 
     id: str = Field(pattern=ID_RE.pattern)
     name: str = Field(min_length=1, max_length=MAX_NAME)
+    kind: LandmarkKind | None = None
     tags: list[str] = Field(default_factory=list, max_length=MAX_TAGS)
     description: str = Field(default="", max_length=MAX_DESCRIPTION)
     position: Position
@@ -130,7 +140,7 @@ def to_geojson(doc: WaypointDocument, anchor: GeoPose) -> dict[str, Any]:
                 "id": w.id,
                 "geometry": {"type": "Point", "coordinates": [g.lon, g.lat, g.h]},
                 "properties": {
-                    "name": w.name, "tags": w.tags, "description": w.description,
+                    "name": w.name, "kind": w.kind, "tags": w.tags, "description": w.description,
                     "map_position": w.position.model_dump(), "frame_id": doc.frame_id,
                     "created": w.created, "updated": w.updated,
                 },
@@ -142,3 +152,55 @@ def to_geojson(doc: WaypointDocument, anchor: GeoPose) -> dict[str, Any]:
                       "revision": doc.revision},
         "features": feats,
     }  # fmt: skip
+
+
+def parse_document(data: bytes | str | dict[str, Any]) -> WaypointDocument:
+    """A waypoint document as an app reads it (``GET /v1/waypoints``): its format must be
+    ``openflame-waypoints/1``; ``ValueError`` (pydantic's ``ValidationError``) names what is wrong."""
+    doc = WaypointDocument.model_validate(data) if isinstance(data, dict) else WaypointDocument.model_validate_json(data)
+    if doc.format != FORMAT:
+        raise ValueError(f"format: {doc.format!r} is not {FORMAT!r}")
+    ids = [w.id for w in doc.waypoints]
+    if len(set(ids)) != len(ids):
+        raise ValueError("waypoints: an id appears twice")
+    return doc
+
+
+class LandmarkError(LookupError):
+    """A landmark id the document does not hold, or a document of another frame or service."""
+
+
+def find_landmark(doc: WaypointDocument, landmark_id: str) -> Waypoint:
+    """The waypoint with this id (a landmark or a plain waypoint); :class:`LandmarkError` if none."""
+    for w in doc.waypoints:
+        if w.id == landmark_id:
+            return w
+    raise LandmarkError(f"no landmark {landmark_id[:64]!r} in the waypoints of frame {doc.frame_id!r}")
+
+
+def landmark_position(
+    doc: WaypointDocument,
+    landmark_id: str,
+    app_from_map: Any,
+    *,
+    frame_id: str | None = None,
+    service_id: str | None = None,
+) -> np.ndarray:
+    """A landmark's position in the app's frame (§18.4): its map position moved by ``app_from_map``
+    (a :class:`~openflame.protocol.geometry.Sim3` of the service the app uses, or a 4x4 matrix).
+
+    ``frame_id`` / ``service_id``, when given, must be the document's (the manifest's
+    ``map.frame_id`` and the service the transform belongs to): a landmark of one map is never
+    placed with another map's transform.
+    """
+    if frame_id is not None and doc.frame_id != frame_id:
+        raise LandmarkError(f"the waypoints are of frame {doc.frame_id!r}, the service's map is {frame_id!r}")
+    if service_id is not None and doc.service_id is not None and doc.service_id != service_id:
+        raise LandmarkError(f"the waypoints are of service {doc.service_id!r}, not {service_id!r}")
+    p = find_landmark(doc, landmark_id).position.array()
+    if hasattr(app_from_map, "apply"):
+        return np.asarray(app_from_map.apply(p), float)
+    T = np.asarray(app_from_map, float)
+    if T.shape != (4, 4):
+        raise ValueError("app_from_map: a Sim3 or a 4x4 matrix")
+    return T[:3, :3] @ p + T[:3, 3]

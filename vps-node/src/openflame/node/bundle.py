@@ -32,6 +32,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from openflame.protocol.pose import GeoPose, Vector3
 
+from . import versions
 from .extract_features import load_features
 from .files import feature_path
 
@@ -51,6 +52,9 @@ class MapMetadata(BaseModel):
         default=None, description="up axis in map coordinates for a gravity-aligned map (protocol section 8, map.up)"
     )
     source: str = Field(description="sfm | posed | colmap")
+    version: int = Field(
+        default=1, ge=1, description="map version: 1 as built, +1 with every update or replacement (versions.py)"
+    )
     created: float = Field(default_factory=time.time)
     num_images: int = 0
     num_points3D: int = 0  # noqa: N815 (COLMAP's name)
@@ -112,7 +116,10 @@ class MapBundle:
     """A loaded bundle, read-only after loading (shared by all request threads)."""
 
     def __init__(self, path: Path) -> None:
-        path = Path(path)
+        # A map directory with versions serves the one its pointer names (versions.py).
+        resolved = versions.resolve(Path(path))
+        path = resolved.path
+        self.root = resolved.root
         meta_path = path / "metadata.json"
         if not meta_path.is_file():
             raise FileNotFoundError(f"{path} is not a map bundle (no metadata.json)")
@@ -120,6 +127,7 @@ class MapBundle:
         self.meta = MapMetadata.model_validate_json(meta_path.read_text(encoding="utf-8"))
         if self.meta.format != FORMAT:
             raise ValueError(f"{path}: bundle format {self.meta.format!r}, this node reads {FORMAT!r}")
+        self.version = resolved.version
         self.rec = pycolmap.Reconstruction(str(path / "reconstruction"))
         ids = sorted(self.rec.points3D)
         self.point_ids = np.array(ids, np.int64)

@@ -110,6 +110,7 @@ def calibrate_map(bundle_path: Path, image_dir: Path, negatives: list[Path], hea
     """Calibrate ``bundle_path`` in place; returns a summary (what was fitted, on how many samples)."""
     bundle_path = Path(bundle_path)
     bundle = MapBundle(bundle_path)
+    bundle_path = bundle.path  # the version in service of a map with versions (versions.py)
     negatives = image_paths(negatives)
     # Samples are localized with the map configuration's own query extraction, not the server's
     # faster query options (issue 20): the calibration then does not move with serving speed-ups,

@@ -70,6 +70,65 @@ def build_cmd(
         typer.echo(f"  {note}")
 
 
+@node_app.command("update")
+def update_cmd(
+    map_: Path = typer.Argument(..., help="map directory (its versions are kept inside it)"),
+    images: Path = typer.Option(..., help="folder of the new photos (names unlike the map's images)"),
+    camera: str | None = typer.Option(
+        None,
+        help="the photos' intrinsics, MODEL:params in COLMAP's order (PINHOLE:fx,fy,cx,cy); held constant. "
+        "Default: the EXIF focal length or a guess, estimated",
+    ),
+    work_dir: Path | None = typer.Option(None, help="intermediate files (default: a temporary folder, removed)"),
+    seed: int = typer.Option(0, help="random seed of the mapper and RANSAC"),
+    activate: bool = typer.Option(True, help="put the new version in service (--no-activate: only write it)"),
+    as_json: bool = typer.Option(False, "--json", help="print the summary as JSON"),
+) -> None:
+    """Register new photos into a map as its next version: the map frame, geo anchor and waypoints stay.
+
+    The map's cameras are held fixed; new points are triangulated. A node serving MAP swaps the
+    new version in without dropping a request and re-registers (docs/node-guide.md "Maps that live").
+    """
+    from .update import parse_camera, update_map
+
+    try:
+        cam = parse_camera(camera) if camera else None
+        res = update_map(map_, images, camera=cam, work_dir=work_dir, seed=seed, activate=activate)
+    except (ValueError, FileNotFoundError, RuntimeError) as e:
+        typer.echo(f"openflame node update: {e}", err=True)
+        raise typer.Exit(2) from None
+    if as_json:
+        typer.echo(json.dumps(res.summary(), indent=2))
+        return
+    state = "in service" if activate else "written, not in service"
+    typer.echo(
+        f"map {map_} version {res.version} {state} ({res.path}): {res.registered} of {res.new_images} photos "
+        f"registered, {res.points_after} points (was {res.points_before}), {res.seconds:.1f} s"
+    )
+    if res.unregistered:
+        typer.echo(f"  not registered: {', '.join(res.unregistered[:10])}")
+    typer.echo(f"  existing cameras moved at most {res.max_camera_shift:.2e} map units")
+
+
+@node_app.command("versions")
+def versions_cmd(
+    map_: Path = typer.Argument(..., help="map directory"),
+    use: int | None = typer.Option(None, help="put this version in service (a rollback)"),
+) -> None:
+    """List a map's versions and the one in service; --use N serves version N."""
+    from . import versions
+
+    try:
+        if use is not None:
+            versions.set_current(map_, use)
+        cur = versions.resolve(map_)
+    except ValueError as e:
+        typer.echo(f"openflame node versions: {e}", err=True)
+        raise typer.Exit(2) from None
+    for v in versions.known_versions(map_):
+        typer.echo(f"{'*' if v == cur.version else ' '} {v}")
+
+
 @node_app.command("calibrate")
 def calibrate_cmd(
     map_: Path = typer.Argument(..., help="map bundle directory (calibrated in place)"),

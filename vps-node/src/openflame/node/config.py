@@ -195,6 +195,12 @@ class NodeSettings(PartSettings):
     docs: ClassVar[str] = "docs/node-guide.md#settings"
 
     map: Path | None = Field(default=None, description="map bundle directory")
+    map_watch_s: float = Field(
+        default=2.0,
+        ge=0.0,
+        description="how often the node looks for a new map version (`node update`, `align --replace`) "
+        "and swaps it in without dropping a request; 0: never",
+    )
     service_id: str | None = Field(default=None, description="echoed in answers")
     host: str = Field(default="127.0.0.1", description="address `node serve` listens on")
     port: int = Field(default=8080, ge=1, le=65535, description="port `node serve` listens on")

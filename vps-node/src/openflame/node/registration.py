@@ -79,6 +79,8 @@ class Registrar:
         self.key = key or SigningKey.load(r.key_file)
         self.url = r.registry_url.rstrip("/") + "/v1/nodes/requests"
         self._stop = threading.Event()
+        self._wake = threading.Event()  # set by stop() and update_spec(): the loop acts now
+        self._spec_gen = self._published_gen = 0  # a spec newer than the one registered is registered next
         self._thread: threading.Thread | None = None
         self._client = httpx.Client(timeout=r.timeout_s)
         self.registered = False
@@ -118,12 +120,16 @@ class Registrar:
     def step(self) -> float:
         """One action of the loop; returns the seconds to wait before the next."""
         now = time.time()
-        action = "renew" if self.registered and now < self.lease_expires_at else "register"
+        gen = self._spec_gen
+        fresh = self.registered and now < self.lease_expires_at and gen == self._published_gen
+        action = "renew" if fresh else "register"
         try:
             resp = self._send(action)
         except httpx.HTTPError as e:
             return self._failed(f"{action}: registry unreachable ({type(e).__name__}: {e})", transient=True)
         if resp.status_code == 200:
+            if action == "register":
+                self._published_gen = gen
             self.counts[action] += 1
             self.registered, self.last_error, self._backoff = True, None, self.r.backoff_initial_s
             self.lease_expires_at = self._lease_from(resp)
@@ -148,6 +154,14 @@ class Registrar:
         log.warning("registration: %s; retrying in %.1f s", msg, wait)
         return wait * random.uniform(0.8, 1.2)
 
+    def update_spec(self, spec: ServiceSpec) -> None:
+        """Publish a changed spec (a new map version in service, a new geo anchor): the loop
+        registers again at once, so the registry issues the next manifest version."""
+        self.spec = spec
+        self._spec_gen += 1
+        self.counts["updates"] = self.counts.get("updates", 0) + 1
+        self._wake.set()
+
     def _run(self) -> None:
         while not self._stop.is_set():
             try:
@@ -155,7 +169,8 @@ class Registrar:
             except Exception as e:  # never let the loop die: the node keeps serving and keeps trying
                 log.exception("registration step failed")
                 wait = self._failed(f"internal error: {e}", transient=True)
-            self._stop.wait(wait)
+            self._wake.wait(wait)
+            self._wake.clear()
 
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name="openflame-registrar", daemon=True)
@@ -163,6 +178,7 @@ class Registrar:
 
     def stop(self, deregister: bool = True) -> None:
         self._stop.set()
+        self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout=self.r.timeout_s + 5)
         if deregister and self.registered:

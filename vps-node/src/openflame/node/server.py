@@ -44,10 +44,14 @@ from .bundle import MapBundle
 from .config import NodeSettings
 from .images import ImageError, decode_upload
 from .localizer import CONFIDENCE_METHOD, INLIER_CALIBRATED, RENDER_COMPARE, Localizer, RequestError
+from .maps import MapHolder
 from .privacy import QueryStore, manifest_policy
 from .reconstruction import quiet_colmap
 
 log = logging.getLogger(__name__)
+
+#: The header of every answer of ``/v1/localize`` that reached the pipeline: the map version that answered.
+MAP_VERSION_HEADER = "OpenFLAME-Map-Version"
 
 #: What a request may carry beyond the image: the request JSON part and the multipart framing.
 _FRAMING_BYTES = 65536
@@ -89,6 +93,13 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
 
         spec = service_spec(settings, localizer.bundle.meta, manifest_policy(settings.privacy), methods)
         registrar = Registrar(settings, spec)
+    # The map in service; a new version is swapped in whole (maps.py): take it once per request.
+    maps = MapHolder(settings.map, settings, localizer)
+    if registrar is not None and hasattr(registrar, "update_spec"):
+        from .registration import service_spec as _spec
+
+        policy = manifest_policy(settings.privacy)
+        maps.on_swap(lambda loc: registrar.update_spec(_spec(settings, loc.bundle.meta, policy, methods)))
 
     @contextlib.asynccontextmanager
     async def lifespan(_: FastAPI):
@@ -96,9 +107,11 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.workers_threads
         if registrar is not None:
             registrar.start()
+        maps.start(settings.map_watch_s)
         try:
             yield
         finally:
+            maps.stop()
             if registrar is not None:
                 await anyio.to_thread.run_sync(registrar.stop)
             from .extractors.sift import shutdown_pools
@@ -123,17 +136,20 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
         buckets=(0.05, 0.1, 0.2, 0.3, 0.5, 1, 2, 5, 10),
         registry=registry,
     )
-    app.state.localizer = localizer
+    app.state.localizer = localizer  # the one loaded at start; app.state.maps.localizer is the one in service
+    app.state.maps = maps
     app.state.settings = settings
     app.state.registrar = registrar
     app.state.query_store = store
 
     @app.get("/health")
     def health() -> dict:
+        localizer, version = maps.current()
         m = localizer.bundle.meta
         return {
             "status": "ok",
             "map": {
+                "version": version,
                 "frame_id": m.frame_id,
                 "metric_scale": m.metric_scale,
                 "images": m.num_images,
@@ -203,6 +219,13 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
         return await anyio.to_thread.run_sync(_work, data, req)
 
     def _work(data: bytes, req: LocalizationRequest):
+        # The map in service when the request starts serves it to the end (maps.py).
+        localizer, version = maps.current()
+        resp = _localize(localizer, data, req)
+        resp.headers[MAP_VERSION_HEADER] = str(version)
+        return resp
+
+    def _localize(localizer: Localizer, data: bytes, req: LocalizationRequest):
         t0 = time.perf_counter()
         outside = localizer.gps_outside(req)
         if outside is not None:  # before decoding: a request from elsewhere costs no image work
@@ -250,7 +273,7 @@ class LocalizeCORS:
         self.app = app
         self.cors = CORSMiddleware(
             app, allow_origins=origins, allow_methods=["POST"], allow_headers=["authorization", "content-type"],
-            expose_headers=["www-authenticate"], max_age=86400,
+            expose_headers=["www-authenticate", MAP_VERSION_HEADER.lower()], max_age=86400,
         ) if origins else None  # fmt: skip
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:

@@ -197,7 +197,8 @@ def install(app: FastAPI, settings: NodeSettings, localizer: Any, registrar: Any
     access = settings.access
     keys = [PublicKey(k) for k in access.issuer_keys]
     writes = bool(keys and settings.service_id)
-    wp_path = Path(settings.waypoints.file) if settings.waypoints.file else default_path(bundle.path)
+    root = getattr(bundle, "root", bundle.path)  # a map with versions keeps one waypoints file (versions.py)
+    wp_path = Path(settings.waypoints.file) if settings.waypoints.file else default_path(root)
     store = WaypointStore(
         wp_path, meta.frame_id, settings.service_id, settings.waypoints.max_waypoints, map_bounds(bundle.xyz)
     )
