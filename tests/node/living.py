@@ -177,3 +177,93 @@ def pose_errors(localizer, views) -> list[tuple[str, float, float]]:
         p = RigidPose.from_wire(r.pose)
         out.append((r.status, float(np.linalg.norm(p.t - T[:3, 3])), rotation_error_deg(p.R, T[:3, :3])))
     return out
+
+
+def cached_views(kind: str) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """``update``, ``changed`` or ``same`` views of the changed lab, rendered once into the shared
+    cache (PNG files and their poses; the renderer is deterministic, so the cache only saves time)."""
+    import json
+
+    import cv2
+
+    make = {"update": update_photos, "changed": changed_queries, "same": unchanged_queries}[kind]
+    folder = _cache() / f"living-views-{kind}"
+    with open(_cache() / f".living-views-{kind}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (folder / "poses.json").exists():
+            views = make(changed_building())
+            tmp = Path(tempfile.mkdtemp(dir=_cache(), prefix=f".living-views-{kind}."))
+            write_images(tmp, views)
+            (tmp / "poses.json").write_text(json.dumps({n: T.tolist() for n, _, T in views}))
+            shutil.rmtree(folder, ignore_errors=True)
+            tmp.rename(folder)
+    poses = json.loads((folder / "poses.json").read_text())
+    return [
+        (n, cv2.cvtColor(cv2.imread(str(folder / n)), cv2.COLOR_BGR2RGB), np.array(T)) for n, T in sorted(poses.items())
+    ]
+
+
+#: The re-scan's frame: any rotation (not gravity-aligned), an offset, and no metric scale.
+RESCAN_SCALE = 0.4
+
+
+def rescan_frame() -> np.ndarray:
+    """``S``: the re-scan's coordinates from the lab map's (x_new = S x_old; a 4x4 similarity)."""
+    from openflame.protocol.pose import quat_to_matrix
+
+    rng = np.random.default_rng(2729)
+    q = rng.normal(size=4)
+    S = np.eye(4)
+    S[:3, :3] = RESCAN_SCALE * quat_to_matrix(q / np.linalg.norm(q))
+    S[:3, 3] = rng.uniform(-20, 20, 3)
+    return S
+
+
+def _posed_map(name: str, views_in_frame, frame_id: str, metric: bool) -> Path:
+    from openflame.node.build import build_from_kapture
+
+    cache = _cache()
+    target = cache / f"living-{name}-{CONF}"
+    with open(cache / f".living-{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if (target / "metadata.json").exists():
+            return target
+        work = Path(tempfile.mkdtemp(prefix=f"openflame-living-{name}-"))
+        try:
+            bld.write_kapture(work / "kapture", views_in_frame())
+            tmp = cache / f".living-{name}.partial"
+            shutil.rmtree(tmp, ignore_errors=True)
+            build_from_kapture(tmp, work / "kapture", CONF, work_dir=work / "work", frame_id=frame_id, metric=metric)
+            shutil.rmtree(target, ignore_errors=True)
+            tmp.rename(target)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+    return target
+
+
+def rescan_map() -> Path:
+    """A second scan of the (unchanged) lab from other places, in the random frame of
+    :func:`rescan_frame`, declared without metric scale: what another day's phone gives."""
+    S = rescan_frame()
+
+    def views():
+        b = building()
+        out = []
+        for n, img, T_M_C in scan(b, lab(b), 14, [DEMO_SEED, 2730]):
+            T = S @ T_M_C
+            T[:3, :3] /= RESCAN_SCALE  # a pose keeps a rotation; the scale moves the centre only
+            out.append((n.replace("scan", "rescan"), img, T))
+        return out
+
+    return _posed_map("lab-rescan", views, "lab-rescan", metric=False)
+
+
+def other_room_map() -> Path:
+    """A small scan of the museum (another room, no overlap with the lab)."""
+
+    def views():
+        b = building()
+        room = next(r for r in b.rooms if r.name == "museum")
+        return scan(b, room, 10, [DEMO_SEED, 2731])
+
+    return _posed_map("museum-small", views, "museum-scan", metric=True)

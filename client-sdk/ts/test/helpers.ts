@@ -49,6 +49,7 @@ export const OWNERS: Record<string, string> = {
   "client_selector.json": "client-vectors.test.js",
   "client_stitcher.json": "client-vectors.test.js",
   "client_checks.json": "client-vectors.test.js",
+  "waypoints.json": "waypoints.test.js",
 };
 
 export const NOT_CLIENT: Record<string, string> = {

@@ -21,7 +21,7 @@ from datetime import UTC, datetime
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_serializer
 
 from .pose import GeoPose, RigidPose, map_pose_to_geopose
 
@@ -114,6 +114,15 @@ class Waypoint(_Fields):
     created: str
     updated: str
 
+    @model_serializer(mode="wrap")
+    def _without_null_kind(self, handler: Any) -> dict[str, Any]:
+        # A plain waypoint is written without ``kind``: documents without landmarks stay exactly
+        # what readers from before landmarks (protocol 1.1) accept.
+        d = handler(self)
+        if d.get("kind") is None:
+            d.pop("kind", None)
+        return d
+
 
 class WaypointDocument(BaseModel):
     """The stored document and the answer of ``GET /v1/waypoints``."""
@@ -157,7 +166,10 @@ def to_geojson(doc: WaypointDocument, anchor: GeoPose) -> dict[str, Any]:
 def parse_document(data: bytes | str | dict[str, Any]) -> WaypointDocument:
     """A waypoint document as an app reads it (``GET /v1/waypoints``): its format must be
     ``openflame-waypoints/1``; ``ValueError`` (pydantic's ``ValidationError``) names what is wrong."""
-    doc = WaypointDocument.model_validate(data) if isinstance(data, dict) else WaypointDocument.model_validate_json(data)
+    if isinstance(data, dict):
+        doc = WaypointDocument.model_validate(data)
+    else:
+        doc = WaypointDocument.model_validate_json(data)
     if doc.format != FORMAT:
         raise ValueError(f"format: {doc.format!r} is not {FORMAT!r}")
     ids = [w.id for w in doc.waypoints]

@@ -10,3 +10,4 @@ export * as pose from "./pose.js";
 export * as geometry from "./geometry.js";
 export * from "./verify.js";
 export { toHex, fromHex, sha256Hex } from "./bytes.js";
+export * as waypoints from "./waypoints.js";

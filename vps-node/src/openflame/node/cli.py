@@ -110,6 +110,44 @@ def update_cmd(
     typer.echo(f"  existing cameras moved at most {res.max_camera_shift:.2e} map units")
 
 
+@node_app.command("align")
+def align_cmd(
+    new: Path = typer.Argument(..., help="the map to align (a re-scan, any frame, with or without scale)"),
+    to: Path = typer.Option(..., "--to", help="the map whose frame NEW is expressed in"),
+    out: Path | None = typer.Option(None, help="write the aligned map here instead of rewriting NEW in place"),
+    replace: bool = typer.Option(False, help="serve the aligned map as OLD's next version (waypoints, anchor kept)"),
+    max_error: float | None = typer.Option(
+        None, help="RANSAC inlier distance in OLD's units (default 5 cm on a metric map, 1 percent of its size without)"
+    ),
+    min_inliers: int = typer.Option(100, help="refuse with fewer agreeing point correspondences"),
+    seed: int = typer.Option(0, help="random seed of RANSAC"),
+    as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
+) -> None:
+    """Express a map built independently in an old map's frame (Sim(3) when either has no metric
+    scale); its waypoints move with it. Refused, with the reason, when the maps overlap too little.
+    """
+    from .align import AlignRefused, align_map
+
+    try:
+        res = align_map(new, to, out=out, replace=replace, max_error=max_error, min_inliers=min_inliers, seed=seed)
+    except AlignRefused as e:
+        typer.echo(f"openflame node align: refused: {e}", err=True)
+        raise typer.Exit(3) from None
+    except (ValueError, FileNotFoundError, RuntimeError) as e:
+        typer.echo(f"openflame node align: {e}", err=True)
+        raise typer.Exit(2) from None
+    if as_json:
+        typer.echo(json.dumps(res.summary(), indent=2))
+        return
+    where = f"version {res.version} of {to} (in service)" if replace else str(res.path)
+    typer.echo(f"aligned {new} to {to}: written as {where}")
+    typer.echo(f"  {res.notes[-1]}")
+    typer.echo(
+        f"  median residual {res.median_residual:.4f}, cameras {res.camera_residual_median:.4f} / "
+        f"{res.camera_rotation_median_deg:.3f} deg; {res.waypoints_moved} waypoints moved"
+    )
+
+
 @node_app.command("versions")
 def versions_cmd(
     map_: Path = typer.Argument(..., help="map directory"),
