@@ -48,6 +48,9 @@ class MapMetadata(BaseModel):
     conf: dict[str, Any]
     metric_scale: bool = Field(description="one map unit is one metre")
     geo_anchor: GeoPose | None = Field(default=None, description="GeoPose of the map origin (protocol section 10)")
+    geo_accuracy_m: float | None = Field(
+        default=None, ge=0, description="stated accuracy of geo_anchor (RMS residual of its control points, metres)"
+    )
     up: Vector3 | None = Field(
         default=None, description="up axis in map coordinates for a gravity-aligned map (protocol section 8, map.up)"
     )

@@ -148,6 +148,35 @@ def align_cmd(
     )
 
 
+@node_app.command("georegister")
+def georegister_cmd(
+    map_: Path = typer.Argument(..., help="map directory"),
+    control_points: Path = typer.Option(
+        ..., exists=True, dir_okay=False, help="CSV x,y,z,lat,lon,h (map coordinates, WGS 84) or JSON {points: [...]}"
+    ),
+    max_rms: float = typer.Option(1.0, help="refuse when the fit's RMS residual exceeds this (metres)"),
+    as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
+) -> None:
+    """Place a map on the Earth from control points (3 or more, not on one line): the anchor and its
+    stated accuracy go into the map's next version; a node serving it re-registers."""
+    from .georegister import ControlPointError, georegister_map, read_control_points
+
+    try:
+        xyz, lla = read_control_points(control_points)
+        res = georegister_map(map_, xyz, lla, max_rms_m=max_rms)
+    except (ControlPointError, ValueError, FileNotFoundError) as e:
+        typer.echo(f"openflame node georegister: {e}", err=True)
+        raise typer.Exit(2) from None
+    if as_json:
+        typer.echo(json.dumps(res, indent=2))
+        return
+    p = res["anchor"]["position"]
+    typer.echo(
+        f"map {map_} version {res['version']} geo-registered: origin {p['lat']:.7f}, {p['lon']:.7f}, {p['h']:.2f} m; "
+        f"RMS residual {res['rms_residual_m']:.3f} m over {len(res['residuals_m'])} points"
+    )
+
+
 @node_app.command("versions")
 def versions_cmd(
     map_: Path = typer.Argument(..., help="map directory"),

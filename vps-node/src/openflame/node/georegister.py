@@ -64,3 +64,153 @@ def geo_register(
     note = f"geo-registered to {len(names)} GNSS fixes: scale {s:.4f}, RMS residual {rms:.2f} m"
     log.info(note)
     return anchor, True, note
+
+
+# ----------------------------------------------------------------------------- control points
+
+
+class ControlPointError(ValueError):
+    """Control points that cannot place the map (too few, collinear, unreadable, too far off)."""
+
+
+def read_control_points(path) -> tuple[np.ndarray, np.ndarray]:
+    """Control points from a file: CSV with the header ``x,y,z,lat,lon,h`` (map coordinates, then
+    WGS 84 degrees and metres above the ellipsoid), or JSON ``{"points": [{"map": [x, y, z],
+    "lat": .., "lon": .., "h": ..}, ...]}``. Returns (map points [n, 3], lat/lon/h [n, 3])."""
+    import csv
+    import json
+    from pathlib import Path
+
+    path = Path(path)
+    if path.stat().st_size > 1_000_000:
+        raise ControlPointError(f"{path}: larger than 1 MB; not a control-point file")
+    text = path.read_text(encoding="utf-8")
+    rows: list[list[float]] = []
+    try:
+        if text.lstrip().startswith("{"):
+            for p in json.loads(text)["points"]:
+                if len(p["map"]) != 3:
+                    raise ControlPointError(f"{path}: a point's map position is not [x, y, z]")
+                rows.append([*map(float, p["map"]), float(p["lat"]), float(p["lon"]), float(p.get("h", 0.0))])
+        else:
+            reader = csv.DictReader(line for line in text.splitlines() if line.strip() and not line.startswith("#"))
+            missing = {"x", "y", "z", "lat", "lon"} - set(reader.fieldnames or [])
+            if missing:
+                raise ControlPointError(f"{path}: the header lacks {', '.join(sorted(missing))} (x,y,z,lat,lon,h)")
+            for r in reader:
+                rows.append([float(r["x"]), float(r["y"]), float(r["z"]), float(r["lat"]), float(r["lon"]),
+                             float(r.get("h") or 0.0)])  # fmt: skip
+    except (KeyError, TypeError, ValueError) as e:
+        if isinstance(e, ControlPointError):
+            raise
+        raise ControlPointError(f"{path}: not control points ({type(e).__name__}: {e})") from None
+    a = np.array(rows, float).reshape(-1, 6)
+    if not np.all(np.isfinite(a)) or np.any(np.abs(a[:, 3]) > 90) or np.any(np.abs(a[:, 4]) > 180):
+        raise ControlPointError(f"{path}: a coordinate is not finite or a latitude/longitude is out of range")
+    return a[:, :3], a[:, 3:]
+
+
+def fit_control_points(
+    xyz: np.ndarray, lla: np.ndarray, metric: bool, min_spread_m: float = 0.5
+) -> tuple[GeoPose, float, np.ndarray]:
+    """The map's anchor from control points: (GeoPose of the map origin, scale, residuals in m).
+
+    Rigid (Umeyama without scale) for a metric map; with scale otherwise: the map is then to be
+    scaled by the returned factor (map units to metres) before the anchor applies to it.
+    """
+    n = len(xyz)
+    if n < 3:
+        raise ControlPointError(f"{n} control points: at least 3, not all on one line, are needed")
+    ref = lla.mean(0)
+    R_e = ecef_from_enu_rotation(ref[0], ref[1])
+    o = geodetic_to_ecef(*ref)
+    enu = np.array([R_e.T @ (geodetic_to_ecef(*p) - o) for p in lla])
+    sv = np.linalg.svd(enu - enu.mean(0), compute_uv=False)
+    if sv[1] / np.sqrt(n) < min_spread_m:
+        raise ControlPointError(f"the control points lie on a line or a point (spread under {min_spread_m} m)")
+    fit = umeyama(np.asarray(xyz, float), enu, with_scale=not metric)
+    resid = np.linalg.norm(enu - fit.apply(xyz), axis=1)
+    # Anchor of the scaled map (x_m = s x): ENU = R x_m + t; the origin is t, the rotation R.
+    p0 = o + R_e @ fit.t
+    lat0, lon0, h0 = ecef_to_geodetic(p0)
+    R_enu0_map = ecef_from_enu_rotation(lat0, lon0).T @ R_e @ fit.R
+    x, y, z, w = matrix_to_quat(R_enu0_map)
+    anchor = GeoPose(position=GeoPosition(lat=lat0, lon=lon0, h=h0), quaternion=QuaternionXYZW(x=x, y=y, z=z, w=w))
+    return anchor, float(fit.s), resid
+
+
+def georegister_map(map_dir, xyz: np.ndarray, lla: np.ndarray, *, max_rms_m: float = 1.0) -> dict:
+    """Geo-register the map at ``map_dir`` from control points: its next version (versions.py)
+    carries the anchor and its stated accuracy (the fit's RMS residual); a map without metric
+    scale is scaled to metres in that version and its waypoints with it. A node serving the map
+    swaps it in and re-registers (the manifest's ``map.geo_anchor``). Returns a summary."""
+    import json
+    import os
+    import shutil
+    import time
+    from pathlib import Path
+
+    from openflame.protocol.files import write_atomic
+
+    from . import versions
+    from .bundle import MapBundle
+    from .waypoints import WaypointDocument, default_path
+
+    map_dir = Path(map_dir)
+    with versions.writer_lock(map_dir):
+        old = MapBundle(map_dir)
+        anchor, s, resid = fit_control_points(xyz, lla, old.meta.metric_scale)
+        rms = float(np.sqrt(np.mean(resid**2)))
+        if rms > max_rms_m:
+            raise ControlPointError(
+                f"the control points disagree with the map: RMS residual {rms:.2f} m > {max_rms_m} m "
+                f"(worst {resid.max():.2f} m, point {int(resid.argmax()) + 1}); check them"
+            )
+        version = versions.next_version(map_dir)
+        target = versions.version_dir(map_dir, version)
+        tmp = target.with_name(f".{version}.tmp{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        scaled = not old.meta.metric_scale
+        # A new version of the same bundle: files hard-linked (copied across file systems).
+        shutil.copytree(old.path, tmp, copy_function=_link, ignore=shutil.ignore_patterns("versions", "current.json",
+                        ".versions.lock", "*.tmp*"))  # fmt: skip
+        if scaled:
+            rec = pycolmap.Reconstruction(old.rec)
+            rec.transform(pycolmap.Sim3d(s, pycolmap.Rotation3d(np.eye(3)), np.zeros(3)))
+            shutil.rmtree(tmp / "reconstruction")
+            (tmp / "reconstruction").mkdir()
+            rec.write_binary(str(tmp / "reconstruction"))
+        note = (f"version {version}: geo-registered to {len(xyz)} control points, RMS residual {rms:.3f} m "
+                f"(worst {resid.max():.3f} m)" + (f", scaled by {s:.6f} to metres" if scaled else ""))  # fmt: skip
+        meta = old.meta.model_copy(update={
+            "geo_anchor": anchor, "geo_accuracy_m": rms, "metric_scale": True, "version": version,
+            "created": time.time(), "notes": [*old.meta.notes, note],
+        })  # fmt: skip
+        (tmp / "metadata.json").unlink()
+        (tmp / "metadata.json").write_text(meta.model_dump_json(indent=2), encoding="utf-8")
+        os.replace(tmp, target)
+        moved = 0
+        wp = default_path(map_dir)
+        if scaled and wp.is_file():
+            doc = WaypointDocument.model_validate_json(wp.read_bytes())
+            from openflame.protocol.waypoints import Position
+
+            ws = [w.model_copy(update={"position": Position(x=w.position.x * s, y=w.position.y * s,
+                                                             z=w.position.z * s)}) for w in doc.waypoints]  # fmt: skip
+            doc = doc.model_copy(update={"waypoints": ws, "revision": doc.revision + 1})
+            write_atomic(wp, (json.dumps(doc.model_dump(mode="json"), indent=1, ensure_ascii=False) + "\n").encode())
+            moved = len(ws)
+        versions.set_current(map_dir, version)
+    return {"version": version, "anchor": anchor.model_dump(mode="json"), "rms_residual_m": rms,
+            "residuals_m": resid.round(4).tolist(), "scale": s if scaled else 1.0, "waypoints_scaled": moved,
+            "path": str(target)}  # fmt: skip
+
+
+def _link(src, dst) -> None:
+    import os
+    import shutil
+
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)

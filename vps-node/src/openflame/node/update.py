@@ -59,6 +59,7 @@ class UpdateResult:
     max_camera_shift: float  # largest move of an existing camera centre (map units)
     seconds: float
     notes: list[str] = field(default_factory=list)
+    stages_s: dict[str, float] = field(default_factory=dict)
 
     def summary(self) -> dict:
         d = dict(self.__dict__)
@@ -252,10 +253,21 @@ def update_map(
         fdir = work / "features"
         for n in old_names:
             _link_or_copy(feature_path(old.path / "features", n), feature_path(fdir, n))
+        stages: dict[str, float] = {}
+        tic = time.perf_counter()
+
+        def lap(name: str) -> None:
+            nonlocal tic
+            now = time.perf_counter()
+            stages[name] = round(now - tic, 3)
+            tic = now
+
         featurizer = extract_features.QueryFeaturizer(conf)
         extract_features.main(image_dir, new, fdir, conf, featurizer)
+        lap("features")
         pairs = _pairs(new, old_names, fdir, num_pairs)
         mpath = match_features.main(pairs, fdir, work / "matches.npz", featurizer.extractor.match_conf)
+        lap("matching")
         first = 1 + max([*rec.cameras, *rec.images, *rec.rigs, *rec.frames, 0])
         new_cams, known = _new_cameras(image_dir, new, camera, first)
         sfm = work / "sfm"
@@ -268,6 +280,7 @@ def update_map(
             db, [p for p in pairs if p[0] in new_set or p[1] in new_set], sfm, seed,
             float(conf["features"].get("verify_max_error", 4.0)),
         )  # fmt: skip
+        lap("database_and_verification")
         rec.write_binary(str(sfm / "input"))
         opts = reconstruction._pipeline_options(seed, 1)
         opts.fix_existing_frames = True
@@ -283,6 +296,7 @@ def update_map(
         if not models:
             raise RuntimeError("the mapper returned no model (the new photos match nothing in the map?)")
         out = max(models.values(), key=lambda r: r.num_reg_images())
+        lap("registration")
         by_name = {img.name: img for img in out.images.values()}
         shift = 0.0
         for n in old_names:
@@ -322,12 +336,13 @@ def update_map(
         versions.fsync_dir(target.parent)
         if activate:
             versions.set_current(map_dir, version)
+        lap("write")
         if work_dir is None:
             shutil.rmtree(work, ignore_errors=True)
     res = UpdateResult(
         path=target, version=version, previous_version=old.version, new_images=len(new), registered=len(registered),
         unregistered=missing, points_before=rec.num_points3D(), points_after=out.num_points3D(),
-        max_camera_shift=shift, seconds=time.perf_counter() - t0, notes=notes[len(old.meta.notes):],
+        max_camera_shift=shift, seconds=time.perf_counter() - t0, notes=notes[len(old.meta.notes):], stages_s=stages,
     )  # fmt: skip
     log.info("update: %s", res.summary())
     return res

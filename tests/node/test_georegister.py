@@ -1,0 +1,133 @@
+"""``openflame node georegister MAP --control-points FILE`` on the generated building.
+
+The building frame is East-North-Up at the testbed's anchor, so every point of the lab map has a
+true latitude, longitude and height. Control points (map coordinates and their WGS 84 position)
+place the map; the anchor saved in the map's next version must put map points where they are on
+the Earth (within 1 cm here: the control points are exact), with the residual reported. A file
+with latitude and longitude swapped is refused; a map without metric scale (the re-scan) is
+scaled to metres and its waypoints with it.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from openflame.node.bundle import MapBundle
+from openflame.node.georegister import ControlPointError, read_control_points
+from openflame.node.versions import resolve
+from openflame.node.waypoints import default_path
+from openflame.protocol.pose import RigidPose, geodetic_to_ecef, map_pose_to_geopose
+from openflame.testbed.federation import ANCHOR
+
+from . import living
+
+
+def _geo(p_B: np.ndarray) -> tuple[float, float, float]:
+    g = map_pose_to_geopose(RigidPose(np.eye(3), np.asarray(p_B, float)), ANCHOR).position
+    return g.lat, g.lon, g.h
+
+
+def _ecef_error(anchor, map_points: np.ndarray, true_lla: list[tuple[float, float, float]]) -> float:
+    worst = 0.0
+    for p, t in zip(map_points, true_lla, strict=True):
+        g = map_pose_to_geopose(RigidPose(np.eye(3), p), anchor).position
+        worst = max(worst, float(np.linalg.norm(geodetic_to_ecef(g.lat, g.lon, g.h) - geodetic_to_ecef(*t))))
+    return worst
+
+
+def _lab_points():
+    b = living.building()
+    room = living.lab(b)
+    corners_B = np.array([[room.x0, room.y0, 0.0], [room.x1, room.y0, 0.3], [room.x1, room.y1, 2.5],
+                          [room.x0, room.y1, 1.0], [room.door_x, room.y0, 2.0]])  # fmt: skip
+    T_M_B = np.linalg.inv(room.T_B_M)
+    return corners_B, corners_B @ T_M_B[:3, :3].T + T_M_B[:3, 3]
+
+
+def _csv(path, xyz, lla, swap=False):
+    lines = ["# control points of the lab", "x,y,z,lat,lon,h"]
+    for p, (la, lo, h) in zip(xyz, lla, strict=True):
+        a, b = (lo, la) if swap else (la, lo)
+        lines.append(f"{p[0]:.6f},{p[1]:.6f},{p[2]:.6f},{a:.10f},{b:.10f},{h:.4f}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "openflame.cli", "node", "georegister", *map(str, args)],
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+
+
+def test_control_points_place_the_map_within_a_centimetre(tmp_path):
+    lab = living.copy_map(living.base_map(), tmp_path / "lab")
+    B, M = _lab_points()
+    lla = [_geo(p) for p in B]
+    r = _cli(lab, "--control-points", _csv(tmp_path / "cp.csv", M[:4], lla[:4]), "--json")
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    assert res["version"] == 2 and resolve(lab).version == 2 and res["rms_residual_m"] < 0.005
+    m = MapBundle(lab)
+    assert m.meta.geo_anchor is not None and m.meta.geo_accuracy_m == pytest.approx(res["rms_residual_m"])
+    assert m.meta.frame_id == "lab-scan" and m.meta.metric_scale
+    # The fifth point was not a control point: the anchor puts it where it is.
+    assert _ecef_error(m.meta.geo_anchor, M, lla) < 0.01
+
+
+def test_swapped_latitude_and_longitude_are_refused(tmp_path):
+    lab = living.copy_map(living.base_map(), tmp_path / "lab")
+    B, M = _lab_points()
+    lla = [_geo(p) for p in B]
+    r = _cli(lab, "--control-points", _csv(tmp_path / "cp.csv", M, lla, swap=True))
+    assert r.returncode == 2 and "RMS residual" in r.stderr, r.stderr
+    assert resolve(lab).version == 1  # nothing written
+
+
+def test_too_few_or_collinear_points_and_bad_files_are_refused(tmp_path):
+    B, M = _lab_points()
+    lla = [_geo(p) for p in B]
+    lab = living.copy_map(living.base_map(), tmp_path / "lab")
+    r = _cli(lab, "--control-points", _csv(tmp_path / "two.csv", M[:2], lla[:2]))
+    assert r.returncode == 2 and "at least 3" in r.stderr
+    line = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0.0]])
+    r = _cli(lab, "--control-points", _csv(tmp_path / "line.csv", line, [_geo(p) for p in line]))
+    assert r.returncode == 2 and "line" in r.stderr
+    (tmp_path / "bad.csv").write_text("x,y,lat\n1,2,3\n")
+    with pytest.raises(ControlPointError, match="header lacks"):
+        read_control_points(tmp_path / "bad.csv")
+    (tmp_path / "bad.json").write_text(json.dumps({"points": [{"map": [0, 0], "lat": 91, "lon": 0}]}))
+    with pytest.raises(ControlPointError):
+        read_control_points(tmp_path / "bad.json")
+
+
+def test_a_map_without_scale_is_scaled_to_metres_with_its_waypoints(tmp_path):
+    new = living.copy_map(living.rescan_map(), tmp_path / "rescan")
+    S = living.rescan_frame()
+    B, M = _lab_points()
+    X = M @ S[:3, :3].T + S[:3, 3]  # the points in the re-scan's frame (scale 0.4)
+    lla = [_geo(p) for p in B]
+    t = "2026-12-23T00:00:00.000000Z"
+    default_path(new).write_text(json.dumps({"format": "openflame-waypoints/1", "frame_id": "lab-rescan", "waypoints": [
+        {"id": "door-lab", "name": "Door", "kind": "door", "position": dict(zip("xyz", map(float, X[4]), strict=True)),
+         "created": t, "updated": t}]}))  # fmt: skip
+    pts = {
+        "points": [
+            {"map": list(map(float, p)), "lat": g[0], "lon": g[1], "h": g[2]}
+            for p, g in zip(X[:4], lla[:4], strict=True)
+        ]
+    }
+    (tmp_path / "cp.json").write_text(json.dumps(pts))
+    r = _cli(new, "--control-points", tmp_path / "cp.json", "--json")
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    assert res["scale"] == pytest.approx(1 / living.RESCAN_SCALE, rel=1e-6) and res["waypoints_scaled"] == 1
+    m = MapBundle(new)
+    assert m.meta.metric_scale and m.meta.version == 2
+    doc = json.loads(default_path(new).read_text())
+    door = np.array([doc["waypoints"][0]["position"][k] for k in "xyz"])
+    assert _ecef_error(m.meta.geo_anchor, X * res["scale"], lla) < 0.01
+    assert _ecef_error(m.meta.geo_anchor, door[None], [lla[4]]) < 0.01
