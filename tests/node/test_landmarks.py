@@ -57,3 +57,24 @@ def test_landmarks_are_written_served_and_placed_in_the_app_frame(tmp_path: Path
                          got, did)  # fmt: skip
     with pytest.raises(LandmarkError, match="no landmark"):
         resolve_landmark(session, got, "nope")
+
+
+def test_the_store_takes_a_newer_file_at_a_swap_and_ignores_others(tmp_path: Path):
+    import json
+
+    from openflame.node.waypoints import WaypointIn, WaypointStore
+
+    path = tmp_path / "map.waypoints.json"
+    store = WaypointStore(path, "lab-scan", "lab")
+    store.create(WaypointIn.model_validate({"name": "Door", "kind": "door", "position": {"x": 0, "y": 0, "z": 0}}))
+    doc = json.loads(path.read_text())
+    lift = {**doc["waypoints"][0], "id": "lift-1", "kind": "elevator"}
+    merged = {**doc, "revision": doc["revision"] + 1, "waypoints": [*doc["waypoints"], lift]}
+    path.write_text(json.dumps(merged))
+    assert store.reload() and [w.id for w in store.document().waypoints][-1] == "lift-1"
+    path.write_text(json.dumps({**merged, "revision": 1}))  # older: ignored
+    assert not store.reload() and store.document().revision == 2
+    path.write_text(json.dumps({**merged, "revision": 9, "frame_id": "other"}))  # another frame: ignored
+    assert not store.reload() and store.document().frame_id == "lab-scan"
+    path.write_text("{not json")
+    assert not store.reload()

@@ -262,6 +262,15 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
 
     # The node page, its map data and the waypoints API (web.py, waypoints.py).
     web.install(app, settings, localizer, registrar)
+
+    def _waypoints_follow(loc: Localizer) -> None:  # a new map version: its bounds, a merged waypoints file
+        store = getattr(app.state, "waypoints", None)
+        if store is not None:
+            from .waypoints import map_bounds
+
+            store.reload(map_bounds(loc.bundle.xyz))
+
+    maps.on_swap(_waypoints_follow)
     return app
 
 

@@ -87,6 +87,22 @@ class WaypointStore:
         else:
             self.doc = WaypointDocument(service_id=service_id, frame_id=frame_id)
 
+    def reload(self, bounds: tuple[np.ndarray, np.ndarray] | None = None) -> bool:
+        """Take the file's document when it is newer than the one held (a map version put in
+        service with waypoints merged into the file: ``node align --replace``); new map bounds.
+        A file that does not read, or is of another frame, is ignored. True when it changed."""
+        with self._lock:
+            if bounds is not None:
+                self.bounds = bounds
+            try:
+                doc = WaypointDocument.model_validate_json(self.path.read_bytes())
+            except (OSError, ValidationError, ValueError):
+                return False
+            if doc.frame_id != self.doc.frame_id or doc.revision <= self.doc.revision:
+                return False
+            self.doc = doc.model_copy(update={"service_id": self.doc.service_id or doc.service_id})
+            return True
+
     # ------------------------------------------------------------------ reads
 
     def document(self) -> WaypointDocument:
