@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.openflame-setup
 PYTEST_ARGS ?=
 
-.PHONY: docs setup demo test test-ts deploy-test lint bench bench-dns bench-registry bench-client bench-ts bench-web bench-node bench-node-federation bench-federation eval-client vectors schema web clean
+.PHONY: docs setup demo test test-ts deploy-test lint bench bench-dns bench-registry bench-client bench-ts bench-web bench-node bench-node-federation bench-update bench-federation eval-client vectors schema web clean
 
 setup: $(STAMP)
 
@@ -36,6 +36,9 @@ bench: setup
 
 bench-node: setup
 	$(PY) bench/node_bench.py
+
+bench-update: setup
+	$(PY) bench/update_bench.py
 
 bench-federation: setup
 	$(PY) bench/federation_bench.py
