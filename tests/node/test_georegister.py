@@ -131,3 +131,44 @@ def test_a_map_without_scale_is_scaled_to_metres_with_its_waypoints(tmp_path):
     door = np.array([doc["waypoints"][0]["position"][k] for k in "xyz"])
     assert _ecef_error(m.meta.geo_anchor, X * res["scale"], lla) < 0.01
     assert _ecef_error(m.meta.geo_anchor, door[None], [lla[4]]) < 0.01
+
+
+def test_over_http_with_the_write_token_the_served_map_is_placed_and_swapped_in(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from openflame.node.config import NodeSettings
+    from openflame.node.server import create_app
+
+    from .test_waypoints import KEY, WP, bearer
+
+    lab = living.copy_map(living.base_map(), tmp_path / "lab")
+    B, M = _lab_points()
+    lla = [_geo(p) for p in B]
+    access = {"issuer_keys": [KEY.public_key.public_hex], "issuer": "https://id.lab.example"}
+    s = NodeSettings(map=lab, service_id="lab", web={"enabled": False}, map_watch_s=0, access=access)
+    body = {"control_points": [{"map": list(map(float, p)), "lat": g[0], "lon": g[1], "h": g[2]}
+                               for p, g in zip(M[:4], lla[:4], strict=True)]}  # fmt: skip
+    with TestClient(create_app(s)) as c:
+        c.post("/v1/waypoints", json=WP, headers=bearer()).raise_for_status()
+        assert c.get("/v1/waypoints.geojson").status_code == 404  # no anchor yet
+        assert c.post("/v1/map/georegistration", json=body).status_code == 401
+        assert c.post("/v1/map/georegistration", json=body, headers=bearer(scope="read")).status_code == 403
+        bad = c.post("/v1/map/georegistration", json={"control_points": body["control_points"][:2]}, headers=bearer())
+        assert bad.status_code == 422 and "at least 3" in bad.json()["message"]
+        both = c.post("/v1/map/georegistration", json={**body, "anchor": ANCHOR.model_dump(mode="json")},
+                      headers=bearer())  # fmt: skip
+        assert both.status_code == 422
+        r = c.post("/v1/map/georegistration", json=body, headers=bearer())
+        assert r.status_code == 200, r.text
+        assert r.json()["version"] == 2 and r.json()["rms_residual_m"] < 0.005
+        assert c.get("/health").json()["map"]["version"] == 2  # swapped in at once
+        gj = c.get("/v1/waypoints.geojson")
+        assert gj.status_code == 200
+        lon, lat, h = gj.json()["features"][0]["geometry"]["coordinates"]
+        p = np.array([WP["position"][k] for k in "xyz"])
+        assert _ecef_error(MapBundle(lab).meta.geo_anchor, p[None], [(lat, lon, h)]) < 1e-6
+        # Placed by hand (a footprint dragged on the page): the anchor as given, its stated accuracy.
+        placed = {"anchor": MapBundle(lab).meta.geo_anchor.model_dump(mode="json"), "accuracy_m": 0.5}
+        r = c.post("/v1/map/georegistration", json=placed, headers=bearer())
+        assert r.status_code == 200 and r.json()["version"] == 3
+        assert MapBundle(lab).meta.geo_accuracy_m == 0.5

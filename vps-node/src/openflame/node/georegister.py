@@ -139,7 +139,15 @@ def fit_control_points(
     return anchor, float(fit.s), resid
 
 
-def georegister_map(map_dir, xyz: np.ndarray, lla: np.ndarray, *, max_rms_m: float = 1.0) -> dict:
+def georegister_map(
+    map_dir,
+    xyz: np.ndarray | None,
+    lla: np.ndarray | None,
+    *,
+    max_rms_m: float = 1.0,
+    anchor: GeoPose | None = None,
+    accuracy_m: float | None = None,
+) -> dict:
     """Geo-register the map at ``map_dir`` from control points: its next version (versions.py)
     carries the anchor and its stated accuracy (the fit's RMS residual); a map without metric
     scale is scaled to metres in that version and its waypoints with it. A node serving the map
@@ -159,9 +167,19 @@ def georegister_map(map_dir, xyz: np.ndarray, lla: np.ndarray, *, max_rms_m: flo
     map_dir = Path(map_dir)
     with versions.writer_lock(map_dir):
         old = MapBundle(map_dir)
-        anchor, s, resid = fit_control_points(xyz, lla, old.meta.metric_scale)
-        rms = float(np.sqrt(np.mean(resid**2)))
-        if rms > max_rms_m:
+        if anchor is None:
+            if xyz is None or lla is None:
+                raise ControlPointError("give control points or an anchor")
+            anchor, s, resid = fit_control_points(xyz, lla, old.meta.metric_scale)
+            rms = float(np.sqrt(np.mean(resid**2)))
+        else:  # placed by hand (the node page's footprint): the caller states the accuracy
+            if not old.meta.metric_scale:
+                raise ControlPointError(
+                    "a map without metric scale is placed with control points (they give the scale)"
+                )
+            s, resid, rms = 1.0, np.zeros(0), float(accuracy_m if accuracy_m is not None else 0.0)
+            xyz = np.zeros((0, 3))
+        if len(resid) and rms > max_rms_m:
             raise ControlPointError(
                 f"the control points disagree with the map: RMS residual {rms:.2f} m > {max_rms_m} m "
                 f"(worst {resid.max():.2f} m, point {int(resid.argmax()) + 1}); check them"
@@ -180,8 +198,9 @@ def georegister_map(map_dir, xyz: np.ndarray, lla: np.ndarray, *, max_rms_m: flo
             shutil.rmtree(tmp / "reconstruction")
             (tmp / "reconstruction").mkdir()
             rec.write_binary(str(tmp / "reconstruction"))
-        note = (f"version {version}: geo-registered to {len(xyz)} control points, RMS residual {rms:.3f} m "
-                f"(worst {resid.max():.3f} m)" + (f", scaled by {s:.6f} to metres" if scaled else ""))  # fmt: skip
+        how = (f"{len(xyz)} control points, RMS residual {rms:.3f} m (worst {resid.max():.3f} m)" if len(resid)
+               else f"a placed anchor, stated accuracy {rms:.3f} m")  # fmt: skip
+        note = f"version {version}: geo-registered to {how}" + (f", scaled by {s:.6f} to metres" if scaled else "")
         meta = old.meta.model_copy(update={
             "geo_anchor": anchor, "geo_accuracy_m": rms, "metric_scale": True, "version": version,
             "created": time.time(), "notes": [*old.meta.notes, note],

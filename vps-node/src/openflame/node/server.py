@@ -271,6 +271,9 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
             store.reload(map_bounds(loc.bundle.xyz))
 
     maps.on_swap(_waypoints_follow)
+    from . import georoutes
+
+    georoutes.install(app, settings, maps)
     return app
 
 

@@ -4,8 +4,8 @@ COLMAP's "register new images into an existing model" (``image_registrator``, an
 with an input model and ``fix_existing_frames``), on the node's own features:
 
 1. the new photos' features, with the map's own configuration (masking included);
-2. pairs: every new photo with the others (retrieval or exhaustive, as build) and with its most
-   similar map images (global descriptor; every map image without one); their matches;
+2. pairs: every new photo with its most similar new photos and map images (global descriptor, or
+   the mutual matches of a sample of each image's best keypoints); their matches;
 3. a COLMAP database holding the map's cameras, rigs, frames and images under their own ids and
    keypoints (the bundle's features are exactly the model's 2D points), and the new photos;
    two-view verification of the new pairs;
@@ -38,6 +38,7 @@ from . import extract_features, gate, match_features, reconstruction, versions
 from .bundle import MapBundle, write_bundle
 from .files import feature_path
 from .images import exif_focal_px, list_images, read_size
+from .matching import match_mutual_nn
 
 log = logging.getLogger(__name__)
 
@@ -118,22 +119,39 @@ def _new_cameras(
     return out, known
 
 
-def _pairs(new: list[str], old: list[str], fdir: Path, num_pairs: int) -> list[tuple[str, str]]:
-    """New with new (retrieval or exhaustive), and each new photo with its most similar map images."""
-    g = {}
-    for n in new + old:
-        f = extract_features.load_features(fdir, n)
-        if "global" in f:
-            g[n] = f["global"].astype(np.float32)
-    if len(g) == len(new) + len(old) and num_pairs > 0:
-        pairs = set(match_features.pairs_from_retrieval(new, g, num_pairs))
-        G_old = np.stack([g[o] for o in old])
-        for n in new:
-            for j in np.argsort(-(G_old @ g[n]), kind="stable")[:num_pairs]:
-                pairs.add(tuple(sorted((n, old[int(j)]))))
+def _pairs(
+    new: list[str], old: list[str], fdir: Path, num_new: int, num_old: int, match_conf: dict, sample: int = 256
+) -> list[tuple[str, str]]:
+    """Each new photo with its ``num_new`` most similar new photos and ``num_old`` most similar map
+    images: by global descriptor when the configuration has one, else by the mutual matches of
+    the ``sample`` best-scored keypoints of each (a cheap ranking; the full matching and the
+    two-view verification then run on the chosen pairs only, not on every pair)."""
+    feats = {n: extract_features.load_features(fdir, n) for n in new + old}
+    if all("global" in f for f in feats.values()):
+        g = {n: f["global"].astype(np.float32) for n, f in feats.items()}
+
+        def similarity(a: str, b: str) -> float:
+            return float(g[a] @ g[b])
     else:
-        pairs = set(match_features.pairs_exhaustive(new)) | {tuple(sorted((n, o))) for n in new for o in old}
-    return sorted(pairs)  # type: ignore[arg-type]
+        small = {}
+        for n, f in feats.items():
+            order = np.argsort(-f["scores"].reshape(-1), kind="stable")[:sample] if "scores" in f else slice(sample)
+            small[n] = f["descriptors"][order].astype(np.float32)
+
+        def similarity(a: str, b: str) -> float:
+            return float(len(match_mutual_nn(small[a], small[b], **match_conf)))
+
+    pairs: set[tuple[str, str]] = set()
+    for n in new:
+        for pool, k in ((new, num_new), (old, num_old)):
+            others = [o for o in pool if o != n]
+            if k >= len(others):
+                chosen = others
+            else:
+                sims = np.array([similarity(n, o) for o in others])
+                chosen = [others[int(j)] for j in np.argsort(-sims, kind="stable")[:k]]
+            pairs.update(tuple(sorted((n, o))) for o in chosen)  # type: ignore[misc]
+    return sorted(pairs)
 
 
 def _database(
@@ -222,15 +240,18 @@ def update_map(
     camera: tuple[str, list[float]] | None = None,
     work_dir: Path | None = None,
     seed: int = 0,
-    num_pairs: int = 20,
+    num_pairs: int = 8,
+    num_old_pairs: int = 6,
     log_dir: Path | None = None,
     activate: bool = True,
 ) -> UpdateResult:
     """Register the photos of ``image_dir`` into the map at ``map_dir`` and write its next version.
 
-    ``camera`` (``(model, params)``) is the new photos' known intrinsics; without it each photo
-    starts from its EXIF focal length or COLMAP's guess and bundle adjustment estimates it. With
-    ``activate`` (the default) the new version is put in service; otherwise it is only written.
+    ``num_pairs`` / ``num_old_pairs``: how many new photos and map images each new photo is
+    matched with (the most similar ones). ``camera`` (``(model, params)``) is the new photos'
+    known intrinsics; without it each photo starts from its EXIF focal length or COLMAP's guess
+    and bundle adjustment estimates it. With ``activate`` (the default) the new version is put in
+    service; otherwise it is only written.
     """
     t0 = time.perf_counter()
     map_dir, image_dir = Path(map_dir), Path(image_dir)
@@ -265,8 +286,9 @@ def update_map(
         featurizer = extract_features.QueryFeaturizer(conf)
         extract_features.main(image_dir, new, fdir, conf, featurizer)
         lap("features")
-        pairs = _pairs(new, old_names, fdir, num_pairs)
-        mpath = match_features.main(pairs, fdir, work / "matches.npz", featurizer.extractor.match_conf)
+        match_conf = featurizer.extractor.match_conf
+        pairs = _pairs(new, old_names, fdir, num_pairs, num_old_pairs, match_conf)
+        mpath = match_features.main(pairs, fdir, work / "matches.npz", match_conf)
         lap("matching")
         first = 1 + max([*rec.cameras, *rec.images, *rec.rigs, *rec.frames, 0])
         new_cams, known = _new_cameras(image_dir, new, camera, first)

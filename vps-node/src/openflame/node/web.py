@@ -242,6 +242,8 @@ def install(app: FastAPI, settings: NodeSettings, localizer: Any, registrar: Any
             return _denied(403, "insufficient_scope", msg, "insufficient_scope")
         return None
 
+    app.state.may_write = may_write  # the map's geo-registration route (georoutes.py) asks the same
+
     def refused_write(e: WaypointError) -> JSONResponse:
         return error_response(e.status, ErrorOut(error=e.code, message=e.message))
 
@@ -277,6 +279,8 @@ def install(app: FastAPI, settings: NodeSettings, localizer: Any, registrar: Any
         """The waypoints as a GeoJSON FeatureCollection, placed by the map's geo anchor."""
         if (r := may_read(request)) is not None:
             return r
+        maps = getattr(app.state, "maps", None)  # the version in service (a swap may have placed it)
+        meta = maps.localizer.bundle.meta if maps is not None else bundle.meta
         if meta.geo_anchor is None or not meta.metric_scale:
             why = "no geo anchor" if meta.geo_anchor is None else "no metric scale"
             return error_response(

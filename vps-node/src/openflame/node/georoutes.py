@@ -1,0 +1,100 @@
+"""``POST /v1/map/georegistration``: place the served map on the Earth over HTTP (the route a
+node page's geo-registration tool, or any client with the write token, calls).
+
+The body is bounded (``waypoints.max_body_bytes``) and is one of::
+
+    {"control_points": [{"map": [x, y, z], "lat": .., "lon": .., "h": ..}, ...], "max_rms_m": 1.0}
+    {"anchor": <GeoPose>, "accuracy_m": 0.5}        (placed by hand: a metric map only)
+
+It needs the waypoint write token (the same issuer, audience and ``access.write_scope``). The map's
+next version is written with the anchor and its stated accuracy (georegister.py), swapped in at
+once (maps.py), and the registrar registers again: the manifest's ``map.geo_anchor`` follows.
+Answers: 200 ``{"version", "anchor", "rms_residual_m", "residuals_m", "scale"}``; 403/401 as a
+waypoint write; 409 when the node serves no map directory; 413 past the bound; 422 for points
+that cannot place the map (with the reason).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import anyio
+import numpy as np
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from openflame.protocol.api import ErrorOut, validation_error
+from openflame.protocol.asgi import error_response
+from openflame.protocol.pose import GeoPose
+
+log = logging.getLogger(__name__)
+
+
+class ControlPoint(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    map: list[float] = Field(min_length=3, max_length=3)
+    lat: float = Field(ge=-90, le=90)
+    lon: float = Field(ge=-180, le=180)
+    h: float = Field(default=0.0, allow_inf_nan=False)
+
+
+class GeoRegistrationIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    control_points: list[ControlPoint] | None = Field(default=None, max_length=1000)
+    max_rms_m: float = Field(default=1.0, gt=0, le=1000)
+    anchor: GeoPose | None = None
+    accuracy_m: float | None = Field(default=None, ge=0, le=10000)
+
+
+def install(app: FastAPI, settings: Any, maps: Any) -> None:
+    from .georegister import ControlPointError, georegister_map
+    from .web import WaypointError, _inline_schema, read_bounded
+
+    refused = {s: {"model": ErrorOut, "description": "refused"} for s in (401, 403, 409, 413, 422)}
+    body_doc = {"requestBody": {"required": True, "content": {"application/json": {
+        "schema": _inline_schema(GeoRegistrationIn.model_json_schema())}}}}  # fmt: skip
+
+    @app.post("/v1/map/georegistration", tags=["map"], responses=refused, openapi_extra=body_doc)
+    async def georegistration(request: Request) -> Any:
+        """Geo-register the map from control points or a placed anchor (a write token)."""
+        may_write = getattr(app.state, "may_write", None)
+        if may_write is None:
+            return error_response(403, ErrorOut(error="forbidden", message="this node accepts no map writes"))
+        if (r := may_write(request)) is not None:
+            return r
+        if settings.map is None:
+            return error_response(409, ErrorOut(error="conflict", message="this node serves no map directory"))
+        try:
+            raw = await read_bounded(request, settings.waypoints.max_body_bytes)
+            body = GeoRegistrationIn.model_validate_json(raw)
+        except WaypointError as e:
+            return error_response(e.status, ErrorOut(error=e.code, message=e.message))
+        except ValidationError as e:
+            return error_response(422, validation_error(list(e.errors())))
+        if (body.control_points is None) == (body.anchor is None):
+            return error_response(422, ErrorOut(error="invalid", message="give control_points or an anchor, not both"))
+        xyz = lla = None
+        if body.control_points is not None:
+            xyz = np.array([p.map for p in body.control_points], float)
+            lla = np.array([[p.lat, p.lon, p.h] for p in body.control_points], float)
+            if not np.all(np.isfinite(xyz)):
+                return error_response(422, ErrorOut(error="invalid", message="control_points: map is not finite"))
+
+        def work() -> dict:
+            res = georegister_map(
+                settings.map, xyz, lla, max_rms_m=body.max_rms_m, anchor=body.anchor, accuracy_m=body.accuracy_m
+            )
+            maps.check()  # in service now, not at the next look: the registrar re-registers
+            return res
+
+        try:
+            res = await anyio.to_thread.run_sync(work)
+        except ControlPointError as e:
+            return error_response(422, ErrorOut(error="invalid", message=str(e)))
+        log.info("map: geo-registered as version %s (RMS %.3f m)", res["version"], res["rms_residual_m"])
+        keep = ("version", "anchor", "rms_residual_m", "residuals_m", "scale", "waypoints_scaled")
+        return JSONResponse({k: res[k] for k in keep})
