@@ -515,7 +515,8 @@ def test_node_cases_per_operation(node: NodeWorld):
     waypoints = {"GET /v1/waypoints", "GET /v1/waypoints.geojson", "POST /v1/waypoints",
                  "PUT /v1/waypoints/{waypoint_id}", "DELETE /v1/waypoints/{waypoint_id}"}  # fmt: skip
     page = {"GET /v1/node", "GET /v1/map", "GET /v1/map/points"}
-    assert ops == {"GET /health", "GET /metrics", "POST /v1/localize", *waypoints, *page}
+    maps = {"POST /v1/map/georegistration"}
+    assert ops == {"GET /health", "GET /metrics", "POST /v1/localize", *waypoints, *page, *maps}
     report("node", node.counts, node.statuses, localize_answers=dict(node.localize))
     short = {op: node.counts[op] for op in ops if node.counts[op] < MIN_CASES}
     assert not short, f"operations with fewer than {MIN_CASES} cases: {short}"

@@ -93,8 +93,8 @@ def install(app: FastAPI, settings: Any, maps: Any) -> None:
 
         try:
             res = await anyio.to_thread.run_sync(work)
-        except ControlPointError as e:
-            return error_response(422, ErrorOut(error="invalid", message=str(e)))
+        except (ControlPointError, ValueError) as e:  # also a fit that overflows to no valid anchor
+            return error_response(422, ErrorOut(error="invalid", message=str(e)[:500]))
         log.info("map: geo-registered as version %s (RMS %.3f m)", res["version"], res["rms_residual_m"])
         keep = ("version", "anchor", "rms_residual_m", "residuals_m", "scale", "waypoints_scaled")
         return JSONResponse({k: res[k] for k in keep})
