@@ -110,6 +110,132 @@ def build_cmd(
         typer.echo(f"  {note}")
 
 
+@node_app.command("update")
+def update_cmd(
+    map_: Path = typer.Argument(..., help="map directory (its versions are kept inside it)"),
+    images: Path = typer.Option(..., help="folder of the new photos (names unlike the map's images)"),
+    camera: str | None = typer.Option(
+        None,
+        help="the photos' intrinsics, MODEL:params in COLMAP's order (PINHOLE:fx,fy,cx,cy); held constant. "
+        "Default: the EXIF focal length or a guess, estimated",
+    ),
+    work_dir: Path | None = typer.Option(None, help="intermediate files (default: a temporary folder, removed)"),
+    seed: int = typer.Option(0, help="random seed of the mapper and RANSAC"),
+    activate: bool = typer.Option(True, help="put the new version in service (--no-activate: only write it)"),
+    as_json: bool = typer.Option(False, "--json", help="print the summary as JSON"),
+) -> None:
+    """Register new photos into a map as its next version: the map frame, geo anchor and waypoints stay.
+
+    The map's cameras are held fixed; new points are triangulated. A node serving MAP swaps the
+    new version in without dropping a request and re-registers (docs/node-guide.md "Maps that live").
+    """
+    from .update import parse_camera, update_map
+
+    try:
+        cam = parse_camera(camera) if camera else None
+        res = update_map(map_, images, camera=cam, work_dir=work_dir, seed=seed, activate=activate)
+    except (ValueError, FileNotFoundError, RuntimeError) as e:
+        typer.echo(f"openflame node update: {e}", err=True)
+        raise typer.Exit(2) from None
+    if as_json:
+        typer.echo(json.dumps(res.summary(), indent=2))
+        return
+    state = "in service" if activate else "written, not in service"
+    typer.echo(
+        f"map {map_} version {res.version} {state} ({res.path}): {res.registered} of {res.new_images} photos "
+        f"registered, {res.points_after} points (was {res.points_before}), {res.seconds:.1f} s"
+    )
+    if res.unregistered:
+        typer.echo(f"  not registered: {', '.join(res.unregistered[:10])}")
+    typer.echo(f"  existing cameras moved at most {res.max_camera_shift:.2e} map units")
+
+
+@node_app.command("align")
+def align_cmd(
+    new: Path = typer.Argument(..., help="the map to align (a re-scan, any frame, with or without scale)"),
+    to: Path = typer.Option(..., "--to", help="the map whose frame NEW is expressed in"),
+    out: Path | None = typer.Option(None, help="write the aligned map here instead of rewriting NEW in place"),
+    replace: bool = typer.Option(False, help="serve the aligned map as OLD's next version (waypoints, anchor kept)"),
+    max_error: float | None = typer.Option(
+        None, help="RANSAC inlier distance in OLD's units (default 5 cm on a metric map, 1 percent of its size without)"
+    ),
+    min_inliers: int = typer.Option(100, help="refuse with fewer agreeing point correspondences"),
+    seed: int = typer.Option(0, help="random seed of RANSAC"),
+    as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
+) -> None:
+    """Express a map built independently in an old map's frame (Sim(3) when either has no metric
+    scale); its waypoints move with it. Refused, with the reason, when the maps overlap too little.
+    """
+    from .align import AlignRefused, align_map
+
+    try:
+        res = align_map(new, to, out=out, replace=replace, max_error=max_error, min_inliers=min_inliers, seed=seed)
+    except AlignRefused as e:
+        typer.echo(f"openflame node align: refused: {e}", err=True)
+        raise typer.Exit(3) from None
+    except (ValueError, FileNotFoundError, RuntimeError) as e:
+        typer.echo(f"openflame node align: {e}", err=True)
+        raise typer.Exit(2) from None
+    if as_json:
+        typer.echo(json.dumps(res.summary(), indent=2))
+        return
+    where = f"version {res.version} of {to} (in service)" if replace else str(res.path)
+    typer.echo(f"aligned {new} to {to}: written as {where}")
+    typer.echo(f"  {res.notes[-1]}")
+    typer.echo(
+        f"  median residual {res.median_residual:.4f}, cameras {res.camera_residual_median:.4f} / "
+        f"{res.camera_rotation_median_deg:.3f} deg; {res.waypoints_moved} waypoints moved"
+    )
+
+
+@node_app.command("georegister")
+def georegister_cmd(
+    map_: Path = typer.Argument(..., help="map directory"),
+    control_points: Path = typer.Option(
+        ..., exists=True, dir_okay=False, help="CSV x,y,z,lat,lon,h (map coordinates, WGS 84) or JSON {points: [...]}"
+    ),
+    max_rms: float = typer.Option(1.0, help="refuse when the fit's RMS residual exceeds this (metres)"),
+    as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
+) -> None:
+    """Place a map on the Earth from control points (3 or more, not on one line): the anchor and its
+    stated accuracy go into the map's next version; a node serving it re-registers."""
+    from .georegister import ControlPointError, georegister_map, read_control_points
+
+    try:
+        xyz, lla = read_control_points(control_points)
+        res = georegister_map(map_, xyz, lla, max_rms_m=max_rms)
+    except (ControlPointError, ValueError, FileNotFoundError) as e:
+        typer.echo(f"openflame node georegister: {e}", err=True)
+        raise typer.Exit(2) from None
+    if as_json:
+        typer.echo(json.dumps(res, indent=2))
+        return
+    p = res["anchor"]["position"]
+    typer.echo(
+        f"map {map_} version {res['version']} geo-registered: origin {p['lat']:.7f}, {p['lon']:.7f}, {p['h']:.2f} m; "
+        f"RMS residual {res['rms_residual_m']:.3f} m over {len(res['residuals_m'])} points"
+    )
+
+
+@node_app.command("versions")
+def versions_cmd(
+    map_: Path = typer.Argument(..., help="map directory"),
+    use: int | None = typer.Option(None, help="put this version in service (a rollback)"),
+) -> None:
+    """List a map's versions and the one in service; --use N serves version N."""
+    from . import versions
+
+    try:
+        if use is not None:
+            versions.set_current(map_, use)
+        cur = versions.resolve(map_)
+    except ValueError as e:
+        typer.echo(f"openflame node versions: {e}", err=True)
+        raise typer.Exit(2) from None
+    for v in versions.known_versions(map_):
+        typer.echo(f"{'*' if v == cur.version else ' '} {v}")
+
+
 @node_app.command("calibrate")
 def calibrate_cmd(
     map_: Path = typer.Argument(..., help="map bundle directory (calibrated in place)"),
