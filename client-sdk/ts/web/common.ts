@@ -57,6 +57,14 @@ export function fmt(x: number | null | undefined, digits = 2): string {
   return x === null || x === undefined || !Number.isFinite(x) ? "—" : x.toFixed(digits);
 }
 
+/** Another party's words inside a longer text: wrapped in a Unicode bidi isolate (U+2068 FIRST
+ * STRONG ISOLATE ... U+2069 POP DIRECTIONAL ISOLATE), so a right-to-left override or embedding
+ * inside it cannot reorder what follows it (a domain shown beside a name, say). */
+export function iso(s: string | null | undefined): string {
+  return `\u2068${s ?? ""}\u2069`;
+}
+
+/** For the one HTML-string sink left (Leaflet's attribution, an operator's setting): as text. */
 export function escapeHtml(s: string): string {
   return s.replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" })[c]!);
 }

@@ -5,6 +5,7 @@
  */
 import * as L from "leaflet";
 import "leaflet/dist/leaflet.css";
+import { escapeHtml } from "./common.js";
 
 export interface Tiles {
   url: string | null;
@@ -13,13 +14,23 @@ export interface Tiles {
 
 export type Geometry = { type: "Polygon"; coordinates: number[][][] } | { type: "MultiPolygon"; coordinates: number[][][][] };
 
+/** A tooltip's content: a DOM node whose text is ``text`` (never an HTML string: Leaflet writes a
+ * string tooltip with innerHTML, so a name from another party would become markup). */
+export function textNode(text: string, className = "of-tip"): HTMLElement {
+  const el = document.createElement("span");
+  el.className = className;
+  el.textContent = text;
+  return el;
+}
+
 export class Map2D {
   readonly map: L.Map;
   private layers = new Map<string, L.Layer>();
 
   constructor(el: HTMLElement, tiles: Tiles) {
     this.map = L.map(el, { zoomSnap: 0.25, attributionControl: !!tiles.url, preferCanvas: false });
-    if (tiles.url) L.tileLayer(tiles.url, { attribution: tiles.attribution ?? "", maxZoom: 22 }).addTo(this.map);
+    // Leaflet writes an attribution with innerHTML: the setting is shown as text.
+    if (tiles.url) L.tileLayer(tiles.url, { attribution: escapeHtml(tiles.attribution ?? ""), maxZoom: 22 }).addTo(this.map);
     this.map.setView([0, 0], 2);
   }
 
@@ -44,13 +55,13 @@ export class Map2D {
 
   polygon(key: string, geometry: Geometry, style: L.PathOptions & { className?: string }, label?: string): L.GeoJSON {
     const layer = L.geoJSON({ type: "Feature", properties: {}, geometry } as GeoJSON.Feature, { style: () => style });
-    if (label) layer.bindTooltip(label, { sticky: true });
+    if (label !== undefined) layer.bindTooltip(textNode(label), { sticky: true });
     return this.put(key, layer) as L.GeoJSON;
   }
 
   rect(key: string, south: number, west: number, north: number, east: number, style: L.PathOptions, label?: string): L.Rectangle {
     const r = L.rectangle([[south, west], [north, east]], style);
-    if (label) r.bindTooltip(label);
+    if (label !== undefined) r.bindTooltip(textNode(label));
     return this.put(key, r) as L.Rectangle;
   }
 
@@ -60,7 +71,7 @@ export class Map2D {
 
   dot(key: string, lat: number, lon: number, style: L.CircleMarkerOptions, label?: string): L.CircleMarker {
     const m = L.circleMarker([lat, lon], { radius: 6, ...style });
-    if (label) m.bindTooltip(label);
+    if (label !== undefined) m.bindTooltip(textNode(label));
     return this.put(key, m) as L.CircleMarker;
   }
 

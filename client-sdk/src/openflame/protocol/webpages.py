@@ -34,13 +34,16 @@ def assets_dir(setting: Path | None = None) -> Path:
 
 
 def content_security_policy(tile_url: str | None = None) -> str:
-    """Everything from this origin only; map tiles also from the configured tile host."""
+    """Everything from this origin only; map tiles also from the configured tile host. No
+    ``'unsafe-inline'`` anywhere: a ``<style>`` element or a ``style=`` attribute that reached the
+    page from another party's words is not applied (the pages and Leaflet set styles through the
+    CSSOM, ``element.style``, which the policy does not govern)."""
     img = "'self' data: blob:"
     m = re.match(r"^(https?://[^/{}]+)", tile_url or "")
     if m:
         img += f" {m.group(1)}"
     return (
-        f"default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src {img}; "
+        f"default-src 'self'; script-src 'self'; style-src 'self'; img-src {img}; "
         "connect-src 'self'; media-src 'self' blob:; worker-src 'self' blob:; object-src 'none'; "
         "base-uri 'none'; frame-ancestors 'none'; form-action 'none'"
     )

@@ -14,7 +14,7 @@
 import "../common.css";
 import "./style.css";
 import * as of from "../../src/index.js";
-import { $, expose, fetchJson, fillFacts, fmt, say } from "../common.js";
+import { $, expose, fetchJson, fillFacts, fmt, iso, say } from "../common.js";
 
 interface Replay {
   poses: number[][]; // per frame: 4x4 row-major camera-to-VIO, OpenCV camera axes
@@ -192,7 +192,7 @@ async function main(): Promise<void> {
         v.stroke();
         v.font = "600 15px system-ui, sans-serif";
         v.fillStyle = "rgba(0,0,0,0.65)";
-        const label = `${w.name} (${s.z.toFixed(1)} m)`;
+        const label = `${iso(w.name)} (${s.z.toFixed(1)} m)`;
         const width = v.measureText(label).width + 10;
         // beside the mark, on its left when the right side would run off the picture
         const x = s.u + 10 + width <= v.canvas.width ? s.u + 10 : Math.max(0, s.u - 10 - width);
@@ -226,11 +226,11 @@ async function main(): Promise<void> {
     const svc = sid ? session?.services.get(sid) : null;
     const score = sid && session ? session.selector.score(sid) : null;
     const rows: [string, string][] = [
-      ["service", svc ? `${sid} (${svc.manifest.map.frame_id})` : "none selected yet"],
-      ["organization", svc ? `${svc.manifest.organization.name} (${svc.manifest.organization.domain})` : "—"],
+      ["service", svc ? `${iso(sid)} (${iso(svc.manifest.map.frame_id)})` : "none selected yet"],
+      ["organization", svc ? `${iso(svc.manifest.organization.name)} (${iso(svc.manifest.organization.domain)})` : "—"],
       ["pose error estimate", score?.ateM != null ? `${(score.ateM * 100).toFixed(1)} cm ATE over ${score.frames} answers` : "—"],
       ["node confidence", sid && state.answers[sid]?.confidence != null ? state.answers[sid]!.confidence!.toFixed(2) : "—"],
-      ["cycle", `${state.cycles}${r ? `, ${r.status}, sent to ${r.sentTo.join(", ") || "—"}` : ""}`],
+      ["cycle", `${state.cycles}${r ? `, ${r.status}, sent to ${r.sentTo.map(iso).join(", ") || "—"}` : ""}`],
       ["waypoints", sid ? `${(state.waypoints[sid] ?? []).length} on this map, ${state.overlay?.marks.length ?? 0} in view` : "—"],
     ];
     if (r?.mapPose) rows.push(["camera (map)", `x ${fmt(r.mapPose[3])}, y ${fmt(r.mapPose[7])}, z ${fmt(r.mapPose[11])}`]);
@@ -245,7 +245,7 @@ async function main(): Promise<void> {
     const doc = await fetchJson<{ waypoints: Waypoint[]; frame_id: string }>(`${base}/v1/waypoints`, { headers: tok ? { Authorization: `Bearer ${tok}` } : {} }, `${sid}'s waypoints`);
     if (doc.frame_id !== svc.manifest.map.frame_id) throw new Error(`${sid}'s waypoints are for frame ${doc.frame_id}, its manifest says ${svc.manifest.map.frame_id}`);
     state.waypoints[sid] = doc.waypoints;
-    log(`${sid}: ${doc.waypoints.length} waypoints`);
+    log(`${iso(sid)}: ${doc.waypoints.length} waypoints`);
   };
 
   const start = async (): Promise<void> => {
@@ -262,8 +262,8 @@ async function main(): Promise<void> {
     session.addEventListener("discovered", (e) => {
       const r = (e as CustomEvent).detail.result as of.DiscoveryResult;
       $("discovery").textContent = [`${r.services.length} verified services (${Object.values(r.methods).join(", ")}), ${r.elapsedMs.toFixed(0)} ms`,
-        ...r.services.map((s) => `✓ ${s.serviceId} (${s.manifest.organization.domain})`),
-        ...r.dropped.map((d) => `✗ ${d.name}: ${d.reason}`)].join("\n");
+        ...r.services.map((s) => `✓ ${iso(s.serviceId)} (${iso(s.manifest.organization.domain)})`),
+        ...r.dropped.map((d) => `✗ ${iso(d.name)}: ${iso(d.reason)}`)].join("\n");
     });
     session.addEventListener("answer", (e) => {
       const rep = (e as CustomEvent).detail.reply as of.Reply;
@@ -276,12 +276,12 @@ async function main(): Promise<void> {
     session.addEventListener("selected", (e) => {
       const sid = (e as CustomEvent).detail.serviceId as string;
       state.selected = sid;
-      log(`selected ${sid}`);
+      log(`selected ${iso(sid)}`);
       loadWaypoints(sid).catch((err: unknown) => { state.errors.push(String(err)); say($("msg"), (err as Error).message, "error"); });
     });
-    session.addEventListener("trust_lost", (e) => { log(`trust lost: ${(e as CustomEvent).detail.serviceId}`); state.selected = null; });
-    session.addEventListener("quarantined", (e) => log(`quarantined ${(e as CustomEvent).detail.serviceId}: ${(e as CustomEvent).detail.reason}`));
-    session.addEventListener("error", (e) => { const m = (e as CustomEvent).detail.message as string; log(`error: ${m}`); say($("msg"), m, "error"); });
+    session.addEventListener("trust_lost", (e) => { log(`trust lost: ${iso((e as CustomEvent).detail.serviceId)}`); state.selected = null; });
+    session.addEventListener("quarantined", (e) => log(`quarantined ${iso((e as CustomEvent).detail.serviceId)}: ${iso((e as CustomEvent).detail.reason)}`));
+    session.addEventListener("error", (e) => { const m = (e as CustomEvent).detail.message as string; log(`error: ${iso(m)}`); say($("msg"), m, "error"); });
     session.addEventListener("pose", (e) => {
       state.cycles++;
       const r = (e as CustomEvent).detail.report as of.CycleReport;

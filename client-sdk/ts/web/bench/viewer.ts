@@ -10,6 +10,9 @@ import "../node/style.css";
 import { expose } from "../common.js";
 import { MapViewer, type MapCamera } from "../viewer.js";
 
+// The bench's fixed width through the CSSOM (a style attribute in the HTML would need the CSP's
+// 'unsafe-inline', which the pages do not allow).
+document.getElementById("viewer")!.style.width = "1280px";
 const q = new URLSearchParams(location.search);
 const n = Math.max(1, Number(q.get("points") ?? 100000));
 const frames = Math.max(10, Number(q.get("frames") ?? 120));

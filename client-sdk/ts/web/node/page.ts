@@ -6,7 +6,7 @@
  */
 import "../common.css";
 import "./style.css";
-import { $, ApiError, apiError, expose, fetchJson, fillFacts, fmt, say } from "../common.js";
+import { $, ApiError, apiError, expose, fetchJson, fillFacts, fmt, iso, say } from "../common.js";
 import { Map2D, type Geometry } from "../map2d.js";
 import { MapViewer, type MapCamera, type Pick } from "../viewer.js";
 
@@ -95,16 +95,16 @@ function auth(always = false): Record<string, string> {
 
 function showInfo(info: NodeInfo): void {
   $("name").textContent = info.name ?? info.service_id ?? "OpenFLAME node";
-  document.title = `${$("name").textContent} — OpenFLAME node`;
+  document.title = `${iso($("name").textContent)} — OpenFLAME node`;
   const org = info.organization;
-  $("org").textContent = org ? `${org.name ?? ""}${org.domain ? ` (${org.domain})` : ""}` : info.manifest_error ? `organization unknown: ${info.manifest_error}` : "organization not published (no registration)";
+  $("org").textContent = org ? `${iso(org.name)}${org.domain ? ` (${iso(org.domain)})` : ""}` : info.manifest_error ? `organization unknown: ${iso(info.manifest_error)}` : "organization not published (no registration)";
   const reg = info.registration;
   fillFacts($("service"), [
     ["service id", info.service_id ?? "—"],
     ["endpoint", info.endpoint_url ?? location.origin],
-    ["registry", reg ? `${reg.registered ? "registered" : "not registered"} with ${reg.registry}${reg.last_error ? ` (${reg.last_error})` : ""}` : "not configured"],
+    ["registry", reg ? `${reg.registered ? "registered" : "not registered"} with ${iso(reg.registry)}${reg.last_error ? ` (${iso(reg.last_error)})` : ""}` : "not configured"],
     ["manifest", info.manifest ? `version ${info.manifest.version}` : "—"],
-    ["floors", info.coverage?.floors?.join(", ") ?? "—"],
+    ["floors", info.coverage?.floors?.map(iso).join(", ") ?? "—"],
     ["altitude", info.coverage?.altitude ? `${fmt(info.coverage.altitude.min_m, 1)}–${fmt(info.coverage.altitude.max_m, 1)} m` : "—"],
   ]);
   const m = info.map;
@@ -113,16 +113,16 @@ function showInfo(info: NodeInfo): void {
     ["frame", m.frame_id],
     ["images", String(m.images)],
     ["points", m.points3D.toLocaleString("en")],
-    ["features", `${m.features ?? "?"}${m.retrieval && m.retrieval !== "none" ? ` + ${m.retrieval} retrieval` : ""}${m.masking ? `, ${m.masking} masking` : ""} (${m.conf})`],
-    ["built", `${m.created_utc} (${m.source})`],
+    ["features", `${iso(m.features ?? "?")}${m.retrieval && m.retrieval !== "none" ? ` + ${iso(m.retrieval)} retrieval` : ""}${m.masking ? `, ${iso(m.masking)} masking` : ""} (${iso(m.conf)})`],
+    ["built", `${iso(m.created_utc)} (${iso(m.source)})`],
     ["scale", m.metric_scale ? "metric (1 unit = 1 m)" : "arbitrary (not metric)"],
     ["geo anchor", anchor],
   ]);
   const a = info.access;
   fillFacts($("access"), [
-    ["access", a.mode === "token" ? `token: a JWT from ${a.issuer ?? "the organization's issuer"}` : "public: anyone may localize"],
+    ["access", a.mode === "token" ? `token: a JWT from ${a.issuer ? iso(a.issuer) : "the organization's issuer"}` : "public: anyone may localize"],
     ["retention", info.privacy.stores_images ? `query photos kept ${info.privacy.retention_days} days` : "query photos are never stored"],
-    ["waypoint writes", a.waypoint_writes ? `a token with scope ${a.write_scope}` : "off on this node"],
+    ["waypoint writes", a.waypoint_writes ? `a token with scope ${iso(a.write_scope)}` : "off on this node"],
     ["upload limit", `${(info.limits.max_image_bytes / 1048576).toFixed(1)} MiB, ${(info.limits.max_pixels / 1e6).toFixed(1)} Mpx`],
   ]);
   ($("wp-geojson") as HTMLAnchorElement).hidden = !info.waypoints.geojson;
@@ -179,7 +179,7 @@ function showWaypoints(): void {
     tr.dataset["id"] = w.id;
     if (w.id === state.editing) tr.className = "selected";
     const p = w.position;
-    for (const text of [w.name, w.tags.join(", "), `${p.x.toFixed(2)}, ${p.y.toFixed(2)}, ${p.z.toFixed(2)}`]) {
+    for (const text of [w.name, w.tags.map(iso).join(", "), `${p.x.toFixed(2)}, ${p.y.toFixed(2)}, ${p.z.toFixed(2)}`]) {
       const td = document.createElement("td");
       td.textContent = text;
       tr.append(td);
@@ -219,7 +219,7 @@ function edit(id: string): void {
   const w = state.waypoints.find((x) => x.id === id);
   if (!w) return;
   state.editing = id;
-  openForm(`Waypoint ${w.name}`, w);
+  openForm(`Waypoint ${iso(w.name)}`, w);
   $("wp-add").setAttribute("aria-pressed", "false");
   showWaypoints();
 }
@@ -248,7 +248,7 @@ async function saveWaypoint(): Promise<void> {
   const r = await fetch(url, { method: isNew ? "POST" : "PUT", headers, body: JSON.stringify(body) });
   if (!r.ok) throw await apiError(r, "the node refused the waypoint");
   const out = (await r.json()) as { waypoint: Waypoint; revision: number };
-  say(st, `Saved “${out.waypoint.name}” (revision ${out.revision}).`, "ok");
+  say(st, `Saved “${iso(out.waypoint.name)}” (revision ${out.revision}).`, "ok");
   closeForm();
   await loadWaypoints();
 }
@@ -329,7 +329,7 @@ async function tryPhoto(): Promise<void> {
   $("photo-result").dataset["answer"] = JSON.stringify(a);
   if (a.geopose && state.map2d) state.map2d.dot("photo", a.geopose.position.lat, a.geopose.position.lon, { color: "#ff9800" }, "the photo's estimated position");
   const good = a.status === "ok";
-  say(st, good ? "Localized: the orange camera in the 3D map is the photo's estimated pose." : `Not localized: ${a.status}${a.message ? ` (${a.message})` : ""}`, good ? "ok" : "error");
+  say(st, good ? "Localized: the orange camera in the 3D map is the photo's estimated pose." : `Not localized: ${iso(a.status)}${a.message ? ` (${iso(a.message)})` : ""}`, good ? "ok" : "error");
 }
 
 // ------------------------------------------------------------------ wiring

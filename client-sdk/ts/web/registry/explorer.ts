@@ -8,7 +8,7 @@
 import "../common.css";
 import "./style.css";
 import { ManifestRejected, ManifestVerifier, covering, geocell, keys } from "../../src/index.js";
-import { $, expose, fetchJson, fillFacts, say } from "../common.js";
+import { $, expose, fetchJson, fillFacts, iso, say } from "../common.js";
 import { L, Map2D, type Geometry } from "../map2d.js";
 
 interface RegistryInfo {
@@ -22,7 +22,7 @@ interface RegistryInfo {
 interface ExplorerService {
   service_id: string;
   name: string;
-  organization: { slug: string; name: string };
+  organization: { slug: string; name: string; domain?: string | null };
   coverage: { geometry: Geometry } | null;
   precision: number;
   cells: string[];
@@ -61,19 +61,25 @@ function color(i: number): string {
   return COLORS[i % COLORS.length]!;
 }
 
+/** A service's name with the domain its organization proved beside it (what the manifest names),
+ * so a look-alike name cannot pass for another organization's. */
+function named(s: ExplorerService): string {
+  return `${iso(s.name)} — ${s.organization.domain ? iso(s.organization.domain) : "no verified domain"}`;
+}
+
 function showServices(): void {
   const body = $("svc-list");
   body.replaceChildren();
   state.services.forEach((s, i) => {
     if (s.coverage?.geometry) {
       const layer = map.polygon(`svc:${s.service_id}`, s.coverage.geometry,
-        { color: color(i), weight: 2, fillOpacity: 0.2, className: `of-svc of-svc-${s.service_id}` }, `${s.name} (${s.service_id})`);
+        { color: color(i), weight: 2, fillOpacity: 0.2, className: `of-svc of-svc-${s.service_id}` }, `${named(s)} (${iso(s.service_id)})`);
       layer.on("click", (e) => { L.DomEvent.stopPropagation(e); void select(s.service_id); });
     }
     const tr = document.createElement("tr");
     tr.dataset["id"] = s.service_id;
     tr.tabIndex = 0;
-    for (const text of [s.name, s.organization.name, String(s.cells.length), String(s.version)]) {
+    for (const text of [s.name, s.organization.domain ?? "—", s.organization.name, String(s.cells.length), String(s.version)]) {
       const td = document.createElement("td");
       td.textContent = text;
       tr.append(td);
@@ -96,18 +102,19 @@ async function select(sid: string): Promise<void> {
   map.dropPrefix("cell:");
   s.cells.forEach((c) => {
     const b = geocell.bounds(c);
-    map.rect(`cell:${c}`, b.minLat, b.minLon, b.maxLat, b.maxLon, { color: "#555", weight: 1, dashArray: "4 3", fillOpacity: 0.04, className: "of-pubcell" }, `published cell ${c}`);
+    map.rect(`cell:${c}`, b.minLat, b.minLon, b.maxLat, b.maxLon, { color: "#555", weight: 1, dashArray: "4 3", fillOpacity: 0.04, className: "of-pubcell" }, `published cell ${iso(c)}`);
   });
   $("svc-cells-box").hidden = false;
   $("svc-cells-summary").textContent = `Published cells (${s.cells.length}, precision ${s.precision})`;
   $("svc-cells").replaceChildren(...s.cells.map((c) => {
     const li = document.createElement("li");
-    li.textContent = `${geocell.cellToName(c, state.info!.apex)}  (${c})`;
+    li.textContent = `${iso(geocell.cellToName(c, state.info!.apex))}  (${iso(c)})`;
     return li;
   }));
   const rows: [string, string][] = [
-    ["name", s.name], ["service id", s.service_id], ["organization", `${s.organization.name} (${s.organization.slug})`],
-    ["endpoint", `${s.host}:${s.port}`], ["lease until", new Date(s.lease_expires_at * 1000).toISOString()],
+    ["name", s.name], ["verified domain", s.organization.domain ?? "none"], ["service id", s.service_id],
+    ["organization", `${iso(s.organization.name)} (${iso(s.organization.slug)})`],
+    ["endpoint", `${iso(s.host)}:${s.port}`], ["lease until", new Date(s.lease_expires_at * 1000).toISOString()],
     ["manifest", `version ${s.version}, SHA-256 ${s.manifest_sha256.slice(0, 16)}…`],
   ];
   let doc: Uint8Array;
@@ -127,9 +134,9 @@ async function select(sid: string): Promise<void> {
     const m = v.manifest;
     state.verified[sid] = { ok: true, reason: "valid", keyids: v.keyids };
     rows.push(
-      ["signature", `valid: signed by ${v.keyids.map((k) => k.slice(0, 12)).join(", ")} (this registry's published keys)`],
-      ["verified domain", m.organization.domain], ["expires", m.expires], ["access", m.access?.mode ?? "public"],
-      ["map frame", `${m.map.frame_id}${m.map.metric_scale ? ", metric" : ""}${m.map.geo_anchor ? ", geo-anchored" : ""}`],
+      ["signature", `valid: signed by ${v.keyids.map((k) => iso(k.slice(0, 12))).join(", ")} (this registry's published keys)`],
+      ["manifest's domain", m.organization.domain], ["expires", m.expires], ["access", m.access?.mode ?? "public"],
+      ["map frame", `${iso(m.map.frame_id)}${m.map.metric_scale ? ", metric" : ""}${m.map.geo_anchor ? ", geo-anchored" : ""}`],
     );
     fillFacts($("svc-facts"), rows);
     say(st, "The manifest's signature and digest verify.", "ok");
@@ -171,8 +178,8 @@ async function query(lat: number, lon: number, radius: number): Promise<void> {
   const list = $("q-services");
   list.replaceChildren(...(d.services.length ? d.services.map((s) => {
     const li = document.createElement("li");
-    const name = state.services.find((x) => x.service_id === s.service_id)?.name ?? s.service_id;
-    li.textContent = `${name} (${s.service_id}, ${s.organization}, manifest v${s.manifest_version})`;
+    const known = state.services.find((x) => x.service_id === s.service_id);
+    li.textContent = `${known ? named(known) : iso(s.service_id)} (${iso(s.service_id)}, ${iso(s.organization)}, manifest v${s.manifest_version})`;
     li.dataset["id"] = s.service_id;
     return li;
   }) : [Object.assign(document.createElement("li"), { textContent: "none: no service is published at these cells" })]));
@@ -183,7 +190,7 @@ async function query(lat: number, lon: number, radius: number): Promise<void> {
 async function main(): Promise<void> {
   const info = await fetchJson<RegistryInfo>("/.well-known/openflame/registry.json", {}, "registry description");
   state.info = info;
-  $("apex").textContent = `${info.apex} · precision ${info.precision} · at most ${info.max_query_cells} query cells`;
+  $("apex").textContent = `${iso(info.apex)} · precision ${info.precision} · at most ${info.max_query_cells} query cells`;
   const cfg = await fetchJson<{ tiles: { url: string | null; attribution: string } }>("/v1/explorer/config", {}, "explorer settings");
   map = new Map2D($("map"), cfg.tiles);
   if (!cfg.tiles.url) say($("map-status"), "No map tiles configured: coverage polygons and geohash cells on a plain background.");

@@ -102,8 +102,7 @@ class DomainsMixin(StoreBase):
                 Domain.org_id == org_id, Domain.status.in_(("verified", "lapsing"))
             )
         ).all()
-        matches = [d for d, m in rows if host == d or (m == "dns-01" and host.endswith("." + d))]
-        return max(matches, key=len) if matches else None
+        return domain_under([(d, m) for d, m in rows], host)
 
     def _unpublish_unproven(self, s: Session, org_id: int) -> None:
         """Drop the manifests of the organization's services whose host no proven domain covers."""
@@ -112,3 +111,10 @@ class DomainsMixin(StoreBase):
         for svc in s.scalars(select(Service).where(Service.org_id == org_id, Service.manifest_doc.is_not(None))):
             if self._domain_for_host(s, org_id, svc.host) is None:
                 svc.manifest_doc, svc.manifest_sha256 = None, None
+
+
+def domain_under(proven: list[tuple[str, str]], host: str) -> str | None:
+    """Of (domain, method) proofs, the longest domain the endpoint host lies under, or None: a
+    dns-01 proof covers the domain and every name under it, an http-01 proof only the exact host."""
+    matches = [d for d, m in proven if host == d or (m == "dns-01" and host.endswith("." + d))]
+    return max(matches, key=len) if matches else None

@@ -7,8 +7,9 @@ from typing import Any
 
 from sqlalchemy import select
 
-from ..models import Organization, Service, ServiceCell
+from ..models import Domain, Organization, Service, ServiceCell
 from .base import StoreBase
+from .domains import domain_under
 
 
 class ExplorerMixin(StoreBase):
@@ -31,6 +32,13 @@ class ExplorerMixin(StoreBase):
             orgs = {
                 o.id: o for o in s.scalars(select(Organization).where(Organization.id.in_({r.org_id for r in rows})))
             }
+            proven: dict[int, list[tuple[str, str]]] = {oid: [] for oid in orgs}
+            for oid, name, method in s.execute(
+                select(Domain.org_id, Domain.name, Domain.method).where(
+                    Domain.org_id.in_(list(orgs)), Domain.status.in_(("verified", "lapsing"))
+                )
+            ):
+                proven[oid].append((name, method))
             cells: dict[int, list[str]] = {r.id: [] for r in rows}
             pks = list(cells)
             for i in range(0, len(pks), 500):
@@ -46,7 +54,8 @@ class ExplorerMixin(StoreBase):
                 out.append(
                     {
                         "service_id": r.service_id, "name": spec.get("name") or r.service_id,
-                        "organization": {"slug": org.slug, "name": org.name},
+                        "organization": {"slug": org.slug, "name": org.name,
+                                         "domain": domain_under(proven[r.org_id], r.host)},
                         "coverage": spec.get("coverage"), "precision": r.precision_used, "cells": sorted(cells[r.id]),
                         "version": r.version, "manifest_url": self._manifest_url(r.service_id),
                         "manifest_sha256": r.manifest_sha256, "lease_expires_at": r.lease_expires_at,
