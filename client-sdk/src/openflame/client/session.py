@@ -40,7 +40,7 @@ from openflame.protocol.localization import GpsFix
 from openflame.protocol.pose import GeoPose, RigidPose, map_pose_to_geopose
 
 from .discovery import DiscoveredService, Discoverer, DiscoveryResult
-from .fanout import Frame, Reply, Target, fan_out
+from .fanout import Backoff, Frame, Reply, Target, fan_out
 from .policy import Policy
 from .selector import Selector
 from .stitcher import FrameGraph, Stitcher
@@ -103,6 +103,7 @@ class Session:
         self._quarantine_seen: set[str] = set()
         self._failures: dict[str, int] = defaultdict(int)
         self._distance: dict[str, float] = {}
+        self.backoff = Backoff()  # services that answered 503 / 429 with Retry-After: not sent to until then
 
     # ------------------------------------------------------------------ events
 
@@ -192,16 +193,19 @@ class Session:
         if not self.services:
             return CycleReport(self.cycle, [], [], None, None, None, None, rediscovered, "no_services")
 
-        if self.usable(self.selected):
+        if self.usable(self.selected) and not self.backoff.remaining(self.selected):  # type: ignore[arg-type]
             chosen = [self.selected]
         else:
             trust = {s.service_id: s.ate_m for s in self.selector.ranking() if s.status == "ok" and s.ate_m is not None}
-            cands = [s for s in self.services if not self.selector.is_quarantined(s)]
+            cands = [
+                s for s in self.services if not self.selector.is_quarantined(s) and not self.backoff.remaining(s)
+            ]
             chosen = self.policy.choose(cands, trust=trust, distance_m=self._distance)
         where = self.endpoint_for or (lambda svc: svc.manifest.endpoint.url)
         targets = [Target(s, where(self.services[s]), self.tokens.get(s)) for s in chosen]
         replies = await fan_out(
-            self.http, frame, targets, timeout_s=self.timeout_s, concurrency=self.concurrency, share_gps=self.share_gps
+            self.http, frame, targets, timeout_s=self.timeout_s, concurrency=self.concurrency, share_gps=self.share_gps,
+            backoff=self.backoff,
         )
         replies = [self._check_geopose(rep) for rep in replies]
 

@@ -64,6 +64,39 @@ class BodyLimit:
                 await _too_large(send, self.max_bytes)
 
 
+class SecurityHeaders:
+    """Every answer, whatever route or handler (or middleware) wrote it, carries
+    ``X-Content-Type-Options: nosniff``; one that sets no ``Cache-Control`` of its own gets
+    ``Cache-Control: no-store`` (an API answer may carry a secret or a caller's data, and none is
+    meant for a shared cache; answers that are meant to be cached, the pages' assets, say so
+    themselves). Install it last, so that it wraps the others."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def headed(msg: Message) -> None:
+            if msg["type"] == "http.response.start":
+                headers = list(msg.get("headers", []))
+                names = {k.lower() for k, _ in headers}
+                if b"x-content-type-options" not in names:
+                    headers.append((b"x-content-type-options", b"nosniff"))
+                if b"cache-control" not in names:
+                    headers.append((b"cache-control", b"no-store"))
+                msg = {**msg, "headers": headers}
+            await send(msg)
+
+        await self.app(scope, receive, headed)
+
+
+#: The header of an answer that carries a secret (a new token): never stored by any cache.
+NO_STORE = {"Cache-Control": "no-store"}
+
+
 async def _too_large(send: Send, limit: int) -> None:
     err = ErrorOut(error="too_large", message=f"request body exceeds the limit of {limit} bytes")
     body = err.model_dump_json(exclude_none=True).encode()

@@ -11,7 +11,13 @@ from starlette.middleware.cors import CORSMiddleware
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from openflame.protocol.api import ErrorOut
-from openflame.protocol.asgi import BodyLimit, complete_openapi_with, install_error_handlers, openapi_rate_limited
+from openflame.protocol.asgi import (
+    BodyLimit,
+    SecurityHeaders,
+    complete_openapi_with,
+    install_error_handlers,
+    openapi_rate_limited,
+)
 
 from .publication import PublicationWorker, load_publisher
 from .ratelimit import Buckets, PerAddressLimit, RateLimited
@@ -85,6 +91,9 @@ def create_app(
         version="0.1.0",
         description="Organizations, domain proofs, node keys, services with leases, signed manifests, discovery.",
         lifespan=lifespan,
+        # /docs and /redoc load Swagger UI and ReDoc from a public CDN: off unless the operator
+        # turns them on (docs/security.md "API documentation pages"); /openapi.json stays.
+        **({} if settings.api_docs else {"docs_url": None, "redoc_url": None}),
     )
     app.state.store, app.state.worker, app.state.settings = store, worker, settings
     app.state.rechecks = rechecks
@@ -98,6 +107,7 @@ def create_app(
     app.add_middleware(
         RegistryCORS, public_origins=settings.cors_public_origins, write_origins=settings.cors_write_origins
     )
+    app.add_middleware(SecurityHeaders)  # last: outermost, so every answer (a 429 too) gets its headers
 
     @app.exception_handler(RegistryError)
     async def _registry_error(_r: Request, e: RegistryError) -> JSONResponse:

@@ -92,6 +92,11 @@ class RegistrySettings(PartSettings):
     domain_grace_seconds: float = Field(
         3 * 86_400, ge=0, description="a failing proof stays valid this long ('lapsing') before it lapses"
     )
+    api_docs: bool = Field(
+        False,
+        description="serve /docs and /redoc (Swagger UI and ReDoc, whose scripts come from a public CDN); "
+        "/openapi.json is always served",
+    )
     explorer: bool = Field(True, description="serve the explorer page at / and GET /v1/explorer/services")
     explorer_tile_url: str | None = Field(
         None,

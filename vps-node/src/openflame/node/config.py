@@ -240,6 +240,32 @@ class NodeSettings(PartSettings):
     )
     pnp_threads: int = Field(default=1, ge=1, description="threads of one PnP RANSAC")
     workers_threads: int = Field(default=8, ge=1, description="requests processed at once")
+    # Admission control on /v1/localize (issue 31; docs/node-guide.md "Admission").
+    max_decoded_pixels: int = Field(
+        default=4_194_304,
+        ge=1024,
+        description="largest image decoded, in 8-bit RGB pixels, after a JPEG's reduced decoding to the size "
+        "localization uses (a PNG decodes at full size); larger uploads are refused before decoding",
+    )
+    max_inflight: int | None = Field(
+        default=None, ge=1, description="localizations decoded and run at once (default: the cores)"
+    )
+    max_queued: int | None = Field(
+        default=None, ge=0, description="localizations waiting for a place (default: max_inflight); more get 503"
+    )
+    queue_wait_s: float = Field(default=5.0, gt=0, description="longest wait for a place, then 503 with Retry-After")
+    max_per_client: int | None = Field(
+        default=None,
+        ge=1,
+        description="places (running or queued) one client, by token or else by address, may hold "
+        "(default: half of max_inflight + max_queued, at least 1)",
+    )
+    api_docs: bool = Field(
+        default=False,
+        description="serve /docs and /redoc (Swagger UI and ReDoc, whose scripts come from a public CDN); "
+        "/openapi.json is always served",
+    )
+    trim_memory: bool = Field(default=True, description="give freed memory back to the system when the node is idle")
     # The hot path (issue 20; docs/node-guide.md "Hot path"). Each request runs on one core, so
     # concurrent requests use the others; the values of before are BASELINE_HOT_PATH.
     query_max_keypoints: int | None = Field(

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import io
+import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -67,7 +69,38 @@ def sample_bytes(im: Image.Image) -> int:
 
 
 def decode_upload(data: bytes, max_pixels: int) -> np.ndarray:
-    """RGB uint8 of a JPEG or PNG upload; checks the pixel count from the header before decoding."""
+    """RGB uint8 of a JPEG or PNG upload at full size; checks the pixel count from the header before
+    decoding (:func:`decode_query` is what the server uses: it bounds the decoded image too)."""
+    return decode_query(data, max_pixels, None, None).rgb
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """An upload decoded for localization: ``rgb`` (possibly reduced) and the file's own size."""
+
+    rgb: np.ndarray
+    width: int  # the file's width and height (what the request's intrinsics describe)
+    height: int
+
+    @property
+    def reduced(self) -> bool:
+        return (self.rgb.shape[1], self.rgb.shape[0]) != (self.width, self.height)
+
+
+def decode_query(data: bytes, max_pixels: int, max_decoded_pixels: int | None, side: int | None) -> Decoded:
+    """A JPEG or PNG upload decoded no larger than localization uses, its cost bounded before any
+    pixel is decoded (docs/node-guide.md "Admission").
+
+    - ``max_pixels`` (the manifest's cap) is checked on the header's width x height;
+    - a JPEG whose long side is over twice ``side`` (the long side the features are extracted at)
+      is decoded reduced (libjpeg's DCT scaling by 1/2, 1/4 or 1/8: Pillow's ``draft``) to the
+      smallest size whose long side is still at least ``side``, so a 12 Mpx photo costs a quarter
+      or less of its full decode, and is never upscaled again;
+    - the size that will then be decoded (a PNG has no reduced decoding: its full size), in 8-bit
+      RGB pixels, must be at most ``max_decoded_pixels``; an image over it is refused before
+      decoding (413). Pillow allocates what the header says, whatever the file's bytes (a 35 KB
+      all-black PNG of 12 Mpx decodes to 36 MB), so this bound is on memory and time both.
+    """
     try:
         im = Image.open(io.BytesIO(data))
     except UnidentifiedImageError:
@@ -84,12 +117,26 @@ def decode_upload(data: bytes, max_pixels: int) -> np.ndarray:
             f"image has {w}x{h} pixels of {channels} x {8 * depth} bits, more than the limit of "
             f"{max_pixels} 8-bit RGB pixels ({3 * max_pixels // (depth * channels)} at this depth)"
         )
+    if im.format == "JPEG" and side and max(w, h) >= 2 * side:
+        s = side / max(w, h)
+        # draft picks the largest reduction whose result is at least the requested size
+        im.draft("RGB", (max(1, math.ceil(w * s)), max(1, math.ceil(h * s))))
+    dw, dh = im.size
+    cost = dw * dh * max(3, depth * channels) // 3
+    if max_decoded_pixels is not None and cost > max_decoded_pixels:
+        what = "a PNG decodes at full size" if im.format == "PNG" else "decoded"
+        raise ImageError(
+            f"image has {w}x{h} pixels ({what}: {dw}x{dh}, {cost} 8-bit RGB pixels), more than this node "
+            f"decodes ({max_decoded_pixels} pixels): send a JPEG or a smaller image"
+        )
     try:
         im.load()  # raises on truncated or corrupt data (LOAD_TRUNCATED_IMAGES stays off)
         rgb = np.asarray(im.convert("RGB"))
     except (OSError, SyntaxError, ValueError) as e:
         raise ImageError(f"image cannot be decoded: {e}") from None
-    return rgb
+    if rgb.shape[0] * rgb.shape[1] > dw * dh:  # never more than was checked
+        raise ImageError(f"image decoded to {rgb.shape[1]}x{rgb.shape[0]}, more than its header's {dw}x{dh}")
+    return Decoded(rgb, w, h)
 
 
 def read_size(path: Path) -> tuple[int, int]:

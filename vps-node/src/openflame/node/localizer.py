@@ -48,19 +48,24 @@ def inlier_confidence(num_inliers: int, min_inliers: int) -> float:
     return float(1.0 / (1.0 + math.exp(-(num_inliers - n0) / (0.25 * n0))))
 
 
-def camera_from_request(req: LocalizationRequest, width: int, height: int) -> pycolmap.Camera:
-    """The request's camera; without intrinsics COLMAP's guess for a photo without EXIF (the focal
-    length is then estimated, see :meth:`Localizer.localize`)."""
+def camera_from_request(
+    req: LocalizationRequest, width: int, height: int, file_size: tuple[int, int] | None = None
+) -> pycolmap.Camera:
+    """The request's camera for an image of ``width`` x ``height``; without intrinsics COLMAP's
+    guess for a photo without EXIF (the focal length is then estimated, see
+    :meth:`Localizer.localize`). ``file_size``: the uploaded file's size when the image was decoded
+    reduced (images.decode_query): the intrinsics describe the file and are rescaled to the image."""
     k = req.intrinsics
     if k is None:
         return guess_camera(1, width, height)
-    if (k.width, k.height) != (width, height):
-        raise RequestError(
-            f"request.intrinsics: width x height is {k.width}x{k.height} but the image is {width}x{height}"
-        )
+    fw, fh = file_size or (width, height)
+    if (k.width, k.height) != (fw, fh):
+        raise RequestError(f"request.intrinsics: width x height is {k.width}x{k.height} but the image is {fw}x{fh}")
     cam = pycolmap.Camera(model=k.model, width=k.width, height=k.height, params=list(k.params))
     if cam.has_bogus_params(0.1, 10.0, 1.0):
         raise RequestError("request.intrinsics: implausible parameters (focal length or distortion out of range)")
+    if (fw, fh) != (width, height):
+        cam.rescale(width, height)  # focal lengths and principal point (COLMAP's pixel convention)
     return cam
 
 
@@ -115,6 +120,12 @@ class Localizer:
         self.renderer = RenderCompare(bundle, retrieval.describe) if retrieval is not None and has_thumbs else None
         cov = configured_coverage(settings)
         self.coverage = parse_coverage(Coverage.model_validate(cov).geometry) if cov is not None else None
+
+    def decode_side(self) -> int | None:
+        """The long side, in pixels, the query's local features are extracted at (None: the full
+        image); retrieval, masking and the render check use smaller sizes."""
+        sides = [f.resize_max for f in (self.featurizer, self.retry_featurizer) if f is not None]
+        return None if any(not x for x in sides) else max(int(x) for x in sides)
 
     def gps_outside(self, req: LocalizationRequest) -> str | None:
         """Why a request's GPS fix rules this node out (its error circle misses the registered
@@ -177,14 +188,18 @@ class Localizer:
         return out
 
     def localize(
-        self, rgb: np.ndarray, req: LocalizationRequest, timings: dict[str, float] | None = None
+        self,
+        rgb: np.ndarray,
+        req: LocalizationRequest,
+        timings: dict[str, float] | None = None,
+        file_size: tuple[int, int] | None = None,
     ) -> LocalizationResponse:
         s, b = self.settings, self.bundle
         use_library_threads(s.library_threads)  # a no-op unless another Localizer in this process changed it
         timings = dict(timings or {})
         t_all = time.perf_counter()
         h, w = rgb.shape[:2]
-        camera = camera_from_request(req, w, h)
+        camera = camera_from_request(req, w, h, file_size)
         base: dict[str, Any] = {"service_id": s.service_id, "request_id": req.request_id, "timestamp": req.timestamp}
 
         def done(status: str, **kw: Any) -> LocalizationResponse:

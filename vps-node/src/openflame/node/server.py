@@ -10,7 +10,9 @@ The map and the models are loaded once in :func:`create_app`. The endpoint is a 
 so FastAPI runs it in its thread pool: requests run concurrently, with no lock on the hot path
 (the Localizer is read-only). Every bad input is answered with a clear 4xx or a protocol status,
 never a 500: the limits are checked before decoding, in this order: body size, part size,
-request JSON, image header (format, pixel count), decoding, intrinsics.
+request JSON, admission (admission.py: a place among ``max_inflight`` running and ``max_queued``
+waiting, within the client's share; else 503 with ``Retry-After``), image header (format, pixel
+count, the decoded size after a JPEG's reduced decoding: images.decode_query), decoding, intrinsics.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from openflame.protocol.api import ErrorOut, status_error
 from openflame.protocol.asgi import (
     BodyLimit,
     BodyTooLarge,
+    SecurityHeaders,
     complete_openapi_with,
     error_response,
     install_error_handlers,
@@ -40,9 +43,10 @@ from openflame.protocol.keys import PublicKey
 from openflame.protocol.localization import LocalizationRequest, LocalizationResponse
 
 from . import web
+from .admission import Admission, Busy, default_inflight
 from .bundle import MapBundle
 from .config import NodeSettings
-from .images import ImageError, decode_upload
+from .images import Decoded, ImageError, decode_query
 from .localizer import CONFIDENCE_METHOD, INLIER_CALIBRATED, RENDER_COMPARE, Localizer, RequestError
 from .privacy import QueryStore, manifest_policy
 from .reconstruction import quiet_colmap
@@ -105,13 +109,24 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
 
             await anyio.to_thread.run_sync(shutdown_pools)
 
-    app = FastAPI(title="OpenFLAME VPS node", version="0.1.0", lifespan=lifespan)
+    inflight = settings.max_inflight or default_inflight()
+    queued = inflight if settings.max_queued is None else settings.max_queued
+    admission = Admission(
+        inflight, queued, settings.max_per_client or max(1, (inflight + queued) // 2), settings.queue_wait_s,
+        trim=settings.trim_memory,
+    )  # fmt: skip
+    decode_side = localizer.decode_side()
+    # /docs and /redoc (Swagger UI, ReDoc) load their scripts from a public CDN: off unless the
+    # operator turns them on (docs/security.md "API documentation pages"); /openapi.json stays.
+    docs = {} if settings.api_docs else {"docs_url": None, "redoc_url": None}
+    app = FastAPI(title="OpenFLAME VPS node", version="0.1.0", lifespan=lifespan, **docs)
     # The whole body: the image, the request JSON and the multipart framing. A chunked upload is cut
     # as soon as it passes this, before it is spooled.
     app.add_middleware(BodyLimit, max_bytes=settings.max_image_bytes + _FRAMING_BYTES)
     install_error_handlers(app)
     app.add_middleware(LocalizeCORS, origins=settings.browser_origins())
     app.add_middleware(web.WaypointReadCORS, origins=settings.browser_origins())
+    app.add_middleware(SecurityHeaders)  # last: outermost, so every answer gets its headers
     registry = CollectorRegistry()
     requests = Counter("openflame_localize_requests", "localization requests by outcome", ["status"], registry=registry)
     pipeline_runs = Counter(
@@ -127,6 +142,10 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
     app.state.settings = settings
     app.state.registrar = registrar
     app.state.query_store = store
+    app.state.admission = admission
+    busy = Counter(
+        "openflame_localize_busy", "localizations refused 503 by admission control", ["why"], registry=registry
+    )
 
     @app.get("/health")
     def health() -> dict:
@@ -146,6 +165,7 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
             "access": access.mode,
             "privacy": manifest_policy(settings.privacy).model_dump(),
             "registration": registrar.status() if registrar is not None else None,
+            "admission": admission.status(),
         }
 
     from .openapi import complete_openapi
@@ -156,7 +176,11 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
     def metrics() -> Response:
         return Response(generate_latest(registry), media_type=CONTENT_TYPE_LATEST)
 
-    refused = {s: {"model": ErrorOut, "description": "refused input"} for s in (400, 413, 422)}
+    refused: dict[int | str, dict] = {s: {"model": ErrorOut, "description": "refused input"} for s in (400, 413, 422)}
+    refused[503] = {
+        "model": ErrorOut, "description": "busy (admission control): retry after Retry-After seconds",
+        "headers": {"Retry-After": {"description": "seconds to wait", "schema": {"type": "integer"}}},
+    }  # fmt: skip
 
     @app.post("/v1/localize", responses=refused)
     async def localize(request: Request):
@@ -199,8 +223,25 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
             requests.labels("rejected").inc()
             where = "; ".join(f"request.{'.'.join(str(x) for x in err['loc'])}: {err['msg']}" for err in e.errors())
             return _error(422, where or "request: invalid JSON")
-        # Decoding and the pipeline are CPU work: run them in the thread pool, off the event loop.
-        return await anyio.to_thread.run_sync(_work, data, req)
+        # Decoding and the pipeline are CPU work: run them in the thread pool, off the event loop,
+        # in one of the places admission control hands out (503 + Retry-After when there is none).
+        key = Admission.client_key(
+            request.headers.get("authorization"), request.client.host if request.client else None
+        )
+        try:
+            await admission.enter(key)
+        except Busy as e:
+            busy.labels(e.kind).inc()
+            requests.labels("busy").inc()
+            return error_response(
+                503, ErrorOut(error="busy", message=f"the node is busy: {e}; retry after {e.retry_after_s} s"),
+                headers={"Retry-After": str(e.retry_after_s)},
+            )  # fmt: skip
+        t_held = time.perf_counter()
+        try:
+            return await anyio.to_thread.run_sync(_work, data, req)
+        finally:
+            admission.leave(key, time.perf_counter() - t_held)
 
     def _work(data: bytes, req: LocalizationRequest):
         t0 = time.perf_counter()
@@ -213,10 +254,11 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
             )  # fmt: skip
             return JSONResponse(resp.model_dump(mode="json", exclude_none=True))
         try:
-            rgb = decode_upload(data, settings.max_pixels)
+            img: Decoded = decode_query(data, settings.max_pixels, settings.max_decoded_pixels, decode_side)
         except ImageError as e:
             requests.labels("rejected").inc()
             return _error(413 if "pixels" in str(e) else 422, f"image: {e}")
+        rgb = img.rgb
         timings = {"decode": (time.perf_counter() - t0) * 1e3}
         try:
             store.store(data, req.request_id)
@@ -224,7 +266,7 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
             log.exception("privacy: could not keep the query image")
         pipeline_runs.inc()
         try:
-            resp = localizer.localize(rgb, req, timings)
+            resp = localizer.localize(rgb, req, timings, (img.width, img.height))
         except RequestError as e:
             requests.labels("rejected").inc()
             return _error(422, str(e))

@@ -5,6 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 
 from openflame.protocol.api import OrgCreate, OrgOut, TokenCreate, TokenOut
+from openflame.protocol.asgi import NO_STORE
 
 from .deps import ERRORS, Admin, Store
 
@@ -23,7 +24,9 @@ def list_orgs(_p: Admin, st: Store) -> list[OrgOut]:
 
 
 @router.post("/organizations/{slug}/tokens", response_model=TokenOut, status_code=201)
-def admin_create_token(slug: str, body: TokenCreate, _p: Admin, st: Store) -> TokenOut:
+def admin_create_token(slug: str, body: TokenCreate, _p: Admin, st: Store, response: Response) -> TokenOut:
+    """A new token, shown once: the answer is never stored by a cache (``Cache-Control: no-store``)."""
+    response.headers.update(NO_STORE)
     org = st.org_by_slug(slug)
     token, token_id = st.create_token(org.id, set(body.scopes), body.label)
     return TokenOut(token=token, token_id=token_id, scopes=sorted(body.scopes))

@@ -14,6 +14,7 @@ from openflame.protocol.api import (
     TokenInfo,
     TokenOut,
 )
+from openflame.protocol.asgi import NO_STORE
 
 from .. import challenges
 from ..store import RegistryError
@@ -34,7 +35,9 @@ def list_tokens(p: Reader, st: Store) -> list[TokenInfo]:
 
 
 @router.post("/tokens", response_model=TokenOut, status_code=201)
-def create_token(body: TokenCreate, p: Writer, st: Store) -> TokenOut:
+def create_token(body: TokenCreate, p: Writer, st: Store, response: Response) -> TokenOut:
+    """A new token, shown once: the answer is never stored by a cache (``Cache-Control: no-store``)."""
+    response.headers.update(NO_STORE)
     token, token_id = st.create_token(p.org_id, set(body.scopes), body.label)
     return TokenOut(token=token, token_id=token_id, scopes=sorted(body.scopes))
 
