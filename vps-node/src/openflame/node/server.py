@@ -225,8 +225,11 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
             return _error(422, where or "request: invalid JSON")
         # Decoding and the pipeline are CPU work: run them in the thread pool, off the event loop,
         # in one of the places admission control hands out (503 + Retry-After when there is none).
+        # The client: its (verified) token on a token node; else its address (a public node does
+        # not check tokens, so a made-up one must not buy a client another share).
         key = Admission.client_key(
-            request.headers.get("authorization"), request.client.host if request.client else None
+            request.headers.get("authorization") if access.mode == "token" else None,
+            request.client.host if request.client else None,
         )
         try:
             await admission.enter(key)
