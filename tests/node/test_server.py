@@ -30,8 +30,11 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def server(sacre_map):
+    # One client sends four at once below (test_concurrent_requests_and_metrics): admission
+    # control's per-client share (tests/node/test_admission.py) is set to let it.
     settings = NodeSettings(
-        map=sacre_map, port=_free_port(), estimate_focal_length=True, max_pixels=30_000_000, service_id="test-node"
+        map=sacre_map, port=_free_port(), estimate_focal_length=True, max_pixels=30_000_000, service_id="test-node",
+        max_queued=4, max_per_client=4,
     )
     app = create_app(settings)
     srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=settings.port, log_level="warning"))

@@ -165,7 +165,8 @@ def node_app(web: Path) -> Any:
     h = hostile
     summary = {
         "frame_id": h("frame"), "conf": h("conf"), "features": h("features"), "retrieval": h("retrieval"),
-        "masking": h("masking"), "metric_scale": True, "geo_anchor": {"position": {"lat": LAT - 0.0002, "lon": LON - 0.0003, "h": 0.0}},
+        "masking": h("masking"), "metric_scale": True,
+        "geo_anchor": {"position": {"lat": LAT - 0.0002, "lon": LON - 0.0003, "h": 0.0}},
         "up": {"x": 0, "y": 0, "z": 1}, "source": h("source"), "created_utc": h("created"), "images": 2, "points3D": 50,
     }  # fmt: skip
     info = {

@@ -13,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .keys import PublicKey
 from .manifest import PLAIN_TEXT_PATTERN
+from .text import DisplayText
 
 
 class _In(BaseModel):
@@ -21,7 +22,7 @@ class _In(BaseModel):
 
 class OrgCreate(_In):
     slug: str = Field(min_length=1, max_length=63, examples=["cmu-robotics"])
-    name: str = Field(min_length=1, max_length=200, pattern=PLAIN_TEXT_PATTERN)
+    name: DisplayText = Field(min_length=1, max_length=200, pattern=PLAIN_TEXT_PATTERN)
 
 
 class OrgOut(BaseModel):
@@ -32,7 +33,7 @@ class OrgOut(BaseModel):
 
 class TokenCreate(_In):
     scopes: list[Literal["read", "write"]] = Field(default=["read", "write"], min_length=1)
-    label: str = Field(default="", max_length=200, pattern=PLAIN_TEXT_PATTERN)
+    label: DisplayText = Field(default="", max_length=200, pattern=PLAIN_TEXT_PATTERN)
 
 
 class TokenOut(BaseModel):
@@ -71,7 +72,7 @@ class DomainOut(BaseModel):
 
 class NodeKeyCreate(_In):
     public_hex: str = Field(min_length=64, max_length=64, pattern=r"^[0-9a-fA-F]{64}$")
-    label: str = Field(default="", max_length=200, pattern=PLAIN_TEXT_PATTERN)
+    label: DisplayText = Field(default="", max_length=200, pattern=PLAIN_TEXT_PATTERN)
 
 
 class NodeKeyOut(BaseModel):

@@ -31,6 +31,7 @@ from .manifest import (
     Timestamp,
     _Strict,
 )
+from .text import DisplayText
 from .timefmt import format_time, parse_time
 
 NODE_REQUEST_TYPE = "openflame/node-request"
@@ -43,7 +44,7 @@ class ServiceSpec(_Strict):
     """A service as its organization describes it; the registry adds identity, version and times."""
 
     service_id: str = Field(pattern=SERVICE_ID_RE.pattern)
-    name: str = Field(min_length=1, max_length=200, pattern=PLAIN_TEXT_PATTERN)
+    name: DisplayText = Field(min_length=1, max_length=200, pattern=PLAIN_TEXT_PATTERN)
     endpoint_url: str = Field(max_length=2000, description="base URL of the localization API")
     coverage: Coverage
     map: MapFrame

@@ -19,6 +19,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from .pose import GeoPose, RigidPose, map_pose_to_geopose
+from .text import check_display_text
 
 FORMAT = "openflame-waypoints/1"
 ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -48,10 +49,11 @@ class Position(BaseModel):
 
 
 def _clean_text(v: str, what: str) -> str:
+    """Stripped; no control, bidirectional or invisible characters (protocol/text.py)."""
     v = v.strip()
     if any(ord(c) < 32 or 0x7F <= ord(c) < 0xA0 for c in v):
         raise ValueError(f"{what} must not contain control characters")
-    return v
+    return check_display_text(v, what)
 
 
 class _Fields(BaseModel):
