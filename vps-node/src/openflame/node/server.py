@@ -115,7 +115,9 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
         inflight, queued, settings.max_per_client or max(1, (inflight + queued) // 2), settings.queue_wait_s,
         trim=settings.trim_memory,
     )  # fmt: skip
-    decode_side = localizer.decode_side()
+    # The long side the features use (JPEGs are decoded reduced to it); a stand-in localizer
+    # without the method (the tests' stubs) gets full-size decoding under the budget.
+    decode_side = localizer.decode_side() if hasattr(localizer, "decode_side") else None
     # /docs and /redoc (Swagger UI, ReDoc) load their scripts from a public CDN: off unless the
     # operator turns them on (docs/security.md "API documentation pages"); /openapi.json stays.
     docs = {} if settings.api_docs else {"docs_url": None, "redoc_url": None}
