@@ -158,10 +158,21 @@ def run(label: str, map_dir: Path, extra: dict, building: Any, room: Any, args: 
             raise RuntimeError(f"{label}: the node did not start: {err}")
         sampler = Sampler(proc.pid)
         sampler.start()
+        # Warm-up: models, caches and every SIFT worker process (the pools start their workers as
+        # work comes, and a weak query's retry has a pool of its own): a few at once, good views
+        # and the black JPEG, from distinct addresses (the per-client share).
+        def warm(i: int) -> None:
+            with httpx.Client(transport=httpx.HTTPTransport(local_address=f"127.0.0.{200 + i}")) as c:
+                for k in range(3):
+                    if (i + k) % 3 == 2:
+                        post(c, url, black, "image/jpeg", request_json(4000, 3000, 3500.0))
+                    else:
+                        post(c, url, views[(i + k) % len(views)], "image/jpeg", good_req)
+
+        with ThreadPoolExecutor(4) as ex:
+            list(ex.map(warm, range(4)))
+        time.sleep(3)
         with httpx.Client() as c:
-            for v in views[:3]:  # warm-up: models, pools, caches
-                post(c, url, v, "image/jpeg", good_req)
-            time.sleep(2)
             idle_ms = []
             for i in range(args.idle):
                 st, ms, _h, s = post(c, url, views[i % len(views)], "image/jpeg", good_req)

@@ -213,15 +213,20 @@ def _send(url: str, data: bytes, source: str) -> httpx.Response:
 
 def test_one_client_cannot_take_the_whole_node(busy_node):
     """One place running, two queued, two per client: client A sends four at once and gets two
-    answers and two 503s with Retry-After; client B, from another address, still gets its place."""
+    answers and two 503s with Retry-After (and a fifth, sent while its places are held, a 503
+    before its body is read); client B, from another address, still gets its place."""
     url, data = busy_node
-    with ThreadPoolExecutor(5) as ex:
+    with ThreadPoolExecutor(6) as ex:
         a = [ex.submit(_send, url, data, "127.0.0.1") for _ in range(4)]
         time.sleep(0.3)  # A's four have arrived (the first is decoding)
         b = ex.submit(_send, url, data, "127.0.0.2")
+        time.sleep(0.2)
+        # A's fifth while its two places are held: refused before its 1 MB body is read, and the
+        # client still reads the 503 (not a reset connection).
+        a.append(ex.submit(_send, url, data, "127.0.0.1"))
         got_a, got_b = [f.result() for f in a], b.result()
     codes = sorted(r.status_code for r in got_a)
-    assert codes == [200, 200, 503, 503], [(r.status_code, r.text[:200]) for r in got_a]
+    assert codes == [200, 200, 503, 503, 503], [(r.status_code, r.text[:200]) for r in got_a]
     for r in got_a:
         if r.status_code == 503:
             assert r.json()["error"] == "busy" and "this client already has 2" in r.json()["message"]
@@ -230,7 +235,7 @@ def test_one_client_cannot_take_the_whole_node(busy_node):
             assert r.json()["status"] == "ok"
     assert got_b.status_code == 200 and got_b.json()["status"] == "ok", got_b.text[:300]
     adm = httpx.get(url + "/health").json()["admission"]
-    assert adm["running"] == 0 and adm["waiting"] == 0 and adm["refused"]["client_share"] == 2, adm
+    assert adm["running"] == 0 and adm["waiting"] == 0 and adm["refused"]["client_share"] == 3, adm
 
 
 # ----------------------------------------------------------------------------- the Python client

@@ -72,9 +72,9 @@ class Admission:
         ahead = len(self.waiting) + max(0, self.running - self.inflight + 1)
         return max(1, math.ceil(self._service_s * (1 + ahead / self.inflight)))
 
-    async def enter(self, key: str) -> float:
-        """Take a place (waiting in the queue when all are running); the seconds waited. Raises
-        :class:`Busy` when the client's share or the queue is full, or the wait passes ``wait_s``."""
+    def check(self, key: str) -> None:
+        """Raise :class:`Busy` now when :meth:`enter` would refuse at once (the client's share or
+        the queue is full): the server asks before it reads the request's body."""
         if self.by_client.get(key, 0) >= self.per_client:
             self.refused["client_share"] += 1
             raise Busy(
@@ -82,14 +82,19 @@ class Admission:
                 f"this client already has {self.per_client} localizations running or queued",
                 self.retry_after(),
             )
-        if self.running < self.inflight and not self.waiting:
-            self._take(key)
-            return 0.0
-        if len(self.waiting) >= self.queued:
+        if (self.running >= self.inflight or self.waiting) and len(self.waiting) >= self.queued:
             self.refused["queue_full"] += 1
             raise Busy(
                 "queue_full", f"{self.running} localizations running and {len(self.waiting)} queued", self.retry_after()
             )
+
+    async def enter(self, key: str) -> float:
+        """Take a place (waiting in the queue when all are running); the seconds waited. Raises
+        :class:`Busy` when the client's share or the queue is full, or the wait passes ``wait_s``."""
+        self.check(key)
+        if self.running < self.inflight and not self.waiting:
+            self._take(key)
+            return 0.0
         t0 = time.monotonic()
         w = _Waiter(key, asyncio.get_running_loop().create_future())
         self.waiting.append(w)

@@ -101,6 +101,29 @@ def decode_query(data: bytes, max_pixels: int, max_decoded_pixels: int | None, s
       decoding (413). Pillow allocates what the header says, whatever the file's bytes (a 35 KB
       all-black PNG of 12 Mpx decodes to 36 MB), so this bound is on memory and time both.
     """
+    im, w, h, dw, dh = _open_checked(data, max_pixels, max_decoded_pixels, side)
+    try:
+        im.load()  # raises on truncated or corrupt data (LOAD_TRUNCATED_IMAGES stays off)
+        rgb = np.asarray(im.convert("RGB"))
+    except (OSError, SyntaxError, ValueError) as e:
+        raise ImageError(f"image cannot be decoded: {e}") from None
+    if rgb.shape[0] * rgb.shape[1] > dw * dh:  # never more than was checked
+        raise ImageError(f"image decoded to {rgb.shape[1]}x{rgb.shape[0]}, more than its header's {dw}x{dh}")
+    return Decoded(rgb, w, h)
+
+
+def probe_upload(data: bytes, max_pixels: int, max_decoded_pixels: int | None, side: int | None) -> None:
+    """The checks :func:`decode_query` makes before decoding, alone (the header only: well under
+    a millisecond): the server runs them before the request takes a place (admission.py), so an
+    image that will be refused costs no place."""
+    _open_checked(data, max_pixels, max_decoded_pixels, side)
+
+
+def _open_checked(
+    data: bytes, max_pixels: int, max_decoded_pixels: int | None, side: int | None
+) -> tuple[Image.Image, int, int, int, int]:
+    """The opened (not decoded) image, set to decode reduced when it may, with the file's and the
+    decoded width and height; ImageError for anything :func:`decode_query` refuses before decoding."""
     try:
         im = Image.open(io.BytesIO(data))
     except UnidentifiedImageError:
@@ -129,14 +152,7 @@ def decode_query(data: bytes, max_pixels: int, max_decoded_pixels: int | None, s
             f"image has {w}x{h} pixels ({what}: {dw}x{dh}, {cost} 8-bit RGB pixels), more than this node "
             f"decodes ({max_decoded_pixels} pixels): send a JPEG or a smaller image"
         )
-    try:
-        im.load()  # raises on truncated or corrupt data (LOAD_TRUNCATED_IMAGES stays off)
-        rgb = np.asarray(im.convert("RGB"))
-    except (OSError, SyntaxError, ValueError) as e:
-        raise ImageError(f"image cannot be decoded: {e}") from None
-    if rgb.shape[0] * rgb.shape[1] > dw * dh:  # never more than was checked
-        raise ImageError(f"image decoded to {rgb.shape[1]}x{rgb.shape[0]}, more than its header's {dw}x{dh}")
-    return Decoded(rgb, w, h)
+    return im, w, h, dw, dh
 
 
 def read_size(path: Path) -> tuple[int, int]:

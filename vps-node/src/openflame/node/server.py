@@ -10,9 +10,10 @@ The map and the models are loaded once in :func:`create_app`. The endpoint is a 
 so FastAPI runs it in its thread pool: requests run concurrently, with no lock on the hot path
 (the Localizer is read-only). Every bad input is answered with a clear 4xx or a protocol status,
 never a 500: the limits are checked before decoding, in this order: body size, part size,
-request JSON, admission (admission.py: a place among ``max_inflight`` running and ``max_queued``
-waiting, within the client's share; else 503 with ``Retry-After``), image header (format, pixel
-count, the decoded size after a JPEG's reduced decoding: images.decode_query), decoding, intrinsics.
+request JSON, image header (format, pixel count, the decoded size after a JPEG's reduced decoding:
+images.probe_upload), admission (admission.py: a place among ``max_inflight`` running and
+``max_queued`` waiting, within the client's share; else 503 with ``Retry-After``; a client the node
+would refuse at once is refused before its body is read), decoding, intrinsics.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ from . import web
 from .admission import Admission, Busy, default_inflight
 from .bundle import MapBundle
 from .config import NodeSettings
-from .images import Decoded, ImageError, decode_query
+from .images import Decoded, ImageError, decode_query, probe_upload
 from .localizer import CONFIDENCE_METHOD, INLIER_CALIBRATED, RENDER_COMPARE, Localizer, RequestError
 from .privacy import QueryStore, manifest_policy
 from .reconstruction import quiet_colmap
@@ -200,6 +201,17 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
             except AccessDenied as e:
                 requests.labels("unauthorized").inc()
                 return _unauthorized(e, settings.service_id)
+        # The client: its (verified) token on a token node; else its address (a public node does
+        # not check tokens, so a made-up one must not buy a client another share). A node that
+        # would refuse it a place says so before reading its body.
+        key = Admission.client_key(
+            request.headers.get("authorization") if access.mode == "token" else None,
+            request.client.host if request.client else None,
+        )
+        try:
+            admission.check(key)
+        except Busy as e:
+            return _busy(e)
         try:
             form = await request.form(max_files=1, max_fields=4, max_part_size=_FRAMING_BYTES)
         except BodyTooLarge:
@@ -225,39 +237,42 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
             requests.labels("rejected").inc()
             where = "; ".join(f"request.{'.'.join(str(x) for x in err['loc'])}: {err['msg']}" for err in e.errors())
             return _error(422, where or "request: invalid JSON")
-        # Decoding and the pipeline are CPU work: run them in the thread pool, off the event loop,
-        # in one of the places admission control hands out (503 + Retry-After when there is none).
-        # The client: its (verified) token on a token node; else its address (a public node does
-        # not check tokens, so a made-up one must not buy a client another share).
-        key = Admission.client_key(
-            request.headers.get("authorization") if access.mode == "token" else None,
-            request.client.host if request.client else None,
-        )
-        try:
-            await admission.enter(key)
-        except Busy as e:
-            busy.labels(e.kind).inc()
-            requests.labels("busy").inc()
-            return error_response(
-                503, ErrorOut(error="busy", message=f"the node is busy: {e}; retry after {e.retry_after_s} s"),
-                headers={"Retry-After": str(e.retry_after_s)},
-            )  # fmt: skip
-        t_held = time.perf_counter()
-        try:
-            return await anyio.to_thread.run_sync(_work, data, req)
-        finally:
-            admission.leave(key, time.perf_counter() - t_held)
-
-    def _work(data: bytes, req: LocalizationRequest):
-        t0 = time.perf_counter()
         outside = localizer.gps_outside(req)
-        if outside is not None:  # before decoding: a request from elsewhere costs no image work
+        if outside is not None:  # before any image work, and without a place: no image work at all
             requests.labels("out_of_coverage").inc()
             resp = LocalizationResponse(
                 status="out_of_coverage", service_id=settings.service_id, request_id=req.request_id,
                 timestamp=req.timestamp, message=outside,
             )  # fmt: skip
             return JSONResponse(resp.model_dump(mode="json", exclude_none=True))
+        # The image's header against the caps and the decode budget: a refused image takes no place.
+        try:
+            probe_upload(data, settings.max_pixels, settings.max_decoded_pixels, decode_side)
+        except ImageError as e:
+            requests.labels("rejected").inc()
+            return _error(413 if "pixels" in str(e) else 422, f"image: {e}")
+        # Decoding and the pipeline are CPU work: run them in the thread pool, off the event loop,
+        # in one of the places admission control hands out (503 + Retry-After when there is none).
+        try:
+            await admission.enter(key)
+        except Busy as e:
+            return _busy(e)
+        t_held = time.perf_counter()
+        try:
+            return await anyio.to_thread.run_sync(_work, data, req)
+        finally:
+            admission.leave(key, time.perf_counter() - t_held)
+
+    def _busy(e: Busy) -> JSONResponse:
+        busy.labels(e.kind).inc()
+        requests.labels("busy").inc()
+        return error_response(
+            503, ErrorOut(error="busy", message=f"the node is busy: {e}; retry after {e.retry_after_s} s"),
+            headers={"Retry-After": str(e.retry_after_s)},
+        )  # fmt: skip
+
+    def _work(data: bytes, req: LocalizationRequest):
+        t0 = time.perf_counter()
         try:
             img: Decoded = decode_query(data, settings.max_pixels, settings.max_decoded_pixels, decode_side)
         except ImageError as e:
