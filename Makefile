@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.openflame-setup
 PYTEST_ARGS ?=
 
-.PHONY: docs setup demo test test-ts deploy-test lint bench bench-dns bench-registry bench-client bench-ts bench-web bench-node bench-node-federation bench-federation eval-client vectors schema web clean
+.PHONY: docs setup demo test test-ts deploy-test lint bench bench-dns bench-registry bench-client bench-ts bench-web bench-node bench-node-admission bench-node-federation bench-federation eval-client vectors schema web clean
 
 setup: $(STAMP)
 
@@ -39,6 +39,9 @@ bench-node: setup
 
 bench-federation: setup
 	$(PY) bench/federation_bench.py
+
+bench-node-admission: setup
+	$(PY) bench/node_admission_bench.py
 
 bench-node-federation: setup
 	$(PY) bench/node_federation_bench.py

@@ -18,6 +18,7 @@ no style changed, and that each hostile string is on the page as text.
 from __future__ import annotations
 
 import json
+import math
 import socket
 import threading
 import time
@@ -213,7 +214,7 @@ def node_app(web: Path) -> Any:
 # ----------------------------------------------------------------------------- the checks
 
 
-def check_page(b: Browser, url: str, before: dict, fields: list[str]) -> dict:
+def check_page(b: Browser, url: str, before: dict, fields: list[str], allow: tuple[str, ...] = ()) -> dict:
     """After a pause long enough for a 0-second meta refresh: nothing injected, no navigation, the
     styles as before the hostile strings were drawn, and every field's string shown as text."""
     b.call("eval", js="() => new Promise((r) => setTimeout(r, 1500))")
@@ -230,6 +231,8 @@ def check_page(b: Browser, url: str, before: dict, fields: list[str]) -> dict:
     assert problems["outside"] == [], problems["outside"]
     csp = [m for m in problems["errors"] if "Content Security Policy" in m["text"] or "Refused" in m["text"]]
     assert csp == [], csp  # the pages' own styling needs no 'unsafe-inline'
+    other = [m for m in problems["errors"] if not any(a in m["text"] for a in allow)]
+    assert other == [], other
     return got
 
 
@@ -325,3 +328,134 @@ def test_the_checks_catch_html(servers):
         # not yet, the injected elements and the style fail the checks.
         with pytest.raises((AssertionError, BrowserError)):
             check_page(b, url, before, ["name"])
+
+
+# ----------------------------------------------------------------------------- the AR verifier
+
+
+def ar_federation(web_build: Path) -> tuple[Any, dict]:
+    """A hostile registry and node on one origin: HTTP discovery with one signed service whose
+    organization's name is hostile and one row whose service id is; the manifest signed by the
+    key the page pins; the node answers every frame ``ok`` with the pose the page's VIO has at
+    that moment (so the session trusts and selects it) and serves hostile waypoints."""
+    from datetime import UTC, datetime, timedelta
+
+    from starlette.middleware.cors import CORSMiddleware
+
+    from openflame.protocol.keys import KeySet, SigningKey
+    from openflame.protocol.manifest import ServiceManifest
+    from openflame.protocol.signing import manifest_digest, sign_manifest
+    from openflame.protocol.timefmt import format_time
+
+    apex, sid, reg = "vps.hostile.example", "hostile-ar", SigningKey.from_seed(b"a" * 32)
+    now = datetime.now(UTC)
+    m = ServiceManifest(
+        service_id=sid, version=1, issued=format_time(now - timedelta(hours=1)),
+        expires=format_time(now + timedelta(days=1)), registry=apex,
+        organization={"domain": "hostile.example", "name": hostile("ar-org")},
+        endpoint={"url": "https://vps.hostile.example/"},
+        node_key={"keyval": {"public": SigningKey.from_seed(b"n" * 32).public_key.public_hex}},
+        coverage={"geometry": POLY}, map={"frame_id": "hostile-map", "metric_scale": True},
+        capabilities={"apis": ["openflame-localize/1"]}, access={"mode": "public"},
+    )  # fmt: skip
+    doc = sign_manifest(m, [reg])
+    keys = KeySet()
+    keys.add(reg.public_key)
+    box: dict[str, str] = {}
+
+    async def discover(_r: Request) -> Response:
+        return json_answer({
+            "method": "spatial", "precision": 8, "query_cells": 0, "truncated": False,
+            "services": [
+                {"service_id": sid, "organization": "hostile.example",
+                 "manifest_url": f"{box['url']}/v1/manifests/{sid}", "manifest_sha256": manifest_digest(doc),
+                 "manifest_version": 1, "host": "vps.hostile.example", "port": 443},
+                {"service_id": hostile("row-id"), "organization": hostile("row-org"), "manifest_url": "x",
+                 "manifest_sha256": "ab" * 32, "manifest_version": 1, "host": "h", "port": 443},
+            ],
+        })  # fmt: skip
+
+    async def localize(r: Request) -> Response:
+        await r.body()
+        t = time.time()  # the page's VIO at this moment (ar_vio below): the same clock, on loopback
+        pos = {"x": 0.3 * math.sin(0.5 * t), "y": 0.3 * math.cos(0.5 * t), "z": 0.0}
+        return json_answer({
+            "status": "ok", "service_id": sid, "message": hostile("answer-message"),
+            "pose": {"frame_id": "hostile-map", "position": pos, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}},
+            "confidence": {"value": 0.9, "method": "inlier-logistic"},
+            "inliers": {"num_inliers": 200, "num_matches": 300},
+        })  # fmt: skip
+
+    waypoints = {"revision": 1, "frame_id": "hostile-map", "waypoints": [
+        {"id": "wp-ar", "name": hostile("ar-waypoint"), "tags": [], "description": "",
+         "position": {"x": 0.0, "y": 0.0, "z": 2.0}, "created": "2026-01-01T00:00:00Z",
+         "updated": "2026-01-01T00:00:00Z"},
+    ]}  # fmt: skip
+    routes = [
+        Route("/v1/discover", discover),
+        Route(f"/v1/manifests/{sid}", lambda _r: Response(doc, media_type="application/json")),
+        Route("/v1/localize", localize, methods=["POST"]),
+        Route("/v1/waypoints", lambda _r: json_answer(waypoints)),
+    ]
+    app = CORSMiddleware(SecurityHeaders(Starlette(routes=routes)), allow_origins=["*"], allow_methods=["*"],
+                         allow_headers=["*"])  # fmt: skip
+    return app, {"apex": apex, "sid": sid, "keys": keys.to_dict(), "box": box}
+
+
+#: The page's VIO: a slow circle in absolute time (the hostile node answers the same function of
+#: its clock, so the answers agree with the VIO and the session selects the service).
+AR_VIO = """() => { window.openflameSupplyPose = () => { const t = Date.now() / 1000;
+  return [1, 0, 0, 0.3 * Math.sin(0.5 * t), 0, 1, 0, 0.3 * Math.cos(0.5 * t), 0, 0, 1, 0, 0, 0, 0, 1]; }; }"""
+
+
+def test_ar_verifier_shows_hostile_strings_as_text(web_build, tmp_path: Path):
+    import functools
+    from http.server import ThreadingHTTPServer
+
+    from openflame.testbed import web as tweb
+
+    app, fx = ar_federation(web_build)
+    node = Served(app)
+    fx["box"]["url"] = node.url
+    cfg = {
+        "client": {
+            "registries": [{"apex": fx["apex"], "keys": fx["keys"], "url": node.url,
+                            "discovery_url": f"{node.url}/v1/discover"}],
+            "resolver": {"doh": [f"https://127.0.0.1:{free_port()}/dns-query"]},  # nothing there: HTTP discovery
+        },
+        "endpoints": {fx["sid"]: node.url},
+        "policy": {"https_only": False},
+        "fallback_fix": {"lat": LAT, "lon": LON, "accuracy_m": 5.0},
+        "period_s": 0.3,
+        "timeout_s": 5.0,
+    }  # fmt: skip
+    root = tweb.site(tmp_path / "site", cfg)
+    httpd = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(tweb._Handler, directory=str(root)))
+    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    url = f"http://127.0.0.1:{httpd.server_address[1]}/ar.html"
+    try:
+        with Browser() as b:
+            b.open(args=["--use-fake-ui-for-media-stream", "--use-fake-device-for-media-stream"], viewport=(1280, 1000))
+            b.goto(url)
+            b.wait("window.__openflame?.ar?.ready === true", timeout=60)
+            before = b.eval(BASELINE)
+            b.eval(AR_VIO)
+            b.click("#start")
+            sid = fx["sid"]
+            b.wait(f"(() => {{ const s = window.__openflame.ar; return s.selected === '{sid}' && "
+                   f"(s.waypoints['{sid}'] || []).length === 1 && s.cycles >= 3; }})()", timeout=90)  # fmt: skip
+            b.call("eval", js="() => new Promise((r) => setTimeout(r, 1000))")
+            assert b.eval("() => window.__openflame.ar.errors") == []
+            shown = b.eval("() => ({ now: document.getElementById('now').textContent, "
+                           "discovery: document.getElementById('discovery').textContent, "
+                           "log: document.getElementById('log').textContent })")  # fmt: skip
+            assert f"\u2068{hostile('ar-org')}\u2069 (\u2068hostile.example\u2069)" in shown["now"], shown["now"]
+            assert f"\u2717 \u2068{hostile('row-id')}\u2069: \u2068bad_records\u2069" in shown["discovery"], shown
+            b.click("#stop")
+            # The DoH resolver is down on purpose: its refused connection is the one console error allowed.
+            got = check_page(b, url, before, ["ar-org", "row-id"], allow=("dns-query", "ERR_CONNECTION_REFUSED"))
+            assert got["overlay"] is False
+            b.screenshot(SHOTS / "hostile-ar-verifier.png", full_page=True)
+    finally:
+        httpd.shutdown()
+        node.stop()

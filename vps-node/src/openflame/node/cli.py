@@ -96,7 +96,7 @@ def serve_cmd(
     host: str | None = typer.Option(None, help="address to listen on (default 127.0.0.1)"),
     port: int | None = typer.Option(None, help="port to listen on (default 8080)"),
 ) -> None:
-    """Serve a map: POST /v1/localize, /health, /metrics, OpenAPI at /docs.
+    """Serve a map: POST /v1/localize, /health, /metrics, OpenAPI at /openapi.json (/docs with api_docs).
 
     With registration configured the node registers with its registry, renews its lease and
     deregisters on SIGTERM. Every setting: docs/node-guide.md#settings.

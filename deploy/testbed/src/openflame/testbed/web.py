@@ -22,6 +22,15 @@ REPO = Path(__file__).resolve().parents[5]
 TS = REPO / "client-sdk" / "ts"
 
 
+#: The AR verifier's Content-Security-Policy (the example app keeps an inline style, so only
+#: ar.html gets it): scripts and styles from this origin only, fetches to any http(s) host.
+AR_CSP = (
+    "default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' data: blob:; "
+    "media-src 'self' blob: mediastream:; connect-src 'self' https: http:; worker-src 'self' blob:; "
+    "object-src 'none'; base-uri 'none'; frame-ancestors 'none'; form-action 'none'"
+)
+
+
 class _Handler(SimpleHTTPRequestHandler):
     extensions_map: ClassVar[dict[str, str]] = {
         **SimpleHTTPRequestHandler.extensions_map, ".js": "text/javascript", ".json": "application/json",
@@ -29,6 +38,12 @@ class _Handler(SimpleHTTPRequestHandler):
 
     def end_headers(self) -> None:
         self.send_header("Cache-Control", "no-store")
+        self.send_header("X-Content-Type-Options", "nosniff")
+        if self.path.split("?", 1)[0].endswith("ar.html"):
+            # The AR verifier: its own scripts and styles only (no 'unsafe-inline'); it talks to
+            # DoH, registries and nodes on other hosts (docs/security.md, issue 31).
+            self.send_header("Content-Security-Policy", AR_CSP)
+            self.send_header("Referrer-Policy", "no-referrer")
         super().end_headers()
 
     def log_message(self, *args) -> None:
