@@ -200,6 +200,7 @@ def test_the_node_busy_answer_has_the_headers(node):
     finally:
         adm.running -= 1  # the place taken above (not through leave: no event loop to hand it on)
         adm.by_client.pop(key, None)
+        adm.not_before.clear()  # the refusal's Retry-After, for the tests that follow
     assert r.status_code == 503 and int(r.headers["retry-after"]) >= 1, (r.status_code, r.text)
     assert r.json()["error"] == "busy"
     assert_headers(r, "503", busy=True)

@@ -134,7 +134,14 @@ def test_places_queue_share_and_handover():
         for k in ("a", "c"):
             adm.leave(k, 0.5)
         assert adm.running == 0 and adm.by_client == {} and not adm.waiting
-        assert adm.refused == {"queue_full": 1, "client_share": 1, "wait": 0}
+        assert adm.refused == {"queue_full": 1, "client_share": 1, "wait": 0, "early": 0}
+        # a (refused above) and d come back before their Retry-After: refused again, places free or not.
+        with pytest.raises(Busy) as e:
+            await adm.enter("d")
+        assert e.value.kind == "early" and adm.refused["early"] == 1
+        adm.not_before["d"] = time.monotonic() - 1  # its Retry-After has passed: admitted
+        assert await adm.enter("d") == 0.0
+        adm.leave("d", 0.1)
 
     asyncio.run(go())
 
@@ -142,11 +149,12 @@ def test_places_queue_share_and_handover():
 def test_a_wait_past_its_limit_and_a_client_that_goes_away_leave_no_trace():
     async def go() -> None:
         adm = Admission(inflight=1, queued=2, per_client=2, wait_s=0.05, trim=False)
+        assert adm.not_before == {}
         await adm.enter("a")
         with pytest.raises(Busy) as e:
             await adm.enter("b")
         assert e.value.kind == "wait"
-        assert not adm.waiting and "b" not in adm.by_client
+        assert not adm.waiting and "b" not in adm.by_client and "b" in adm.not_before
         adm.wait_s = 10.0
         t = asyncio.create_task(adm.enter("c"))
         await asyncio.sleep(0.01)
@@ -227,15 +235,22 @@ def test_one_client_cannot_take_the_whole_node(busy_node):
         got_a, got_b = [f.result() for f in a], b.result()
     codes = sorted(r.status_code for r in got_a)
     assert codes == [200, 200, 503, 503, 503], [(r.status_code, r.text[:200]) for r in got_a]
+    busy = [r for r in got_a if r.status_code == 503]
+    for r in busy:
+        assert r.json()["error"] == "busy" and int(r.headers["retry-after"]) >= 1
     for r in got_a:
-        if r.status_code == 503:
-            assert r.json()["error"] == "busy" and "this client already has 2" in r.json()["message"]
-            assert int(r.headers["retry-after"]) >= 1
-        else:
+        if r.status_code == 200:
             assert r.json()["status"] == "ok"
+    # The first one over the share is refused for it; what A sends after that, before the
+    # Retry-After it was given has passed, is refused for coming back early (the fifth surely).
+    msgs = [r.json()["message"] for r in busy]
+    assert all("this client already has 2" in m or "came back early" in m for m in msgs), msgs
+    assert any("this client already has 2" in m for m in msgs), msgs
+    assert "came back early" in got_a[4].json()["message"], got_a[4].text
     assert got_b.status_code == 200 and got_b.json()["status"] == "ok", got_b.text[:300]
     adm = httpx.get(url + "/health").json()["admission"]
-    assert adm["running"] == 0 and adm["waiting"] == 0 and adm["refused"]["client_share"] == 3, adm
+    assert adm["running"] == 0 and adm["waiting"] == 0, adm
+    assert adm["refused"]["client_share"] + adm["refused"]["early"] == 3 and adm["refused"]["early"] >= 1, adm
 
 
 # ----------------------------------------------------------------------------- the Python client
@@ -286,3 +301,18 @@ def test_the_fan_out_honours_retry_after():
     assert 28 <= parse_retry_after(format_datetime(when, usegmt=True)) <= 30
     assert parse_retry_after("soon") is None and parse_retry_after("-3") is None
     assert parse_retry_after("99999") == 300.0
+
+
+def test_the_remembered_retry_afters_are_bounded():
+    from openflame.node import admission as am
+
+    async def go() -> None:
+        adm = Admission(inflight=1, queued=0, per_client=1, wait_s=1.0, trim=False)
+        await adm.enter("holder")
+        for i in range(am.MAX_REMEMBERED + 10):
+            with pytest.raises(Busy):
+                await adm.enter(f"c{i}")
+        assert len(adm.not_before) <= am.MAX_REMEMBERED
+        adm.leave("holder", 0.1)
+
+    asyncio.run(go())

@@ -1,7 +1,8 @@
 """Admission control for ``POST /v1/localize`` (docs/node-guide.md "Admission"): at most
 ``inflight`` localizations decode and run at once, at most ``queued`` more wait (each at most
 ``wait_s``), and one client (its token, else its address) holds at most ``per_client`` of those
-places; the rest are answered 503 with ``Retry-After`` at once, before their image is decoded.
+places; the rest are answered 503 with ``Retry-After`` at once, before their image is decoded,
+and a client that comes back before its ``Retry-After`` has passed is refused again until it has.
 When the node falls idle its allocator gives freed memory back to the system (``malloc_trim``).
 
 Everything here runs on the event loop (no locks): a request takes a place with :meth:`enter`
@@ -22,6 +23,9 @@ from collections import deque
 from dataclasses import dataclass
 
 log = logging.getLogger(__name__)
+
+#: Clients whose Retry-After is remembered at most (each a key and a time).
+MAX_REMEMBERED = 4096
 
 
 def default_inflight() -> int:
@@ -54,7 +58,10 @@ class Admission:
         self.running = 0
         self.waiting: deque[_Waiter] = deque()
         self.by_client: dict[str, int] = {}
-        self.refused = {"queue_full": 0, "client_share": 0, "wait": 0}
+        self.refused = {"queue_full": 0, "client_share": 0, "wait": 0, "early": 0}
+        # A refused client's Retry-After, by client: one that comes back before it is refused
+        # again, place or no place, so places go to the clients that wait as they are told.
+        self.not_before: dict[str, float] = {}
         self._trim = _malloc_trim() if trim else None
         self._service_s = 1.0  # a running mean of how long a place is held (for Retry-After)
         self._trimming = False
@@ -73,20 +80,34 @@ class Admission:
         return max(1, math.ceil(self._service_s * (1 + ahead / self.inflight)))
 
     def check(self, key: str) -> None:
-        """Raise :class:`Busy` now when :meth:`enter` would refuse at once (the client's share or
-        the queue is full): the server asks before it reads the request's body."""
+        """Raise :class:`Busy` now when :meth:`enter` would refuse at once (the client came back
+        before the Retry-After it was given, its share or the queue is full): the server asks
+        before it reads the request's body."""
+        now = time.monotonic()
+        until = self.not_before.get(key)
+        if until is not None:
+            if now < until:
+                self.refused["early"] += 1
+                raise Busy("early", "this client was asked to wait and came back early", math.ceil(until - now))
+            del self.not_before[key]
         if self.by_client.get(key, 0) >= self.per_client:
-            self.refused["client_share"] += 1
-            raise Busy(
-                "client_share",
-                f"this client already has {self.per_client} localizations running or queued",
-                self.retry_after(),
-            )
+            why = f"this client already has {self.per_client} localizations running or queued"
+            self._refuse(key, "client_share", why)
         if (self.running >= self.inflight or self.waiting) and len(self.waiting) >= self.queued:
-            self.refused["queue_full"] += 1
-            raise Busy(
-                "queue_full", f"{self.running} localizations running and {len(self.waiting)} queued", self.retry_after()
-            )
+            self._refuse(key, "queue_full", f"{self.running} localizations running and {len(self.waiting)} queued")
+
+    def _refuse(self, key: str, kind: str, why: str) -> None:
+        self.refused[kind] += 1
+        after = self.retry_after()
+        if len(self.not_before) >= MAX_REMEMBERED:  # bounded: the expired first, then the oldest half
+            now = time.monotonic()
+            for k in [k for k, t in self.not_before.items() if t <= now]:
+                del self.not_before[k]
+            if len(self.not_before) >= MAX_REMEMBERED:
+                for k in list(self.not_before)[: MAX_REMEMBERED // 2]:
+                    del self.not_before[k]
+        self.not_before[key] = time.monotonic() + after
+        raise Busy(kind, why, after)
 
     async def enter(self, key: str) -> float:
         """Take a place (waiting in the queue when all are running); the seconds waited. Raises
@@ -110,8 +131,7 @@ class Admission:
                 self._forget(w)
             if isinstance(e, asyncio.CancelledError):
                 raise
-            self.refused["wait"] += 1
-            raise Busy("wait", f"no localization place within {self.wait_s:g} s", self.retry_after()) from None
+            self._refuse(key, "wait", f"no localization place within {self.wait_s:g} s")
         return time.monotonic() - t0
 
     def leave(self, key: str, held_s: float) -> None:
