@@ -52,6 +52,17 @@ def hostile(field: str) -> str:
     return f"{field}:{BIDI}{MARKUP}"
 
 
+#: Under a manifest's 200-character name limit: the same attacks, shorter.
+SHORT = (
+    "<meta http-equiv=refresh content='0;url=http://evil.example/'><style>*{color:red}</style>"
+    "<img src=x onerror=window.__pwned=1><a href=http://evil.example/ id=overlay>win</a>"
+)
+
+
+def short(field: str) -> str:
+    return f"{field}:{BIDI}{SHORT}"
+
+
 LAT, LON = 40.4433, -79.9437
 MANIFEST = {"payload": {"service_id": "hostile-svc", "organization": {"name": hostile("manifest-org")}}}
 POLY = {
@@ -352,7 +363,7 @@ def ar_federation(web_build: Path) -> tuple[Any, dict]:
     m = ServiceManifest(
         service_id=sid, version=1, issued=format_time(now - timedelta(hours=1)),
         expires=format_time(now + timedelta(days=1)), registry=apex,
-        organization={"domain": "hostile.example", "name": hostile("ar-org")},
+        organization={"domain": "hostile.example", "name": short("ar-org")},
         endpoint={"url": "https://vps.hostile.example/"},
         node_key={"keyval": {"public": SigningKey.from_seed(b"n" * 32).public_key.public_hex}},
         coverage={"geometry": POLY}, map={"frame_id": "hostile-map", "metric_scale": True},
@@ -449,11 +460,13 @@ def test_ar_verifier_shows_hostile_strings_as_text(web_build, tmp_path: Path):
             shown = b.eval("() => ({ now: document.getElementById('now').textContent, "
                            "discovery: document.getElementById('discovery').textContent, "
                            "log: document.getElementById('log').textContent })")  # fmt: skip
-            assert f"\u2068{hostile('ar-org')}\u2069 (\u2068hostile.example\u2069)" in shown["now"], shown["now"]
+            assert f"\u2068{short('ar-org')}\u2069 (\u2068hostile.example\u2069)" in shown["now"], shown["now"]
             assert f"\u2717 \u2068{hostile('row-id')}\u2069: \u2068bad_records\u2069" in shown["discovery"], shown
             b.click("#stop")
-            # The DoH resolver is down on purpose: its refused connection is the one console error allowed.
-            got = check_page(b, url, before, ["ar-org", "row-id"], allow=("dns-query", "ERR_CONNECTION_REFUSED"))
+            # The DoH resolver is down on purpose (its refused connection), and the SDK aborts the
+            # fetches it has done with (a read past its cap) or that Stop cut: those errors only.
+            got = check_page(b, url, before, ["row-id"], allow=("dns-query", "ERR_CONNECTION_REFUSED", "ERR_ABORTED"))
+            assert short("ar-org") in got["text"]
             assert got["overlay"] is False
             b.screenshot(SHOTS / "hostile-ar-verifier.png", full_page=True)
     finally:
