@@ -63,3 +63,28 @@ def test_explorer_off(tmp_path: Path):
         for path in ("/", "/explorer/explorer.js", "/v1/explorer/services", "/v1/explorer/config"):
             r = c.get(path)
             assert r.status_code == 404 and r.json()["error"] == "not_found", path
+
+
+def test_each_service_comes_with_its_verified_domain_and_names_refuse_invisible_characters(client, store, dns_server):
+    """The explorer shows the proven domain beside every name (issue 31): the services list says
+    which one the endpoint lies under, the one its manifest names. A name with a bidi override or
+    a zero-width space is refused where it is written (protocol/text.py)."""
+    from openflame.testbed.onboarding import admin, enroll, make_org, prove_domain_dns, spec
+
+    adm = admin(store)
+    for bad in ("Acme\u202e", "Ac\u200bme"):
+        r = client.post("/v1/admin/organizations", json={"slug": "bad", "name": bad}, headers=adm)
+        assert r.status_code == 422 and "must not contain" in r.json()["message"], r.text
+    h = make_org(client, adm, "org-a")
+    prove_domain_dns(client, h, dns_server, "a.example.org")
+    key = enroll(client, h)
+    bad = {**spec("room-x", "a.example.org"), "name": "Room \u2066X"}
+    r = client.put("/v1/org/services/room-x", json=bad, headers=h, params={"node_keyid": key.keyid})
+    assert r.status_code == 422 and "bidirectional control U+2066" in r.json()["message"], r.text
+    r = client.put("/v1/org/services/room-a", json=spec("room-a", "a.example.org"), headers=h,
+                   params={"node_keyid": key.keyid})  # fmt: skip
+    assert r.status_code == 200, r.text
+    (svc,) = client.get("/v1/explorer/services").json()["services"]
+    assert svc["organization"]["domain"] == "a.example.org" and svc["organization"]["slug"] == "org-a"
+    manifest = client.get(svc["manifest_url"].replace("http://registry.test.openflame.example", "")).json()
+    assert manifest["signed"]["organization"]["domain"] == svc["organization"]["domain"]
