@@ -30,9 +30,15 @@ def node_url(fed, sid: str) -> str:
     return f"http://127.0.0.1:{fed.nodes[sid]['port']}"
 
 
-def assert_clean(b: Browser) -> None:
+def assert_clean(b: Browser, stopped: bool = False) -> None:
+    """No console error and no request off this host. ``stopped``: the page's Stop aborted its
+    session, so a localization it had in flight is cancelled by the page itself (ERR_ABORTED)."""
     got = b.problems()
-    assert got["errors"] == [], got["errors"]
+    errors = [
+        m for m in got["errors"]
+        if not (stopped and m["type"] == "requestfailed" and "/v1/localize" in m["text"] and "ERR_ABORTED" in m["text"])
+    ]  # fmt: skip
+    assert errors == [], errors
     assert got["outside"] == [], got["outside"]
 
 
@@ -362,7 +368,7 @@ def test_ar_verifier_draws_a_known_waypoint(fed, building, tmp_path: Path):
             assert lab_sid in now and "cm ATE" in now, now
             b.screenshot(SHOTS / "ar-verifier.png", full_page=True)
             b.click("#stop")
-            assert_clean(b)
+            assert_clean(b, stopped=True)
             print(f"AR verifier: mark error {max(errs):.2f} px max over {len(errs)} frames; answers {st['answers']}")
     finally:
         httpd.shutdown()
