@@ -248,7 +248,9 @@ class NodeSettings(PartSettings):
         "localization uses (a PNG decodes at full size); larger uploads are refused before decoding",
     )
     max_inflight: int | None = Field(
-        default=None, ge=1, description="localizations decoded and run at once (default: the cores)"
+        default=None,
+        ge=1,
+        description="localizations decoded and run at once (default: the cores, at most workers_threads)",
     )
     max_queued: int | None = Field(
         default=None, ge=0, description="localizations waiting for a place (default: max_inflight); more get 503"

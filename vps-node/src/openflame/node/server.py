@@ -110,7 +110,9 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
 
             await anyio.to_thread.run_sync(shutdown_pools)
 
-    inflight = settings.max_inflight or default_inflight()
+    # A localization holds a thread of the pool (workers_threads) while it runs: more places than
+    # threads would only queue inside the pool, where nothing bounds the wait.
+    inflight = settings.max_inflight or min(default_inflight(), settings.workers_threads)
     queued = inflight if settings.max_queued is None else settings.max_queued
     admission = Admission(
         inflight, queued, settings.max_per_client or max(1, (inflight + queued) // 2), settings.queue_wait_s,
