@@ -151,7 +151,9 @@ def test_the_registry_rate_limit_answer_has_the_headers(tmp_path: Path):
     store.close()
     # api_docs = true serves them (from FastAPI's CDN links: the operator's choice).
     with TestClient(create_app(settings, RegistryStore(settings)), raise_server_exceptions=False) as c:
-        assert c.get("/docs", headers={"X-Forwarded-For": "10.0.0.9"}).status_code in (200, 429)
+        page = c.get("/docs")
+        assert page.status_code == 200 and "swagger" in page.text.lower()
+        assert_headers(page, "/docs")
 
 
 # ----------------------------------------------------------------------------- the node
