@@ -62,11 +62,22 @@ def cache_root() -> Path:
     return (Path(xdg) if xdg else Path.home() / ".cache") / "openflame"
 
 
+def go_sources() -> list[Path]:
+    """The files the build compiles: go.mod, go.sum and every non-test ``.go`` file of the module
+    (main.go and the plugins' packages under ``plugin/``), in a stable order."""
+    files = [GOBUILD_DIR / "go.mod", GOBUILD_DIR / "go.sum"]
+    files += sorted(
+        p for p in GOBUILD_DIR.rglob("*.go") if not p.name.endswith("_test.go") and "testdata" not in p.parts
+    )
+    return files
+
+
 def build_key() -> str:
-    """CoreDNS version plus a hash of the Go module, so editing main.go rebuilds."""
+    """CoreDNS version plus a hash of the Go module's sources, so editing any of them rebuilds."""
     h = hashlib.sha256()
-    for name in ("go.mod", "go.sum", *sorted(p.name for p in GOBUILD_DIR.glob("*.go"))):
-        h.update(name.encode() + b"\0" + (GOBUILD_DIR / name).read_bytes())
+    for path in go_sources():
+        name = path.relative_to(GOBUILD_DIR).as_posix()
+        h.update(name.encode() + b"\0" + path.read_bytes())
     return f"{COREDNS_VERSION}-{h.hexdigest()[:12]}"
 
 

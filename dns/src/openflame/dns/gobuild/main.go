@@ -20,6 +20,9 @@ import (
 	_ "github.com/coredns/coredns/plugin/reload"
 	_ "github.com/coredns/coredns/plugin/root"
 	_ "github.com/coredns/coredns/plugin/transfer"
+
+	_ "github.com/openflame/openflame/dns/coredns/plugin/dohfront"
+	_ "github.com/openflame/openflame/dns/coredns/plugin/ofzones"
 )
 
 // Subset of plugin.cfg of CoreDNS v1.15.0, same order.
@@ -35,9 +38,9 @@ var directives = []string{
 	"dnssec",
 	"transfer",
 	"file",
-	"ofzones", // ofzones.go: every zone file of a directory from one compact index
+	"ofzones", // plugin/ofzones: every zone file of a directory from one compact index
 	"auto",
-	"dohfront", // setup only (a DoH front beside the listener, dohfront.go); never in the query chain
+	"dohfront", // setup only (a DoH front beside the listener, plugin/dohfront); never in the query chain
 }
 
 func init() {
