@@ -98,7 +98,7 @@ def nsd(
     workdir.mkdir(parents=True, exist_ok=True)
     lines = [
         "server:",
-        f'    ip-address: 127.0.0.1@{port}',
+        f"    ip-address: 127.0.0.1@{port}",
         "    server-count: 1",
         '    username: ""',
         '    chroot: ""',

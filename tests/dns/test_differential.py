@@ -48,7 +48,7 @@ from openflame.dns.coredns import CoreDnsServer, CorefileOptions, free_port
 from openflame.dns.keys import generate_key
 from openflame.dns.zones import ZonePublisher
 from openflame.protocol import geocell
-from openflame.protocol.dnssd import ServiceInstance
+from openflame.protocol.dnssd import ServiceInstance, browse_name
 from openflame.protocol.publication import PublishedService, PublishedSet
 
 from . import authservers
@@ -68,10 +68,20 @@ def services(n: int, rng: random.Random) -> tuple[PublishedService, ...]:
             lat, lon = (38.97, -77.0) if i % 2 else (-40.0 + rng.uniform(-3, 3), 100.0 + rng.uniform(-3, 3))
         cells = tuple(sorted({geocell.encode(lat + a, lon, 7) for a in (0, 0.0009)}))
         sid = f"svc-{i}"
-        inst = ServiceInstance(sid, f"node{i}.example.com", 443, f"https://reg.example.org/v1/manifests/{sid}", "ab" * 32, 1)
+        inst = ServiceInstance(
+            sid, f"node{i}.example.com", 443, f"https://reg.example.org/v1/manifests/{sid}", "ab" * 32, 1
+        )
         out.append(PublishedService(inst, cells))
     crowd = out[1].cells  # a crowded cell: a PTR answer too large for 512 bytes
-    out += [PublishedService(ServiceInstance(f"crowd-{i}", f"c{i}.example.com", 443, f"https://reg.example.org/v1/manifests/crowd-{i}", "cd" * 32, 1), crowd) for i in range(14)]
+    out += [
+        PublishedService(
+            ServiceInstance(
+                f"crowd-{i}", f"c{i}.example.com", 443, f"https://reg.example.org/v1/manifests/crowd-{i}", "cd" * 32, 1
+            ),
+            crowd,
+        )
+        for i in range(30)
+    ]
     return tuple(out)
 
 
@@ -83,11 +93,18 @@ class ZoneSet:
     ports: dict[str, int]
     owners: dict[dns.name.Name, set[int]]  # owner -> types, from the zone files
     key: object | None
+    big: list[str]  # PTR names of a crowded cell: answers over 512 bytes, signed or not
 
 
 def settings(signed: bool):
     delegations = [
-        {"prefix": "9", "nameservers": [{"name": f"ns-9.{APEX}", "addresses": ["192.0.2.9", "2001:db8::9"]}, {"name": "ns.other.example"}]},
+        {
+            "prefix": "9",
+            "nameservers": [
+                {"name": f"ns-9.{APEX}", "addresses": ["192.0.2.9", "2001:db8::9"]},
+                {"name": "ns.other.example"},
+            ],
+        },
         {"prefix": "dr5x", "nameservers": [{"name": "ns1.campus.example.edu"}, {"name": "ns2.campus.example.edu"}]},
     ]
     if signed:
@@ -104,7 +121,9 @@ def zoneset(request, coredns_binary: Path, tmp_path_factory: pytest.TempPathFact
     base = tmp_path_factory.mktemp(f"diff-{request.param}")
     key = generate_key(base / "keys", APEX) if signed else None
     pub = ZonePublisher(base / "zones", settings(signed), [key] if key else [])
-    pub.publish(PublishedSet(APEX, 1, services(80, random.Random(3))))
+    published = services(80, random.Random(3))
+    pub.publish(PublishedSet(APEX, 1, published))
+    big = [browse_name(c, APEX) + "." for c in published[-1].cells]
     origins = pub.origins()
     ports = {s: free_port() for s in SERVERS}
     procs = []
@@ -118,7 +137,7 @@ def zoneset(request, coredns_binary: Path, tmp_path_factory: pytest.TempPathFact
             z = dns.zone.from_file(str(base / "zones" / f"db.{origin}"), origin, relativize=False, check_origin=False)
             for name, node in z.nodes.items():
                 owners.setdefault(name, set()).update(rds.rdtype for rds in node.rdatasets)
-        yield ZoneSet(signed, base / "zones", origins, ports, owners, key)
+        yield ZoneSet(signed, base / "zones", origins, ports, owners, key, big)
     finally:
         for p in procs:
             p.stop()
@@ -196,7 +215,7 @@ def questions(zs: ZoneSet, n_owners: int = 170) -> list[Question]:
         ("other.test.", "A", "outside"),
         (".", "NS", "outside"),
     ]
-    out = []
+    out = [Question(name, "PTR", do, mode, "big") for name in zs.big for do in (False, True) for mode in MODES]
     for name, rdtype, kind in base:
         for do in (False, True):
             out.append(Question(name, rdtype, do, "tcp", kind))
@@ -272,7 +291,7 @@ def ask_raw(port: int, wire: bytes) -> dns.message.Message | str:
     for question_only in (False, True):  # the whole answer (an OPT's extended rcode), else the header
         try:
             return dns.message.from_wire(data, ignore_trailing=True, question_only=question_only)
-        except Exception:  # noqa: BLE001, S112 - an unparseable answer is a result to compare
+        except Exception:  # an unparseable answer is a result to compare
             continue
     return "unparseable"
 
@@ -348,7 +367,9 @@ def test_ofzones_answers_as_nsd_and_knot(zoneset: ZoneSet):
                     allowed[rule] += 1
                 else:
                     diffs.append((q, other, got["ofzones"], got[other]))
-    groups = Counter((q.kind, q.rdtype, q.mode, other, tuple(k for k in a if a.get(k) != b.get(k))) for q, other, a, b in diffs)
+    groups = Counter(
+        (q.kind, q.rdtype, q.mode, other, tuple(k for k in a if a.get(k) != b.get(k))) for q, other, a, b in diffs
+    )
     for g, n in groups.most_common(40):
         print("differs:", n, g)
     shown = set()
@@ -383,6 +404,11 @@ def test_every_signed_answer_validates_through_unbound(zoneset: ZoneSet, tmp_pat
     if not zoneset.signed:
         pytest.skip("the unsigned zones have nothing to validate (the signed set's run does)")
     uport = free_port()
+    # Every zone is a stub at ofzones: the zones' NS (ns1 at 127.0.0.1, port 53) is not where
+    # this test's ofzones listens, so unbound must not follow the delegations to it.
+    stubs = "".join(
+        f'stub-zone:\n    name: "{o}"\n    stub-addr: 127.0.0.1@{zoneset.ports["ofzones"]}\n' for o in zoneset.origins
+    )
     conf = tmp_path / "unbound.conf"
     conf.write_text(
         f"""server:
@@ -402,13 +428,7 @@ def test_every_signed_answer_validates_through_unbound(zoneset: ZoneSet, tmp_pat
     trust-anchor: "{APEX}. IN DS {zoneset.key.ds(APEX).to_text()}"
     qname-minimisation: yes
     val-bogus-ttl: 1
-stub-zone:
-    name: "{APEX}"
-    stub-addr: 127.0.0.1@{zoneset.ports["ofzones"]}
-stub-zone:
-    name: "{LEGACY}"
-    stub-addr: 127.0.0.1@{zoneset.ports["ofzones"]}
-"""
+{stubs}"""
     )
     resolver = Resolver(conf, uport).start()
     bogus, checked = [], 0
@@ -417,7 +437,9 @@ stub-zone:
         for q in questions(zoneset):
             key = (q.name.lower(), q.rdtype)
             # ANY and RRSIG answers are not validated by resolvers (RFC 4035 §5: RRSIG is no RRset).
-            if q.kind in ("outside", "delegation") or q.rdtype in ("ANY", "RRSIG") or key in seen:
+            # The apex's DS is the parent's (here the trust anchor): unbound cannot find it.
+            apex_ds = key == (APEX + ".", "DS")
+            if q.kind in ("outside", "delegation") or q.rdtype in ("ANY", "RRSIG") or apex_ds or key in seen:
                 continue
             seen.add(key)
             try:

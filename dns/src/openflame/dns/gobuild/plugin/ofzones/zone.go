@@ -95,6 +95,11 @@ func parseZone(raw []byte, origin, path string) (*ofzone, error) {
 			if err != nil {
 				return nil, fmt.Errorf("%s: %w", rr.String(), err)
 			}
+			if _, _, err := dns.UnpackRR(buf[:end], 0); err != nil {
+				// The parser takes some records it cannot pack whole (an SOA with no rdata):
+				// such a record would make every answer holding it unreadable.
+				return nil, fmt.Errorf("%s: does not make a valid record: %w", rr.String(), err)
+			}
 			hl, err := dns.PackDomainName(n, buf[end:], 0, nil, false) // the owner's wire length
 			if err != nil || hl+10 > end {
 				return nil, fmt.Errorf("%s: bad owner name", n)
