@@ -12,8 +12,9 @@ VENV=${VENV:-.venv}
 # system's); dnsperf, the load generator of `make bench-dns`; BIND's tools (named-checkzone,
 # dnssec-verify; bind9-utils has no daemon), which the DNS tests run on the publisher's zone files;
 # Debian's Chromium, which the TypeScript SDK's browser tests and the page tests drive headless
-# (playwright-core).
-APT_PACKAGES=(postgresql-15 postgresql-15-postgis-3 unbound dnsperf bind9-utils chromium)
+# (playwright-core); NSD and Knot (knot-dnsutils: kdig), the authoritative servers that the DNS
+# tests compare ofzones with and run as secondaries of it (their own instances on high ports).
+APT_PACKAGES=(postgresql-15 postgresql-15-postgis-3 unbound dnsperf bind9-utils chromium nsd knot knot-dnsutils)
 
 log() { printf '[setup] %s\n' "$*" >&2; }
 
@@ -33,6 +34,13 @@ if ((${#APT_PACKAGES[@]})); then
     log "installing ${missing[*]}"
     apt-get update -qq
     DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}"
+    # The tests start NSD and Knot themselves; the packages' system services (port 53) are not
+    # wanted where this set-up installed them (a machine without systemd never starts them).
+    for svc in nsd knot; do
+      if [[ " ${missing[*]} " == *" $svc "* ]] && command -v systemctl >/dev/null 2>&1 && [[ -d /run/systemd/system ]]; then
+        systemctl disable --now "$svc" >/dev/null 2>&1 || true
+      fi
+    done
   fi
 fi
 

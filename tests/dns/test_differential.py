@@ -337,6 +337,12 @@ def intended(q: Question, got: dict[str, dict], other: str) -> str | None:
         if a["flags"] - b["flags"] == {"CD"}:  # answered by CoreDNS's server, before any plugin
             return "REFUSED outside the zones: CoreDNS copies CD"
     third = "knot" if other == "nsd" else "nsd"
+    if "TC" in b.get("flags", ()) and "TC" not in a.get("flags", ()) and a["rcode"] == b["rcode"]:
+        # ofzones compresses every name it can (RFC 1035 §4.1.4), Knot only towards names it
+        # has written as owners, so a large answer fits a size where Knot's does not
+        # (test_answers_are_no_larger_than_nsds_and_knots measures it).
+        if a["flags"] | {"TC"} == b["flags"] and got[third].get("flags", b["flags"]) in (a["flags"], b["flags"]):
+            return "fits where the other server truncates: every name compressed"
     if q.mode.startswith("udp") and diff == {"additional"} and a == got[third]:
         # What optional additional records fit a small size: the other server's choice.
         return "additional section cut at a small size: as the other server"
@@ -387,6 +393,40 @@ def test_ofzones_answers_as_nsd_and_knot(zoneset: ZoneSet):
     rcodes = {(k, r) for (k, r, _tc) in kinds}
     assert {("positive", "NOERROR"), ("below", "NXDOMAIN"), ("escaped", "NXDOMAIN"), ("outside", "REFUSED")} <= rcodes
     assert any(tc for (_k, _r, tc) in kinds), "no question was large enough to be truncated"
+
+
+def tcp_wire(port: int, q: dns.message.Message) -> bytes:
+    wire = q.to_wire()
+    with socket.create_connection(("127.0.0.1", port), timeout=3) as s:
+        s.sendall(struct.pack(">H", len(wire)) + wire)
+        buf = b""
+        while len(buf) < 2 or len(buf) < 2 + struct.unpack(">H", buf[:2])[0]:
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            buf += chunk
+    return buf[2:]
+
+
+def test_answers_are_no_larger_than_nsds_and_knots(zoneset: ZoneSet):
+    """Name compression: the same answer in no more bytes than NSD and Knot use (over TCP, so
+    nothing is left out), for the largest answers of the zones and a sample of the others."""
+    names = [*zoneset.big, f"{APEX}."]
+    rng = random.Random(5)
+    names += [n.to_text() for n in rng.sample(sorted(zoneset.owners), 40)]
+    worse, sizes = [], {s: 0 for s in SERVERS}
+    for name in names:
+        for do in (False, True):
+            q = dns.message.make_query(
+                name, "PTR" if "_openflame._tcp." in name else "NS", want_dnssec=do, use_edns=0, payload=4096
+            )
+            got = {s: tcp_wire(zoneset.ports[s], q) for s in SERVERS}
+            for s, w in got.items():
+                sizes[s] += len(w)
+            if len(got["ofzones"]) > min(len(got["nsd"]), len(got["knot"])):
+                worse.append((name, do, {s: len(w) for s, w in got.items()}))
+    print("answer bytes in all:", sizes)
+    assert not worse, worse[:10]
 
 
 def test_malformed_queries_get_what_nsd_and_knot_answer(zoneset: ZoneSet):

@@ -106,7 +106,13 @@ def shape(r: dns.message.Message) -> dict:
         "aa": bool(r.flags & dns.flags.AA),
         "answer": rrsets(r.answer),
         "authority": auth,
-        "glue": rrsets(r.additional, lambda rrs: rrs.rdtype in (dns.rdatatype.A, dns.rdatatype.AAAA)),
+        # Glue under the cut; the sibling glue that ofzones sends as NSD and Knot do (the file
+        # plugin sends none) is compared with those in tests/dns/test_differential.py.
+        "glue": rrsets(
+            r.additional,
+            lambda rrs: rrs.rdtype in (dns.rdatatype.A, dns.rdatatype.AAAA)
+            and (not referral or rrs.name.is_subdomain(r.authority[0].name)),
+        ),
     }
 
 
@@ -177,7 +183,7 @@ def questions(pub: ZonePublisher) -> list[tuple[str, str]]:
         (f"ns1.{APEX}.", "AAAA"),
         ("NS1.VPS.Example.ORG.", "A"),
         (f"nothing.{APEX}.", "A"),
-        (f"{APEX}.", "ANY"),
+        # ANY: one RRset (RFC 8482), as Knot; the file plugin sends all (test_differential.py).
         ("example.org.", "SOA"),
         ("other.test.", "A"),
     ]
