@@ -15,6 +15,9 @@ this machine:
   load, both servers up): queries/s, the median round's ratio and the rounds' range, lost queries
   over every round; CoreDNS's resident memory after start and after the loads against the bytes
   of the zone files;
+- **answer sizes**: the wire size of the answers to 2 000 queries of the mix over TCP (DO as
+  the load asks), their distribution, and how many a UDP query offering 1 232 bytes gets
+  truncated (name compression: docs/dns.md);
 - **change to answer**: a service moved by a change set at a random moment, until CoreDNS
   answers its new PTR, over ``--changes`` changes: p50, p95. The change runs in a thread (as in
   the registry's publication worker) and the answer is polled from the moment it is handed over.
@@ -43,6 +46,7 @@ import threading
 import time
 from pathlib import Path
 
+import dns.flags
 import dns.message
 import dns.query
 
@@ -325,6 +329,31 @@ def change_to_answer(run: Run, port: int, changes: int, seed: int = 11) -> dict:
     }
 
 
+def answer_sizes(port: int, queries: list[str], do: bool, n: int = 2000) -> dict:
+    """Wire sizes of the answers to the first ``n`` queries of the mix, asked over TCP (nothing
+    left out) with EDNS 4096 and DO as the load asks: the distribution, how many would not fit
+    UDP at 512 and at 1 232 bytes, and how many a UDP query offering 1 232 bytes gets truncated."""
+    sizes, tc_1232 = [], 0
+    for line in queries[:n]:
+        name, rdtype = line.split()
+        q = dns.message.make_query(name, rdtype, want_dnssec=do, use_edns=0, payload=4096)
+        sizes.append(len(dns.query.tcp(q, "127.0.0.1", port=port, timeout=5).to_wire()))
+        q = dns.message.make_query(name, rdtype, want_dnssec=do, use_edns=0, payload=1232)
+        r = dns.query.udp(q, "127.0.0.1", port=port, timeout=5)
+        tc_1232 += bool(r.flags & dns.flags.TC)
+    sizes.sort()
+    return {
+        "answers": len(sizes),
+        "bytes_mean": round(statistics.fmean(sizes), 1),
+        "bytes_p50": sizes[len(sizes) // 2],
+        "bytes_p95": sizes[int(len(sizes) * 0.95)],
+        "bytes_max": sizes[-1],
+        "over_512": sum(x > 512 for x in sizes),
+        "over_1232": sum(x > 1232 for x in sizes),
+        "udp_1232_truncated": tc_1232,
+    }
+
+
 def bench_serving(
     run: Run,
     binary: Path,
@@ -349,6 +378,7 @@ def bench_serving(
         with srv.start(timeout=300):  # the file backend takes 20 s and more to load 100k signed
             out["start_to_answer_s"] = round(time.perf_counter() - t, 2)
             out["rss_mb_after_start"] = round(rss_kb(srv.proc.pid) / 1024, 1)
+            out["answer_sizes"] = answer_sizes(port, queries, run.signed)
             pairs = []
             for _ in range(rounds):
                 c = top.measure(seconds)
@@ -469,7 +499,9 @@ def main() -> None:
             f"(without the saved state {p['restart_without_saved_state_s']} s); "
             f"change->answer p50 {c['p50_ms']:.0f} p95 {c['p95_ms']:.0f} ms{ok('change_to_answer')}; "
             f"RSS {s['rss_mb_after_load']:.0f} MB = {s['rss_to_zone_bytes']}x zones "
-            f"{p['zone_bytes'] / 1e6:.1f} MB{ok('rss')} [{s['backend']}]"
+            f"{p['zone_bytes'] / 1e6:.1f} MB{ok('rss')}; answers {s['answer_sizes']['bytes_mean']:.0f} B mean, "
+            f"p95 {s['answer_sizes']['bytes_p95']}, max {s['answer_sizes']['bytes_max']}, "
+            f"{s['answer_sizes']['udp_1232_truncated']} of {s['answer_sizes']['answers']} TC at 1232 [{s['backend']}]"
             + "".join(
                 f"; {b}: qps {o['load']['qps']:.0f} = {o['qps_ratio']:.2f} of {o['ceiling']['qps']:.0f}, "
                 f"RSS {o['rss_to_zone_bytes']}x, change->answer p95 {o['change_to_answer']['p95_ms']:.0f} ms"
