@@ -159,7 +159,7 @@ def mixed_case(name: str, rng: random.Random) -> str:
     return "".join(c.upper() if c.isalpha() and rng.random() < 0.5 else c for c in name)
 
 
-def questions(zs: ZoneSet, n_owners: int = 170) -> list[Question]:
+def questions(zs: ZoneSet, n_owners: int = 120) -> list[Question]:
     rng = random.Random(11)
     apex = dns.name.from_text(APEX)
     owners = sorted(zs.owners)

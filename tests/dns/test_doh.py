@@ -1,4 +1,4 @@
-"""The DoH front (gobuild/dohfront.go) in the real slim CoreDNS: RFC 8484 GET and POST over TLS
+"""The DoH front (gobuild/plugin/dohfront) in the real slim CoreDNS: RFC 8484 GET and POST over TLS
 with the set-up's self-signed certificate, the CORS headers a browser needs, the preflight, the
 refusals (origin, size, content type, method) and HTTP cache lifetimes from the DNS TTLs."""
 

@@ -60,8 +60,11 @@ def test_pip_install_ships_every_go_source_and_builds_the_same_coredns(coredns_b
     env_dir = tmp_path / "venv"
     venv.EnvBuilder(with_pip=True).create(env_dir)
     py = env_dir / "bin" / "python"
+    # From a copy: setuptools writes build/ and *.egg-info beside the sources it builds.
+    src = tmp_path / "dns-src"
+    shutil.copytree(REPO / "dns", src, ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__"))
     pip = subprocess.run(
-        [str(py), "-m", "pip", "install", "--no-deps", "--quiet", str(REPO / "dns")],
+        [str(py), "-m", "pip", "install", "--no-deps", "--quiet", str(src)],
         capture_output=True,
         text=True,
         timeout=600,

@@ -1,4 +1,4 @@
-"""The ofzones backend (gobuild/ofzones.go) answers as CoreDNS's file plugin does.
+"""The ofzones backend (gobuild/plugin/ofzones) answers as CoreDNS's file plugin does.
 
 Both backends serve the same signed zones (with delegations: a first character delegated from the
 apex with an address under it, and a longer prefix from its shard with a DS), side by side, and

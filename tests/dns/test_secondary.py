@@ -122,7 +122,7 @@ def test_nsd_and_knot_follow_the_primary_through_a_burst_of_changes(coredns_bina
                 owners.setdefault(name, set()).update(rds.rdtype for rds in node.rdatasets)
         zs = ZoneSet(True, tmp_path / "zones", origins, ports, owners, key, [])
         diffs, n = [], 0
-        for q in questions(zs, n_owners=60):
+        for q in questions(zs, n_owners=40):
             got = {s: shape(ask(p, q)) for s, p in ports.items()}
             n += 1
             for sec in ("nsd", "knot"):

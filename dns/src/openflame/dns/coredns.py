@@ -124,7 +124,7 @@ def build_coredns(force: bool = False, log=print) -> Path:
 
 @dataclass(frozen=True)
 class DohOptions:
-    """The DoH front (``dohfront`` in the slim build, gobuild/dohfront.go): RFC 8484 on
+    """The DoH front (``dohfront`` in the slim build, gobuild/plugin/dohfront): RFC 8484 on
     ``https://<listen>/dns-query`` with CORS, forwarding to the DNS listener. Without ``cert`` and
     ``key`` it serves plain HTTP (behind a TLS proxy, or on loopback)."""
 
@@ -148,7 +148,7 @@ class DohOptions:
         return f"{'https' if self.cert else 'http'}://{self.listen}/dns-query"
 
 
-#: How zones are served: ``ofzones`` (gobuild/ofzones.go: one server block, every zone file of the
+#: How zones are served: ``ofzones`` (gobuild/plugin/ofzones: one server block, every zone file of the
 #: directory in one compact index) or ``file`` (CoreDNS's file plugin, one server block per zone).
 BACKENDS = ("ofzones", "file")
 DEFAULT_BACKEND = "ofzones"
