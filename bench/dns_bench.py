@@ -38,6 +38,7 @@ import math
 import os
 import random
 import shutil
+import socket
 import statistics
 import subprocess
 import sys
@@ -329,6 +330,19 @@ def change_to_answer(run: Run, port: int, changes: int, seed: int = 11) -> dict:
     }
 
 
+def tcp_wire(port: int, wire: bytes) -> bytes:
+    """One query over TCP; the answer's bytes as the server wrote them."""
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
+        s.sendall(len(wire).to_bytes(2, "big") + wire)
+        buf = b""
+        while len(buf) < 2 or len(buf) < 2 + int.from_bytes(buf[:2], "big"):
+            chunk = s.recv(65536)
+            if not chunk:
+                raise RuntimeError("the server closed the connection mid-answer")
+            buf += chunk
+    return buf[2:]
+
+
 def answer_sizes(port: int, queries: list[str], do: bool, n: int = 2000) -> dict:
     """Wire sizes of the answers to the first ``n`` queries of the mix, asked over TCP (nothing
     left out) with EDNS 4096 and DO as the load asks: the distribution, how many would not fit
@@ -337,7 +351,7 @@ def answer_sizes(port: int, queries: list[str], do: bool, n: int = 2000) -> dict
     for line in queries[:n]:
         name, rdtype = line.split()
         q = dns.message.make_query(name, rdtype, want_dnssec=do, use_edns=0, payload=4096)
-        sizes.append(len(dns.query.tcp(q, "127.0.0.1", port=port, timeout=5).to_wire()))
+        sizes.append(len(tcp_wire(port, q.to_wire())))  # the server's bytes (to_wire() would re-pack)
         q = dns.message.make_query(name, rdtype, want_dnssec=do, use_edns=0, payload=1232)
         r = dns.query.udp(q, "127.0.0.1", port=port, timeout=5)
         tc_1232 += bool(r.flags & dns.flags.TC)

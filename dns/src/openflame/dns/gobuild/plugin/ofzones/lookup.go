@@ -46,12 +46,12 @@ func (z *OfZones) ServeDNS(ctx context.Context, w dns.ResponseWriter, r *dns.Msg
 	tcp := state.Proto() == "tcp"
 	rep := reply{aa: true}
 	switch {
+	case r.Opcode != dns.OpcodeQuery: // NOTIFY to a primary included (it carries an SOA)
+		rep = reply{rcode: dns.RcodeNotImplemented}
+	case qtype == dns.TypeAXFR || qtype == dns.TypeIXFR: // an IXFR carries an SOA in authority
+		rep = reply{rcode: dns.RcodeRefused} // the transfer plugin, when configured, answered before us
 	case malformed(r):
 		rep = reply{rcode: dns.RcodeFormatError}
-	case r.Opcode != dns.OpcodeQuery:
-		rep = reply{rcode: dns.RcodeNotImplemented}
-	case qtype == dns.TypeAXFR || qtype == dns.TypeIXFR:
-		rep = reply{rcode: dns.RcodeRefused} // the transfer plugin, when configured, answered before us
 	default:
 		oz.answer(&rep, qname, qtype, state.Do())
 	}

@@ -235,11 +235,39 @@ func TestMalformedQueriesGetFormErr(t *testing.T) {
 	}
 }
 
+func TestNotifyAndIXFRAreNotFormatErrors(t *testing.T) {
+	z := testZone(t)
+	soa, _ := dns.NewRR(origin + " 60 IN SOA ns1.example.org. h.example.org. 7 300 60 604800 60")
+	n := query(origin, dns.TypeSOA, false, 0)
+	n.Opcode = dns.OpcodeNotify
+	n.Answer = []dns.RR{soa}
+	if m, _ := serve(t, z, n, false); m != nil && m.Rcode != dns.RcodeNotImplemented {
+		t.Fatalf("NOTIFY: %s", dns.RcodeToString[m.Rcode])
+	}
+	x := query(origin, dns.TypeIXFR, false, 0)
+	x.Ns = []dns.RR{soa}
+	if m, _ := serve(t, z, x, true); m != nil && m.Rcode != dns.RcodeRefused {
+		t.Fatalf("IXFR: %s", dns.RcodeToString[m.Rcode])
+	}
+}
+
 func TestCDIsNotCopied(t *testing.T) {
 	z := testZone(t)
 	q := query(origin, dns.TypeSOA, true, 1232)
 	q.CheckingDisabled = true
 	if m, _ := serve(t, z, q, false); m.CheckingDisabled || !m.Authoritative {
 		t.Fatalf("CD=%v AA=%v", m.CheckingDisabled, m.Authoritative)
+	}
+}
+
+// BenchmarkServeDNS: a positive answer with DO (timings belong to bench/dns_bench.py; this
+// shows allocations per answer: go test -bench . -benchmem).
+func BenchmarkServeDNS(b *testing.B) {
+	z := testZone(b)
+	q := query("ns1.example.org.", dns.TypeA, true, 1232)
+	w := &recorder{ResponseWriter: test.ResponseWriter{}}
+	b.ReportAllocs()
+	for b.Loop() {
+		z.ServeDNS(context.Background(), w, q)
 	}
 }
