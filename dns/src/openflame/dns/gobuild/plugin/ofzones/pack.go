@@ -27,12 +27,11 @@ func udpLimit(r *dns.Msg) int {
 // never in RRSIG, NSEC or SRV (RFC 4034 §3.1.7, §4.1.1; RFC 2782).
 type packer struct {
 	buf  []byte
-	comp []compEntry
+	comp []compEntry // where each name suffix written so far starts, for pointers to it
 }
 
 type compEntry struct {
-	name string // a name's wire form from one label on, ASCII lowercased
-	off  int
+	off, n int // a name written at buf[off:] (labels, then 0 or a pointer), n bytes uncompressed
 }
 
 // mark and reset let a record that does not fit be taken back.
@@ -41,6 +40,7 @@ type mark struct{ buf, comp int }
 func (p *packer) mark() mark   { return mark{len(p.buf), len(p.comp)} }
 func (p *packer) reset(m mark) { p.buf, p.comp = p.buf[:m.buf], p.comp[:m.comp] }
 func (p *packer) size() int    { return len(p.buf) }
+
 func lowerASCII(c byte) byte {
 	if c >= 'A' && c <= 'Z' {
 		return c + 'a' - 'A'
@@ -48,16 +48,32 @@ func lowerASCII(c byte) byte {
 	return c
 }
 
-func equalFold(a string, b []byte) bool {
-	if len(a) != len(b) {
-		return false
-	}
-	for i := range b {
-		if a[i] != lowerASCII(b[i]) {
+// equalAt: the name written at buf[off:] (following its pointers) is suffix (an uncompressed
+// wire name), ASCII case aside.
+func (p *packer) equalAt(off int, suffix []byte) bool {
+	i := 0
+	for hops := 0; hops < 64; {
+		l := int(p.buf[off])
+		if l&0xC0 == 0xC0 {
+			off = int(binary.BigEndian.Uint16(p.buf[off:]) & 0x3FFF)
+			hops++
+			continue
+		}
+		if i >= len(suffix) || suffix[i] != byte(l) {
 			return false
 		}
+		if l == 0 {
+			return i == len(suffix)-1
+		}
+		for j := 1; j <= l; j++ {
+			if lowerASCII(p.buf[off+j]) != lowerASCII(suffix[i+j]) {
+				return false
+			}
+		}
+		i += l + 1
+		off += l + 1
 	}
-	return true
+	return false
 }
 
 // name appends wire (an uncompressed wire name), compressed against the names written before;
@@ -71,18 +87,14 @@ func (p *packer) name(wire []byte, compress bool) {
 		suffix := wire[i:]
 		if compress {
 			for _, e := range p.comp {
-				if equalFold(e.name, suffix) {
+				if e.n == len(suffix) && p.equalAt(e.off, suffix) {
 					p.buf = append(p.buf, 0xC0|byte(e.off>>8), byte(e.off))
 					return
 				}
 			}
 		}
 		if len(p.buf) < 0x3FFF {
-			low := make([]byte, len(suffix))
-			for j, c := range suffix {
-				low[j] = lowerASCII(c)
-			}
-			p.comp = append(p.comp, compEntry{string(low), len(p.buf)})
+			p.comp = append(p.comp, compEntry{len(p.buf), len(suffix)})
 		}
 		p.buf = append(p.buf, wire[i:i+l+1]...)
 		i += l + 1
