@@ -55,7 +55,7 @@ func (z *OfZones) ServeDNS(ctx context.Context, w dns.ResponseWriter, r *dns.Msg
 	default:
 		oz.answer(&rep, qname, qtype, state.Do())
 	}
-	buf := packReply(r, &rep, tcp)
+	buf := packReply(r, qname, &rep, tcp)
 	if z.logged { // the log plugin learns the rcode and flags only from WriteMsg
 		m := new(dns.Msg)
 		if err := m.Unpack(buf); err == nil {

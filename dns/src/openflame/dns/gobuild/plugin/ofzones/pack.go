@@ -26,8 +26,9 @@ func udpLimit(r *dns.Msg) int {
 // the names in the rdata of the types RFC 3597 §4 lets be compressed (NS, PTR, CNAME, SOA, MX);
 // never in RRSIG, NSEC or SRV (RFC 4034 §3.1.7, §4.1.1; RFC 2782).
 type packer struct {
-	buf  []byte
-	comp []compEntry // where each name suffix written so far starts, for pointers to it
+	qname string // the question's name (canonName), written at offset 12
+	buf   []byte
+	comp  []compEntry // where each name suffix written so far starts, for pointers to it
 }
 
 type compEntry struct {
@@ -141,9 +142,14 @@ func nameLen(b []byte) int {
 	return 0
 }
 
-// record appends one stored record with its owner.
+// record appends one stored record with its owner (a pointer to the question when it is the
+// question's name, as most answers' records are).
 func (p *packer) record(x wrr, scratch []byte) {
-	p.name(wireName(scratch, x.owner), true)
+	if p.qname != "" && x.owner == p.qname {
+		p.buf = append(p.buf, 0xC0, 12)
+	} else {
+		p.name(wireName(scratch, x.owner), true)
+	}
 	typ := x.rtype()
 	p.buf = append(p.buf, x.rec[0], x.rec[1], 0, byte(dns.ClassINET))
 	p.buf = append(p.buf, x.rec[2:6]...) // TTL
@@ -191,7 +197,7 @@ func (p *packer) record(x wrr, scratch []byte) {
 // §3.1.1, RFC 1035 §7.1), except the in-domain glue of a referral (RFC 9471 §3); anything of the
 // answer and authority sections, or that glue, sets TC and the answer goes with the question
 // alone (the client asks again over TCP).
-func packReply(r *dns.Msg, rep *reply, tcp bool) []byte {
+func packReply(r *dns.Msg, qname string, rep *reply, tcp bool) []byte {
 	opt := r.IsEdns0()
 	limit := dns.MaxMsgSize
 	if !tcp {
@@ -207,6 +213,7 @@ func packReply(r *dns.Msg, rep *reply, tcp bool) []byte {
 	if len(r.Question) > 0 {
 		q := r.Question[0]
 		p.name(wireName(scratch[:], q.Name), false)
+		p.qname = qname
 		p.buf = binary.BigEndian.AppendUint16(p.buf, q.Qtype)
 		p.buf = binary.BigEndian.AppendUint16(p.buf, q.Qclass)
 		qd = 1
@@ -220,7 +227,7 @@ func packReply(r *dns.Msg, rep *reply, tcp bool) []byte {
 	}
 	counts := [3]int{len(rep.answer), len(rep.ns), 0}
 	tc := p.size()+reserve > limit
-	if !tc {
+	if !tc && len(rep.extra) > 0 {
 		// The additional section: records without their signatures first, whole RRsets (owner
 		// and type), then the signatures of the RRsets that went in.
 		type set struct {
