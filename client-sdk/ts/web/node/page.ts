@@ -2,12 +2,13 @@
  * The node page (served by the node at /): the service, its coverage on a map, the map's
  * statistics, access mode and retention; the 3D map with waypoint tagging; try a photo.
  * Everything comes from this node (same origin): /v1/node, /v1/map, /v1/map/points,
- * /v1/waypoints, /v1/localize.
+ * /v1/waypoints, /v1/localize; placing the map on the Earth from control points picked between the
+ * 3D map and the world map: POST /v1/map/georegistration (with the write token).
  */
 import "../common.css";
 import "./style.css";
 import { $, ApiError, apiError, expose, fetchJson, fillFacts, fmt, iso, say } from "../common.js";
-import { Map2D, type Geometry } from "../map2d.js";
+import { L, Map2D, type Geometry } from "../map2d.js";
 import { MapViewer, type MapCamera, type Pick } from "../viewer.js";
 
 interface NodeInfo {
@@ -34,12 +35,36 @@ interface MapSummary {
   retrieval: string | null;
   masking: string | null;
   metric_scale: boolean;
-  geo_anchor: { position: { lat: number; lon: number; h: number } } | null;
+  geo_anchor: GeoAnchor | null;
+  geo_accuracy_m?: number | null;
+  version?: number;
   up: { x: number; y: number; z: number } | null;
   source: string;
   created_utc: string;
   images: number;
   points3D: number;
+}
+
+interface GeoAnchor {
+  position: { lat: number; lon: number; h: number };
+  quaternion: { x: number; y: number; z: number; w: number };
+}
+
+/** A control point: a spot of the map (map coordinates) and where it is on the Earth. */
+interface ControlPoint {
+  map: [number, number, number];
+  lat: number;
+  lon: number;
+  h: number;
+  residual_m: number | null; // from the last fit the node made
+}
+
+interface GeoAnswer {
+  version: number;
+  anchor: GeoAnchor;
+  rms_residual_m: number;
+  residuals_m: number[];
+  scale: number;
 }
 
 interface MapInfo extends MapSummary {
@@ -75,7 +100,12 @@ const state: {
   ready_ms: number | null; // performance.now() once the map and its waypoints are drawn (the benchmark's load time)
   lastPhoto: unknown;
   errors: string[];
-} = { info: null, viewer: null, map2d: null, waypoints: [], revision: 0, editing: null, pick: null, ready: false, ready_ms: null, lastPhoto: null, errors: [] };
+  cameras: MapCamera[];
+  geo: { adding: boolean; map: Pick | null; world: { lat: number; lon: number } | null; points: ControlPoint[]; saved: GeoAnswer | null };
+} = {
+  info: null, viewer: null, map2d: null, waypoints: [], revision: 0, editing: null, pick: null, ready: false, ready_ms: null, lastPhoto: null, errors: [],
+  cameras: [], geo: { adding: false, map: null, world: null, points: [], saved: null },
+};
 expose("node", state);
 
 const TOKEN_KEY = "openflame-node-token";
@@ -117,6 +147,8 @@ function showInfo(info: NodeInfo): void {
     ["built", `${iso(m.created_utc)} (${iso(m.source)})`],
     ["scale", m.metric_scale ? "metric (1 unit = 1 m)" : "arbitrary (not metric)"],
     ["geo anchor", anchor],
+    ["placement accuracy", m.geo_anchor && m.geo_accuracy_m !== null && m.geo_accuracy_m !== undefined ? `${fmt(m.geo_accuracy_m, 3)} m (stated)` : "—"],
+    ["map version", m.version !== undefined ? String(m.version) : "—"],
   ]);
   const a = info.access;
   fillFacts($("access"), [
@@ -138,6 +170,7 @@ function showCoverage(info: NodeInfo): void {
   }
   const a = info.map.geo_anchor;
   if (a) map.dot("anchor", a.position.lat, a.position.lon, { color: "#12263f", radius: 4 }, "map origin (geo anchor)");
+  showFootprint();
   if (g || a) map.fit();
   $("coverage-note").textContent = g ? (info.tiles.url ? "" : "No map tiles configured: the polygon on a plain background.") : "This node has no registered coverage.";
 }
@@ -156,6 +189,8 @@ async function loadMap(): Promise<void> {
   const viewer = (state.viewer ??= new MapViewer($("viewer")));
   viewer.setPoints(new Float32Array(buf, 0, n * 3), new Uint8Array(buf, n * 12, n * 3));
   viewer.setCameras(info.cameras, info.up ? [info.up.x, info.up.y, info.up.z] : null);
+  state.cameras = info.cameras;
+  showFootprint();
   viewer.onPick = onPick;
   viewer.onPickMarker = (id) => edit(id);
   $("viewer-note").textContent = `${n.toLocaleString("en")} of ${info.points.total.toLocaleString("en")} points, ${info.cameras.length} cameras`;
@@ -225,6 +260,11 @@ function edit(id: string): void {
 }
 
 function onPick(p: Pick): void {
+  if (state.geo.adding) {
+    state.geo.map = p;
+    geoProgress();
+    return;
+  }
   if (state.editing === null) {
     say($("wp-status"), `picked x ${p.x.toFixed(3)}, y ${p.y.toFixed(3)}, z ${p.z.toFixed(3)}: press “Add waypoint” to tag a spot`);
     return;
@@ -261,6 +301,116 @@ async function deleteWaypoint(): Promise<void> {
   say($("wp-status"), "Deleted.", "ok");
   closeForm();
   await loadWaypoints();
+}
+
+// ------------------------------------------------------------------ place on the Earth
+
+const WGS84_A = 6378137, WGS84_E2 = 6.69437999014e-3;
+
+/** A map point's latitude, longitude and height under ``a`` (the map origin's GeoPose; its
+ * quaternion turns map axes into East-North-Up there). Local tangent plane: exact to well under a
+ * centimetre over a building's extent, which is all the page draws. */
+function mapToGeo(a: GeoAnchor, p: { x: number; y: number; z: number }): { lat: number; lon: number; h: number } {
+  const [r00, r01, r02, r10, r11, r12, r20, r21, r22] = quatToR(a.quaternion);
+  const e = r00 * p.x + r01 * p.y + r02 * p.z, n = r10 * p.x + r11 * p.y + r12 * p.z, u = r20 * p.x + r21 * p.y + r22 * p.z;
+  const phi = (a.position.lat * Math.PI) / 180, s2 = Math.sin(phi) ** 2;
+  const N = WGS84_A / Math.sqrt(1 - WGS84_E2 * s2), M = (WGS84_A * (1 - WGS84_E2)) / (1 - WGS84_E2 * s2) ** 1.5;
+  return { lat: a.position.lat + ((n / (M + a.position.h)) * 180) / Math.PI, lon: a.position.lon + ((e / ((N + a.position.h) * Math.cos(phi))) * 180) / Math.PI, h: a.position.h + u };
+}
+
+/** Where the map lies on the world map: its cameras' centres under its anchor (the footprint). */
+function showFootprint(): void {
+  const m2 = state.map2d, a = state.info?.map.geo_anchor;
+  if (!m2) return;
+  m2.drop("footprint");
+  if (!a || state.cameras.length === 0) return;
+  const group = L.featureGroup();
+  for (const c of state.cameras) {
+    const g = mapToGeo(a, { x: c.t[0]!, y: c.t[1]!, z: c.t[2]! });
+    L.circleMarker([g.lat, g.lon], { radius: 2, color: "#12263f", weight: 1, fillOpacity: 0.6, className: "of-footprint" }).addTo(group);
+  }
+  m2.put("footprint", group);
+}
+
+function geoProgress(): void {
+  const g = state.geo;
+  if (g.adding && g.map && g.world) {
+    const h = Number(($("geo-h") as HTMLInputElement).value);
+    g.points.push({ map: [g.map.x, g.map.y, g.map.z], lat: g.world.lat, lon: g.world.lon, h: Number.isFinite(h) ? h : 0, residual_m: null });
+    g.saved = null;
+    g.map = g.world = null;
+    g.adding = false;
+    $("geo-add").setAttribute("aria-pressed", "false");
+  }
+  const parts: string[] = [];
+  if (g.adding) {
+    parts.push(g.map ? `map x ${g.map.x.toFixed(3)}, y ${g.map.y.toFixed(3)}, z ${g.map.z.toFixed(3)}` : "click the spot in the 3D map");
+    parts.push(g.world ? `world ${g.world.lat.toFixed(7)}, ${g.world.lon.toFixed(7)}` : "click the same spot on the world map");
+  }
+  $("geo-pending").textContent = parts.join(" · ");
+  showControlPoints();
+}
+
+function showControlPoints(): void {
+  const g = state.geo, body = $("geo-list"), m2 = state.map2d;
+  body.replaceChildren();
+  m2?.dropPrefix("cp-");
+  g.points.forEach((p, i) => {
+    const tr = document.createElement("tr");
+    const res = p.residual_m === null ? "—" : `${p.residual_m.toFixed(3)} m`;
+    for (const text of [String(i + 1), p.map.map((v) => v.toFixed(2)).join(", "), `${p.lat.toFixed(7)}, ${p.lon.toFixed(7)}, ${p.h.toFixed(2)}`, res]) {
+      const td = document.createElement("td");
+      td.textContent = text;
+      tr.append(td);
+    }
+    body.append(tr);
+    m2?.dot(`cp-${i}`, p.lat, p.lon, { color: "#e91e63", radius: 5, className: "of-control-point" }, `control point ${i + 1}`);
+  });
+  if (g.world) m2?.dot("cp-pending", g.world.lat, g.world.lon, { color: "#ff9800", radius: 5 }, "the next control point");
+  ($("geo-save") as HTMLButtonElement).disabled = g.points.length < 3;
+  const st = $("geo-status");
+  if (g.saved) return;
+  if (g.points.length > 0 && g.points.length < 3) say(st, `${g.points.length} control point${g.points.length > 1 ? "s" : ""}: at least 3, not on one line, are needed.`);
+  else if (g.points.length >= 3) say(st, `${g.points.length} control points: “Save placement” fits the map to them.`);
+  else say(st, "");
+}
+
+async function saveGeo(): Promise<void> {
+  const g = state.geo, st = $("geo-status");
+  if (!token()) {
+    say(st, "Paste the write token first (under “Access and retention”: a token with the write scope).", "error");
+    return;
+  }
+  const max = Number(($("geo-max") as HTMLInputElement).value);
+  const body = {
+    control_points: g.points.map((p) => ({ map: p.map, lat: p.lat, lon: p.lon, h: p.h })),
+    max_rms_m: Number.isFinite(max) && max > 0 ? max : 1,
+  };
+  say(st, `Fitting the map to ${g.points.length} control points…`);
+  const r = await fetch("/v1/map/georegistration", { method: "POST", headers: { ...auth(true), "Content-Type": "application/json" }, body: JSON.stringify(body) });
+  if (!r.ok) throw await apiError(r, "the node refused the placement");
+  const out = (await r.json()) as GeoAnswer;
+  out.residuals_m.forEach((v, i) => { if (g.points[i]) g.points[i]!.residual_m = v; });
+  g.saved = out;
+  showControlPoints();
+  const worst = Math.max(...out.residuals_m);
+  say(st, `Saved as map version ${out.version}: RMS residual ${out.rms_residual_m.toFixed(3)} m (worst ${worst.toFixed(3)} m), the placement's stated accuracy.`, "ok");
+  await refreshInfo();
+  // The registrar registers the new anchor in the background: show the manifest version it gets.
+  setTimeout(() => { refreshInfo().catch(() => undefined); }, 3000);
+}
+
+async function refreshInfo(): Promise<void> {
+  const info = await fetchJson<NodeInfo>("/v1/node", {}, "node");
+  state.info = info;
+  showInfo(info);
+  showControlPoints();
+}
+
+function onWorldClick(e: L.LeafletMouseEvent): void {
+  if (!state.geo.adding) return;
+  state.geo.world = { lat: e.latlng.lat, lon: e.latlng.lng };
+  geoProgress();
 }
 
 // ------------------------------------------------------------------ try a photo
@@ -361,6 +511,20 @@ async function main(): Promise<void> {
   $("wp-cancel").addEventListener("click", closeForm);
   $("wp-form").addEventListener("submit", (e) => { e.preventDefault(); guard($("wp-status"), saveWaypoint)(); });
   $("wp-delete").addEventListener("click", guard($("wp-status"), deleteWaypoint));
+  $("geo-add").addEventListener("click", () => {
+    const g = state.geo;
+    g.adding = !g.adding;
+    g.map = g.world = null;
+    $("geo-add").setAttribute("aria-pressed", String(g.adding));
+    if (g.adding) closeForm();
+    geoProgress();
+  });
+  $("geo-clear").addEventListener("click", () => {
+    Object.assign(state.geo, { adding: false, map: null, world: null, points: [], saved: null });
+    $("geo-add").setAttribute("aria-pressed", "false");
+    geoProgress();
+  });
+  $("geo-save").addEventListener("click", guard($("geo-status"), saveGeo));
   $("photo-form").addEventListener("submit", (e) => { e.preventDefault(); guard($("photo-status"), tryPhoto)(); });
   ($("show-cameras") as HTMLInputElement).addEventListener("change", (e) => {
     const v = state.viewer;
@@ -371,6 +535,9 @@ async function main(): Promise<void> {
   const info = await fetchJson<NodeInfo>("/v1/node", {}, "node");
   state.info = info;
   showInfo(info);
+  state.map2d?.map.on("click", onWorldClick);
+  const h0 = info.map.geo_anchor?.position.h ?? info.coverage?.altitude?.min_m;
+  if (h0 !== undefined) ($("geo-h") as HTMLInputElement).value = h0.toFixed(2);
   try {
     await loadMap();
     await loadWaypoints();

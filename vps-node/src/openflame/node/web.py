@@ -343,8 +343,17 @@ def _install_page(
     writes: bool,
 ) -> None:
     """``/``, its assets, ``/v1/node``, ``/v1/map`` and ``/v1/map/points``."""
-    meta, access = bundle.meta, settings.access
-    data = MapData(bundle, settings.web.max_points)
+    access = settings.access
+    served: dict[str, Any] = {"bundle": bundle, "data": MapData(bundle, settings.web.max_points)}
+
+    def current() -> tuple[Any, MapData]:
+        """The bundle in service (a hot swap may have replaced the one the node started with)."""
+        maps = getattr(app.state, "maps", None)
+        b = maps.localizer.bundle if maps is not None else bundle
+        if served["bundle"] is not b:
+            served.update(bundle=b, data=MapData(b, settings.web.max_points))
+        return served["bundle"], served["data"]
+
     manifests = ManifestCache(registrar)
     root = assets_dir(settings.web.assets_dir) / "node"
     csp = content_security_policy(settings.web.tile_url)
@@ -362,6 +371,7 @@ def _install_page(
     def node_info() -> dict[str, Any]:
         """The service as the node page shows it: names, coverage, map statistics, access, retention."""
         manifest, manifest_error = manifests.get()
+        meta = current()[0].meta
         org = (manifest or {}).get("organization")
         return {
             "service_id": settings.service_id,
@@ -387,8 +397,10 @@ def _install_page(
         """Map statistics and the map images' cameras (camera-to-map, OpenCV axes)."""
         if (r := may_read(request)) is not None:
             return r
+        b, data = current()
+        meta = b.meta
         _, n = data.points()
-        xyz = np.asarray(bundle.xyz).reshape(-1, 3)
+        xyz = np.asarray(b.xyz).reshape(-1, 3)
         lo, hi = (xyz.min(axis=0), xyz.max(axis=0)) if len(xyz) else (np.zeros(3), np.zeros(3))
         return {
             **_map_summary(meta),
@@ -403,7 +415,7 @@ def _install_page(
         """The 3D points: ``count`` float32 xyz triples (little-endian), then ``count`` uint8 RGB triples."""
         if (r := may_read(request)) is not None:
             return r
-        blob, n = data.points()
+        blob, n = current()[1].points()
         return Response(
             blob, media_type="application/octet-stream",
             headers={"X-OpenFLAME-Points": str(n), "Cache-Control": "private, max-age=60"},
@@ -448,6 +460,8 @@ def _map_summary(meta: Any) -> dict[str, Any]:
         "masking": ((meta.conf or {}).get("masking") or {}).get("name"),
         "metric_scale": meta.metric_scale,
         "geo_anchor": meta.geo_anchor.model_dump(mode="json") if meta.geo_anchor is not None else None,
+        "geo_accuracy_m": getattr(meta, "geo_accuracy_m", None),
+        "version": getattr(meta, "version", None),
         "up": meta.up.model_dump(mode="json") if meta.up is not None else None,
         "source": meta.source,
         "created": meta.created,
