@@ -378,7 +378,7 @@ function showControlPoints(): void {
 async function saveGeo(): Promise<void> {
   const g = state.geo, st = $("geo-status");
   if (!token()) {
-    say(st, "Paste the write token first (under “Access and retention”: a token with the write scope).", "error");
+    say(st, "Paste the write token above first (a token with the write scope).", "error");
     return;
   }
   const max = Number(($("geo-max") as HTMLInputElement).value);
