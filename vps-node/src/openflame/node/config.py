@@ -163,6 +163,24 @@ class WaypointSettings(BaseModel):
     max_body_bytes: int = Field(default=16384, ge=1024, le=1_048_576, description="largest waypoint write body")
 
 
+class ScanSettings(BaseModel):
+    """Scans uploaded from the node's Scan page (/scan, docs/node-guide.md "The Scan page")."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = Field(default=True, description="accept scans (a write token) and build maps from them")
+    dir: Path | None = Field(
+        default=None, description="where scans and their maps go (default: <map>.scans beside the map)"
+    )
+    max_frames: int = Field(default=200, ge=2, le=2000, description="most frames one scan holds")
+    max_frame_bytes: int = Field(default=2_000_000, ge=1024, le=50_000_000, description="largest frame upload (JPEG)")
+    max_scan_bytes: int = Field(default=200_000_000, ge=4096, description="most bytes of frames one scan holds")
+    max_scans: int = Field(default=20, ge=1, le=1000, description="most scans kept on the node")
+    conf: str | None = Field(
+        default=None, description="feature configuration of the maps built (default: the served map's)"
+    )
+
+
 class WebSettings(BaseModel):
     """The node page (served at /): its map tiles and the map data it shows."""
 
@@ -300,6 +318,7 @@ class NodeSettings(PartSettings):
     privacy: PrivacySettings = PrivacySettings()
     registration: RegistrationSettings = RegistrationSettings()
     waypoints: WaypointSettings = WaypointSettings()
+    scan: ScanSettings = ScanSettings()
     web: WebSettings = WebSettings()
     cors_origins: list[str] | None = Field(
         default=None,

@@ -336,9 +336,10 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
             store.reload(map_bounds(loc.bundle.xyz))
 
     maps.on_swap(_waypoints_follow)
-    from . import georoutes
+    from . import georoutes, scan
 
     georoutes.install(app, settings, maps)
+    scan.install(app, settings)  # the Scan page and /v1/scans (scan.py)
     return app
 
 
