@@ -3,7 +3,7 @@
 // page frame, the fake camera's current frame number is read from the strip coded in its bottom
 // rows (the AR verifier's code: 16 blocks, dark 0 / light 1, the low 4 bits the number's popcount
 // mod 16) and the headset is put at that frame's pose (xr-path.json: position and quaternion in
-// the XR space, OpenGL camera axes), so the viewer pose of an XR frame is the camera's of the image.
+// the XR space, OpenGL camera axes; optional fovy, the vertical field of view), so the viewer pose of an XR frame is the camera's of the image.
 import { metaQuest3, XRDevice } from "iwer";
 
 const device = new XRDevice(metaQuest3, { stereoEnabled: false, ipd: 0 }); // one view, at the viewer
@@ -13,6 +13,7 @@ window.__xr_harness = st;
 
 fetch("./xr-path.json").then((r) => r.json()).then((path) => {
   const { bits, rows } = path.code;
+  if (path.fovy) device.fovy = path.fovy; // the headset's vertical field of view (radians), as the camera's
   const probe = document.createElement("canvas");
   const ctx = probe.getContext("2d", { willReadFrequently: true });
   st.ready = true;

@@ -34,11 +34,13 @@ console.log(`bundle: dist/openflame.min.js ${raw.length} bytes minified, ${gz} b
 // Leaflet and the SDK bundled in, so a page loads nothing from any other host.
 const pages = [
   { dir: "node", entry: "web/node/page.ts", html: "web/node/index.html" },
+  { dir: "node", entry: "web/node/scan.ts", html: "web/node/scan.html", key: "scan" },
   { dir: "registry", entry: "web/registry/explorer.ts", html: "web/registry/index.html" },
   { dir: "ar", entry: "web/ar/ar.ts", html: "web/ar/ar.html" },
   { dir: "bench", entry: "web/bench/viewer.ts", html: "web/bench/viewer.html" },
 ];
 rmSync("dist/web", { recursive: true, force: true });
+mkdirSync("dist/web/node", { recursive: true });
 const sizes = {};
 await Promise.all(pages.map(async (p) => {
   const out = `dist/web/${p.dir}`;
@@ -50,7 +52,7 @@ await Promise.all(pages.map(async (p) => {
   copyFileSync(p.html, `${out}/${p.html.split("/").pop()}`);
   const base = p.entry.split("/").pop().replace(/\.ts$/, "");
   const js = readFileSync(`${out}/${base}.js`);
-  sizes[p.dir] = { js_bytes: js.length, js_gzip_bytes: gzipSync(js, { level: 9 }).length };
+  sizes[p.key ?? p.dir] = { js_bytes: js.length, js_gzip_bytes: gzipSync(js, { level: 9 }).length };
 }));
 writeFileSync("dist/web/sizes.json", JSON.stringify(sizes) + "\n");
 console.log(`web: ${Object.entries(sizes).map(([k, v]) => `${k} ${v.js_gzip_bytes} B gz`).join(", ")}`);
