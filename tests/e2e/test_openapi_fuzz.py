@@ -516,7 +516,9 @@ def test_node_cases_per_operation(node: NodeWorld):
                  "PUT /v1/waypoints/{waypoint_id}", "DELETE /v1/waypoints/{waypoint_id}"}  # fmt: skip
     page = {"GET /v1/node", "GET /v1/map", "GET /v1/map/points"}
     maps = {"POST /v1/map/georegistration"}
-    assert ops == {"GET /health", "GET /metrics", "POST /v1/localize", *waypoints, *page, *maps}
+    scans = {"POST /v1/scans", "GET /v1/scans/{scan_id}", "PUT /v1/scans/{scan_id}/frames/{index}",
+             "PUT /v1/scans/{scan_id}/gps", "POST /v1/scans/{scan_id}/build"}  # fmt: skip
+    assert ops == {"GET /health", "GET /metrics", "POST /v1/localize", *waypoints, *page, *maps, *scans}
     report("node", node.counts, node.statuses, localize_answers=dict(node.localize))
     short = {op: node.counts[op] for op in ops if node.counts[op] < MIN_CASES}
     assert not short, f"operations with fewer than {MIN_CASES} cases: {short}"
