@@ -32,7 +32,7 @@ def web_build() -> Path:
     if not CHROMIUM.is_file():
         pytest.fail("Debian's chromium is not installed (apt-get install chromium; .ci/run does)")
     dist = ts_sdk.build() / "web"
-    for page in ("node/index.html", "registry/index.html", "ar/ar.html", "bench/viewer.html"):
+    for page in ("node/index.html", "node/scan.html", "registry/index.html", "ar/ar.html", "bench/viewer.html"):
         assert (dist / page).is_file(), f"npm run build wrote no {dist / page}"
     return dist
 

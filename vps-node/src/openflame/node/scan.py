@@ -172,7 +172,8 @@ class ScanStore:
         d = self.path(sid)
         held = self.frames(d)
         gps = d / "gps.json"
-        job = self.jobs.get(sid)
+        with self.lock:  # the build thread adds keys to its job: copied whole, never mid-change
+            job = dict(self.jobs[sid]) if sid in self.jobs else None
         if job is None and (d / "job.json").is_file():
             job = json.loads((d / "job.json").read_text())
         return {
@@ -222,16 +223,18 @@ class ScanStore:
             os.replace(tmp, out)
             shutil.rmtree(d / "work", ignore_errors=True)
             meta = json.loads((out / "metadata.json").read_text()) if (out / "metadata.json").is_file() else {}
-            job.update(state="done", stage="done", map=str(out), images=meta.get("num_images"),
-                       points3D=meta.get("num_points3D"))  # fmt: skip
+            with self.lock:
+                job.update(state="done", stage="done", map=str(out), images=meta.get("num_images"),
+                               points3D=meta.get("num_points3D"))  # fmt: skip
         except Exception as e:  # a failed build is the job's answer, never the server's
             log.warning("scan %s: the build failed: %s", sid, e)
-            job.update(state="failed", stage="failed", error=f"{type(e).__name__}: {str(e)[:500]}")
+            with self.lock:
+                job.update(state="failed", stage="failed", error=f"{type(e).__name__}: {str(e)[:500]}")
         finally:
             logging.getLogger("openflame").removeHandler(handler)
-            job["finished"] = time.time()
-            _write_atomic(d / "job.json", json.dumps(job).encode())
             with self.lock:
+                job["finished"] = time.time()
+                _write_atomic(d / "job.json", json.dumps(job).encode())
                 self.building = None
 
 
