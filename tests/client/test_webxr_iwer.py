@@ -20,7 +20,6 @@ import threading
 from http.server import ThreadingHTTPServer
 from pathlib import Path
 
-import cv2
 import httpx
 import numpy as np
 import pytest
@@ -32,8 +31,9 @@ from openflame.testbed import building as bld
 from openflame.testbed.federation import DEMO_NODE_ENV, LocalFederation, geo_of
 from tests import ts_sdk
 from tests.browser import CHROMIUM, Browser
+from tests.fakecamera import CODE_BITS, CODE_ROWS, frame_code, walk, write_y4m
 
-CODE_BITS, CODE_ROWS, FPS, FRAMES = 16, 16, 10, 60
+FPS, FRAMES = 10, 60
 ISSUER = "https://id.xr-test.test"
 ISSUER_KEY = SigningKey.generate()
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])  # camera axes: OpenCV (y down, z forward) <-> OpenGL
@@ -62,33 +62,7 @@ def fed(tmp_path_factory, building, demo_maps):
         f.stop()
 
 
-def frame_code(num: int, width: int) -> np.ndarray:
-    """CODE_ROWS rows coding ``num`` as the harness decodes it."""
-    value = (num << 4) | (bin(num).count("1") % 16)
-    row = np.zeros(width, np.uint8)
-    bw = width / CODE_BITS
-    for b in range(CODE_BITS):
-        if value >> (CODE_BITS - 1 - b) & 1:
-            row[round(b * bw) : round((b + 1) * bw)] = 255
-    return np.repeat(np.repeat(row[None, :, None], CODE_ROWS, 0), 3, 2)
 
-
-def walk(room: bld.Room) -> list[np.ndarray]:
-    """Camera-to-building poses (OpenCV axes) of a slow loop in the room, looking east-north-east."""
-    out = []
-    for i in range(FRAMES):
-        a = 2 * math.pi * i / FRAMES
-        p = np.array([room.centre[0] + 0.6 * math.cos(a), room.centre[1] + 0.6 * math.sin(a), 1.5 + 0.1 * math.sin(a)])
-        out.append(bld.camera_pose(p, 0.3 + 0.25 * math.sin(a)))
-    return out
-
-
-def write_y4m(path: Path, frames: list[np.ndarray]) -> None:
-    h, w = frames[0].shape[:2]
-    with path.open("wb") as f:
-        f.write(f"YUV4MPEG2 W{w} H{h} F{FPS}:1 Ip A1:1 C420jpeg\n".encode())
-        for rgb in frames:
-            f.write(b"FRAME\n" + cv2.cvtColor(rgb, cv2.COLOR_RGB2YUV_I420).tobytes())
 
 
 def project(view: dict, p: np.ndarray) -> tuple[float, float]:
@@ -120,14 +94,14 @@ def test_webxr_example_in_an_emulated_immersive_ar_session(fed, building, tmp_pa
     known = r.json()["waypoint"]["id"]
     # the path: rendered, numbered in the bottom rows; its poses in an XR space of their own (a
     # rotation and an offset from the building's), as the headset's, in OpenGL camera axes
-    poses = walk(lab)
+    poses = walk(lab, FRAMES)
     frames = []
     for i, T in enumerate(poses):
         img = building.render(T).copy()
         img[-CODE_ROWS:] = frame_code(i, bld.W)
         frames.append(img)
     video = tmp_path / "path.y4m"
-    write_y4m(video, frames)
+    write_y4m(video, frames, FPS)
     c, s = math.cos(0.7), math.sin(0.7)
     T_X_B = np.array([[c, -s, 0, 2.0], [s, c, 0, -1.0], [0, 0, 1, 0.3], [0, 0, 0, 1]])
     gl = [T_X_B @ T @ GL_FROM_CV for T in poses]

@@ -23,6 +23,7 @@ import numpy as np
 from openflame.testbed import building as bld
 from openflame.testbed.federation import APEX, geo_of
 from tests.browser import Browser
+from tests.fakecamera import CODE_BITS, CODE_ROWS, frame_code, walk, write_y4m
 from tests.web.conftest import SHOTS, write_token
 
 
@@ -241,39 +242,10 @@ def test_registry_explorer(fed, building):
 
 # ----------------------------------------------------------------------------- the AR verifier
 
-CODE_BITS, CODE_ROWS, FPS, FRAMES = 16, 16, 10, 60
+FPS, FRAMES = 10, 60
 
 
-def frame_code(num: int, width: int) -> np.ndarray:
-    """The frame number as the AR verifier decodes it (web/ar/ar.ts decodeFrame): CODE_BITS blocks
-    across CODE_ROWS rows, dark 0 / light 1, most significant first; the low 4 bits are the
-    number's popcount mod 16."""
-    value = (num << 4) | (bin(num).count("1") % 16)
-    row = np.zeros(width, np.uint8)
-    bw = width / CODE_BITS
-    for b in range(CODE_BITS):
-        if value >> (CODE_BITS - 1 - b) & 1:
-            row[round(b * bw) : round((b + 1) * bw)] = 255
-    return np.repeat(np.repeat(row[None, :, None], CODE_ROWS, 0), 3, 2)
 
-
-def walk(room: bld.Room) -> list[np.ndarray]:
-    """Camera-to-building poses of a slow loop in the room, looking east-north-east."""
-    out = []
-    for i in range(FRAMES):
-        a = 2 * math.pi * i / FRAMES
-        p = np.array([room.centre[0] + 0.6 * math.cos(a), room.centre[1] + 0.6 * math.sin(a), 1.5 + 0.1 * math.sin(a)])
-        out.append(bld.camera_pose(p, 0.3 + 0.25 * math.sin(a)))
-    return out
-
-
-def write_y4m(path: Path, frames: list[np.ndarray]) -> None:
-    """A raw 4:2:0 video (BT.601 studio range, as OpenCV converts) Chromium plays as the camera."""
-    h, w = frames[0].shape[:2]
-    with path.open("wb") as f:
-        f.write(f"YUV4MPEG2 W{w} H{h} F{FPS}:1 Ip A1:1 C420jpeg\n".encode())
-        for rgb in frames:
-            f.write(b"FRAME\n" + cv2.cvtColor(rgb, cv2.COLOR_RGB2YUV_I420).tobytes())
 
 
 def test_ar_verifier_draws_a_known_waypoint(fed, building, tmp_path: Path):
@@ -298,10 +270,10 @@ def test_ar_verifier_draws_a_known_waypoint(fed, building, tmp_path: Path):
     known = r.json()["waypoint"]["id"]
     # The video: the walk rendered, each frame's number coded below the image; and its poses in a
     # VIO frame of its own (a rotation and an offset from the building's).
-    poses = walk(lab)
+    poses = walk(lab, FRAMES)
     frames = [np.vstack([building.render(T), frame_code(i, bld.W)]) for i, T in enumerate(poses)]
     video = tmp_path / "walk.y4m"
-    write_y4m(video, frames)
+    write_y4m(video, frames, FPS)
     c, s = math.cos(0.7), math.sin(0.7)
     T_V_B = np.array([[c, -s, 0, 2.0], [s, c, 0, -1.0], [0, 0, 1, 0.3], [0, 0, 0, 1]])
     lat, lon = geo_of(np.array([*lab.centre, 0.0]))

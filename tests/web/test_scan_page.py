@@ -14,7 +14,6 @@ import math
 import shutil
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
@@ -27,27 +26,18 @@ from openflame.protocol.pose import RigidPose, matrix_to_quat
 from openflame.testbed.building import Building, raycast
 from tests import ts_sdk
 from tests.browser import Browser
+from tests.fakecamera import CODE_BITS, CODE_ROWS, frame_code, write_y4m
 from tests.node import capture_apps as ca
 from tests.node.conftest import rotation_error_deg
 from tests.node.test_waypoints import ISSUER, KEY, StubLocalizer, bearer
 
 from .test_hostile_strings import Served
 
-CODE_BITS, CODE_ROWS, FPS, FRAMES = 16, 16, 2, 16
+FPS, FRAMES = 2, 16
 W, H, F = ca.W, ca.H, ca.F
 K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])  # the camera iwer's symmetric projection gives
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 
-
-def frame_code(num: int) -> np.ndarray:
-    """CODE_ROWS rows coding ``num`` as the harness decodes it (tests/client/test_webxr_iwer.py)."""
-    value = (num << 4) | (bin(num).count("1") % 16)
-    row = np.zeros(W, np.uint8)
-    bw = W / CODE_BITS
-    for b in range(CODE_BITS):
-        if value >> (CODE_BITS - 1 - b) & 1:
-            row[round(b * bw) : round((b + 1) * bw)] = 255
-    return np.repeat(np.repeat(row[None, :, None], CODE_ROWS, 0), 3, 2)
 
 
 def render(b: Building, T: np.ndarray) -> np.ndarray:
@@ -71,12 +61,14 @@ def site(web_build: Path, tmp_path_factory):
     )
     b = Building()
     poses = ca.path_poses(FRAMES)
-    with (root / "path.y4m").open("wb") as f:
-        f.write(f"YUV4MPEG2 W{W} H{H} F{FPS}:1 Ip A1:1 C420jpeg\n".encode())
+
+    def frames():
         for i, T in enumerate(poses):
             img = render(b, T).copy()
-            img[-CODE_ROWS:] = frame_code(i)
-            f.write(b"FRAME\n" + cv2.cvtColor(img, cv2.COLOR_RGB2YUV_I420).tobytes())
+            img[-CODE_ROWS:] = frame_code(i, W)
+            yield img
+
+    write_y4m(root / "path.y4m", frames(), FPS)
     T_X_B = ca.T_A_B()  # the phone's XR world: y up, rotated and offset from the building's
     gl = [T_X_B @ T @ GL_FROM_CV for T in poses]
     (web / "node" / "xr-path.json").write_text(json.dumps({
