@@ -3,7 +3,8 @@
 The suite is mostly single-threaded Python waiting on its own servers, so one process leaves a
 core idle. Each group is a set of test folders chosen so the two take about the same time and
 share nothing they would both build: group ``a`` is the OpenAPI fuzzing (the suite's longest
-tests), the registry, DNS and the Python client; group ``b`` is everything else, where the maps
+tests), the registry, DNS, the Python client, and the node tests that build maps of their own
+(``NODE_IN_A``: capture imports, update, align); group ``b`` is everything else, where the maps
 and the TypeScript SDK are built (the node, federation, web, deploy and TypeScript tests). Each
 process has its own ``--basetemp`` (in ``/tmp``) and PostGIS cluster; the demo maps, shared with
 the compose stack test, are built under a lock per map.
@@ -31,6 +32,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 #: Group ``a``'s folders; group ``b`` is the rest of ``tests/`` (a new folder lands there).
 GROUP_A = ("tests/e2e", "tests/registry", "tests/dns")
+#: Node tests that build maps of their own (the capture imports; the living maps of update, align and
+#: geo-registration), not the demo's, moved to group ``a`` so the two groups take about the same
+#: time (``.ci/run``'s ``--durations`` shows the balance).
+NODE_IN_A = ("test_capture_*.py", "test_update*.py", "test_align.py", "test_georegister.py")
 #: Files of tests/client that go to group ``b`` with the browser tests: they build the TypeScript
 #: SDK into client-sdk/ts/dist, which the pages under test are served from.
 CLIENT_IN_B = ("test_ts_sdk.py", "test_web_example.py", "test_ts_package.py", "test_webxr_iwer.py")
@@ -40,7 +45,10 @@ NO_TESTS = 5
 def group_a_paths() -> list[str]:
     """Group ``a``: its folders, and the client tests that do not touch the TypeScript build."""
     client = sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / "tests" / "client").glob("test_*.py"))
-    return [*GROUP_A, *(p for p in client if Path(p).name not in CLIENT_IN_B)]
+    node = sorted(
+        p.relative_to(ROOT).as_posix() for pattern in NODE_IN_A for p in (ROOT / "tests" / "node").glob(pattern)
+    )
+    return [*GROUP_A, *(p for p in client if Path(p).name not in CLIENT_IN_B), *node]
 
 
 def _split(args: list[str]) -> tuple[list[str], str | None, bool]:
