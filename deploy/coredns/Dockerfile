@@ -16,7 +16,9 @@ FROM ${GO_IMAGE} AS coredns
 WORKDIR /src
 COPY dns/src/openflame/dns/gobuild/go.mod dns/src/openflame/dns/gobuild/go.sum ./
 RUN go mod download
-COPY dns/src/openflame/dns/gobuild/*.go ./
+# main.go and the project's plugins (plugin/ofzones, plugin/dohfront; their tests and fuzz corpus
+# come along and change nothing in the binary).
+COPY dns/src/openflame/dns/gobuild/ ./
 RUN CGO_ENABLED=0 go build -trimpath -buildvcs=false -ldflags "-s -w" -o /out/coredns . \
  && /out/coredns -version
 

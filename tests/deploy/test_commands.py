@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import PurePosixPath
 
 import pytest
 from typer.testing import CliRunner
@@ -11,6 +12,7 @@ from typer.testing import CliRunner
 from tests.deploy.deployfiles import (
     DEPLOY,
     ROOT,
+    Dockerfile,
     as_list,
     build_args,
     build_context,
@@ -165,8 +167,22 @@ def test_coredns_is_built_from_the_repository_go_module():
     srcs = copy_sources(df)
     for f in ("go.mod", "go.sum"):
         assert f"dns/src/openflame/dns/gobuild/{f}" in srcs
-    # Every Go file of the module (main.go and the plug-ins beside it, e.g. the DoH front).
-    assert "dns/src/openflame/dns/gobuild/*.go" in srcs
+    # Every Go source of the module: main.go and the project's plug-ins in their packages
+    # (plugin/ofzones, plugin/dohfront); a COPY of `gobuild/*.go` alone misses the packages.
+    gobuild = ROOT / "dns" / "src" / "openflame" / "dns" / "gobuild"
+    sources = [p.relative_to(ROOT).as_posix() for p in gobuild.rglob("*.go") if not p.name.endswith("_test.go")]
+    assert any("/plugin/" in f for f in sources), sources
+
+    starts = [i for i, (ins, _) in enumerate(df.instructions) if ins == "FROM"]
+    go_stage = copy_sources(Dockerfile(df.path, df.instructions[starts[0] : starts[1]]))
+
+    def copied(f: str) -> bool:  # by the Go stage's own COPYs (a later stage's `COPY dns/` does not build)
+        return any(
+            f.startswith(s) if s.endswith("/") else PurePosixPath(f).match(s) and f.count("/") == s.count("/")
+            for s in go_stage
+        )
+
+    assert [f for f in sources if not copied(f)] == []
     froms = df.args("FROM")
     assert froms[0] == "${GO_IMAGE} AS coredns" and froms[-1] == "${PYTHON_IMAGE}"
     # The build flags are those of openflame.dns.coredns.build_coredns.
