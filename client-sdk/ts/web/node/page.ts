@@ -323,7 +323,8 @@ function showFootprint(): void {
   const m2 = state.map2d, a = state.info?.map.geo_anchor;
   if (!m2) return;
   m2.drop("footprint");
-  if (!a || state.cameras.length === 0) return;
+  // An anchor without an orientation (another party's data, or an older node) places nothing.
+  if (!a?.quaternion || !a.position || state.cameras.length === 0) return;
   const group = L.featureGroup();
   for (const c of state.cameras) {
     const g = mapToGeo(a, { x: c.t[0]!, y: c.t[1]!, z: c.t[2]! });
