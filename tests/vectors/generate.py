@@ -560,6 +560,212 @@ def waypoint_vectors() -> dict:
     }
 
 
+def _expect_invalid(cov: dict) -> str:
+    """The validation message the reference gives for an invalid coverage (the vector's error
+    is a substring both implementations must include)."""
+    from pydantic import ValidationError
+
+    from openflame.protocol.manifest import Coverage
+
+    try:
+        Coverage.model_validate(cov)
+    except ValidationError as e:
+        return str(e)
+    raise AssertionError(f"coverage unexpectedly valid: {cov}")
+
+
+def levels_vectors() -> dict:
+    """Buildings and levels in a coverage (protocol 1.3): coverages both implementations accept
+    (and read back unchanged) and ones they refuse, each with a substring of the message."""
+    from openflame.protocol.manifest import Coverage
+
+    geom = room(-79.94360, 40.44330, 12, 10)
+    b = {"id": "cmu-gates", "name": "Gates Hillman Center", "osm": "way/123456"}
+
+    def lvl(name, ordinal, lo, hi, datum="wgs84-ellipsoid"):
+        return {"name": name, "ordinal": ordinal, "altitude": {"min_m": lo, "max_m": hi, "datum": datum}}
+
+    ground, first = lvl("Ground", 0, 280.0, 283.5), lvl("1", 1, 283.5, 287.0)
+    valid = [
+        ("no building, no levels (1.2 coverage)", {"geometry": geom}),
+        (
+            "deprecated altitude and floors only",
+            {"geometry": geom, "altitude": {"min_m": 280.0, "max_m": 283.0}, "floors": ["1"]},
+        ),
+        ("building without levels", {"geometry": geom, "building": {"id": "cmu-gates"}}),
+        ("one level", {"geometry": geom, "building": b, "levels": [ground]}),
+        ("two levels sharing a boundary", {"geometry": geom, "building": b, "levels": [ground, first]}),
+        (
+            "basement, ground, gap, third floor",
+            {
+                "geometry": geom,
+                "building": {"id": "campus:north.B-2"},
+                "levels": [lvl("B1", -1, 276.0, 280.0), ground, lvl("3", 3, 290.5, 294.0)],
+            },
+        ),
+        (
+            "local-floor datum",
+            {
+                "geometry": geom,
+                "building": b,
+                "levels": [lvl("G", 0, 0.0, 3.5, "local-floor"), lvl("1", 1, 3.5, 7.0, "local-floor")],
+            },
+        ),
+        (
+            "egm96 datum, datum default on the old altitude",
+            {
+                "geometry": geom,
+                "building": b,
+                "altitude": {"min_m": 250.0, "max_m": 260.0},
+                "levels": [lvl("Lobby", 0, 250.0, 255.0, "egm96-geoid")],
+            },
+        ),
+        (
+            "non-ASCII level name",
+            {
+                "geometry": geom,
+                "building": {"id": "b", "name": "Musée"},
+                "levels": [lvl("Rez-de-chaussée", 0, 30.0, 34.0), lvl("Étage 1", 1, 34.0, 38.0)],
+            },
+        ),
+        (
+            "deprecated fields beside levels",
+            {
+                "geometry": geom,
+                "altitude": {"min_m": 280.0, "max_m": 287.0},
+                "floors": ["G", "1"],
+                "building": b,
+                "levels": [ground, first],
+            },
+        ),
+    ]
+    invalid = [
+        ("levels without a building", {"geometry": geom, "levels": [ground]}, "levels need a building"),
+        ("empty levels list", {"geometry": geom, "building": b, "levels": []}, "at least 1 item"),
+        (
+            "ordinals not ascending",
+            {"geometry": geom, "building": b, "levels": [first, ground]},
+            "ordinals must be unique and ascending",
+        ),
+        (
+            "duplicate ordinal",
+            {"geometry": geom, "building": b, "levels": [ground, lvl("G2", 0, 284.0, 286.0)]},
+            "ordinals must be unique and ascending",
+        ),
+        (
+            "overlapping altitude ranges",
+            {"geometry": geom, "building": b, "levels": [ground, lvl("1", 1, 283.0, 287.0)]},
+            "ascend without overlapping",
+        ),
+        (
+            "altitude descending with the ordinal",
+            {"geometry": geom, "building": b, "levels": [ground, lvl("1", 1, 270.0, 275.0)]},
+            "ascend without overlapping",
+        ),
+        (
+            "mixed datums",
+            {"geometry": geom, "building": b, "levels": [ground, lvl("1", 1, 3.5, 7.0, "local-floor")]},
+            "share one altitude datum",
+        ),
+        (
+            "empty level range",
+            {"geometry": geom, "building": b, "levels": [lvl("G", 0, 280.0, 280.0)]},
+            "min_m must be below max_m",
+        ),
+        (
+            "inverted level range",
+            {"geometry": geom, "building": b, "levels": [lvl("G", 0, 283.0, 280.0)]},
+            "min_m is above max_m",
+        ),
+        (
+            "altitude beyond the limit",
+            {"geometry": geom, "building": b, "levels": [lvl("G", 0, 280.0, 200000.0)]},
+            "within +-100000 m",
+        ),
+        (
+            "unknown datum",
+            {"geometry": geom, "building": b, "levels": [lvl("G", 0, 280.0, 283.0, "nn-datum")]},
+            "datum",
+        ),
+        (
+            "level without altitude",
+            {"geometry": geom, "building": b, "levels": [{"name": "G", "ordinal": 0}]},
+            "altitude",
+        ),
+        ("fractional ordinal", {"geometry": geom, "building": b, "levels": [lvl("G", 0.5, 280.0, 283.0)]}, "integer"),
+        (
+            "ordinal beyond the limit",
+            {"geometry": geom, "building": b, "levels": [lvl("G", 1001, 280.0, 283.0)]},
+            "ordinal",
+        ),
+        (
+            "level name too long",
+            {"geometry": geom, "building": b, "levels": [lvl("x" * 33, 0, 280.0, 283.0)]},
+            "at most 32 characters",
+        ),
+        (
+            "empty level name",
+            {"geometry": geom, "building": b, "levels": [lvl("", 0, 280.0, 283.0)]},
+            "at least 1 character",
+        ),
+        (
+            "bidi override in a level name",
+            {"geometry": geom, "building": b, "levels": [lvl("G\u202e1", 0, 280.0, 283.0)]},
+            "bidirectional control U+202E",
+        ),
+        (
+            "control character in a level name",
+            {"geometry": geom, "building": b, "levels": [lvl("G\n", 0, 280.0, 283.0)]},
+            "control character U+000A",
+        ),
+        (
+            "zero-width space in a building name",
+            {"geometry": geom, "building": {"id": "b", "name": "Ga\u200btes"}},
+            "invisible character U+200B",
+        ),
+        ("building id with a space", {"geometry": geom, "building": {"id": "cmu gates"}}, "building.id"),
+        ("building id too long", {"geometry": geom, "building": {"id": "b" * 65}}, "building.id"),
+        ("empty building id", {"geometry": geom, "building": {"id": ""}}, "building.id"),
+        ("bad OSM reference", {"geometry": geom, "building": {"id": "b", "osm": "way:123"}}, "building.osm"),
+        ("OSM reference to element 0", {"geometry": geom, "building": {"id": "b", "osm": "way/0"}}, "building.osm"),
+        (
+            "unknown field in a level",
+            {"geometry": geom, "building": b, "levels": [{**ground, "height": 3}]},
+            "Extra inputs are not permitted",
+        ),
+        (
+            "unknown field in the building",
+            {"geometry": geom, "building": {"id": "b", "storeys": 2}},
+            "Extra inputs are not permitted",
+        ),
+        (
+            "too many levels",
+            {"geometry": geom, "building": b, "levels": [lvl(f"L{i}", i, 280.0 + i, 281.0 + i) for i in range(65)]},
+            "at most 64 items",
+        ),
+    ]
+    out_valid = []
+    for name, cov in valid:
+        parsed = Coverage.model_validate(cov).model_dump(mode="json", exclude_none=True)
+        out_valid.append({"name": name, "coverage": cov, "parsed": parsed})
+    out_invalid = []
+    for name, cov, err in invalid:
+        msg = _expect_invalid(cov)
+        assert err in msg, (name, err, msg)
+        out_invalid.append({"name": name, "coverage": cov, "error": err})
+    body = sample_manifest().to_dict()
+    body["coverage"] = {"geometry": geom, "building": b, "levels": [ground, first]}
+    return {
+        "description": "coverages with a building and levels (protocol 1.3, docs/protocol.md section 8.1): "
+        "'valid' ones parse to 'parsed' (defaults filled in); 'invalid' ones are refused with a message "
+        "that contains 'error'; 'manifest' is a whole manifest body with levels that validates",
+        "limits": {"max_levels": 64, "ordinal_limit": 1000, "altitude_limit_m": 100000.0, "level_name_max": 32},
+        "valid": out_valid,
+        "invalid": out_invalid,
+        "manifest": body,
+    }
+
+
 def build_all() -> dict[str, dict]:
     return {
         "waypoints.json": waypoint_vectors(),
@@ -571,6 +777,7 @@ def build_all() -> dict[str, dict]:
         "node_requests.json": node_request_vectors(),
         "access_tokens.json": access_token_vectors(),
         "pose_conversions.json": pose_vectors(),
+        "coverage_levels.json": levels_vectors(),
     }
 
 

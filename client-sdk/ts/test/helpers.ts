@@ -45,6 +45,7 @@ export const OWNERS: Record<string, string> = {
   "dnssd_records.json": "vectors.test.js",
   "manifest_signatures.json": "vectors.test.js",
   "pose_conversions.json": "vectors.test.js",
+  "coverage_levels.json": "vectors.test.js",
   "client_geometry.json": "client-vectors.test.js",
   "client_selector.json": "client-vectors.test.js",
   "client_stitcher.json": "client-vectors.test.js",

@@ -13,6 +13,7 @@ import { RecordError } from "../src/protocol/errors.js";
 import * as geocell from "../src/protocol/geocell.js";
 import { ed25519Verify, keyId, keySetFromDict, publicKey, setWebCryptoEd25519 } from "../src/protocol/keys.js";
 import * as pose from "../src/protocol/pose.js";
+import { parseCoverageObject, parseManifest, MAX_LEVELS, ORDINAL_LIMIT, ALTITUDE_LIMIT_M } from "../src/protocol/manifest.js";
 import { ManifestRejected, ManifestVerifier, MemoryVersionStore } from "../src/protocol/verify.js";
 import { parseTime } from "../src/protocol/timefmt.js";
 import { sha256Hex } from "../src/protocol/bytes.js";
@@ -216,6 +217,24 @@ test("pose conversions and GeoPose", () => {
     mark("pose_conversions.json", "geopose", i);
   });
   mark("pose_conversions.json", "anchor", 0);
+});
+
+test("buildings and levels in a coverage (protocol 1.3)", () => {
+  const V = vector("coverage_levels.json");
+  assert.deepEqual([V.limits.max_levels, V.limits.ordinal_limit, V.limits.altitude_limit_m], [MAX_LEVELS, ORDINAL_LIMIT, ALTITUDE_LIMIT_M]);
+  mark("coverage_levels.json", "limits", 0);
+  V.valid.forEach((c: any, i: number) => {
+    assert.deepEqual(parseCoverageObject(structuredClone(c.coverage)), c.parsed, c.name);
+    mark("coverage_levels.json", "valid", i);
+  });
+  V.invalid.forEach((c: any, i: number) => {
+    assert.throws(() => parseCoverageObject(structuredClone(c.coverage)), (e: Error) => e.message.includes(c.error), `${c.name}: ${c.error}`);
+    mark("coverage_levels.json", "invalid", i);
+  });
+  const m = parseManifest(structuredClone(V.manifest));
+  assert.deepEqual(m.coverage.levels!.map((l) => l.ordinal), [0, 1]);
+  assert.equal(m.coverage.building!.id, "cmu-gates");
+  mark("coverage_levels.json", "manifest", 0);
 });
 
 test("every case of every client-side vector file is checked here (runs last)", () => {

@@ -7,4 +7,4 @@ Modules: :mod:`geocell` (geohash cells and DNS names), :mod:`coverage` (GeoJSON 
 """
 
 #: The version of docs/protocol.md this package implements (its heading; tests/protocol checks it).
-PROTOCOL_VERSION = "1.2"
+PROTOCOL_VERSION = "1.3"

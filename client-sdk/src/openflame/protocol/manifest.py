@@ -7,6 +7,7 @@ test keeps the committed file current, so other implementations can validate aga
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Annotated, Any, Literal
 from urllib.parse import urlsplit
@@ -16,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from . import coverage as _coverage
 from .dnssd import SERVICE_ID_RE
 from .pose import GeoPose, Vector3, quat_to_matrix
+from .text import check_display_text
 from .timefmt import TIME_RE, parse_time
 
 MANIFEST_TYPE = "openflame/service-manifest"
@@ -76,7 +78,6 @@ class NodeKey(_Strict):
     keyval: KeyVal
 
 
-
 class AltitudeRange(_Strict):
     min_m: float
     max_m: float
@@ -89,10 +90,90 @@ class AltitudeRange(_Strict):
         return self
 
 
+#: A building id: chosen by the organization, stable across its services and map versions.
+BUILDING_ID_PATTERN = r"^[A-Za-z0-9._:-]{1,64}$"
+#: An OpenStreetMap element (https://wiki.openstreetmap.org/wiki/Elements): ``way/123``.
+OSM_REF_PATTERN = r"^(node|way|relation)/[1-9][0-9]{0,15}$"
+#: At most this many levels per service; ordinals within +-ORDINAL_LIMIT, altitudes within
+#: +-ALTITUDE_LIMIT_M (the Dead Sea shore to well above any building).
+MAX_LEVELS = 64
+ORDINAL_LIMIT = 1000
+ALTITUDE_LIMIT_M = 100_000.0
+
+
+class Building(_Strict):
+    """The building a service's coverage lies in (protocol 1.3, docs/protocol.md section 8.1)."""
+
+    id: str = Field(pattern=BUILDING_ID_PATTERN, description="stable id the organization chooses")
+    name: str | None = Field(default=None, min_length=1, max_length=200)
+    osm: str | None = Field(default=None, pattern=OSM_REF_PATTERN, description="OpenStreetMap element, e.g. way/123")
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v: str | None) -> str | None:
+        return v if v is None else check_display_text(v, "building name")
+
+
+class Level(_Strict):
+    """One storey of a building that a service covers: its name, ordinal and altitude range."""
+
+    name: str = Field(min_length=1, max_length=32)
+    ordinal: int = Field(ge=-ORDINAL_LIMIT, le=ORDINAL_LIMIT, description="0 = ground floor, negative below ground")
+    altitude: AltitudeRange
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v: str) -> str:
+        return check_display_text(v, "level name")
+
+    @model_validator(mode="after")
+    def _range(self) -> Level:
+        a = self.altitude
+        for v in (a.min_m, a.max_m):
+            if not math.isfinite(v) or abs(v) > ALTITUDE_LIMIT_M:
+                raise ValueError(f"level {self.name!r}: altitude must be finite and within +-{ALTITUDE_LIMIT_M:g} m")
+        if not a.min_m < a.max_m:
+            raise ValueError(f"level {self.name!r}: altitude min_m must be below max_m")
+        return self
+
+
+def check_levels(levels: list[Level]) -> None:
+    """The cross-level rules of one service's levels: one datum, ordinals unique and ascending,
+    altitude ranges ascending with the ordinal and not overlapping (a shared boundary is allowed)."""
+    for prev, cur in itertools.pairwise(levels):
+        if cur.altitude.datum != prev.altitude.datum:
+            raise ValueError(
+                f"levels must share one altitude datum: level {cur.name!r} has {cur.altitude.datum!r}, "
+                f"level {prev.name!r} {prev.altitude.datum!r}"
+            )
+        if cur.ordinal <= prev.ordinal:
+            raise ValueError(
+                f"level ordinals must be unique and ascending: level {cur.name!r} (ordinal {cur.ordinal}) "
+                f"follows level {prev.name!r} (ordinal {prev.ordinal})"
+            )
+        if cur.altitude.min_m < prev.altitude.max_m:
+            raise ValueError(
+                f"level altitude ranges must ascend without overlapping: level {cur.name!r} starts at "
+                f"{cur.altitude.min_m:g} m, below the top of level {prev.name!r} ({prev.altitude.max_m:g} m)"
+            )
+
+
 class Coverage(_Strict):
     geometry: dict[str, Any] = Field(description="GeoJSON Polygon or MultiPolygon (RFC 7946)")
-    altitude: AltitudeRange | None = None
-    floors: list[Annotated[str, Field(min_length=1, max_length=32)]] | None = Field(default=None, max_length=200)
+    altitude: AltitudeRange | None = Field(default=None, description="deprecated since 1.3: use levels")
+    floors: list[Annotated[str, Field(min_length=1, max_length=32)]] | None = Field(
+        default=None, max_length=200, description="deprecated since 1.3: use levels"
+    )
+    building: Building | None = None
+    levels: list[Level] | None = Field(default=None, min_length=1, max_length=MAX_LEVELS)
+
+    @model_validator(mode="after")
+    def _levels(self) -> Coverage:
+        if self.levels is not None:
+            if self.building is None:
+                raise ValueError("coverage levels need a building")
+            check_levels(self.levels)
+        return self
 
     @field_validator("geometry")
     @classmethod

@@ -13,6 +13,7 @@ import { parseCoverage, type Shape } from "./coverage.js";
 import { SERVICE_ID_RE } from "./dnssd.js";
 import { CoverageError, ValidationError } from "./errors.js";
 import { parseGeoPose, parseVector3, quatToMatrix, type GeoPose } from "./pose.js";
+import { displayText } from "./text.js";
 import { parseTime, TIME_RE } from "./timefmt.js";
 import { bool, fail, int, join, lit, list, num, obj, opt, req, str, type Obj } from "./validate.js";
 
@@ -37,13 +38,35 @@ export interface ServiceManifest {
   organization: { domain: string; name: string };
   endpoint: { url: string };
   node_key: { keytype: "ed25519"; scheme: "ed25519"; keyval: { public: string } };
-  coverage: { geometry: Record<string, unknown>; altitude?: { min_m: number; max_m: number; datum: string }; floors?: string[] };
+  coverage: Coverage;
   map: { frame_id: string; metric_scale: boolean; geo_anchor?: GeoPose; up?: { x: number; y: number; z: number } };
   capabilities: { apis: string[]; image_formats: string[]; max_image_bytes: number; max_pixels: number; confidence_methods: string[] };
   access: { mode: "public" | "token"; token_issuer?: string };
   privacy: { stores_images: boolean; retention_days: number };
   extensions: Record<string, unknown>;
 }
+
+export interface AltitudeRange { min_m: number; max_m: number; datum: string }
+/** The building a service's coverage lies in (protocol 1.3, docs/protocol.md §8.1). */
+export interface Building { id: string; name?: string; osm?: string }
+/** One storey of a building: name, ordinal (0 = ground floor, negative below) and altitude range. */
+export interface Level { name: string; ordinal: number; altitude: AltitudeRange }
+export interface Coverage {
+  geometry: Record<string, unknown>;
+  /** Deprecated since 1.3: use ``levels``. */
+  altitude?: AltitudeRange;
+  /** Deprecated since 1.3: use ``levels``. */
+  floors?: string[];
+  building?: Building;
+  levels?: Level[];
+}
+
+export const BUILDING_ID_RE = /^[A-Za-z0-9._:-]{1,64}$/;
+export const OSM_REF_RE = /^(node|way|relation)\/[1-9][0-9]{0,15}$/;
+export const MAX_LEVELS = 64;
+export const ORDINAL_LIMIT = 1000;
+export const ALTITUDE_LIMIT_M = 100_000;
+const DATUMS = ["wgs84-ellipsoid", "egm96-geoid", "local-floor"] as const;
 
 /** The endpoint URL's host, lower-cased, as Python's ``urlsplit(url).hostname``. */
 export function urlHost(url: string): string {
@@ -111,8 +134,60 @@ function parseMap(v: unknown, loc: string): ServiceManifest["map"] {
   return out;
 }
 
-function parseCoverageField(v: unknown, loc: string): ServiceManifest["coverage"] {
-  const o = obj(v, loc, ["geometry", "altitude", "floors"]);
+function parseAltitude(x: unknown, l: string): AltitudeRange {
+  const a = obj(x, l, ["min_m", "max_m", "datum"]);
+  const r = {
+    min_m: num(req(a, "min_m", l), join(l, "min_m")),
+    max_m: num(req(a, "max_m", l), join(l, "max_m")),
+    datum: a["datum"] === undefined ? "wgs84-ellipsoid" : lit(a["datum"], join(l, "datum"), DATUMS),
+  };
+  if (r.min_m > r.max_m) fail(l, "Value error, altitude min_m is above max_m");
+  return r;
+}
+
+const fmt = (v: number): string => String(Number(v.toPrecision(6)));
+
+function parseBuilding(x: unknown, l: string): Building {
+  const b = obj(x, l, ["id", "name", "osm"]);
+  const out: Building = { id: str(req(b, "id", l), join(l, "id"), { pattern: BUILDING_ID_RE }) };
+  const name = opt(b, "name", l, (v, nl) => displayText(str(v, nl, { min: 1, max: 200 }), nl, "building name"));
+  if (name !== null) out.name = name;
+  const osm = opt(b, "osm", l, (v, ol) => str(v, ol, { pattern: OSM_REF_RE }));
+  if (osm !== null) out.osm = osm;
+  return out;
+}
+
+function parseLevel(x: unknown, l: string): Level {
+  const o = obj(x, l, ["name", "ordinal", "altitude"]);
+  const name = displayText(str(req(o, "name", l), join(l, "name"), { min: 1, max: 32 }), join(l, "name"), "level name");
+  const ordinal = int(req(o, "ordinal", l), join(l, "ordinal"), { ge: -ORDINAL_LIMIT, le: ORDINAL_LIMIT });
+  const altitude = parseAltitude(req(o, "altitude", l), join(l, "altitude"));
+  for (const v of [altitude.min_m, altitude.max_m]) {
+    if (!Number.isFinite(v) || Math.abs(v) > ALTITUDE_LIMIT_M) fail(l, `Value error, level '${name}': altitude must be finite and within +-${ALTITUDE_LIMIT_M} m`);
+  }
+  if (!(altitude.min_m < altitude.max_m)) fail(l, `Value error, level '${name}': altitude min_m must be below max_m`);
+  return { name, ordinal, altitude };
+}
+
+/** The cross-level rules of one service's levels (openflame.protocol.manifest.check_levels). */
+export function checkLevels(levels: Level[], loc = "levels"): void {
+  for (let i = 1; i < levels.length; i++) {
+    const prev = levels[i - 1]!, cur = levels[i]!;
+    if (cur.altitude.datum !== prev.altitude.datum) {
+      fail(loc, `Value error, levels must share one altitude datum: level '${cur.name}' has '${cur.altitude.datum}', level '${prev.name}' '${prev.altitude.datum}'`);
+    }
+    if (cur.ordinal <= prev.ordinal) {
+      fail(loc, `Value error, level ordinals must be unique and ascending: level '${cur.name}' (ordinal ${cur.ordinal}) follows level '${prev.name}' (ordinal ${prev.ordinal})`);
+    }
+    if (cur.altitude.min_m < prev.altitude.max_m) {
+      fail(loc, `Value error, level altitude ranges must ascend without overlapping: level '${cur.name}' starts at ${fmt(cur.altitude.min_m)} m, below the top of level '${prev.name}' (${fmt(prev.altitude.max_m)} m)`);
+    }
+  }
+}
+
+/** Validate a manifest's ``coverage`` object (geometry, building, levels, the deprecated altitude and floors). */
+export function parseCoverageObject(v: unknown, loc = "coverage"): Coverage {
+  const o = obj(v, loc, ["geometry", "altitude", "floors", "building", "levels"]);
   const g = req(o, "geometry", loc);
   const gl = join(loc, "geometry");
   if (typeof g !== "object" || g === null || Array.isArray(g)) fail(gl, "Input should be a valid dictionary");
@@ -124,20 +199,19 @@ function parseCoverageField(v: unknown, loc: string): ServiceManifest["coverage"
     if (e instanceof CoverageError) fail(gl, `Value error, ${e.message}`);
     throw e;
   }
-  const out: ServiceManifest["coverage"] = { geometry: g as Record<string, unknown> };
-  const alt = opt(o, "altitude", loc, (x, l) => {
-    const a = obj(x, l, ["min_m", "max_m", "datum"]);
-    const r = {
-      min_m: num(req(a, "min_m", l), join(l, "min_m")),
-      max_m: num(req(a, "max_m", l), join(l, "max_m")),
-      datum: a["datum"] === undefined ? "wgs84-ellipsoid" : lit(a["datum"], join(l, "datum"), ["wgs84-ellipsoid", "egm96-geoid", "local-floor"] as const),
-    };
-    if (r.min_m > r.max_m) fail(l, "Value error, altitude min_m is above max_m");
-    return r;
-  });
+  const out: Coverage = { geometry: g as Record<string, unknown> };
+  const alt = opt(o, "altitude", loc, parseAltitude);
   if (alt) out.altitude = alt;
   const floors = opt(o, "floors", loc, (x, l) => list(x, l, (f, fl) => str(f, fl, { min: 1, max: 32 }), { max: 200 }));
   if (floors) out.floors = floors;
+  const building = opt(o, "building", loc, parseBuilding);
+  if (building) out.building = building;
+  const levels = opt(o, "levels", loc, (x, l) => list(x, l, parseLevel, { min: 1, max: MAX_LEVELS }));
+  if (levels) {
+    if (!building) fail(loc, "Value error, coverage levels need a building");
+    checkLevels(levels, loc);
+    out.levels = levels;
+  }
   return out;
 }
 
@@ -178,7 +252,7 @@ export function parseManifest(v: unknown): ServiceManifest {
         keyval: { public: str(req(kv, "public", "node_key.keyval"), "node_key.keyval.public", { pattern: HEX64 }) },
       };
     })(),
-    coverage: parseCoverageField(req(o, "coverage", ""), "coverage"),
+    coverage: parseCoverageObject(req(o, "coverage", ""), "coverage"),
     map: parseMap(req(o, "map", ""), "map"),
     capabilities: (() => {
       const l = "capabilities";
