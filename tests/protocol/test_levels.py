@@ -48,3 +48,67 @@ def test_a_shared_boundary_is_not_an_overlap_but_a_millimetre_is():
     levels[1] = {**levels[1], "altitude": {**levels[1]["altitude"], "min_m": levels[0]["altitude"]["max_m"] - 0.001}}
     with pytest.raises(ValidationError, match="without overlapping"):
         Coverage.model_validate({**base, "levels": levels})
+
+
+# ------------------------------------------------------------------ the vertical rule (section 8.2)
+
+LV = load_vectors("client_levels.json")
+
+
+def _device(c: dict):
+    from openflame.protocol.levels import NamedLevel, Vertical
+
+    lv = c.get("level")
+    return Vertical(
+        c.get("altitude_m"),
+        c.get("vertical_accuracy_m"),
+        c["datum"],
+        NamedLevel(lv["building"], lv["ordinal"]) if lv else None,
+    )
+
+
+def _services():
+    out = []
+    for s in LV["services"]:
+        cov = Coverage.model_validate(
+            {"geometry": V["manifest"]["coverage"]["geometry"], **{k: s[k] for k in ("building", "levels") if k in s}}
+        )
+        out.append((s["service_id"], cov.building.id if cov.building else None, cov.levels))
+    return out
+
+
+@pytest.mark.parametrize("case", LV["cases"], ids=[c["device"] for c in LV["cases"]])
+def test_vertical_rule_vectors(case):
+    from openflame.protocol.levels import keep_and_rank
+
+    kept, verdicts = keep_and_rank(_services(), _device(case))
+    assert kept == case["kept"]
+    assert {sid: {"verdict": v.verdict, "ordinals": list(v.ordinals)} for sid, v in verdicts.items()} == case[
+        "verdicts"
+    ]
+
+
+def test_vertical_rule_constants():
+    from openflame.protocol import levels
+
+    assert (LV["k_sigma"], LV["max_vertical_accuracy_m"]) == (levels.K_SIGMA, levels.MAX_VERTICAL_ACCURACY_M)
+
+
+def test_the_interval_is_k_sigma_wide():
+    """A device 1.9 sigma above a level's top meets it; 2.1 sigma above does not (K = 2)."""
+    from openflame.protocol.levels import K_SIGMA, Vertical, level_verdict
+    from openflame.protocol.manifest import Level
+
+    lv = [Level.model_validate({"name": "G", "ordinal": 0, "altitude": {"min_m": 280.0, "max_m": 283.5}})]
+    assert K_SIGMA == 2.0
+    assert level_verdict("b", lv, Vertical(283.5 + 1.9, 1.0)).verdict == "meets"
+    assert level_verdict("b", lv, Vertical(283.5 + 2.1, 1.0)).verdict == "excluded"
+    assert level_verdict("b", lv, Vertical(280.0 - 2.1, 1.0)).verdict == "excluded"
+
+
+@pytest.mark.parametrize("bad", [(float("nan"), 1.0), (281.0, -1.0), (281.0, float("inf"))])
+def test_a_vertical_with_a_bad_number_is_refused(bad):
+    from openflame.protocol.levels import Vertical
+
+    with pytest.raises(ValueError):
+        Vertical(*bad)

@@ -766,6 +766,89 @@ def levels_vectors() -> dict:
     }
 
 
+def client_levels_vectors() -> dict:
+    """The vertical rule (docs/protocol.md section 8.2): services on one footprint, devices with and
+    without an altitude or a named level, each pair's verdict and the kept, ranked services."""
+    from openflame.protocol.levels import K_SIGMA, MAX_VERTICAL_ACCURACY_M, NamedLevel, Vertical, keep_and_rank
+    from openflame.protocol.manifest import Coverage
+
+    geom = room(-79.94360, 40.44330, 12, 10)
+
+    def lvl(name, ordinal, lo, hi, datum="wgs84-ellipsoid"):
+        return {"name": name, "ordinal": ordinal, "altitude": {"min_m": lo, "max_m": hi, "datum": datum}}
+
+    def cov(building, levels):
+        c = {"geometry": geom}
+        if building:
+            c["building"] = {"id": building}
+        if levels:
+            c["levels"] = levels
+        return Coverage.model_validate(c)
+
+    services = {
+        "ground": ("gates", [lvl("G", 0, 280.0, 283.5)]),
+        "upstairs": ("gates", [lvl("1", 1, 283.5, 287.0)]),
+        "both-floors": ("gates", [lvl("G", 0, 280.0, 283.5), lvl("1", 1, 283.5, 287.0)]),
+        "no-levels": (None, None),
+        "building-only": ("gates", None),
+        "local-floor": ("gates", [lvl("G", 0, 0.0, 3.5, "local-floor"), lvl("1", 1, 3.5, 7.0, "local-floor")]),
+        "geoid": ("gates", [lvl("G", 0, 314.0, 317.5, "egm96-geoid")]),
+        "next-door": ("newell-simon", [lvl("G", 0, 280.0, 283.5), lvl("1", 1, 283.5, 287.0)]),
+    }
+    devices = {
+        "ground floor, 0.5 m": Vertical(281.5, 0.5),
+        "upstairs, 0.5 m": Vertical(285.2, 0.5),
+        "no altitude": Vertical(),
+        "altitude without accuracy": Vertical(281.5, None),
+        "upstairs, 3 m (reaches the ground floor)": Vertical(285.2, 3.0),
+        "on the slab, exact": Vertical(283.5, 0.0),
+        "far above, accuracy too poor to use": Vertical(500.0, 2000.0),
+        "on the roof": Vertical(300.0, 1.0),
+        "geoid altitude": Vertical(315.5, 0.5, "egm96-geoid"),
+        "local-floor altitude": Vertical(1.5, 0.2, "local-floor"),
+        "names gates level 1": Vertical(level=NamedLevel("gates", 1)),
+        "names gates level 0, altitude upstairs": Vertical(285.2, 0.5, level=NamedLevel("gates", 0)),
+        "names gates level 5": Vertical(level=NamedLevel("gates", 5)),
+        "names another building, altitude downstairs": Vertical(281.5, 0.5, level=NamedLevel("other", 1)),
+    }
+
+    def dev_json(d: Vertical) -> dict:
+        out: dict = {"datum": d.datum}
+        if d.altitude_m is not None:
+            out["altitude_m"] = d.altitude_m
+        if d.vertical_accuracy_m is not None:
+            out["vertical_accuracy_m"] = d.vertical_accuracy_m
+        if d.level is not None:
+            out["level"] = {"building": d.level.building, "ordinal": d.level.ordinal}
+        return out
+
+    rows = [(sid, c.building.id if c.building else None, c.levels) for sid, c in
+            ((sid, cov(b, lv)) for sid, (b, lv) in services.items())]  # fmt: skip
+    cases = []
+    for name, d in devices.items():
+        kept, verdicts = keep_and_rank(rows, d)
+        cases.append(
+            {
+                "device": name,
+                **dev_json(d),
+                "verdicts": {sid: {"verdict": v.verdict, "ordinals": list(v.ordinals)} for sid, v in verdicts.items()},
+                "kept": kept,
+            }
+        )
+    return {
+        "description": "the vertical rule of docs/protocol.md section 8.2: for each device (altitude, vertical "
+        "accuracy, datum, a named level) every service's verdict (meets / unknown / excluded, and the "
+        "ordinals met) and the services kept, same floor first, in the order of 'services'",
+        "k_sigma": K_SIGMA,
+        "max_vertical_accuracy_m": MAX_VERTICAL_ACCURACY_M,
+        "services": [
+            {"service_id": sid, **cov(b, lv).model_dump(mode="json", exclude_none=True, include={"building", "levels"})}
+            for sid, (b, lv) in services.items()
+        ],
+        "cases": cases,
+    }
+
+
 def build_all() -> dict[str, dict]:
     return {
         "waypoints.json": waypoint_vectors(),
@@ -778,6 +861,7 @@ def build_all() -> dict[str, dict]:
         "access_tokens.json": access_token_vectors(),
         "pose_conversions.json": pose_vectors(),
         "coverage_levels.json": levels_vectors(),
+        "client_levels.json": client_levels_vectors(),
     }
 
 

@@ -13,6 +13,7 @@ import { RecordError } from "../src/protocol/errors.js";
 import * as geocell from "../src/protocol/geocell.js";
 import { ed25519Verify, keyId, keySetFromDict, publicKey, setWebCryptoEd25519 } from "../src/protocol/keys.js";
 import * as pose from "../src/protocol/pose.js";
+import * as levels from "../src/protocol/levels.js";
 import { parseCoverageObject, parseManifest, MAX_LEVELS, ORDINAL_LIMIT, ALTITUDE_LIMIT_M } from "../src/protocol/manifest.js";
 import { ManifestRejected, ManifestVerifier, MemoryVersionStore } from "../src/protocol/verify.js";
 import { parseTime } from "../src/protocol/timefmt.js";
@@ -235,6 +236,26 @@ test("buildings and levels in a coverage (protocol 1.3)", () => {
   assert.deepEqual(m.coverage.levels!.map((l) => l.ordinal), [0, 1]);
   assert.equal(m.coverage.building!.id, "cmu-gates");
   mark("coverage_levels.json", "manifest", 0);
+});
+
+test("the vertical rule: verdicts and the kept, ranked services (protocol 1.3)", () => {
+  const V = vector("client_levels.json");
+  assert.deepEqual([V.k_sigma, V.max_vertical_accuracy_m], [levels.K_SIGMA, levels.MAX_VERTICAL_ACCURACY_M]);
+  mark("client_levels.json", "k_sigma", 0);
+  mark("client_levels.json", "max_vertical_accuracy_m", 0);
+  const geom = vector("coverage_levels.json").manifest.coverage.geometry;
+  const services = V.services.map((s: any, i: number) => {
+    const c = parseCoverageObject({ geometry: geom, ...(s.building ? { building: s.building } : {}), ...(s.levels ? { levels: s.levels } : {}) });
+    mark("client_levels.json", "services", i);
+    return { id: s.service_id, building: c.building?.id ?? null, levels: c.levels ?? null };
+  });
+  V.cases.forEach((c: any, i: number) => {
+    const device: levels.Vertical = { altitudeM: c.altitude_m, verticalAccuracyM: c.vertical_accuracy_m, datum: c.datum, level: c.level ?? null };
+    const { kept, verdicts } = levels.keepAndRank(services, device);
+    assert.deepEqual(kept, c.kept, c.device);
+    assert.deepEqual(Object.fromEntries([...verdicts].map(([k, v]) => [k, { verdict: v.verdict, ordinals: v.ordinals }])), c.verdicts, c.device);
+    mark("client_levels.json", "cases", i);
+  });
 });
 
 test("every case of every client-side vector file is checked here (runs last)", () => {

@@ -11,3 +11,4 @@ export * as geometry from "./geometry.js";
 export * from "./verify.js";
 export { toHex, fromHex, sha256Hex } from "./bytes.js";
 export * as waypoints from "./waypoints.js";
+export * as levels from "./levels.js";

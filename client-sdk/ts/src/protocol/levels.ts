@@ -1,0 +1,74 @@
+/**
+ * The vertical rule (docs/protocol.md §8.2): whether a device can be on a service's levels. The
+ * twin of openflame.protocol.levels; tests/vectors/client_levels.json holds the cases both pass.
+ *
+ * 1. A service without levels is on every floor: ``unknown``.
+ * 2. The app named a level of the service's building: ``meets`` when the service has that
+ *    ordinal, else ``excluded`` (a named level says nothing about other buildings).
+ * 3. No altitude or no vertical accuracy: ``unknown``.
+ * 4. Levels in another datum than the altitude (or ``local-floor``): ``unknown``.
+ * 5. ``meets`` when [alt - K vacc, alt + K vacc] meets a level's range, else ``excluded``.
+ */
+import type { Level } from "./manifest.js";
+
+export const K_SIGMA = 2.0;
+export const MAX_VERTICAL_ACCURACY_M = 1000.0;
+export type Datum = "wgs84-ellipsoid" | "egm96-geoid" | "local-floor";
+export type Verdict = "meets" | "unknown" | "excluded";
+
+/** A level the app names: a manifest's building id and an ordinal there. */
+export interface NamedLevel { building: string; ordinal: number }
+
+/** What the device knows of its height; every field may be absent. ``datum`` defaults to
+ * ``wgs84-ellipsoid`` (the W3C Geolocation API's ``altitude``). */
+export interface Vertical {
+  altitudeM?: number | null;
+  verticalAccuracyM?: number | null;
+  datum?: Datum;
+  level?: NamedLevel | null;
+}
+
+export interface LevelVerdict { verdict: Verdict; ordinals: number[]; reason: string }
+
+/** ``[alt - K vacc, alt + K vacc]``, or null when there is no usable altitude. */
+export function verticalInterval(d: Vertical): [number, number] | null {
+  const a = d.altitudeM, v = d.verticalAccuracyM;
+  if (a === undefined || a === null || v === undefined || v === null) return null;
+  if (!Number.isFinite(a) || !Number.isFinite(v) || v < 0) throw new RangeError("altitude and vertical accuracy must be finite, the accuracy >= 0");
+  if (v > MAX_VERTICAL_ACCURACY_M || (d.datum ?? "wgs84-ellipsoid") === "local-floor") return null;
+  return [a - K_SIGMA * v, a + K_SIGMA * v];
+}
+
+/** Whether a device can be on a service's levels. */
+export function levelVerdict(building: string | null | undefined, levels: Level[] | null | undefined, device?: Vertical | null): LevelVerdict {
+  if (!levels || levels.length === 0) return { verdict: "unknown", ordinals: [], reason: "the service declares no levels" };
+  const d = device ?? {};
+  const named = d.level;
+  if (named && building && named.building === building) {
+    if (levels.some((l) => l.ordinal === named.ordinal)) {
+      return { verdict: "meets", ordinals: [named.ordinal], reason: `the app names level ${named.ordinal} of ${building}` };
+    }
+    return { verdict: "excluded", ordinals: [], reason: `the app names level ${named.ordinal} of ${building}; the service has levels ${levels.map((l) => l.ordinal).join(", ")}` };
+  }
+  const iv = verticalInterval(d);
+  if (!iv) return { verdict: "unknown", ordinals: [], reason: "the device has no usable altitude" };
+  const datum = levels[0]!.altitude.datum, mine = d.datum ?? "wgs84-ellipsoid";
+  if (datum !== mine) return { verdict: "unknown", ordinals: [], reason: `the levels are in ${datum}, the altitude in ${mine}` };
+  const [lo, hi] = iv;
+  const hit = levels.filter((l) => l.altitude.min_m <= hi && lo <= l.altitude.max_m).map((l) => l.ordinal);
+  if (hit.length) return { verdict: "meets", ordinals: hit, reason: `altitude ${lo.toFixed(1)}..${hi.toFixed(1)} m meets level(s) ${hit.join(", ")}` };
+  return { verdict: "excluded", ordinals: [], reason: `altitude ${lo.toFixed(1)}..${hi.toFixed(1)} m (${datum}) meets none of the service's levels` };
+}
+
+/** The service ids the device can be with, same floor first (``meets`` before ``unknown``, each
+ * in the given order), and every service's verdict. */
+export function keepAndRank(
+  services: { id: string; building?: string | null; levels?: Level[] | null }[],
+  device?: Vertical | null,
+): { kept: string[]; verdicts: Map<string, LevelVerdict> } {
+  const verdicts = new Map(services.map((s) => [s.id, levelVerdict(s.building, s.levels, device)] as const));
+  const rank = (id: string): number => (verdicts.get(id)!.verdict === "meets" ? 0 : 1);
+  const kept = services.map((s) => s.id).filter((id) => verdicts.get(id)!.verdict !== "excluded");
+  kept.sort((a, b) => rank(a) - rank(b));
+  return { kept, verdicts };
+}
