@@ -306,7 +306,70 @@ def dnssd_vectors() -> dict:
         (f"-bad._openflame._tcp.f.8.{apex}.", "one DNS label"),
         (f"_openflame._tcp.f.8.{apex}.", "not an instance"),
     ]
+    hinted = dnssd.ServiceInstance(
+        "gates-ground", "vps.cs.cmu.edu", 8443, "https://registry.vps.example.org/v1/manifests/gates-ground",
+        "9e" * 32, 3, dnssd.LevelHint(280.0, 283.5, "wgs84-ellipsoid", "cmu-gates", 0, 0),
+    )  # fmt: skip
+    hinted_records = dnssd.records_for_service(hinted, cells, apex, legacy=True)
+    sha = "sha256=" + "ab" * 32
+    base = ["txtvers=2", "url=https://r.example/m/a", sha]
+    hint_cases = [
+        (["alt=280.0:287.0", "lvl=0:1@cmu-gates"], "both parts"),
+        (["alt=250.0:255.5:egm96-geoid", "lvl=-1:3@b"], "geoid datum, a basement"),
+        (["alt=280:287.25:wgs84-ellipsoid"], "no lvl; the default datum written out; whole and 2-decimal metres"),
+        (["lvl=0:1@cmu-gates"], "no alt (a local-floor service)"),
+        (["ALT=280.0:287.0", "Lvl=0:1@x"], "keys are case-insensitive"),
+        (["alt=280.0:287.0", "alt=0.0:1.0"], "the first occurrence counts"),
+        (["alt=abc", "lvl=0:1@cmu-gates"], "a malformed alt is ignored, lvl still read"),
+        (["alt=287.0:280.0"], "min above max: ignored"),
+        (["alt=1.5:3.0:local-floor"], "local-floor is never hinted: ignored"),
+        (["alt=1234567.0:1234568.0"], "too many digits: ignored"),
+        (["alt=280.0:287.0", "lvl=0:1@cmu gates"], "a bad building id: lvl ignored"),
+        (["lvl=2:1@b"], "ordinals out of order: ignored"),
+        (["lvl=0:1"], "no building: ignored"),
+        ([], "no hint (a record from before 1.3)"),
+    ]
+
+    def hint_json(h):
+        if h is None:
+            return None
+        return {"min_m": h.min_m, "max_m": h.max_m, "datum": h.datum, "building": h.building,
+                "ordinal_lo": h.ordinal_lo, "ordinal_hi": h.ordinal_hi}  # fmt: skip
+
+    level_hints = [
+        {
+            "strings": base + extra,
+            "hint": hint_json(dnssd.LevelHint.from_txt(dnssd.parse_txt(base + extra))),
+            "comment": c,
+        }
+        for extra, c in hint_cases
+    ]
+    from openflame.protocol import levels as _levels
+    from openflame.protocol.manifest import Coverage
+
+    def hint_strings(cov: dict) -> list[str]:
+        h = _levels.level_hint(Coverage.model_validate(cov))
+        return h.txt_strings() if h else []
+
+    coverage_hints = [
+        {"name": c["name"], "coverage": c["coverage"], "strings": hint_strings(c["coverage"])}
+        for c in levels_vectors()["valid"]
+    ]
     return {
+        "hinted_service": {
+            "service_id": hinted.service_id,
+            "host": hinted.host,
+            "port": hinted.port,
+            "manifest_url": hinted.manifest_url,
+            "manifest_sha256": hinted.manifest_sha256,
+            "manifest_version": hinted.manifest_version,
+            "level_hint": hint_json(hinted.level_hint),
+            "cells": cells,
+            "apex": apex,
+            "records": [{"name": n, "ttl": t, "type": ty, "rdata": rd} for n, t, ty, rd in hinted_records],
+        },
+        "level_hints": level_hints,
+        "coverage_hints": coverage_hints,
         "description": "DNS-SD records of one service (version 2: sharded instance names; and the version-1 "
         "records a registry still publishes for one version), instance shards, instance names, TXT parsing cases",
         "ttl": {"cell_ptr": dnssd.CELL_TTL, "instance": dnssd.INSTANCE_TTL, "negative": dnssd.NEGATIVE_TTL},
@@ -824,21 +887,28 @@ def client_levels_vectors() -> dict:
 
     rows = [(sid, c.building.id if c.building else None, c.levels) for sid, c in
             ((sid, cov(b, lv)) for sid, (b, lv) in services.items())]  # fmt: skip
+    from openflame.protocol.levels import hint_excludes, level_hint
+
+    hints = {sid: level_hint(cov(b, lv)) for sid, (b, lv) in services.items()}
     cases = []
     for name, d in devices.items():
         kept, verdicts = keep_and_rank(rows, d)
+        by_hint = [sid for sid in services if hint_excludes(hints[sid], d)]
+        assert all(verdicts[sid].excluded for sid in by_hint), (name, by_hint)  # the hint is a superset
         cases.append(
             {
                 "device": name,
                 **dev_json(d),
                 "verdicts": {sid: {"verdict": v.verdict, "ordinals": list(v.ordinals)} for sid, v in verdicts.items()},
                 "kept": kept,
+                "excluded_by_dns_hint": by_hint,
             }
         )
     return {
         "description": "the vertical rule of docs/protocol.md section 8.2: for each device (altitude, vertical "
         "accuracy, datum, a named level) every service's verdict (meets / unknown / excluded, and the "
-        "ordinals met) and the services kept, same floor first, in the order of 'services'",
+        "ordinals met), the services kept, same floor first, in the order of 'services', and those "
+        "the DNS level hint of each service (docs/protocol.md section 6.1) already excludes",
         "k_sigma": K_SIGMA,
         "max_vertical_accuracy_m": MAX_VERTICAL_ACCURACY_M,
         "services": [

@@ -156,6 +156,30 @@ test("DNS-SD records and TXT parsing", () => {
   });
 });
 
+test("the DNS level hint: records, parsing, the hint of a coverage (protocol 1.3)", () => {
+  const V = vector("dnssd_records.json");
+  const h = V.hinted_service;
+  const toHint = (x: any): dnssd.LevelHint | null =>
+    x === null ? null : { minM: x.min_m, maxM: x.max_m, datum: x.datum, building: x.building, ordinalLo: x.ordinal_lo, ordinalHi: x.ordinal_hi };
+  const inst = dnssd.makeInstance(h.service_id, h.host, h.port, h.manifest_url, h.manifest_sha256, h.manifest_version, toHint(h.level_hint));
+  assert.deepEqual(dnssd.recordsForService(inst, h.cells, h.apex, undefined, true), h.records);
+  const v2 = h.records.find((r: any) => r.type === "TXT" && r.rdata.includes('"txtvers=2"'));
+  const srv = h.records.find((r: any) => r.type === "SRV").rdata;
+  const strings = [...v2.rdata.matchAll(/"([^"]*)"/g)].map((m: any) => m[1]);
+  assert.deepEqual(dnssd.parseInstance(h.service_id, srv, strings), inst);
+  mark("dnssd_records.json", "hinted_service", 0);
+  V.level_hints.forEach((c: any, i: number) => {
+    assert.deepEqual(dnssd.levelHintFromTxt(dnssd.parseTxt(c.strings)), toHint(c.hint), c.comment);
+    assert.deepEqual(dnssd.levelHintFromTxt(dnssd.parseTxt(c.strings.map(bytes))), toHint(c.hint), c.comment);
+    mark("dnssd_records.json", "level_hints", i);
+  });
+  V.coverage_hints.forEach((c: any, i: number) => {
+    const hint = levels.levelHintOfCoverage(parseCoverageObject(structuredClone(c.coverage)));
+    assert.deepEqual(hint ? dnssd.levelHintStrings(hint) : [], c.strings, c.name);
+    mark("dnssd_records.json", "coverage_hints", i);
+  });
+});
+
 test("manifest canonical bytes, signatures and the attack matrix", async () => {
   const V = vector("manifest_signatures.json");
   const now = parseTime(V.now);
@@ -254,6 +278,11 @@ test("the vertical rule: verdicts and the kept, ranked services (protocol 1.3)",
     const { kept, verdicts } = levels.keepAndRank(services, device);
     assert.deepEqual(kept, c.kept, c.device);
     assert.deepEqual(Object.fromEntries([...verdicts].map(([k, v]) => [k, { verdict: v.verdict, ordinals: v.ordinals }])), c.verdicts, c.device);
+    const byHint = V.services.filter((_s: any, j: number) => {
+      const sv = services[j]!;
+      return levels.hintExcludes(levels.levelHintOfCoverage({ geometry: geom, ...(sv.building ? { building: { id: sv.building } } : {}), ...(sv.levels ? { levels: sv.levels } : {}) }), device);
+    }).map((s: any) => s.service_id);
+    assert.deepEqual(byHint, c.excluded_by_dns_hint, c.device);
     mark("client_levels.json", "cases", i);
   });
 });

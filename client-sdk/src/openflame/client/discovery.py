@@ -10,7 +10,12 @@ For each pinned registry (docs/protocol.md §5, §6, §9, §12):
 3. each manifest is fetched with httpx and verified by ``signing.ManifestVerifier`` against the
    pinned keys, the TXT digest and a persistent version store (rollback survives restarts);
 4. the manifest's coverage is checked against the circle (``covering.coverage_meets_circle``);
-5. the app's policy is applied.
+5. with what the device knows of its height (``vertical``: the fix's altitude and vertical
+   accuracy, or a level the app names), the vertical rule (``protocol.levels``, docs/protocol.md
+   §8.2): a service whose TXT level hint already excludes the device's floor is left out before
+   its manifest is fetched (§6.1), one whose signed levels exclude it after; the rest are ranked
+   same floor first;
+6. the app's policy is applied.
 
 Answers are cached for their TTL; NXDOMAIN/NODATA are cached for the SOA's negative TTL
 (RFC 2308: min(SOA TTL, SOA MINIMUM)); SERVFAIL and timeouts are not cached. When DNS is
@@ -40,7 +45,7 @@ import dns.resolver
 import httpx
 from pydantic import ValidationError
 
-from openflame.protocol import covering, dnssd
+from openflame.protocol import covering, dnssd, levels
 from openflame.protocol.api import DiscoveredService as DiscoveryRow
 from openflame.protocol.api import DiscoveryAnswer
 from openflame.protocol.manifest import MAX_MANIFEST_BYTES, ServiceManifest
@@ -164,6 +169,7 @@ class DiscoveredService:
     manifest: ServiceManifest
     digest: str
     via: str  # dns | http
+    level: levels.LevelVerdict | None = None  # the vertical rule's verdict: meets or unknown
 
     def to_json(self) -> dict[str, Any]:
         m = self.manifest
@@ -181,6 +187,9 @@ class DiscoveredService:
             "geo_registered": m.map.geo_anchor is not None,
             "expires": m.expires,
             "via": self.via,
+            "building": m.coverage.building.id if m.coverage.building else None,
+            "levels": [lv.ordinal for lv in m.coverage.levels or []],
+            "level_verdict": self.level.verdict if self.level else None,
         }
 
 
@@ -188,7 +197,8 @@ class DiscoveredService:
 class Dropped:
     name: str  # service id, or the record name when no id is known
     registry: str
-    reason: str  # a verifier reason code, or bad_records, out_of_range, endpoint_mismatch, fetch_failed, policy: ...
+    # a verifier reason code, or bad_records, out_of_range, other_level, endpoint_mismatch, fetch_failed, policy: ...
+    reason: str
     message: str
 
     def to_json(self) -> dict[str, str]:
@@ -203,6 +213,7 @@ class DiscoveryResult:
     methods: dict[str, str] = field(default_factory=dict)  # apex -> dns | http | dns-clamped | failed
     names_queried: int = 0
     dns_sent: int = 0
+    manifests_fetched: int = 0  # documents fetched over HTTP (not the ones reused by digest)
     elapsed_ms: float = 0.0
     notes: list[str] = field(default_factory=list)
 
@@ -214,6 +225,7 @@ class DiscoveryResult:
             "methods": self.methods,
             "names_queried": self.names_queried,
             "dns_queries_sent": self.dns_sent,
+            "manifests_fetched": self.manifests_fetched,
             "elapsed_ms": round(self.elapsed_ms, 3),
             "notes": self.notes,
         }
@@ -265,12 +277,21 @@ class Discoverer:
             self._verifiers[pin.apex] = ManifestVerifier(pin.keys, registry=pin.apex, versions=store)
         return self._verifiers[pin.apex]
 
-    async def discover(self, lat: float, lon: float, radius_m: float, policy: Policy | None = None) -> DiscoveryResult:
+    async def discover(
+        self,
+        lat: float,
+        lon: float,
+        radius_m: float,
+        policy: Policy | None = None,
+        vertical: levels.Vertical | None = None,
+    ) -> DiscoveryResult:
+        """The services around (lat, lon, radius_m); with ``vertical``, only those on a floor the
+        device can be on, same floor first."""
         t0 = time.perf_counter()
         sent0 = self.dns.sent
         res = DiscoveryResult()
         for pin in self.config.registries:
-            await self._discover_one(pin, lat, lon, radius_m, res)
+            await self._discover_one(pin, lat, lon, radius_m, res, vertical)
         policy = policy or Policy()  # the defaults apply too (https_only)
         keep = []
         for s in res.services:
@@ -282,6 +303,7 @@ class Discoverer:
                 res.dropped.append(Dropped(s.service_id, s.registry, why, why))
             else:
                 keep.append(s)
+        keep.sort(key=lambda s: s.level.rank if s.level else 1)  # same floor first; stable otherwise
         res.services = keep
         res.dns_sent = self.dns.sent - sent0
         res.elapsed_ms = (time.perf_counter() - t0) * 1e3
@@ -289,23 +311,25 @@ class Discoverer:
 
     # ------------------------------------------------------------------ one registry
 
-    async def _discover_one(self, pin: RegistryPin, lat: float, lon: float, r: float, res: DiscoveryResult) -> None:
+    async def _discover_one(
+        self, pin: RegistryPin, lat: float, lon: float, r: float, res: DiscoveryResult, vt: levels.Vertical | None
+    ) -> None:
         try:
             plan = covering.query_cells(lat, lon, r, pin.precision, pin.max_query_cells)
         except covering.QueryTooLarge as e:
             res.notes.append(f"{pin.apex}: {e}")
-            if await self._http_discovery(pin, lat, lon, r, res):
+            if await self._http_discovery(pin, lat, lon, r, res, vt):
                 return
             plan = self._clamped_plan(pin, lat, lon, r)
             res.partial = True
             res.methods[pin.apex] = "dns-clamped"
             res.notes.append(f"{pin.apex}: HTTP discovery unavailable; DNS radius clamped, results are partial")
         try:
-            await self._dns_discovery(pin, plan, lat, lon, r, res)
+            await self._dns_discovery(pin, plan, lat, lon, r, res, vt)
             res.methods.setdefault(pin.apex, "dns")
         except DnsUnavailable as e:
             res.notes.append(f"{pin.apex}: DNS unavailable ({e})")
-            if not await self._http_discovery(pin, lat, lon, r, res):
+            if not await self._http_discovery(pin, lat, lon, r, res, vt):
                 res.partial = True
                 res.methods[pin.apex] = "failed"
 
@@ -325,7 +349,14 @@ class Discoverer:
             return await self.dns.query(name, rdtype)
 
     async def _dns_discovery(
-        self, pin: RegistryPin, plan: covering.QueryPlan, lat: float, lon: float, r: float, res: DiscoveryResult
+        self,
+        pin: RegistryPin,
+        plan: covering.QueryPlan,
+        lat: float,
+        lon: float,
+        r: float,
+        res: DiscoveryResult,
+        vt: levels.Vertical | None = None,
     ) -> None:
         names = [dnssd.browse_name(c, pin.apex) for c in plan.all_cells]
         res.names_queried += len(names)
@@ -353,8 +384,17 @@ class Discoverer:
                 if sid not in targets or _prefer(name, targets[sid], sid, pin.apex):
                     targets[sid] = name
         found = await asyncio.gather(*(self._instance(pin, sid, name, res) for sid, name in targets.items()))
-        entries = [(sid, inst) for sid, inst in zip(targets, found, strict=True) if inst is not None]
-        await self._verify_all(pin, entries, lat, lon, r, "dns", res)
+        entries = []
+        for sid, inst in zip(targets, found, strict=True):
+            if inst is None:
+                continue
+            if levels.hint_excludes(inst.level_hint, vt):
+                # The TXT hint is a superset of the signed levels: the manifest would exclude it too.
+                why = f"the DNS level hint ({' '.join(inst.level_hint.txt_strings())}) excludes the device's floor"  # type: ignore[union-attr]
+                res.dropped.append(Dropped(sid, pin.apex, "other_level", why))
+                continue
+            entries.append((sid, inst))
+        await self._verify_all(pin, entries, lat, lon, r, "dns", res, vt)
 
     async def _instance(
         self, pin: RegistryPin, sid: str, name: str, res: DiscoveryResult
@@ -377,7 +417,9 @@ class Discoverer:
             res.dropped.append(Dropped(sid, pin.apex, "bad_records", str(e)))
             return None
 
-    async def _http_discovery(self, pin: RegistryPin, lat: float, lon: float, r: float, res: DiscoveryResult) -> bool:
+    async def _http_discovery(
+        self, pin: RegistryPin, lat: float, lon: float, r: float, res: DiscoveryResult, vt: levels.Vertical | None
+    ) -> bool:
         if not pin.discovery_url:
             return False
         try:
@@ -407,13 +449,13 @@ class Discoverer:
                 continue
             entries.append((sid, inst))
         res.methods[pin.apex] = "http"
-        await self._verify_all(pin, entries, lat, lon, r, "http", res)
+        await self._verify_all(pin, entries, lat, lon, r, "http", res, vt)
         return True
 
     # ------------------------------------------------------------------ manifests
 
-    async def _verify_all(self, pin, entries, lat, lon, r, via, res) -> None:
-        out = await asyncio.gather(*(self._verify(pin, sid, inst, lat, lon, r, via) for sid, inst in entries))
+    async def _verify_all(self, pin, entries, lat, lon, r, via, res, vt=None) -> None:
+        out = await asyncio.gather(*(self._verify(pin, sid, inst, lat, lon, r, via, vt, res) for sid, inst in entries))
         for item in out:
             (res.services if isinstance(item, DiscoveredService) else res.dropped).append(item)
 
@@ -429,7 +471,7 @@ class Discoverer:
                     break
             return bytes(buf[: limit + 1])
 
-    async def _verify(self, pin, sid, inst, lat, lon, r, via) -> DiscoveredService | Dropped:
+    async def _verify(self, pin, sid, inst, lat, lon, r, via, vt=None, res=None) -> DiscoveredService | Dropped:
         cached = self._manifests.get((pin.apex, sid))
         manifest: ServiceManifest | None = None
         if cached and cached[0] == inst.manifest_sha256:
@@ -443,6 +485,8 @@ class Discoverer:
                 why = f"{inst.manifest_url} is not under the pinned registry's {pin.base_url}/v1/manifests/"
                 return Dropped(sid, pin.apex, "bad_records", why)
             try:
+                if res is not None:
+                    res.manifests_fetched += 1
                 doc = await self._fetch(inst.manifest_url)
             except httpx.HTTPError as e:
                 return Dropped(sid, pin.apex, "fetch_failed", f"{inst.manifest_url}: {e}")
@@ -456,4 +500,7 @@ class Discoverer:
             return Dropped(sid, pin.apex, "endpoint_mismatch", f"SRV host {inst.host} is not the manifest's endpoint")
         if not covering.coverage_meets_circle(manifest.coverage.shape(), lat, lon, r):
             return Dropped(sid, pin.apex, "out_of_range", "coverage does not meet the error circle")
-        return DiscoveredService(sid, pin.apex, inst, manifest, inst.manifest_sha256, via)
+        verdict = levels.coverage_verdict(manifest.coverage, vt)
+        if verdict.excluded:
+            return Dropped(sid, pin.apex, "other_level", verdict.reason)
+        return DiscoveredService(sid, pin.apex, inst, manifest, inst.manifest_sha256, via, verdict)

@@ -102,7 +102,7 @@ def build_request(
 ) -> LocalizationRequest:
     return LocalizationRequest(
         intrinsics=frame.intrinsics,
-        gps=frame.gps if share_gps else None,
+        gps=frame.gps.horizontal() if share_gps and frame.gps is not None else None,
         timestamp=frame.timestamp,
         request_id=request_id,
         camera_axes=camera_axes,

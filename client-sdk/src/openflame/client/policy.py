@@ -86,8 +86,10 @@ class Policy:
         trust: Mapping[str, float] | None = None,
         distance_m: Mapping[str, float] | None = None,
         rng: random.Random | None = None,
+        level_rank: Mapping[str, int] | None = None,
     ) -> list[str]:
-        """At most ``max_services_per_cycle`` of the candidates, by the ``subset`` rule."""
+        """At most ``max_services_per_cycle`` of the candidates, by the ``subset`` rule; with
+        ``level_rank`` (0: on the device's floor, 1: may be), same floor first, then that rule."""
         c = sorted({s for s in candidates if s not in self.quarantined})
         if self.subset == "random":
             (rng or random.Random()).shuffle(c)
@@ -97,4 +99,6 @@ class Policy:
         else:
             t = trust or {}
             c.sort(key=lambda s: (s not in t, t.get(s, 0.0)))
+        if level_rank:
+            c.sort(key=lambda s: level_rank.get(s, 1))  # stable: the subset rule's order within a rank
         return c[: self.max_services_per_cycle]

@@ -10,7 +10,19 @@ Every ``period_s`` (1 s by default) a cycle:
    to the frame's timestamp (answers older than its horizon leave every window);
 4. selects the best *usable* service, linking it into the frame graph (one continuous app frame);
 5. emits the device pose in the app frame, the map pose in the selected service's map, and a
-   GeoPose when that map is geo-registered.
+   GeoPose when that map is geo-registered, with the level it is on when the service has levels.
+
+**Floors** (protocol 1.3, docs/app-guide.md "Floors"). What the device knows of its height (the
+fix's ``altitude_m`` and ``vertical_accuracy_m``, or a level the app names with
+:meth:`Session.name_level`) goes to discovery, which leaves out the services on floors the
+device cannot be on (docs/protocol.md §8.2). Between fixes the VIO carries the height: the
+session keeps the VIO's height (along ``vio_up``, or the selected map's up axis seen in the VIO
+frame) at the last discovery, and when it has moved more than ``floor_change_m`` (half a
+storey: stairs, an elevator) it shifts the altitude (or the named level) by that much and
+rediscovers. The service of the floor left is then no longer discovered, so no frame goes to it,
+and the session fans out to the new floor's services and selects among them as the selector's
+window fills (three answers). A fix's altitude replaces the VIO-carried one when it is a new
+value whose vertical accuracy is no worse.
 
 A service is usable when it is discovered now, not quarantined (by the selector or the policy),
 has fewer than ``max_consecutive_failures`` failed answers in a row, and has a score that is
@@ -34,7 +46,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from openflame.protocol import covering
+from openflame.protocol import covering, levels
 from openflame.protocol.geodesy import distance_m
 from openflame.protocol.localization import GpsFix
 from openflame.protocol.pose import GeoPose, RigidPose, map_pose_to_geopose
@@ -44,6 +56,19 @@ from .fanout import Backoff, Frame, Reply, Target, fan_out
 from .policy import Policy
 from .selector import Selector
 from .stitcher import FrameGraph, Stitcher
+
+
+def _vertical_moved(a: levels.Vertical | None, b: levels.Vertical | None, tol_m: float = 0.5) -> bool:
+    """Whether what the device knows of its height changed enough to rediscover: a named level, a
+    datum, an altitude appearing or going, or an altitude or accuracy moving by more than ``tol_m``."""
+    if a is None or b is None:
+        return (a is None) != (b is None)
+    if a.level != b.level or a.datum != b.datum:
+        return True
+    for x, y in ((a.altitude_m, b.altitude_m), (a.vertical_accuracy_m, b.vertical_accuracy_m)):
+        if (x is None) != (y is None) or (x is not None and y is not None and abs(x - y) > tol_m):
+            return True
+    return False
 
 
 @dataclass(frozen=True)
@@ -63,6 +88,8 @@ class CycleReport:
     geopose: GeoPose | None
     rediscovered: bool
     status: str  # ok | not_yet | no_services
+    level: levels.LevelRef | None = None  # the level of the selected service the pose is on
+    floor_change: float | None = None  # metres the VIO rose (or fell) when this cycle saw a floor change
 
 
 @dataclass
@@ -90,6 +117,14 @@ class Session:
     endpoint_for: Callable[[DiscoveredService], str] | None = None
     selector: Selector = field(default_factory=Selector)
     stitcher: Stitcher = field(default_factory=Stitcher)
+    # A level the app names (building id of a manifest, ordinal); see name_level().
+    level: levels.NamedLevel | None = None
+    # The VIO's vertical displacement since the last discovery that counts as a floor change: half
+    # a storey of 3 to 3.5 m.
+    floor_change_m: float = 1.5
+    # The VIO frame's up axis (ARKit, ARCore and WebXR: +y, (0, 1, 0)). None: the selected map's
+    # up axis carried into the VIO frame by the stitcher (known once a gravity-aligned map answered).
+    vio_up: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
         self.graph = FrameGraph(self.stitcher)
@@ -104,6 +139,20 @@ class Session:
         self._failures: dict[str, int] = defaultdict(int)
         self._distance: dict[str, float] = {}
         self.backoff = Backoff()  # services that answered 503 / 429 with Retry-After: not sent to until then
+        self.vertical: levels.Vertical | None = None  # what discovery was last given
+        self._anchor: levels.Vertical | None = None  # from the last fix (or the level named)
+        self._vio_h0: float | None = None  # the VIO height when the anchor was taken
+        self._last_dz = 0.0  # the VIO displacement from the anchor at the last discovery
+        self._seen_up: np.ndarray | None = None  # the VIO frame's up axis, as the selected map showed it
+        self._fix_alt: tuple[float | None, float | None] = (None, None)  # the fix altitude the estimate came from
+        self._rediscover = False
+
+    def name_level(self, building: str | None, ordinal: int | None = None) -> None:
+        """Name the level the device is on (a manifest's building id and an ordinal), or None to
+        stop naming one: discovery keeps that building's services of that level only (and every
+        service without levels). Takes effect at the next cycle."""
+        self.level = None if building is None else levels.NamedLevel(building, int(ordinal or 0))
+        self._rediscover = True
 
     # ------------------------------------------------------------------ events
 
@@ -173,16 +222,130 @@ class Session:
         assert self._fix is not None
         return distance_m(fix.lat, fix.lon, self._fix.lat, self._fix.lon) > max(self._fix.accuracy_m, 1.0)
 
+    # ------------------------------------------------------------------ floors
+
+    def _up(self) -> np.ndarray | None:
+        """The up axis in VIO coordinates: ``vio_up``, else the selected map's up carried into VIO."""
+        if self.vio_up is not None:
+            u = np.asarray(self.vio_up, float)
+            return u / np.linalg.norm(u)
+        sid = self.selected
+        up = self.services[sid].manifest.map.up_axis() if sid is not None and sid in self.services else None
+        X = self.stitcher.map_from_vio(sid) if up is not None else None
+        if up is not None and X is not None:
+            u = X.R.T @ np.asarray(up, float)  # map-from-VIO rotation: VIO = R^T map
+            self._seen_up = u / np.linalg.norm(u)
+        return self._seen_up  # the VIO frame's up does not change: the last one seen holds between services
+
+    def _vio_height(self, vio_pose: np.ndarray, up: np.ndarray | None) -> float | None:
+        return None if up is None else float(up @ vio_pose[:3, 3])
+
+    def _fix_vertical(self, fix: GpsFix) -> levels.Vertical:
+        return levels.Vertical(fix.altitude_m, fix.vertical_accuracy_m, fix.altitude_datum, self.level)
+
+    def _current(self, vh: float | None) -> levels.Vertical | None:
+        """What the device knows of its height now: the anchor, shifted by the VIO's displacement
+        since it was taken once that is beyond ``floor_change_m``."""
+        a = self._anchor
+        if a is None or vh is None or self._vio_h0 is None:
+            return a
+        dz = vh - self._vio_h0
+        return a if abs(dz) <= self.floor_change_m else self._shifted(a, dz)
+
+    def _shifted(self, v: levels.Vertical, dz: float) -> levels.Vertical:
+        """``v`` moved up by ``dz`` metres: the altitude shifted (its accuracy grown by 5 % of the
+        climb: VIO's vertical drift), a named level moved to the level of its building that holds
+        its middle plus ``dz`` (from the discovered manifests; dropped when none does)."""
+        alt = None if v.altitude_m is None else v.altitude_m + dz
+        vacc = None if v.vertical_accuracy_m is None else v.vertical_accuracy_m + 0.05 * abs(dz)
+        named = v.level
+        if named is not None:
+            known: dict[int, Any] = {}
+            for svc in self.services.values():
+                c = svc.manifest.coverage
+                if c.building is not None and c.building.id == named.building:
+                    for lv in c.levels or []:
+                        known.setdefault(lv.ordinal, lv)
+            here = known.get(named.ordinal)
+            named = None
+            if here is not None:
+                target = (here.altitude.min_m + here.altitude.max_m) / 2 + dz
+                for lv in known.values():
+                    if lv.altitude.datum == here.altitude.datum and lv.altitude.min_m <= target < lv.altitude.max_m:
+                        named = levels.NamedLevel(v.level.building, lv.ordinal)  # type: ignore[union-attr]
+        return levels.Vertical(alt, vacc, v.datum, named)
+
+    def may_send(self, sid: str) -> bool:
+        """The privacy budget's floor rule: never an image to a service on a floor the device
+        cannot be on (by what the session knows of its height now)."""
+        svc = self.services.get(sid)
+        return svc is not None and not levels.coverage_verdict(svc.manifest.coverage, self.vertical).excluded
+
+    def level_of(self, sid: str, geo: GeoPose | None) -> levels.LevelRef | None:
+        """The level of service ``sid`` a pose is on (by the GeoPose's height when the levels are
+        in its datum, WGS 84 ellipsoidal, else by what the session knows of its height)."""
+        svc = self.services.get(sid)
+        if svc is None:
+            return None
+        h = geo.position.h if geo is not None else None
+        return levels.level_at(svc.manifest.coverage, h, "wgs84-ellipsoid", self.vertical)
+
     async def step(self) -> CycleReport:
         self.cycle += 1
         frame = await self.next_frame()
         self.selector.advance(frame.timestamp)
         rediscovered = False
         fix = frame.gps
-        if fix is not None and (
-            self.discovery is None or self._fix is None or self._moved(fix)
+        up = self._up()
+        vh = self._vio_height(frame.vio_pose, up)
+        floor_dz: float | None = None
+        anchor_changed = False
+        if fix is not None:
+            fv = self._fix_vertical(fix)
+            new_alt = fix.altitude_m is not None and (fix.altitude_m, fix.vertical_accuracy_m) != self._fix_alt
+            cur = self._current(vh)
+            if self._anchor is None or (
+                new_alt
+                and (
+                    cur is None
+                    or cur.vertical_accuracy_m is None
+                    or (fv.vertical_accuracy_m is not None and fv.vertical_accuracy_m <= cur.vertical_accuracy_m)
+                )
+            ):
+                self._anchor, self._vio_h0, anchor_changed = fv, vh, True
+                self._fix_alt = (fix.altitude_m, fix.vertical_accuracy_m)
+        if self._rediscover:  # the app named a level (or stopped naming one)
+            base = self._current(vh) or levels.Vertical()
+            self._anchor = levels.Vertical(base.altitude_m, base.vertical_accuracy_m, base.datum, self.level)
+            self._vio_h0, anchor_changed = vh, True
+        if self._vio_h0 is None and vh is not None and self._anchor is not None:
+            self._vio_h0 = vh  # the up axis became known (a gravity-aligned map answered): heights count from here
+        dz = 0.0 if vh is None or self._vio_h0 is None else vh - self._vio_h0
+        fc = self.floor_change_m
+        if not anchor_changed and (abs(dz) > fc or abs(self._last_dz) > fc) and abs(dz - self._last_dz) > 0.25:
+            floor_dz = dz
+        vertical = self._current(vh)
+        if vertical is not None:
+            self.level = vertical.level
+        if floor_dz is not None:
+            self._emit("floor_change", dz_m=floor_dz, vertical=vertical)
+        here = fix or self._fix  # a frame without a fix rediscovers a floor change at the last one
+        if here is not None and (
+            self.discovery is None
+            or self._fix is None
+            or (fix is not None and self._moved(fix))
+            or self._rediscover
+            or floor_dz is not None
+            or _vertical_moved(vertical, self.vertical)
         ):
-            self.discovery = await self.discoverer.discover(fix.lat, fix.lon, fix.accuracy_m, self.policy)
+            fix = here
+            self._rediscover = False
+            self.vertical, self._last_dz = vertical, dz
+            # Only a vertical that says something is passed: a discoverer of the app's own from
+            # before levels (four arguments) keeps working while the device knows no height.
+            known = vertical is not None and (vertical.altitude_m is not None or vertical.level is not None)
+            kw = {"vertical": vertical} if known else {}
+            self.discovery = await self.discoverer.discover(fix.lat, fix.lon, fix.accuracy_m, self.policy, **kw)
             self.services = {s.service_id: s for s in self.discovery.services}
             self._distance = {
                 sid: covering.coverage_distance_m(s.manifest.coverage.shape(), fix.lat, fix.lon)
@@ -191,20 +354,27 @@ class Session:
             self._fix, rediscovered = fix, True
             self._emit("discovered", result=self.discovery)
         if not self.services:
-            return CycleReport(self.cycle, [], [], None, None, None, None, rediscovered, "no_services")
+            return CycleReport(
+                self.cycle, [], [], None, None, None, None, rediscovered, "no_services", floor_change=floor_dz
+            )
 
         if self.usable(self.selected) and not self.backoff.remaining(self.selected):  # type: ignore[arg-type]
             chosen = [self.selected]
         else:
             trust = {s.service_id: s.ate_m for s in self.selector.ranking() if s.status == "ok" and s.ate_m is not None}
-            cands = [
-                s for s in self.services if not self.selector.is_quarantined(s) and not self.backoff.remaining(s)
-            ]
-            chosen = self.policy.choose(cands, trust=trust, distance_m=self._distance)
+            cands = [s for s in self.services if not self.selector.is_quarantined(s) and not self.backoff.remaining(s)]
+            rank = {sid: svc.level.rank if svc.level else 1 for sid, svc in self.services.items()}
+            chosen = self.policy.choose(cands, trust=trust, distance_m=self._distance, level_rank=rank)
+        chosen = [sid for sid in chosen if sid is not None and self.may_send(sid)]
         where = self.endpoint_for or (lambda svc: svc.manifest.endpoint.url)
         targets = [Target(s, where(self.services[s]), self.tokens.get(s)) for s in chosen]
         replies = await fan_out(
-            self.http, frame, targets, timeout_s=self.timeout_s, concurrency=self.concurrency, share_gps=self.share_gps,
+            self.http,
+            frame,
+            targets,
+            timeout_s=self.timeout_s,
+            concurrency=self.concurrency,
+            share_gps=self.share_gps,
             backoff=self.backoff,
         )
         replies = [self._check_geopose(rep) for rep in replies]
@@ -250,6 +420,9 @@ class Session:
                         1.0 if mf.metric_scale else 1.0 / X.s,
                     )
         status = "ok" if app_pose is not None else "not_yet"
-        report = CycleReport(self.cycle, chosen, replies, self.selected, app_pose, map_pose, geo, rediscovered, status)
+        level = self.level_of(self.selected, geo) if self.selected is not None else None
+        report = CycleReport(
+            self.cycle, chosen, replies, self.selected, app_pose, map_pose, geo, rediscovered, status, level, floor_dz
+        )
         self._emit("pose", report=report)
         return report

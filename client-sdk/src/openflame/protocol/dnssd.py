@@ -131,6 +131,58 @@ def service_id_from_instance(name: str, apex: str) -> str:
     return parse_instance_name(name, apex)[0]
 
 
+#: The level hint's TXT values (docs/protocol.md section 6.1): ``alt=<min>:<max>[:<datum>]``, the
+#: altitude band of all the service's levels, rounded outward to 0.1 m (the datum omitted when it
+#: is ``wgs84-ellipsoid``); ``lvl=<lowest>:<highest>@<building id>``, its ordinal span.
+_ALT_HINT_RE = re.compile(
+    r"^(-?[0-9]{1,6}(?:\.[0-9]{1,3})?):(-?[0-9]{1,6}(?:\.[0-9]{1,3})?)(?::(egm96-geoid|wgs84-ellipsoid))?$"
+)
+_LVL_HINT_RE = re.compile(r"^(-?[0-9]{1,4}):(-?[0-9]{1,4})@([A-Za-z0-9._:-]{1,64})$")
+
+
+def level_hint_string_ok(s: str) -> bool:
+    """Whether one TXT string is a well-formed ``alt=`` or ``lvl=`` hint (what a renderer checks)."""
+    key, _, value = s.partition("=")
+    return bool((key == "alt" and _ALT_HINT_RE.fullmatch(value)) or (key == "lvl" and _LVL_HINT_RE.fullmatch(value)))
+
+
+@dataclass(frozen=True)
+class LevelHint:
+    """What DNS says of a service's levels, so a client can leave out other floors before it
+    fetches manifests. A superset of the signed levels: the band holds every level's range and
+    the span every ordinal, so a client that drops a service by the hint would have dropped it by
+    the manifest too (``levels.hint_excludes``). Either part may be absent."""
+
+    min_m: float | None = None
+    max_m: float | None = None
+    datum: str = "wgs84-ellipsoid"
+    building: str | None = None
+    ordinal_lo: int | None = None
+    ordinal_hi: int | None = None
+
+    def txt_strings(self) -> list[str]:
+        out = []
+        if self.min_m is not None and self.max_m is not None:
+            d = "" if self.datum == "wgs84-ellipsoid" else f":{self.datum}"
+            out.append(f"alt={self.min_m:.1f}:{self.max_m:.1f}{d}")
+        if self.building is not None and self.ordinal_lo is not None and self.ordinal_hi is not None:
+            out.append(f"lvl={self.ordinal_lo}:{self.ordinal_hi}@{self.building}")
+        return out
+
+    @classmethod
+    def from_txt(cls, pairs: dict[str, str]) -> LevelHint | None:
+        """The hint of parsed TXT pairs; None when there is none. A malformed part is ignored
+        (the manifest stays the authority): it never drops a service."""
+        kw: dict = {}
+        m = _ALT_HINT_RE.fullmatch(pairs.get("alt", ""))
+        if m and float(m.group(1)) <= float(m.group(2)):
+            kw.update(min_m=float(m.group(1)), max_m=float(m.group(2)), datum=m.group(3) or "wgs84-ellipsoid")
+        m = _LVL_HINT_RE.fullmatch(pairs.get("lvl", ""))
+        if m and int(m.group(1)) <= int(m.group(2)):
+            kw.update(ordinal_lo=int(m.group(1)), ordinal_hi=int(m.group(2)), building=m.group(3))
+        return cls(**kw) if kw else None
+
+
 @dataclass(frozen=True)
 class ServiceInstance:
     """What the SRV and TXT records of one service say."""
@@ -141,6 +193,7 @@ class ServiceInstance:
     manifest_url: str
     manifest_sha256: str
     manifest_version: int | None = None
+    level_hint: LevelHint | None = None
 
     def __post_init__(self) -> None:
         validate_service_id(self.service_id)
@@ -162,6 +215,8 @@ class ServiceInstance:
         out = [f"txtvers={txtvers}", f"url={self.manifest_url}", f"sha256={self.manifest_sha256}"]
         if self.manifest_version is not None:
             out.append(f"ver={self.manifest_version}")
+        if self.level_hint is not None and txtvers != LEGACY_TXT_VERSION:
+            out += self.level_hint.txt_strings()
         for s in out:
             if len(s.encode()) > 255:
                 raise RecordError(f"TXT string {s[:40]!r}... is longer than 255 bytes")
@@ -297,4 +352,4 @@ def parse_instance(service_id: str, srv: dns.rdata.Rdata | str, txt: list[bytes]
         ver = int(pairs["ver"]) if "ver" in pairs else None
     except ValueError as e:  # more digits than int() reads (sys.get_int_max_str_digits)
         raise RecordError(f"TXT ver={pairs['ver'][:20]!r}... is too long") from e
-    return ServiceInstance(service_id, host, port, pairs["url"], pairs["sha256"], ver)
+    return ServiceInstance(service_id, host, port, pairs["url"], pairs["sha256"], ver, LevelHint.from_txt(pairs))

@@ -28,6 +28,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
+from .dnssd import LevelHint
 from .manifest import Coverage, Level
 
 #: The half-width of the device's vertical interval, in vertical accuracies. Vertical accuracy
@@ -138,3 +139,74 @@ def keep_and_rank(
     kept = [sid for sid, _b, _lv in services if not verdicts[sid].excluded]
     kept.sort(key=lambda sid: verdicts[sid].rank)  # stable: the given order within a rank
     return kept, verdicts
+
+
+def level_hint(coverage: Coverage) -> LevelHint | None:
+    """The DNS level hint of a coverage (docs/protocol.md section 6.1): the band of its levels'
+    altitudes rounded outward to 0.1 m (none for ``local-floor``: it excludes nothing), and the
+    span of its ordinals with its building id. None for a coverage without levels."""
+    if not coverage.levels or coverage.building is None:
+        return None
+    lv = coverage.levels
+    datum = lv[0].altitude.datum
+    band: dict = {}
+    if datum != "local-floor":
+        lo = math.floor(min(x.altitude.min_m for x in lv) * 10) / 10
+        hi = math.ceil(max(x.altitude.max_m for x in lv) * 10) / 10
+        band = {"min_m": lo, "max_m": hi, "datum": datum}
+    return LevelHint(building=coverage.building.id, ordinal_lo=lv[0].ordinal, ordinal_hi=lv[-1].ordinal, **band)
+
+
+def hint_excludes(hint: LevelHint | None, device: Vertical | None) -> bool:
+    """Whether the DNS hint alone shows that the device cannot be on the service's levels. Only
+    when the manifest's levels would be ``excluded`` too (the hint is a superset of them)."""
+    if hint is None or device is None:
+        return False
+    named = device.level
+    if named is not None and hint.building is not None and named.building == hint.building:
+        # The rule decides by the ordinal alone for the named building (rule 2), never by altitude.
+        assert hint.ordinal_lo is not None and hint.ordinal_hi is not None
+        return not hint.ordinal_lo <= named.ordinal <= hint.ordinal_hi
+    if named is not None and hint.building is None:
+        return False  # the service may be in the named building: rule 2 could apply, the hint cannot tell
+    iv = device.interval()
+    if iv is None or hint.min_m is None or hint.max_m is None or hint.datum != device.datum:
+        return False
+    return iv[1] < hint.min_m or hint.max_m < iv[0]
+
+
+@dataclass(frozen=True)
+class LevelRef:
+    """The level a pose is on: the building id, the ordinal and the level's name."""
+
+    building: str
+    ordinal: int
+    name: str
+
+    def to_json(self) -> dict:
+        return {"building": self.building, "ordinal": self.ordinal, "name": self.name}
+
+
+def level_at(
+    coverage: Coverage, height_m: float | None = None, datum: str = "wgs84-ellipsoid", device: Vertical | None = None
+) -> LevelRef | None:
+    """The level of a service that a pose is on. With the pose's height (a GeoPose's ``h``, in
+    ``datum``): the level whose range holds it (``min_m <= h < max_m``; the top level's ``max_m``
+    included). Otherwise the one level the device's vertical meets, or the service's only level.
+    None when the service has no levels or the level cannot be told."""
+    b, lv = coverage.building, coverage.levels
+    if not lv or b is None:
+        return None
+    if height_m is not None and math.isfinite(height_m) and datum == lv[0].altitude.datum != "local-floor":
+        for i, x in enumerate(lv):
+            top = i == len(lv) - 1
+            if x.altitude.min_m <= height_m and (height_m < x.altitude.max_m or (top and height_m <= x.altitude.max_m)):
+                return LevelRef(b.id, x.ordinal, x.name)
+        return None
+    v = level_verdict(b.id, lv, device)
+    if v.verdict == "meets" and len(v.ordinals) == 1:
+        x = next(x for x in lv if x.ordinal == v.ordinals[0])
+        return LevelRef(b.id, x.ordinal, x.name)
+    if len(lv) == 1:
+        return LevelRef(b.id, lv[0].ordinal, lv[0].name)
+    return None

@@ -57,6 +57,19 @@ class GpsFix(_Wire):
     lon: float = Field(ge=-180, le=180)
     accuracy_m: float = Field(ge=0, le=100_000)
     h: float | None = None
+    altitude_m: float | None = Field(
+        default=None, ge=-100_000, le=100_000, description="the device's altitude (protocol 1.3), in altitude_datum"
+    )
+    vertical_accuracy_m: float | None = Field(
+        default=None, ge=0, le=100_000, description="its vertical accuracy (68 %), as the platform reports it"
+    )
+    altitude_datum: Literal["wgs84-ellipsoid", "egm96-geoid", "local-floor"] = Field(
+        default="wgs84-ellipsoid", description="W3C Geolocation and Android give ellipsoidal heights"
+    )
+
+    def horizontal(self) -> GpsFix:
+        """The fix without its vertical part: what a node is sent (``share_gps``); it needs no more."""
+        return GpsFix(lat=self.lat, lon=self.lon, accuracy_m=self.accuracy_m, h=self.h)
 
 
 class LocalizationRequest(_Wire):

@@ -30,6 +30,47 @@ export interface ServiceInstance {
   manifestUrl: string;
   manifestSha256: string;
   manifestVersion: number | null;
+  /** The TXT level hint (protocol 1.3, docs/protocol.md §6.1); absent in older records. */
+  levelHint?: LevelHint | null;
+}
+
+/** What DNS says of a service's levels: the altitude band of all its levels (rounded outward to
+ * 0.1 m) and its ordinal span with its building id. A superset of the signed levels. */
+export interface LevelHint {
+  minM: number | null;
+  maxM: number | null;
+  datum: string;
+  building: string | null;
+  ordinalLo: number | null;
+  ordinalHi: number | null;
+}
+
+const ALT_HINT_RE = /^(-?[0-9]{1,6}(?:\.[0-9]{1,3})?):(-?[0-9]{1,6}(?:\.[0-9]{1,3})?)(?::(egm96-geoid|wgs84-ellipsoid))?$/;
+const LVL_HINT_RE = /^(-?[0-9]{1,4}):(-?[0-9]{1,4})@([A-Za-z0-9._:-]{1,64})$/;
+
+/** The hint of parsed TXT pairs, null when there is none; a malformed part is ignored (it never drops a service). */
+export function levelHintFromTxt(pairs: Record<string, string>): LevelHint | null {
+  const h: LevelHint = { minM: null, maxM: null, datum: "wgs84-ellipsoid", building: null, ordinalLo: null, ordinalHi: null };
+  let any = false;
+  const a = ALT_HINT_RE.exec(pairs["alt"] ?? "");
+  if (a && Number(a[1]) <= Number(a[2])) {
+    Object.assign(h, { minM: Number(a[1]), maxM: Number(a[2]), datum: a[3] ?? "wgs84-ellipsoid" });
+    any = true;
+  }
+  const l = LVL_HINT_RE.exec(pairs["lvl"] ?? "");
+  if (l && Number(l[1]) <= Number(l[2])) {
+    Object.assign(h, { ordinalLo: Number(l[1]), ordinalHi: Number(l[2]), building: l[3]! });
+    any = true;
+  }
+  return any ? h : null;
+}
+
+/** The hint's TXT strings, as openflame.protocol.dnssd.LevelHint.txt_strings writes them. */
+export function levelHintStrings(h: LevelHint): string[] {
+  const out: string[] = [];
+  if (h.minM !== null && h.maxM !== null) out.push(`alt=${h.minM.toFixed(1)}:${h.maxM.toFixed(1)}${h.datum === "wgs84-ellipsoid" ? "" : `:${h.datum}`}`);
+  if (h.building !== null && h.ordinalLo !== null && h.ordinalHi !== null) out.push(`lvl=${h.ordinalLo}:${h.ordinalHi}@${h.building}`);
+  return out;
 }
 
 export function validateServiceId(serviceId: unknown): string {
@@ -133,14 +174,14 @@ export function checkUrl(url: string, what = "manifest url"): URL {
 
 export function makeInstance(
   serviceId: string, host: string, port: number, manifestUrl: string, manifestSha256: string,
-  manifestVersion: number | null = null,
+  manifestVersion: number | null = null, levelHint: LevelHint | null = null,
 ): ServiceInstance {
   validateServiceId(serviceId);
   checkHost(host);
   if (!Number.isInteger(port) || port < 1 || port > 65535) throw new RecordError(`port ${port} is outside 1..65535`);
   checkUrl(manifestUrl);
   if (!SHA256_RE.test(manifestSha256)) throw new RecordError("manifest sha256 must be 64 lower-case hex characters");
-  return { serviceId, host, port, manifestUrl, manifestSha256, manifestVersion };
+  return levelHint ? { serviceId, host, port, manifestUrl, manifestSha256, manifestVersion, levelHint } : { serviceId, host, port, manifestUrl, manifestSha256, manifestVersion };
 }
 
 export function srvText(inst: ServiceInstance): string {
@@ -150,6 +191,7 @@ export function srvText(inst: ServiceInstance): string {
 export function txtStrings(inst: ServiceInstance, txtvers = TXT_VERSION): string[] {
   const out = [`txtvers=${txtvers}`, `url=${inst.manifestUrl}`, `sha256=${inst.manifestSha256}`];
   if (inst.manifestVersion !== null) out.push(`ver=${inst.manifestVersion}`);
+  if (inst.levelHint && txtvers !== LEGACY_TXT_VERSION) out.push(...levelHintStrings(inst.levelHint));
   for (const s of out) {
     if (new TextEncoder().encode(s).length > 255) throw new RecordError(`TXT string '${s.slice(0, 40)}'... is longer than 255 bytes`);
   }
@@ -261,5 +303,5 @@ export function parseInstance(serviceId: string, srv: SrvData | string, txt: (Ui
   const [host, port] = parseSrv(srv);
   const pairs = parseTxt(txt);
   const ver = pairs["ver"] !== undefined ? Number(pairs["ver"]) : null;
-  return makeInstance(serviceId, host, port, pairs["url"]!, pairs["sha256"]!, ver);
+  return makeInstance(serviceId, host, port, pairs["url"]!, pairs["sha256"]!, ver, levelHintFromTxt(pairs));
 }

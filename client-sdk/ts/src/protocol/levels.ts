@@ -9,7 +9,8 @@
  * 4. Levels in another datum than the altitude (or ``local-floor``): ``unknown``.
  * 5. ``meets`` when [alt - K vacc, alt + K vacc] meets a level's range, else ``excluded``.
  */
-import type { Level } from "./manifest.js";
+import type { LevelHint } from "./dnssd.js";
+import type { Coverage, Level } from "./manifest.js";
 
 export const K_SIGMA = 2.0;
 export const MAX_VERTICAL_ACCURACY_M = 1000.0;
@@ -71,4 +72,33 @@ export function keepAndRank(
   const kept = services.map((s) => s.id).filter((id) => verdicts.get(id)!.verdict !== "excluded");
   kept.sort((a, b) => rank(a) - rank(b));
   return { kept, verdicts };
+}
+
+/** Whether the DNS level hint alone shows the device cannot be on the service's levels (only
+ * when the manifest's levels would be excluded too: the hint is a superset of them). */
+export function hintExcludes(hint: LevelHint | null | undefined, device: Vertical | null | undefined): boolean {
+  if (!hint || !device) return false;
+  const named = device.level;
+  if (named && hint.building !== null && named.building === hint.building) {
+    return !(hint.ordinalLo! <= named.ordinal && named.ordinal <= hint.ordinalHi!);
+  }
+  if (named && hint.building === null) return false;
+  const iv = verticalInterval(device);
+  if (!iv || hint.minM === null || hint.maxM === null || hint.datum !== (device.datum ?? "wgs84-ellipsoid")) return false;
+  return iv[1] < hint.minM || hint.maxM < iv[0];
+}
+
+/** The DNS level hint of a coverage (what a registry publishes; openflame.protocol.levels.level_hint). */
+export function levelHintOfCoverage(c: Coverage): LevelHint | null {
+  const lv = c.levels;
+  if (!lv || lv.length === 0 || !c.building) return null;
+  const datum = lv[0]!.altitude.datum;
+  const band = datum === "local-floor"
+    ? { minM: null, maxM: null, datum: "wgs84-ellipsoid" }
+    : {
+        minM: Math.floor(Math.min(...lv.map((l) => l.altitude.min_m)) * 10) / 10,
+        maxM: Math.ceil(Math.max(...lv.map((l) => l.altitude.max_m)) * 10) / 10,
+        datum,
+      };
+  return { ...band, building: c.building.id, ordinalLo: lv[0]!.ordinal, ordinalHi: lv[lv.length - 1]!.ordinal };
 }

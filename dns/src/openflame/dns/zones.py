@@ -106,6 +106,8 @@ def _service_digest(svc: PublishedService) -> str:
         f"{i.service_id}\0{i.host}\0{i.port!r}\0{i.manifest_url}\0{i.manifest_sha256}\0{i.manifest_version!r}"
         f"\0{svc.cells!r}"
     )
+    if i.level_hint is not None:  # absent: the digest of a service without levels is what it was
+        text += f"\0{i.level_hint.txt_strings()!r}"
     return hashlib.blake2b(text.encode(), digest_size=12).hexdigest()
 
 
@@ -254,6 +256,8 @@ def _txt(inst: dnssd.ServiceInstance, txtvers: str) -> str:
     """TXT rdata text; the common case (nothing to escape) without the protocol's general path."""
     url = inst.manifest_url
     if not _PLAIN_URL_RE.fullmatch(url):
+        return inst.txt_text(txtvers)
+    if inst.level_hint is not None:
         return inst.txt_text(txtvers)
     ver = "" if inst.manifest_version is None else f' "ver={inst.manifest_version}"'
     return f'"txtvers={txtvers}" "url={url}" "sha256={inst.manifest_sha256}"{ver}'
@@ -505,6 +509,13 @@ class ZonePublisher:
             ver = inst.manifest_version
             if ver is not None and (type(ver) is not int or not 0 <= ver < 10**240):
                 return f"manifest version {str(ver)[:40]!r} is not a non-negative integer"
+            if inst.level_hint is not None:
+                try:
+                    hint = inst.level_hint.txt_strings()
+                except (TypeError, ValueError) as e:
+                    return f"level hint is not rendered: {e}"
+                if not all(dnssd.level_hint_string_ok(h) for h in hint):
+                    return f"level hint {str(hint)[:80]!r} is not the protocol's alt= / lvl= form"
             cells = _canonical_cells(svc.cells)
             for c in cells:
                 if not isinstance(c, str) or not _CELL_RE.fullmatch(c):

@@ -14,13 +14,15 @@ before the protocol's host grammar) is skipped and reported, never stops the oth
 
 from __future__ import annotations
 
+import json
 import logging
 from dataclasses import dataclass
 
 from sqlalchemy import event, inspect, or_, select
 from sqlalchemy.orm import Session
 
-from openflame.protocol import dnssd
+from openflame.protocol import dnssd, levels
+from openflame.protocol.manifest import Coverage
 from openflame.protocol.publication import PublishedChanges, PublishedService, PublishedSet
 
 from ..models import Organization, RegistryState, Service, ServiceCell
@@ -70,6 +72,19 @@ def _track_changes(session: Session, _ctx, _instances) -> None:
 
 
 event.listen(Session, "before_flush", _track_changes)
+
+
+def _level_hint(spec_json: str | None) -> dnssd.LevelHint | None:
+    """The DNS level hint of a service's registered coverage (docs/protocol.md section 6.1). The
+    spec is parsed only when it names levels: a service without levels costs a substring test."""
+    if not spec_json or '"levels"' not in spec_json:
+        return None
+    try:
+        cov = json.loads(spec_json).get("coverage") or {}
+        return levels.level_hint(Coverage.model_validate(cov)) if cov.get("levels") else None
+    except ValueError as e:  # a spec from before a stricter rule: published without a hint, never dropped
+        log.warning("a registered coverage gives no level hint: %s", str(e).splitlines()[0])
+        return None
 
 
 @dataclass(frozen=True)
@@ -146,6 +161,7 @@ class PublicationMixin(StoreBase):
                 Service.version,
                 Service.lease_expires_at,
                 Service.deregistered_at,
+                Service.spec_json,
             )
             .where(where)
             .order_by(Service.service_id)
@@ -165,12 +181,13 @@ class PublicationMixin(StoreBase):
         live: list[PublishedService] = []
         gone: list[str] = []
         skipped: list[tuple[str, str]] = []
-        for pk, sid, host, port, sha, version, lease, dereg in rows:
+        for pk, sid, host, port, sha, version, lease, dereg, spec_json in rows:
             if dereg is not None or lease <= now or sha is None:  # unsigned (revoked key, lapsed domain): not published
                 gone.append(sid)
                 continue
             try:
-                inst = dnssd.ServiceInstance(sid, host, port, self._manifest_url(sid), sha, version)
+                hint = _level_hint(spec_json)
+                inst = dnssd.ServiceInstance(sid, host, port, self._manifest_url(sid), sha, version, hint)
             except (dnssd.RecordError, ValueError) as e:
                 skipped.append((sid, str(e)))
                 gone.append(sid)
