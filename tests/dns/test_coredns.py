@@ -384,3 +384,43 @@ def test_a_secondary_is_notified_and_transfers_only_the_changed_zone(coredns_bin
                     assert serials == [first.serials[zone.rstrip(".")]] * len(serials), zone
     finally:
         sec.close()
+
+
+def test_the_level_hint_reaches_a_client_through_coredns(dns_env: DnsEnv):
+    """A service with levels carries alt= and lvl= in its version-2 TXT as CoreDNS serves it (and
+    not in the version-1 TXT); the client's parser reads it back; a service without levels keeps
+    its TXT as before."""
+    import dataclasses
+
+    plain = service("floor-plain", lat=LAT + 0.02)
+    hint = dnssd.LevelHint(280.0, 287.0, "wgs84-ellipsoid", "gates", 0, 1)
+    hinted = service("floor-hinted", lat=LAT + 0.03)
+    hinted = PublishedService(dataclasses.replace(hinted.instance, level_hint=hint), hinted.cells)
+    dns_env.publish([plain, hinted])
+    name = instance_name("floor-hinted", APEX)
+    dns_env.wait_for(lambda: bool(dns_env.query(name, "TXT").answer), timeout=30.0)
+    dns_env.wait_for(lambda: bool(dns_env.query(instance_name("floor-plain", APEX), "TXT").answer), timeout=30.0)
+    txt = dns_env.query(name, "TXT").answer[0][0].strings
+    assert b"alt=280.0:287.0" in txt and b"lvl=0:1@gates" in txt
+    srv = dns_env.query(name, "SRV").answer[0][0]
+    assert parse_instance("floor-hinted", srv, list(txt)) == hinted.instance
+    old = dns_env.query(legacy_instance_name("floor-hinted", APEX), "TXT").answer[0][0].strings
+    assert b"txtvers=1" in old and not any(s.startswith((b"alt=", b"lvl=")) for s in old)
+    plain_txt = dns_env.query(instance_name("floor-plain", APEX), "TXT").answer[0][0].strings
+    assert not any(s.startswith((b"alt=", b"lvl=")) for s in plain_txt)
+    assert parse_instance("floor-plain", dns_env.query(instance_name("floor-plain", APEX), "SRV").answer[0][0],
+                          list(plain_txt)).level_hint is None  # fmt: skip
+
+
+def test_a_malformed_level_hint_is_refused_by_the_renderer(tmp_path):
+    import dataclasses
+
+    pub = ZonePublisher(tmp_path, make_settings())
+    bad = service("floor-bad")
+    bad = PublishedService(
+        dataclasses.replace(bad.instance, level_hint=dnssd.LevelHint(280.0, 287.0, "wgs84-ellipsoid", 'g"x', 0, 1)),
+        bad.cells,
+    )
+    result = pub.publish(PublishedSet(APEX, 1, (bad, service("floor-ok"))))
+    assert [sid for sid, _why in result.skipped] == ["floor-bad"]
+    assert "level hint" in result.skipped[0][1]
