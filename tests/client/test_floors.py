@@ -176,3 +176,63 @@ def test_a_scripted_climb_reselects_within_three_cycles(tmp_path, vio_up):
         assert reports[-1].level == levels.LevelRef("gates", 1, "1")
     finally:
         f.close()
+
+
+# ------------------------------------------------------------------ the shared vectors (client_floors.json)
+
+
+@pytest.mark.parametrize("hint", [True, False], ids=["hint", "no-hint"])
+def test_the_shared_two_floor_vectors(tmp_path, hint):
+    """What the TypeScript client checks too (client-sdk/ts/test/floors.test.ts): the vector's
+    signed manifests behind a real UDP DNS server and HTTP server, discovered at each fix."""
+    from openflame.client.config import ClientConfig, RegistryPin, ResolverConfig
+    from openflame.protocol import dnssd
+    from openflame.protocol.keys import KeySet
+    from openflame.protocol.signing import MemoryVersionStore
+    from openflame.protocol.timefmt import parse_time
+    from openflame.testbed.peers import DnsServer, HttpServer
+    from tests.conftest import load_vectors
+
+    V = load_vectors("client_floors.json")
+    docs = {s["service_id"]: s["document"].encode() for s in V["services"]}
+    gets: list[str] = []
+
+    def manifest(handler, body):
+        sid = handler.path.rsplit("/", 1)[-1]
+        gets.append(sid)
+        return 200, "application/json", docs[sid]
+
+    http = HttpServer({("GET", "/v1/manifests/"): manifest})
+    records = []
+    for s in V["services"]:
+        h = (
+            dnssd.LevelHint.from_txt({k: v for k, _, v in (x.partition("=") for x in s["hint_strings"])})
+            if hint
+            else None
+        )
+        url = f"{http.url}/v1/manifests/{s['service_id']}"
+        inst = dnssd.ServiceInstance(s["service_id"], s["host"], s["port"], url, s["manifest_sha256"], 1, h)
+        records += dnssd.records_for_service(inst, V["cells"], V["apex"])
+    dns_server = DnsServer(V["apex"], records)
+    keys = KeySet.from_dict(load_vectors("manifest_signatures.json")["keyset"])
+    now = parse_time(V["now"])
+    try:
+        for c in V["cases"]:
+            gets.clear()
+            cfg = ClientConfig((RegistryPin(V["apex"], keys, url=http.url),),
+                               ResolverConfig(("127.0.0.1",), dns_server.port, 0.5), tmp_path)  # fmt: skip
+            lv = c.get("level")
+            vt = levels.Vertical(c.get("altitude_m"), c.get("vertical_accuracy_m"),
+                                 level=levels.NamedLevel(lv["building"], lv["ordinal"]) if lv else None)  # fmt: skip
+
+            async def go(cfg=cfg, vt=vt, c=c):
+                async with Discoverer(cfg, version_stores={V["apex"]: MemoryVersionStore()}) as d:
+                    d.verifier(cfg.registries[0]).clock = lambda: now
+                    return await d.discover(c["lat"], c["lon"], c["accuracy_m"], Policy(https_only=False), vertical=vt)
+
+            res = asyncio.run(go())
+            assert sorted(s.service_id for s in res.services) == c["kept"], c["fix"]
+            assert len(gets) == (c["fetched_with_hint"] if hint else c["fetched_without_hint"]), c["fix"]
+    finally:
+        dns_server.close()
+        http.close()

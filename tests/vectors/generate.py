@@ -919,6 +919,98 @@ def client_levels_vectors() -> dict:
     }
 
 
+def client_floors_vectors() -> dict:
+    """Two services on one footprint and two floors (openflame.testbed.floors' building), signed by
+    test registry key 1 at fixed times: their manifest documents and DNS-SD instance data (with
+    the level hint), and what discovery keeps for a fix on each floor and one without altitude."""
+    from openflame.protocol import levels as _levels
+    from openflame.protocol.manifest import ServiceManifest
+    from openflame.testbed import floors
+
+    reg = fixed_key("openflame test registry key 1")
+    node = fixed_key("openflame test node key 1")
+    geom = floors.footprint()
+    services = []
+    manifests = {}
+    for sid, ordinal in (("ground", 0), ("upstairs", 1)):
+        m = ServiceManifest.from_dict(
+            {
+                "service_id": sid,
+                "version": 1,
+                "issued": "2026-06-01T00:00:00Z",
+                "expires": "2026-06-08T12:00:00Z",
+                "registry": "vps.example.org",
+                "organization": {"domain": f"{sid}.floors.example", "name": f"{sid} floor"},
+                "endpoint": {"url": f"https://vps.{sid}.floors.example/"},
+                "node_key": {"keyval": {"public": node.public_key.public_hex}},
+                "coverage": {
+                    "geometry": geom,
+                    "building": {"id": floors.BUILDING},
+                    "levels": [floors.level_json(ordinal)],
+                },
+                "map": {"frame_id": f"{sid}-map", "metric_scale": True, "up": {"x": 0.0, "y": 0.0, "z": 1.0}},
+                "capabilities": {"apis": ["openflame-localize/1"]},
+                "access": {"mode": "public"},
+            }
+        )
+        doc = sign_manifest(m, [reg])
+        manifests[sid] = m
+        hint = _levels.level_hint(m.coverage)
+        services.append(
+            {
+                "service_id": sid,
+                "host": m.endpoint.host,
+                "port": 443,
+                "manifest_sha256": manifest_digest(doc),
+                "manifest_version": 1,
+                "hint_strings": hint.txt_strings() if hint else [],
+                "document": doc.decode(),
+            }
+        )
+    cells = list(covering.cover_polygon(coverage.parse_coverage(geom)).cells)
+    lat, lon = floors.geo_of([15.0, 10.0, 0.0])
+    g, up = floors.GROUND_ALT_M + floors.EYE_M, floors.GROUND_ALT_M + floors.STOREY_M + floors.EYE_M
+    fixes = [
+        ("ground floor", {"altitude_m": g, "vertical_accuracy_m": 0.5}),
+        ("upstairs", {"altitude_m": up, "vertical_accuracy_m": 0.5}),
+        ("no altitude", {}),
+        ("names level 1", {"level": {"building": floors.BUILDING, "ordinal": 1}}),
+    ]
+    cases = []
+    for name, fx in fixes:
+        lv = fx.get("level")
+        dev = _levels.Vertical(
+            fx.get("altitude_m"), fx.get("vertical_accuracy_m"),
+            level=_levels.NamedLevel(lv["building"], lv["ordinal"]) if lv else None,
+        )  # fmt: skip
+        rows = [(sid, m.coverage.building.id, m.coverage.levels) for sid, m in manifests.items()]
+        kept, _ = _levels.keep_and_rank(rows, dev)
+        by_hint = [
+            x["service_id"]
+            for x in services
+            if _levels.hint_excludes(_levels.level_hint(manifests[x["service_id"]].coverage), dev)
+        ]
+        cases.append(
+            {
+                "fix": name, "lat": lat, "lon": lon, "accuracy_m": 5.0, **fx,
+                "kept": sorted(kept),
+                "fetched_with_hint": len(services) - len(by_hint),
+                "fetched_without_hint": len(services),
+            }
+        )  # fmt: skip
+    return {
+        "description": "two services on one footprint and two floors, signed by test registry key 1 "
+        "(manifest_signatures.json's keyset; verify at 'now'); serve each instance's SRV/TXT (txtvers=2, "
+        "the manifest URL under your registry, 'hint_strings' appended or not) and documents, discover at "
+        "each fix: 'kept' services, and the manifests fetched with and without the hint",
+        "now": NOW,
+        "apex": "vps.example.org",
+        "cells": cells,
+        "services": services,
+        "cases": cases,
+    }
+
+
 def build_all() -> dict[str, dict]:
     return {
         "waypoints.json": waypoint_vectors(),
@@ -932,6 +1024,7 @@ def build_all() -> dict[str, dict]:
         "pose_conversions.json": pose_vectors(),
         "coverage_levels.json": levels_vectors(),
         "client_levels.json": client_levels_vectors(),
+        "client_floors.json": client_floors_vectors(),
     }
 
 

@@ -13,6 +13,7 @@
 import { coverageDistanceM, coverageMeetsCircle } from "../protocol/coverage.js";
 import * as covering from "../protocol/covering.js";
 import * as dnssd from "../protocol/dnssd.js";
+import * as levels from "../protocol/levels.js";
 import { QueryTooLarge, RecordError, ValidationError } from "../protocol/errors.js";
 import { strictParse } from "../protocol/canonical.js";
 import type { KeySet } from "../protocol/keys.js";
@@ -101,6 +102,8 @@ export interface DiscoveredService {
   manifest: ServiceManifest;
   digest: string;
   via: "dns" | "http";
+  /** The vertical rule's verdict (docs/protocol.md §8.2): ``meets`` or ``unknown``. */
+  level?: levels.LevelVerdict;
 }
 
 /** Why a discovered service was left out: a verifier reason (docs/protocol.md §9), or one of
@@ -109,6 +112,7 @@ export type DropReason =
   | RejectReason
   | "bad_records" // a PTR, SRV or TXT that does not parse, or a manifest URL outside the pinned registry
   | "out_of_range" // the coverage does not meet the error circle
+  | "other_level" // its levels (or its DNS level hint) exclude the floor the device is on
   | "endpoint_mismatch" // the SRV host is not the manifest's endpoint
   | "fetch_failed" // the manifest could not be fetched (see ``kind``)
   | "dns_failed" // the instance's SRV / TXT could not be resolved (see ``kind``)
@@ -151,6 +155,8 @@ export interface DiscoveryResult {
   methods: Record<string, DiscoveryMethod>;
   namesQueried: number;
   dnsSent: number;
+  /** Manifest documents fetched over HTTP (not those reused by digest). */
+  manifestsFetched?: number;
   elapsedMs: number;
   notes: string[];
 }
@@ -161,6 +167,8 @@ export function serviceSummary(s: DiscoveredService): Record<string, unknown> {
     service_id: s.serviceId, registry: s.registry, organization: m.organization.domain, endpoint: m.endpoint.url,
     host: s.instance.host, port: s.instance.port, version: m.version, sha256: s.digest, frame_id: m.map.frame_id,
     metric_scale: m.map.metric_scale, geo_registered: !!m.map.geo_anchor, expires: m.expires, via: s.via,
+    building: m.coverage.building?.id ?? null, levels: (m.coverage.levels ?? []).map((l) => l.ordinal),
+    level_verdict: s.level?.verdict ?? null,
   };
 }
 
@@ -183,6 +191,9 @@ export interface DiscovererOptions {
  * marked partial, with ``timeout`` errors for the rest). */
 export interface DiscoverOptions {
   policy?: Policy;
+  /** What the device knows of its height (the fix's altitude and vertical accuracy, a level the
+   * app names): services on floors it cannot be on are left out, same floor first. */
+  vertical?: levels.Vertical | null;
   signal?: AbortSignal;
   deadlineMs?: number;
 }
@@ -215,6 +226,7 @@ export class Discoverer {
   private manifests = new Map<string, [string, ServiceManifest]>();
   private storeFor: (apex: string) => VersionStore;
   private clock: () => Date;
+  private verticals = new WeakMap<DiscoveryResult, levels.Vertical>();
 
   constructor(o: DiscovererOptions) {
     this.registries = o.registries;
@@ -246,7 +258,8 @@ export class Discoverer {
     o.signal?.throwIfAborted();
     const t0 = performance.now();
     const sent0 = this.dns.sent;
-    const res: DiscoveryResult = { services: [], dropped: [], partial: false, errors: [], methods: {}, namesQueried: 0, dnsSent: 0, elapsedMs: 0, notes: [] };
+    const res: DiscoveryResult = { services: [], dropped: [], partial: false, errors: [], methods: {}, namesQueried: 0, dnsSent: 0, manifestsFetched: 0, elapsedMs: 0, notes: [] };
+    if (o.vertical) this.verticals.set(res, o.vertical);
     // one signal for the whole call: the caller's, and the deadline's
     const ctl = new AbortController();
     const onAbort = (): void => ctl.abort(o.signal!.reason);
@@ -274,6 +287,8 @@ export class Discoverer {
       if (why) res.dropped.push({ name: s.serviceId, registry: s.registry, reason: why, message: why });
       else keep.push(s);
     }
+    const rank = (x: DiscoveredService): number => (x.level?.verdict === "meets" ? 0 : 1);
+    keep.sort((a, b) => rank(a) - rank(b)); // same floor first; stable otherwise
     res.services = keep;
     res.dnsSent = this.dns.sent - sent0;
     res.elapsedMs = performance.now() - t0;
@@ -437,7 +452,15 @@ export class Discoverer {
   }
 
   private async verifyAll(pin: RegistryPin, entries: [string, dnssd.ServiceInstance][], lat: number, lon: number, r: number, via: "dns" | "http", res: DiscoveryResult, signal: AbortSignal): Promise<void> {
-    const out = await Promise.all(entries.map(([sid, inst]) => this.verify(pin, sid, inst, lat, lon, r, via, signal)));
+    const vt = this.verticals.get(res) ?? null;
+    entries = entries.filter(([sid, inst]) => {
+      if (!levels.hintExcludes(inst.levelHint, vt)) return true;
+      // The TXT hint is a superset of the signed levels: the manifest would exclude it too.
+      const why = `the DNS level hint (${dnssd.levelHintStrings(inst.levelHint!).join(" ")}) excludes the device's floor`;
+      res.dropped.push({ name: sid, registry: pin.apex, reason: "other_level", message: why });
+      return false;
+    });
+    const out = await Promise.all(entries.map(([sid, inst]) => this.verify(pin, sid, inst, lat, lon, r, via, signal, vt, res)));
     for (const item of out) {
       if ("manifest" in item) {
         res.services.push(item);
@@ -459,7 +482,7 @@ export class Discoverer {
     );
   }
 
-  private async verify(pin: RegistryPin, sid: string, inst: dnssd.ServiceInstance, lat: number, lon: number, r: number, via: "dns" | "http", signal: AbortSignal): Promise<DiscoveredService | Dropped> {
+  private async verify(pin: RegistryPin, sid: string, inst: dnssd.ServiceInstance, lat: number, lon: number, r: number, via: "dns" | "http", signal: AbortSignal, vt: levels.Vertical | null = null, res?: DiscoveryResult): Promise<DiscoveredService | Dropped> {
     const key = `${pin.apex}|${sid}`;
     const cached = this.manifests.get(key);
     let manifest: ServiceManifest | null = null;
@@ -475,6 +498,7 @@ export class Discoverer {
       }
       let doc: Uint8Array;
       try {
+        if (res) res.manifestsFetched = (res.manifestsFetched ?? 0) + 1;
         doc = await this.fetchManifest(inst.manifestUrl, signal);
       } catch (e) {
         return { name: sid, registry: pin.apex, reason: "fetch_failed", message: `${inst.manifestUrl}: ${(e as Error).message}`, kind: kindOf(e), cause: e };
@@ -494,7 +518,10 @@ export class Discoverer {
     if (!coverageMeetsCircle(coverageShape(manifest), lat, lon, r)) {
       return { name: sid, registry: pin.apex, reason: "out_of_range", message: "coverage does not meet the error circle" };
     }
-    return { serviceId: sid, registry: pin.apex, instance: inst, manifest, digest: inst.manifestSha256, via };
+    const c = manifest.coverage;
+    const level = levels.levelVerdict(c.building?.id ?? null, c.levels ?? null, vt);
+    if (level.verdict === "excluded") return { name: sid, registry: pin.apex, reason: "other_level", message: level.reason };
+    return { serviceId: sid, registry: pin.apex, instance: inst, manifest, digest: inst.manifestSha256, via, level };
   }
 }
 

@@ -58,7 +58,11 @@ export function parseRetryAfter(v: string | null, now: number = Date.now()): num
 export function buildRequest(frame: Frame, requestId: string, cameraAxes: CameraAxes = "opencv", shareGps = false): LocalizationRequest {
   const req: LocalizationRequest = { timestamp: frameSeconds(frame), request_id: requestId, camera_axes: cameraAxes };
   if (frame.intrinsics !== undefined) req.intrinsics = frame.intrinsics;
-  if (shareGps && frame.gps) req.gps = frame.gps;
+  if (shareGps && frame.gps) {
+    // the horizontal fix only: a node needs no more (and a node before 1.3 refuses unknown fields)
+    const g = frame.gps;
+    req.gps = g.h !== undefined ? { lat: g.lat, lon: g.lon, accuracy_m: g.accuracy_m, h: g.h } : { lat: g.lat, lon: g.lon, accuracy_m: g.accuracy_m };
+  }
   return req;
 }
 

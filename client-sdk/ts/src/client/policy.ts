@@ -84,7 +84,7 @@ export class Policy {
   }
 
   /** At most maxServicesPerCycle of the candidates, by the subset rule. */
-  choose(candidates: Iterable<string>, opts: { trust?: Map<string, number>; distanceM?: Map<string, number>; random?: () => number } = {}): string[] {
+  choose(candidates: Iterable<string>, opts: { trust?: Map<string, number>; distanceM?: Map<string, number>; random?: () => number; levelRank?: Map<string, number> } = {}): string[] {
     const c = [...new Set(candidates)].filter((s) => !this.quarantined.has(s)).sort(cmp);
     if (this.subset === "random") {
       const rnd = opts.random ?? Math.random;
@@ -98,6 +98,10 @@ export class Policy {
     } else {
       const t = opts.trust ?? new Map();
       c.sort((a, b) => Number(!t.has(a)) - Number(!t.has(b)) || (t.get(a) ?? 0) - (t.get(b) ?? 0));
+    }
+    if (opts.levelRank) {
+      const r = opts.levelRank; // same floor first, stable: the subset rule's order within a rank
+      c.sort((a, b) => (r.get(a) ?? 1) - (r.get(b) ?? 1));
     }
     return c.slice(0, this.maxServicesPerCycle);
   }

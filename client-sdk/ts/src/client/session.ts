@@ -16,10 +16,18 @@
  * Events (typed: ``SessionEventMap``; ``event.detail`` holds the data): discovered, answer,
  * selected, trustLost, quarantined, pose, summary, warning, error.
  *
+ * Floors (protocol 1.3): the fix's ``altitude_m`` and ``vertical_accuracy_m``, or a level the app
+ * names (``nameLevel``), go to discovery, which leaves out services on floors the device cannot be
+ * on. Between fixes the VIO carries the height (along ``vioUp``, default +y as in WebXR, ARKit and
+ * ARCore; null: the selected map's up seen in the VIO frame); when it has moved more than
+ * ``floorChangeM`` (1.5 m) from the last fix the altitude (or the named level) is shifted by that
+ * much and discovery reruns, so the floor left gets no more frames. Event: floorChange.
+ *
  * Times in the public API are milliseconds (``FrameInput.time``, ``periodMs``, ``timeoutMs``);
  * the selector and the wire keep seconds inside.
  */
-import { mapUpAxis } from "../protocol/manifest.js";
+import * as levels from "../protocol/levels.js";
+import { mapUpAxis, type Level } from "../protocol/manifest.js";
 import { distanceM, mapPoseToGeoPose, poseFromWire, poseMatrix, withCameraAxes, type GeoPose } from "../protocol/pose.js";
 import type { GpsFix } from "../protocol/localization.js";
 import { coverageDistance, type DiscoveredService, type Discoverer, type DiscoveryError, type DiscoveryResult } from "./discovery.js";
@@ -44,6 +52,10 @@ export interface CycleReport {
   geopose: GeoPose | null;
   rediscovered: boolean;
   status: CycleStatus;
+  /** The level of the selected service the pose is on (its building id, ordinal and name). */
+  level?: levels.LevelRef | null;
+  /** Metres the VIO rose (or fell) from the last fix when this cycle saw a floor change. */
+  floorChange?: number | null;
 }
 
 /** What ``Session.localize`` answers for one frame. */
@@ -73,6 +85,7 @@ export interface SessionEventDetails {
   summary: { state: SummaryState; serviceId: string | null; services: number };
   warning: { kind: WarningKind; message: string };
   error: SessionError;
+  floorChange: { dzM: number; vertical: levels.Vertical | null };
 }
 
 /** The session's events, for ``addEventListener`` (each a ``CustomEvent`` with a typed ``detail``). */
@@ -106,6 +119,12 @@ export interface SessionOptions {
   fetch?: FetchLike;
   /** The wall clock the time-unit check compares frame times with (ms); default performance.now. */
   now?: () => number;
+  /** A level the app names (a manifest's building id and an ordinal). */
+  level?: levels.NamedLevel | null;
+  /** The VIO displacement that counts as a floor change, metres; default 1.5 (half a storey). */
+  floorChangeM?: number;
+  /** The VIO frame's up axis; default [0, 1, 0] (WebXR, ARKit, ARCore); null: from the selected map. */
+  vioUp?: [number, number, number] | null;
 }
 
 /** Options of a call that waits: ``signal`` aborts it (it rejects with ``signal.reason``);
@@ -117,6 +136,17 @@ export interface WaitOptions {
 }
 
 export type Listener<E> = ((ev: E) => void) | { handleEvent(ev: E): void };
+
+/** Whether what the device knows of its height changed enough to rediscover (as the Python session). */
+function verticalMoved(a: levels.Vertical | null, b: levels.Vertical | null, tolM = 0.5): boolean {
+  if (!a || !b) return (a === null) !== (b === null);
+  if ((a.level?.building ?? null) !== (b.level?.building ?? null) || (a.level?.ordinal ?? null) !== (b.level?.ordinal ?? null)) return true;
+  if ((a.datum ?? "wgs84-ellipsoid") !== (b.datum ?? "wgs84-ellipsoid")) return true;
+  for (const [x, y] of [[a.altitudeM, b.altitudeM], [a.verticalAccuracyM, b.verticalAccuracyM]] as const) {
+    if ((x == null) !== (y == null) || (x != null && y != null && Math.abs(x - y) > tolM)) return true;
+  }
+  return false;
+}
 
 export class Session extends EventTarget {
   readonly discoverer: Discoverer;
@@ -154,6 +184,17 @@ export class Session extends EventTarget {
   private lastTimes: { frameMs: number; wallMs: number } | null = null;
   private warned = new Set<WarningKind>();
   private lastSummary: string | null = null;
+  level: levels.NamedLevel | null;
+  readonly floorChangeM: number;
+  readonly vioUp: [number, number, number] | null;
+  /** What discovery was last given. */
+  vertical: levels.Vertical | null = null;
+  private anchor: levels.Vertical | null = null;
+  private vioH0: number | null = null;
+  private lastDz = 0;
+  private fixAlt: string | null = null;
+  private seenUp: [number, number, number] | null = null;
+  private rediscoverFlag = false;
 
   constructor(o: SessionOptions) {
     super();
@@ -176,6 +217,76 @@ export class Session extends EventTarget {
     this.graph = new FrameGraph(this.stitcher);
     this.fetchFn = o.fetch;
     this.now = o.now ?? (() => performance.now());
+    this.level = o.level ?? null;
+    this.floorChangeM = o.floorChangeM ?? 1.5;
+    this.vioUp = o.vioUp === undefined ? [0, 1, 0] : o.vioUp;
+  }
+
+  /** Name the level the device is on (a manifest's building id and an ordinal), or null to stop
+   * naming one; takes effect at the next cycle. */
+  nameLevel(building: string | null, ordinal = 0): void {
+    this.level = building === null ? null : { building, ordinal };
+    this.rediscoverFlag = true;
+  }
+
+  /** The privacy budget's floor rule: never an image to a service on a floor the device cannot be on. */
+  maySend(sid: string): boolean {
+    const svc = this.services.get(sid);
+    if (!svc) return false;
+    const c = svc.manifest.coverage;
+    return levels.levelVerdict(c.building?.id ?? null, c.levels ?? null, this.vertical).verdict !== "excluded";
+  }
+
+  private up(): [number, number, number] | null {
+    if (this.vioUp) {
+      const n = Math.hypot(...this.vioUp);
+      return [this.vioUp[0] / n, this.vioUp[1] / n, this.vioUp[2] / n];
+    }
+    const sid = this.selected;
+    const svc = sid !== null ? this.services.get(sid) : undefined;
+    const u = svc ? mapUpAxis(svc.manifest.map) : null;
+    const X = u && sid !== null ? this.stitcher.mapFromVio(sid) : null;
+    if (u && X) {
+      const R = X.R; // map-from-VIO rotation, row-major: VIO up = R^T u
+      const v: [number, number, number] = [R[0]! * u[0] + R[3]! * u[1] + R[6]! * u[2], R[1]! * u[0] + R[4]! * u[1] + R[7]! * u[2], R[2]! * u[0] + R[5]! * u[1] + R[8]! * u[2]];
+      const n = Math.hypot(...v);
+      this.seenUp = [v[0] / n, v[1] / n, v[2] / n];
+    }
+    return this.seenUp;
+  }
+
+  private shifted(v: levels.Vertical, dz: number): levels.Vertical {
+    const alt = v.altitudeM == null ? null : v.altitudeM + dz;
+    const vacc = v.verticalAccuracyM == null ? null : v.verticalAccuracyM + 0.05 * Math.abs(dz);
+    let named: levels.NamedLevel | null = null;
+    if (v.level) {
+      const known = new Map<number, Level>();
+      for (const svc of this.services.values()) {
+        const c = svc.manifest.coverage;
+        if (c.building?.id === v.level.building) for (const l of c.levels ?? []) if (!known.has(l.ordinal)) known.set(l.ordinal, l);
+      }
+      const here = known.get(v.level.ordinal);
+      if (here) {
+        const target = (here.altitude.min_m + here.altitude.max_m) / 2 + dz;
+        for (const l of known.values()) {
+          if (l.altitude.datum === here.altitude.datum && l.altitude.min_m <= target && target < l.altitude.max_m) named = { building: v.level.building, ordinal: l.ordinal };
+        }
+      }
+    }
+    return { altitudeM: alt, verticalAccuracyM: vacc, datum: v.datum ?? "wgs84-ellipsoid", level: named };
+  }
+
+  private current(vh: number | null): levels.Vertical | null {
+    const a = this.anchor;
+    if (!a || vh === null || this.vioH0 === null) return a;
+    const dz = vh - this.vioH0;
+    return Math.abs(dz) <= this.floorChangeM ? a : this.shifted(a, dz);
+  }
+
+  /** The level of service ``sid`` a pose is on (by the GeoPose's height, else what the session knows of its height). */
+  levelOf(sid: string, geo: GeoPose | null): levels.LevelRef | null {
+    const svc = this.services.get(sid);
+    return svc ? levels.levelAt(svc.manifest.coverage, geo ? geo.position.h : null, "wgs84-ellipsoid", this.vertical) : null;
   }
 
   /** @deprecated seconds; ``periodMs``. */
@@ -298,8 +409,11 @@ export class Session extends EventTarget {
   }
 
   private async discover(fix: GpsFix, o: WaitOptions): Promise<void> {
+    const v = this.vertical;
+    const known = v !== null && (v.altitudeM != null || v.level != null);
     this.discovery = await this.discoverer.discover(fix.lat, fix.lon, fix.accuracy_m, {
       policy: this.policy, ...(o.signal ? { signal: o.signal } : {}), ...(o.deadlineMs !== undefined ? { deadlineMs: o.deadlineMs } : {}),
+      ...(known ? { vertical: v } : {}),
     });
     this.services = new Map(this.discovery.services.map((s) => [s.serviceId, s]));
     this.distance = new Map([...this.services].map(([sid, s]) => [sid, coverageDistance(s, fix.lat, fix.lon)]));
@@ -332,13 +446,46 @@ export class Session extends EventTarget {
     let rediscovered = false;
     const fix = frame.gps ?? null;
     const retry = this.discoveryRetryAt !== null && this.cycle >= this.discoveryRetryAt;
-    if (fix && (this.discovery === null || this.fix === null || retry || this.moved(fix))) {
-      await this.discover(fix, o);
+    // Floors: the anchor is the last fix's vertical; the VIO's displacement since then moves it.
+    const up = this.up();
+    const vh = up ? up[0] * vio[3]! + up[1] * vio[7]! + up[2] * vio[11]! : null;
+    let anchorChanged = false;
+    if (fix) {
+      const fv: levels.Vertical = { altitudeM: fix.altitude_m ?? null, verticalAccuracyM: fix.vertical_accuracy_m ?? null, datum: fix.altitude_datum ?? "wgs84-ellipsoid", level: this.level };
+      const key = `${fix.altitude_m ?? ""}|${fix.vertical_accuracy_m ?? ""}`;
+      const newAlt = fix.altitude_m != null && key !== this.fixAlt;
+      const cur = this.current(vh);
+      if (!this.anchor || (newAlt && (!cur || cur.verticalAccuracyM == null || (fv.verticalAccuracyM != null && fv.verticalAccuracyM <= cur.verticalAccuracyM)))) {
+        this.anchor = fv;
+        this.vioH0 = vh;
+        this.fixAlt = key;
+        anchorChanged = true;
+      }
+    }
+    if (this.rediscoverFlag) {
+      const b = this.current(vh) ?? {};
+      this.anchor = { altitudeM: b.altitudeM ?? null, verticalAccuracyM: b.verticalAccuracyM ?? null, datum: b.datum ?? "wgs84-ellipsoid", level: this.level };
+      this.vioH0 = vh;
+      anchorChanged = true;
+    }
+    if (this.vioH0 === null && vh !== null && this.anchor) this.vioH0 = vh;
+    const dz = vh === null || this.vioH0 === null ? 0 : vh - this.vioH0;
+    const fc = this.floorChangeM;
+    const floorDz = !anchorChanged && (Math.abs(dz) > fc || Math.abs(this.lastDz) > fc) && Math.abs(dz - this.lastDz) > 0.25 ? dz : null;
+    const vertical = this.current(vh);
+    if (vertical) this.level = vertical.level ?? null;
+    if (floorDz !== null) this.emit("floorChange", { dzM: floorDz, vertical });
+    const here = fix ?? this.fix;
+    if (here && (this.discovery === null || this.fix === null || retry || (fix !== null && this.moved(fix)) || this.rediscoverFlag || floorDz !== null || verticalMoved(vertical, this.vertical))) {
+      this.rediscoverFlag = false;
+      this.vertical = vertical;
+      this.lastDz = dz;
+      await this.discover(here, o);
       rediscovered = true;
     }
-    const base = { cycle: this.cycle, time: seconds * 1000, rediscovered };
+    const base = { cycle: this.cycle, time: seconds * 1000, rediscovered, floorChange: floorDz };
     if (!this.services.size) {
-      return this.report({ ...base, sentTo: [], replies: [], selected: null, appPose: null, mapPose: null, geopose: null, status: "no_services" });
+      return this.report({ ...base, sentTo: [], replies: [], selected: null, appPose: null, mapPose: null, geopose: null, status: "no_services", level: null });
     }
     const wall = this.now();
     const benched = (sid: string): boolean => (this.benchedUntil.get(sid) ?? -Infinity) > wall;
@@ -349,8 +496,10 @@ export class Session extends EventTarget {
       const trust = new Map<string, number>();
       for (const s of this.selector.ranking()) if (s.status === "ok" && s.ateM !== null) trust.set(s.serviceId, s.ateM);
       const cands = [...this.services.keys()].filter((s) => !this.selector.isQuarantined(s) && !benched(s));
-      chosen = this.policy.choose(cands, { trust, distanceM: this.distance });
+      const levelRank = new Map([...this.services].map(([sid, s]) => [sid, s.level?.verdict === "meets" ? 0 : 1]));
+      chosen = this.policy.choose(cands, { trust, distanceM: this.distance, levelRank });
     }
+    chosen = chosen.filter((sid) => this.maySend(sid));
     const targets: Target[] = chosen.map((s) => ({ serviceId: s, endpoint: this.endpointFor(this.services.get(s)!), token: this.tokens[s] ?? null }));
     const wireFrame: FrameInput = { ...frame, vioPose: vio, vioAxes: "opencv" };
     let replies = await fanOut(wireFrame, targets, {
@@ -402,7 +551,8 @@ export class Session extends EventTarget {
         }
       }
     }
-    return this.report({ ...base, sentTo: chosen, replies, selected: this.selected, appPose, mapPose, geopose: geo, status: appPose ? "ok" : "not_yet" });
+    const level = this.selected !== null ? this.levelOf(this.selected, geo) : null;
+    return this.report({ ...base, sentTo: chosen, replies, selected: this.selected, appPose, mapPose, geopose: geo, status: appPose ? "ok" : "not_yet", level });
   }
 
   private report(r: CycleReport): CycleReport {

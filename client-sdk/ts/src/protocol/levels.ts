@@ -102,3 +102,27 @@ export function levelHintOfCoverage(c: Coverage): LevelHint | null {
       };
   return { ...band, building: c.building.id, ordinalLo: lv[0]!.ordinal, ordinalHi: lv[lv.length - 1]!.ordinal };
 }
+
+/** The level a pose is on: the building id, the ordinal and the level's name. */
+export interface LevelRef { building: string; ordinal: number; name: string }
+
+/** The level of a service a pose is on (openflame.protocol.levels.level_at): by the pose's height
+ * when the levels are in its datum (``min_m <= h < max_m``, the top level's ``max_m`` included),
+ * else the one level the device's vertical meets, or the service's only level; null otherwise. */
+export function levelAt(c: Coverage, heightM: number | null = null, datum = "wgs84-ellipsoid", device: Vertical | null = null): LevelRef | null {
+  const b = c.building, lv = c.levels;
+  if (!lv || lv.length === 0 || !b) return null;
+  if (heightM !== null && Number.isFinite(heightM) && datum === lv[0]!.altitude.datum && datum !== "local-floor") {
+    for (let i = 0; i < lv.length; i++) {
+      const x = lv[i]!, top = i === lv.length - 1;
+      if (x.altitude.min_m <= heightM && (heightM < x.altitude.max_m || (top && heightM <= x.altitude.max_m))) return { building: b.id, ordinal: x.ordinal, name: x.name };
+    }
+    return null;
+  }
+  const v = levelVerdict(b.id, lv, device);
+  if (v.verdict === "meets" && v.ordinals.length === 1) {
+    const x = lv.find((l) => l.ordinal === v.ordinals[0])!;
+    return { building: b.id, ordinal: x.ordinal, name: x.name };
+  }
+  return lv.length === 1 ? { building: b.id, ordinal: lv[0]!.ordinal, name: lv[0]!.name } : null;
+}

@@ -26,6 +26,12 @@ export interface GpsFix {
   lon: number;
   accuracy_m: number;
   h?: number;
+  /** The device's altitude (protocol 1.3), in ``altitude_datum``: W3C ``coords.altitude``. Never sent to a node. */
+  altitude_m?: number | null;
+  /** Its vertical accuracy (68 %): W3C ``coords.altitudeAccuracy``. */
+  vertical_accuracy_m?: number | null;
+  /** Default ``wgs84-ellipsoid`` (what the W3C Geolocation API gives). */
+  altitude_datum?: "wgs84-ellipsoid" | "egm96-geoid" | "local-floor";
 }
 
 export interface LocalizationRequest {
