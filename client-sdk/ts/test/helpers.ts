@@ -47,6 +47,7 @@ export const OWNERS: Record<string, string> = {
   "pose_conversions.json": "vectors.test.js",
   "coverage_levels.json": "vectors.test.js",
   "client_levels.json": "vectors.test.js",
+  "client_floors.json": "floors.test.js",
   "client_geometry.json": "client-vectors.test.js",
   "client_selector.json": "client-vectors.test.js",
   "client_stitcher.json": "client-vectors.test.js",
