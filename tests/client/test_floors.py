@@ -236,3 +236,15 @@ def test_the_shared_two_floor_vectors(tmp_path, hint):
     finally:
         dns_server.close()
         http.close()
+
+
+def test_the_altitude_never_leaves_the_device():
+    """share_gps sends the horizontal fix only: a node needs no more, and one before 1.3 refuses
+    unknown fields."""
+    from openflame.client.fanout import build_request
+
+    fix = GpsFix(lat=40.4, lon=-79.9, accuracy_m=5.0, altitude_m=281.5, vertical_accuracy_m=0.5)
+    frame = Frame(b"x", INTR, np.eye(4), 1.0, gps=fix)
+    wire = build_request(frame, "r", share_gps=True).model_dump(mode="json", exclude_none=True)
+    assert wire["gps"] == {"lat": 40.4, "lon": -79.9, "accuracy_m": 5.0}
+    assert "gps" not in build_request(frame, "r").model_dump(mode="json", exclude_none=True)

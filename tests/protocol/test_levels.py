@@ -112,3 +112,16 @@ def test_a_vertical_with_a_bad_number_is_refused(bad):
 
     with pytest.raises(ValueError):
         Vertical(*bad)
+
+
+@pytest.mark.parametrize("case", LV["level_at"], ids=lambda c: f"{c['service_id']}-{c['height_m']}-{c['device']}")
+def test_the_level_a_pose_is_on(case):
+    from openflame.protocol.levels import level_at
+
+    svc = next(s for s in LV["services"] if s["service_id"] == case["service_id"])
+    cov = Coverage.model_validate(
+        {"geometry": V["manifest"]["coverage"]["geometry"], **{k: svc[k] for k in ("building", "levels") if k in svc}}
+    )
+    dev = _device(next(c for c in LV["cases"] if c["device"] == case["device"])) if case["device"] else None
+    ref = level_at(cov, case["height_m"], case["datum"], dev)
+    assert (ref.to_json() if ref else None) == case["level"]

@@ -904,11 +904,36 @@ def client_levels_vectors() -> dict:
                 "excluded_by_dns_hint": by_hint,
             }
         )
+    from openflame.protocol.levels import level_at
+
+    at_cases = []
+    for sid, h, datum, dev in [
+        ("both-floors", 281.5, "wgs84-ellipsoid", None),
+        ("both-floors", 283.5, "wgs84-ellipsoid", None),
+        ("both-floors", 287.0, "wgs84-ellipsoid", None),
+        ("both-floors", 290.0, "wgs84-ellipsoid", None),
+        ("both-floors", 279.9, "wgs84-ellipsoid", None),
+        ("both-floors", None, "wgs84-ellipsoid", "upstairs, 0.5 m"),
+        ("both-floors", None, "wgs84-ellipsoid", "upstairs, 3 m (reaches the ground floor)"),
+        ("both-floors", None, "wgs84-ellipsoid", "no altitude"),
+        ("both-floors", 285.0, "egm96-geoid", "ground floor, 0.5 m"),
+        ("ground", None, "wgs84-ellipsoid", "no altitude"),
+        ("ground", 300.0, "wgs84-ellipsoid", None),
+        ("local-floor", 285.0, "wgs84-ellipsoid", "names gates level 1"),
+        ("no-levels", 281.5, "wgs84-ellipsoid", None),
+        ("building-only", 281.5, "wgs84-ellipsoid", None),
+    ]:
+        b, lv = services[sid]
+        ref = level_at(cov(b, lv), h, datum, devices[dev] if dev else None)
+        at_cases.append({"service_id": sid, "height_m": h, "datum": datum, "device": dev,
+                         "level": ref.to_json() if ref else None})  # fmt: skip
     return {
+        "level_at": at_cases,
         "description": "the vertical rule of docs/protocol.md section 8.2: for each device (altitude, vertical "
         "accuracy, datum, a named level) every service's verdict (meets / unknown / excluded, and the "
         "ordinals met), the services kept, same floor first, in the order of 'services', and those "
-        "the DNS level hint of each service (docs/protocol.md section 6.1) already excludes",
+        "the DNS level hint of each service (docs/protocol.md section 6.1) already excludes; 'level_at': the "
+        "level a pose is on (a GeoPose's height in a datum, or the device's case by name)",
         "k_sigma": K_SIGMA,
         "max_vertical_accuracy_m": MAX_VERTICAL_ACCURACY_M,
         "services": [

@@ -287,6 +287,19 @@ test("the vertical rule: verdicts and the kept, ranked services (protocol 1.3)",
   });
 });
 
+test("the level a pose is on (levelAt), as the Python client", () => {
+  const V = vector("client_levels.json");
+  const geom = vector("coverage_levels.json").manifest.coverage.geometry;
+  V.level_at.forEach((c: any, i: number) => {
+    const s = V.services.find((x: any) => x.service_id === c.service_id);
+    const cov = parseCoverageObject({ geometry: geom, ...(s.building ? { building: s.building } : {}), ...(s.levels ? { levels: s.levels } : {}) });
+    const d = c.device ? V.cases.find((x: any) => x.device === c.device) : null;
+    const device: levels.Vertical | null = d ? { altitudeM: d.altitude_m, verticalAccuracyM: d.vertical_accuracy_m, datum: d.datum, level: d.level ?? null } : null;
+    assert.deepEqual(levels.levelAt(cov, c.height_m, c.datum, device), c.level, JSON.stringify(c));
+    mark("client_levels.json", "level_at", i);
+  });
+});
+
 test("every case of every client-side vector file is checked here (runs last)", () => {
   assertAllChecked("vectors.test.js");
 });

@@ -241,7 +241,9 @@ class Session:
         return None if up is None else float(up @ vio_pose[:3, 3])
 
     def _fix_vertical(self, fix: GpsFix) -> levels.Vertical:
-        return levels.Vertical(fix.altitude_m, fix.vertical_accuracy_m, fix.altitude_datum, self.level)
+        return levels.Vertical(
+            fix.altitude_m, fix.vertical_accuracy_m, fix.altitude_datum or "wgs84-ellipsoid", self.level
+        )
 
     def _current(self, vh: float | None) -> levels.Vertical | None:
         """What the device knows of its height now: the anchor, shifted by the VIO's displacement

@@ -63,8 +63,8 @@ class GpsFix(_Wire):
     vertical_accuracy_m: float | None = Field(
         default=None, ge=0, le=100_000, description="its vertical accuracy (68 %), as the platform reports it"
     )
-    altitude_datum: Literal["wgs84-ellipsoid", "egm96-geoid", "local-floor"] = Field(
-        default="wgs84-ellipsoid", description="W3C Geolocation and Android give ellipsoidal heights"
+    altitude_datum: Literal["wgs84-ellipsoid", "egm96-geoid", "local-floor"] | None = Field(
+        default=None, description="absent: wgs84-ellipsoid (W3C Geolocation and Android give ellipsoidal heights)"
     )
 
     def horizontal(self) -> GpsFix:
