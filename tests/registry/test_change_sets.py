@@ -104,3 +104,39 @@ def test_a_long_publication_keeps_the_lease_and_a_stuck_one_loses_it(backend, se
     assert standby.try_acquire()  # the server ended the stuck holder's session, and its lock
     standby.release()
     busy.release()
+
+
+def test_a_service_with_levels_is_published_with_its_level_hint(client, store, dns_server):
+    """The published instance carries the DNS level hint of the registered coverage (protocol
+    1.3, section 6.1); one without levels carries none; new levels are a DNS-visible change."""
+    from openflame.protocol import dnssd
+
+    h = make_org(client, admin(store), "cmu")
+    prove_domain_dns(client, h, dns_server, "cs.cmu.edu")
+    key = enroll(client, h)
+
+    def level(ordinal: int) -> dict:
+        lo = 280.0 + 3.5 * ordinal
+        return {"name": f"L{ordinal}", "ordinal": ordinal, "altitude": {"min_m": lo, "max_m": lo + 3.5}}
+
+    def put(sid: str, levels: list[dict] | None) -> None:
+        body = spec(sid, "cs.cmu.edu")
+        if levels:
+            body["coverage"] = {**body["coverage"], "building": {"id": "cmu-gates"}, "levels": levels}
+        r = client.put(f"/v1/org/services/{sid}", json=body, headers=h, params={"node_keyid": key.keyid})
+        assert r.status_code == 200, r.text
+
+    put("gates-ground", [level(0)])
+    put("gates-plain", None)
+    snap = store.published_snapshot()
+    got = {s.instance.service_id: s.instance.level_hint for s in snap.snapshot.services}
+    assert got["gates-ground"] == dnssd.LevelHint(280.0, 283.5, "wgs84-ellipsoid", "cmu-gates", 0, 0)
+    assert got["gates-plain"] is None
+    ground = next(s.instance for s in snap.snapshot.services if s.instance.service_id == "gates-ground")
+    txt = next(d for _n, _ttl, t, d in dnssd.records_for_service(ground, ["dppn"], "x.example") if t == "TXT")
+    assert '"alt=280.0:283.5" "lvl=0:0@cmu-gates"' in txt
+    put("gates-ground", [level(0), level(1)])
+    p = store.published_changes(snap.cursor, snap.as_of)
+    assert [s.instance.level_hint.txt_strings() for s in p.changes.upserts] == [
+        ["alt=280.0:287.0", "lvl=0:1@cmu-gates"]
+    ]
