@@ -248,3 +248,37 @@ def test_the_altitude_never_leaves_the_device():
     wire = build_request(frame, "r", share_gps=True).model_dump(mode="json", exclude_none=True)
     assert wire["gps"] == {"lat": 40.4, "lon": -79.9, "accuracy_m": 5.0}
     assert "gps" not in build_request(frame, "r").model_dump(mode="json", exclude_none=True)
+
+
+def test_a_named_level_keeps_the_session_on_it(tmp_path):
+    """No altitude, but the app names the upstairs level: only the upstairs node gets frames;
+    naming none again brings both floors back."""
+    f = TwoFloors()
+    try:
+        path = _walk(6, EYE_M + STOREY_M)
+        k = {"i": -1}
+
+        async def next_frame() -> Frame:
+            k["i"] += 1
+            T = path[k["i"] % len(path)]
+            f.truth[k["i"]] = T
+            lat, lon = geo_of(T[:3, 3])
+            return Frame(f"frame-{k['i']}".encode(), INTR, _vio_from_world(T), float(k["i"]),
+                         gps=GpsFix(lat=lat, lon=lon, accuracy_m=5.0))  # fmt: skip
+
+        async def go():
+            async with httpx.AsyncClient() as http, Discoverer(f.config(tmp_path), http=http) as d:
+                s = Session(d, http, next_frame, policy=Policy(https_only=False, max_services_per_cycle=2),
+                            period_s=0.0, timeout_s=10.0, endpoint_for=f.endpoint_for)  # fmt: skip
+                s.name_level("gates", 1)
+                first = [await s.step() for _ in range(4)]
+                s.name_level(None)
+                second = await s.step()
+                return s, first, second
+
+        s, first, second = asyncio.run(go())
+        assert f.images["ground"] == 0 and f.images["upstairs"] >= 4
+        assert all(r.sent_to == ["upstairs"] for r in first)
+        assert second.rediscovered and sorted(s.services) == ["ground", "upstairs"]
+    finally:
+        f.close()

@@ -202,6 +202,7 @@ class JsonFilePublisher:
                     "manifest_sha256": p.instance.manifest_sha256,
                     "manifest_version": p.instance.manifest_version,
                     "cells": list(p.cells),
+                    **({"level_hint": p.instance.level_hint.txt_strings()} if p.instance.level_hint else {}),
                 }
                 for p in snapshot.services
             ],
