@@ -97,7 +97,7 @@ def _vio_from_world(T: np.ndarray) -> np.ndarray:
     return V @ T
 
 
-def _session(f: TwoFloors, tmp_path, path: list[np.ndarray], fix_alt: float | None, **kw):
+def _session(f: TwoFloors, tmp_path, path: list[np.ndarray], fix_alt: float | None, level=None, **kw):
     k = {"i": -1}
 
     async def next_frame() -> Frame:
@@ -117,6 +117,8 @@ def _session(f: TwoFloors, tmp_path, path: list[np.ndarray], fix_alt: float | No
             )  # fmt: skip
             events: list = []
             s.on("*", events.append)
+            if level is not None:
+                s.name_level(*level)
             reports = [await s.step() for _ in range(len(path))]
             return s, reports, events
 
@@ -149,16 +151,22 @@ def test_without_altitude_both_floors_get_images(tmp_path):
         f.close()
 
 
-@pytest.mark.parametrize("vio_up", [None, (0.0, 0.0, 1.0)], ids=["up-from-the-map", "vio-up-given"])
-def test_a_scripted_climb_reselects_within_three_cycles(tmp_path, vio_up):
+@pytest.mark.parametrize(
+    ("vio_up", "named"),
+    [(None, False), ((0.0, 0.0, 1.0), False), ((0.0, 0.0, 1.0), True)],
+    ids=["up-from-the-map", "vio-up-given", "named-level-no-altitude"],
+)
+def test_a_scripted_climb_reselects_within_three_cycles(tmp_path, vio_up, named):
     """Six frames on the ground floor, the stairs (z rises 3.5 m over four frames), six upstairs;
-    the fix's altitude stays what it was downstairs (a GPS altitude that does not follow)."""
+    the fix's altitude stays what it was downstairs (a GPS altitude that does not follow), or
+    there is none and the app named the ground floor."""
     ground = _walk(6, EYE_M)
     stairs = [camera(np.array([13.0 + 0.8 * i, 11.0, EYE_M + STOREY_M * (i + 1) / 4]), 0.2) for i in range(4)]
     upstairs = _walk(6, EYE_M + STOREY_M, x0=17.0)
     f = TwoFloors()
     try:
-        _s, reports, events = _session(f, tmp_path, ground + stairs + upstairs, GROUND_ALT_M + EYE_M, vio_up=vio_up)
+        alt, level = (None, ("gates", 0)) if named else (GROUND_ALT_M + EYE_M, None)
+        s, reports, events = _session(f, tmp_path, ground + stairs + upstairs, alt, level, vio_up=vio_up)
         assert [r.selected for r in reports[:6]][-1] == "ground"
         up_at = next(i for i, r in enumerate(reports) if r.selected == "upstairs")
         top = 6 + len(stairs) - 1  # the frame at the top of the stairs
@@ -174,6 +182,8 @@ def test_a_scripted_climb_reselects_within_three_cycles(tmp_path, vio_up):
         assert gone <= top + 1
         assert all("ground" not in r.sent_to for r in reports[gone:]), [r.sent_to for r in reports]
         assert reports[-1].level == levels.LevelRef("gates", 1, "1")
+        if named:
+            assert s.level == levels.NamedLevel("gates", 1)  # the named level followed the climb
     finally:
         f.close()
 

@@ -144,6 +144,7 @@ class Session:
         self._vio_h0: float | None = None  # the VIO height when the anchor was taken
         self._last_dz = 0.0  # the VIO displacement from the anchor at the last discovery
         self._seen_up: np.ndarray | None = None  # the VIO frame's up axis, as the selected map showed it
+        self._known_levels: dict[str, dict[int, Any]] = {}  # building id -> ordinal -> Level, as discovered
         self._fix_alt: tuple[float | None, float | None] = (None, None)  # the fix altitude the estimate came from
         self._rediscover = False
 
@@ -257,17 +258,12 @@ class Session:
     def _shifted(self, v: levels.Vertical, dz: float) -> levels.Vertical:
         """``v`` moved up by ``dz`` metres: the altitude shifted (its accuracy grown by 5 % of the
         climb: VIO's vertical drift), a named level moved to the level of its building that holds
-        its middle plus ``dz`` (from the discovered manifests; dropped when none does)."""
+        its middle plus ``dz`` (among the levels every discovery so far showed; dropped when none does)."""
         alt = None if v.altitude_m is None else v.altitude_m + dz
         vacc = None if v.vertical_accuracy_m is None else v.vertical_accuracy_m + 0.05 * abs(dz)
         named = v.level
         if named is not None:
-            known: dict[int, Any] = {}
-            for svc in self.services.values():
-                c = svc.manifest.coverage
-                if c.building is not None and c.building.id == named.building:
-                    for lv in c.levels or []:
-                        known.setdefault(lv.ordinal, lv)
+            known = self._known_levels.get(named.building, {})
             here = known.get(named.ordinal)
             named = None
             if here is not None:
@@ -349,6 +345,11 @@ class Session:
             kw = {"vertical": vertical} if known else {}
             self.discovery = await self.discoverer.discover(fix.lat, fix.lon, fix.accuracy_m, self.policy, **kw)
             self.services = {s.service_id: s for s in self.discovery.services}
+            for svc in self.services.values():  # every level seen of each building, for named-level shifts
+                c = svc.manifest.coverage
+                if c.building is not None:
+                    for lv in c.levels or []:
+                        self._known_levels.setdefault(c.building.id, {}).setdefault(lv.ordinal, lv)
             self._distance = {
                 sid: covering.coverage_distance_m(s.manifest.coverage.shape(), fix.lat, fix.lon)
                 for sid, s in self.services.items()

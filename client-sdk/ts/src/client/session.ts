@@ -195,6 +195,7 @@ export class Session extends EventTarget {
   private fixAlt: string | null = null;
   private seenUp: [number, number, number] | null = null;
   private rediscoverFlag = false;
+  private knownLevels = new Map<string, Map<number, Level>>();
 
   constructor(o: SessionOptions) {
     super();
@@ -260,11 +261,7 @@ export class Session extends EventTarget {
     const vacc = v.verticalAccuracyM == null ? null : v.verticalAccuracyM + 0.05 * Math.abs(dz);
     let named: levels.NamedLevel | null = null;
     if (v.level) {
-      const known = new Map<number, Level>();
-      for (const svc of this.services.values()) {
-        const c = svc.manifest.coverage;
-        if (c.building?.id === v.level.building) for (const l of c.levels ?? []) if (!known.has(l.ordinal)) known.set(l.ordinal, l);
-      }
+      const known = this.knownLevels.get(v.level.building) ?? new Map<number, Level>();
       const here = known.get(v.level.ordinal);
       if (here) {
         const target = (here.altitude.min_m + here.altitude.max_m) / 2 + dz;
@@ -416,6 +413,13 @@ export class Session extends EventTarget {
       ...(known ? { vertical: v } : {}),
     });
     this.services = new Map(this.discovery.services.map((s) => [s.serviceId, s]));
+    for (const svc of this.services.values()) { // every level seen of each building, for named-level shifts
+      const c = svc.manifest.coverage;
+      if (!c.building) continue;
+      const m = this.knownLevels.get(c.building.id) ?? new Map<number, Level>();
+      for (const l of c.levels ?? []) if (!m.has(l.ordinal)) m.set(l.ordinal, l);
+      this.knownLevels.set(c.building.id, m);
+    }
     this.distance = new Map([...this.services].map(([sid, s]) => [sid, coverageDistance(s, fix.lat, fix.lon)]));
     this.fix = fix;
     this.emit("discovered", { result: this.discovery });
