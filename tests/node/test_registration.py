@@ -120,6 +120,8 @@ def test_node_registers_renews_survives_registry_outage_and_deregisters(sacre_ma
                     "name": "CMU lab",
                     "endpoint_url": "https://vps.cmu.edu/",
                     "coverage": spec("lab", "cmu.edu", lat=LAT, lon=LON)["coverage"],
+                    "building": {"id": "cmu-ghc", "name": "Gates Hall"},
+                    "levels": ["Ground:0:280:283.5"],
                     "renew_fraction": 0.3,
                     "backoff_initial_s": 0.2,
                     "backoff_max_s": 1.0,
@@ -136,6 +138,11 @@ def test_node_registers_renews_survives_registry_outage_and_deregisters(sacre_ma
         assert manifest["node_key"]["keyval"]["public"] == key.public_key.public_hex
         assert manifest["map"]["frame_id"] == "sacre" and manifest["privacy"]["stores_images"] is False
         assert manifest["capabilities"]["confidence_methods"]
+        # The settings' building and levels are in the manifest's coverage (issue 28).
+        assert manifest["coverage"]["building"] == {"id": "cmu-ghc", "name": "Gates Hall"}
+        assert manifest["coverage"]["levels"] == [
+            {"name": "Ground", "ordinal": 0, "altitude": {"min_m": 280.0, "max_m": 283.5, "datum": "wgs84-ellipsoid"}}
+        ]
         # Renewals keep it live past the first lease.
         wait_for(lambda: node.health()["registration"]["renew"] >= 2, 3 * LEASE, "two renewals")
         assert "lab" in published(reg)
@@ -171,6 +178,41 @@ def test_registration_settings_are_checked():
 
     with pytest.raises(ValueError, match="apex, key_file, endpoint_url"):
         NodeSettings(registration={"registry_url": "http://127.0.0.1:1"})
+
+
+def test_building_and_levels_settings(tmp_path, monkeypatch):
+    """registration.building and registration.levels (issue 28): the same forms as the org
+    command's flags, from a file or the environment, put in the coverage; written wrong, refused
+    at start in one line."""
+    from openflame.node.config import NodeSettings, configured_coverage
+    from openflame.protocol.manifest import Coverage
+    from openflame.protocol.settings import SettingsError
+
+    cov = spec("lab", "cmu.edu")["coverage"]
+    (tmp_path / "cov.json").write_text(json.dumps(cov))
+    monkeypatch.setenv("OPENFLAME_NODE_REGISTRATION__COVERAGE_FILE", str(tmp_path / "cov.json"))
+    monkeypatch.setenv("OPENFLAME_NODE_REGISTRATION__BUILDING", '{"id": "cmu-ghc", "osm": "way/7"}')
+    monkeypatch.setenv("OPENFLAME_NODE_REGISTRATION__LEVELS", "B1:-1:276:280, Ground:0:280:283.5:wgs84-ellipsoid")
+    got = configured_coverage(NodeSettings.load(None))
+    assert got["building"] == {"id": "cmu-ghc", "osm": "way/7"}
+    assert [(lv["name"], lv["ordinal"], lv["altitude"]["min_m"]) for lv in got["levels"]] == [
+        ("B1", -1, 276.0), ("Ground", 0, 280.0)
+    ]
+    Coverage.model_validate(got)  # what the node registers is a valid protocol coverage
+    monkeypatch.delenv("OPENFLAME_NODE_REGISTRATION__BUILDING")
+    monkeypatch.delenv("OPENFLAME_NODE_REGISTRATION__LEVELS")
+    # Levels from the coverage file itself: kept as they are.
+    (tmp_path / "cov.json").write_text(json.dumps({**cov, **got}))
+    assert configured_coverage(NodeSettings.load(None))["levels"] == got["levels"]
+    for bad, says in (
+        ({"levels": ["Ground:0:280"]}, "NAME:ORDINAL:MIN_M:MAX_M"),
+        ({"levels": ["Ground:x:280:283"]}, "not an integer"),
+        ({"building": {"name": "no id"}}, "an id"),
+        ({"levels": ["Ground:0:280:283"]}, "need registration.building"),
+    ):
+        monkeypatch.delenv("OPENFLAME_NODE_REGISTRATION__COVERAGE_FILE", raising=False)
+        with pytest.raises((ValueError, SettingsError), match=says):
+            NodeSettings(registration=bad)
 
 
 def _lab_settings(sacre_map, tmp_path, registry_url: str, **registration):

@@ -66,6 +66,28 @@ def test_an_organization_onboards_with_the_org_command(tmp_path: Path) -> None:
         (tmp_path / "other.json").write_text(json.dumps(other))
         refused = _org(env, "service", "register", str(tmp_path / "other.json"), "--node-key", key.keyid, check=False)
         assert refused.returncode == 1 and "domain_not_verified" in refused.stderr
+        # Building and levels as flags (issue 28): put in the spec's coverage, shown back.
+        lv = ["--building", "acme-hq", "--building-name", "ACME HQ", "--osm", "way/42",
+              "--level", "Ground:0:280:283.5", "--level", "Mezz:1:283.5:286:wgs84-ellipsoid"]  # fmt: skip
+        shown = _org(env, "service", "register", str(tmp_path / "spec.json"), *lv).stdout
+        assert "building acme-hq (ACME HQ), OSM way/42" in shown, shown
+        assert "level Ground (ordinal 0): 280.0 to 283.5 m, wgs84-ellipsoid" in shown, shown
+        assert "level Mezz (ordinal 1): 283.5 to 286.0 m" in shown, shown
+        # Another of the organization's services on the same floor: refused, naming "hall".
+        (tmp_path / "hall2.json").write_text(json.dumps(spec("hall-2", "acme.test")))
+        clash = _org(env, "service", "register", str(tmp_path / "hall2.json"), "--node-key", key.keyid,
+                     "--building", "acme-hq", "--level", "Upper:1:285:288", check=False)  # fmt: skip
+        assert clash.returncode == 1 and "level_overlap" in clash.stderr and "'hall'" in clash.stderr, clash.stderr
+        assert "285 to 288 m" in clash.stderr and "283.5 to 286 m" in clash.stderr, clash.stderr
+        # Flags written wrong: exit 2, the form to write, no traceback, nothing sent.
+        for bad, says in ((["--level", "Ground:0:280"], "NAME:ORDINAL:MIN_M:MAX_M"),
+                          (["--level", "Ground:zero:280:283"], "not an integer"),
+                          (["--level", "Ground:0:low:283"], "must be numbers"),
+                          (["--building-name", "HQ"], "need --building"),
+                          (["--level", "Ground:0:280:283"], "levels need a building"),
+                          (["--building", "acme hq"], "coverage.building.id")):  # fmt: skip
+            out = _org(env, "service", "register", str(tmp_path / "hall2.json"), *bad, check=False)
+            assert out.returncode == 2 and says in out.stderr and "Traceback" not in out.stderr, (bad, out.stderr)
         assert "deregistered hall" in _org(env, "service", "deregister", "hall").stdout
         assert "not_found: no service 'hall'" in _org(env, "service", "show", "hall", check=False).stderr
     finally:

@@ -29,6 +29,7 @@ import httpx
 import typer
 from pydantic import ValidationError
 
+from openflame.cli.levels import LEVEL_FORM, LevelSpecError, building_from, levels_from, merge_into_coverage
 from openflame.protocol.api import DomainOut, ErrorOut, NodeKeyOut, ServiceOut
 from openflame.protocol.files import write_atomic
 from openflame.protocol.keys import KeyFormatError, PublicKey, SigningKey
@@ -326,23 +327,62 @@ def key_revoke(keyid: str) -> None:
 
 def _service_lines(s: ServiceOut) -> list[str]:
     state = "live" if s.live else "not live (lease lapsed, or unsigned)"
-    return [
+    lines = [
         f"{s.service_id}: {state}, manifest v{s.version}, {s.cells} cells at precision {s.precision}",
         f"  endpoint {s.host}:{s.port}, manifest {s.manifest_url}",
     ]
+    cov = s.spec.get("coverage") if isinstance(s.spec, dict) else None
+    b = cov.get("building") if isinstance(cov, dict) else None
+    if isinstance(b, dict):
+        lines.append(f"  building {b.get('id')}" + (f" ({b['name']})" if b.get("name") else "")
+                     + (f", OSM {b['osm']}" if b.get("osm") else ""))  # fmt: skip
+        for lv in cov.get("levels") or []:
+            a = lv.get("altitude") or {}
+            lines.append(f"  level {lv.get('name')} (ordinal {lv.get('ordinal')}): "
+                         f"{a.get('min_m')} to {a.get('max_m')} m, {a.get('datum')}")  # fmt: skip
+    return lines
 
 
 @service_app.command("register")
 def service_register(
     spec: Path = typer.Argument(..., help="the service spec as JSON (docs/protocol.md §14)"),
     node_key: str | None = typer.Option(None, help="the enrolled node key to bind (its key id)"),
+    building: str | None = typer.Option(
+        None, "--building", help="the building the coverage lies in: a stable id you choose (A-Z a-z 0-9 . _ : -, "
+        "at most 64); replaces the spec's coverage.building",
+    ),
+    building_name: str | None = typer.Option(None, "--building-name", help="the building's name people read"),
+    osm: str | None = typer.Option(None, "--osm", help="the building's OpenStreetMap element, e.g. way/123"),
+    level: list[str] | None = typer.Option(
+        None, "--level", help=f"a level the service covers, {LEVEL_FORM} (repeat it for each; e.g. "
+        "'Ground:0:280:283.5', DATUM wgs84-ellipsoid unless given); replaces the spec's coverage.levels",
+    ),
     as_json: bool = JsonOpt,
 ) -> None:
-    """Create or update a service from a spec file (the node usually registers itself)."""
+    """Create or update a service from a spec file (the node usually registers itself).
+
+    The building and levels come from the spec's coverage, or from --building and --level
+    (docs/registry.md "Buildings and levels"); the registry refuses levels that overlap in altitude
+    with another of your services in the same building, and names it.
+    """
     try:
-        body = ServiceSpec.model_validate_json(spec.read_bytes())
+        raw = json.loads(spec.read_bytes())
     except OSError as e:
         _fail(f"cannot read {spec}: {e}", 2)
+    except ValueError as e:
+        _fail(f"{spec}: not JSON: {e}", 2)
+    if (building_name or osm) and not building:
+        _fail("--building-name and --osm need --building ID", 2)
+    if building or level:
+        if not isinstance(raw, dict) or not isinstance(raw.get("coverage"), dict):
+            _fail(f"{spec}: has no coverage object to put the building and levels in", 2)
+        try:
+            b = building_from(building, building_name, osm) if building else None
+            raw["coverage"] = merge_into_coverage(raw["coverage"], b, levels_from(level) if level else None)
+        except LevelSpecError as e:
+            _fail(str(e), 2)
+    try:
+        body = ServiceSpec.model_validate(raw)
     except ValidationError as e:
         err = e.errors()[0]
         _fail(f"{spec}: {'.'.join(map(str, err['loc']))}: {err['msg']}", 2)

@@ -16,7 +16,11 @@ interface NodeInfo {
   name: string | null;
   organization: { name?: string; domain?: string } | null;
   endpoint_url: string | null;
-  coverage: { geometry?: Geometry; floors?: string[]; altitude?: { min_m: number; max_m: number } } | null;
+  coverage: {
+    geometry?: Geometry; floors?: string[]; altitude?: { min_m: number; max_m: number };
+    building?: { id: string; name?: string; osm?: string };
+    levels?: { name: string; ordinal: number; altitude: { min_m: number; max_m: number; datum?: string } }[];
+  } | null;
   map: MapSummary;
   access: { mode: string; issuer: string | null; write_scope: string; waypoint_writes: boolean };
   privacy: { stores_images: boolean; retention_days: number };
@@ -123,6 +127,24 @@ function auth(always = false): Record<string, string> {
 
 // ------------------------------------------------------------------ the service
 
+/** The building and its levels (protocol 1.3), one row per level; the deprecated floors and
+ * altitude of a service without levels as before. */
+function levelFacts(c: NodeInfo["coverage"]): [string, string][] {
+  const b = c?.building;
+  if (b) {
+    const rows: [string, string][] = [["building", `${b.name ? `${iso(b.name)} (${iso(b.id)})` : iso(b.id)}${b.osm ? `, OSM ${iso(b.osm)}` : ""}`]];
+    for (const lv of c?.levels ?? []) {
+      const a = lv.altitude;
+      rows.push([`level ${lv.ordinal}`, `${iso(lv.name)}: ${fmt(a.min_m, 1)}–${fmt(a.max_m, 1)} m (${iso(a.datum ?? "wgs84-ellipsoid")})`]);
+    }
+    return rows;
+  }
+  return [
+    ["floors", c?.floors?.map(iso).join(", ") ?? "—"],
+    ["altitude", c?.altitude ? `${fmt(c.altitude.min_m, 1)}–${fmt(c.altitude.max_m, 1)} m` : "—"],
+  ];
+}
+
 function showInfo(info: NodeInfo): void {
   $("name").textContent = info.name ?? info.service_id ?? "OpenFLAME node";
   document.title = `${iso($("name").textContent)} — OpenFLAME node`;
@@ -134,8 +156,7 @@ function showInfo(info: NodeInfo): void {
     ["endpoint", info.endpoint_url ?? location.origin],
     ["registry", reg ? `${reg.registered ? "registered" : "not registered"} with ${iso(reg.registry)}${reg.last_error ? ` (${iso(reg.last_error)})` : ""}` : "not configured"],
     ["manifest", info.manifest ? `version ${info.manifest.version}` : "—"],
-    ["floors", info.coverage?.floors?.map(iso).join(", ") ?? "—"],
-    ["altitude", info.coverage?.altitude ? `${fmt(info.coverage.altitude.min_m, 1)}–${fmt(info.coverage.altitude.max_m, 1)} m` : "—"],
+    ...levelFacts(info.coverage),
   ]);
   const m = info.map;
   const anchor = m.geo_anchor ? `${m.geo_anchor.position.lat.toFixed(6)}, ${m.geo_anchor.position.lon.toFixed(6)}, h ${fmt(m.geo_anchor.position.h, 1)} m` : "none (map coordinates only)";

@@ -4,11 +4,13 @@
  * published key set (the SDK's verifier), and its published cells; for a point and a radius, the
  * query cells a client asks DNS for (the SDK's covering, the same cells `openflame geo cells`
  * prints) and the services that answer (the registry's HTTP discovery, the answer DNS gives).
+ * Services that name a building (protocol 1.3) are grouped by it, with a floor switcher: the
+ * building's levels stacked by ordinal, each with its services; the map draws the chosen level's.
  */
 import "../common.css";
 import "./style.css";
 import { ManifestRejected, ManifestVerifier, covering, geocell, keys } from "../../src/index.js";
-import { $, expose, fetchJson, fillFacts, iso, say } from "../common.js";
+import { $, expose, fetchJson, fillFacts, fmt, iso, say } from "../common.js";
 import { L, Map2D, type Geometry } from "../map2d.js";
 
 interface RegistryInfo {
@@ -24,6 +26,8 @@ interface ExplorerService {
   name: string;
   organization: { slug: string; name: string; domain?: string | null };
   coverage: { geometry: Geometry } | null;
+  building?: BuildingRef | null;
+  levels?: LevelRef[] | null;
   precision: number;
   cells: string[];
   version: number;
@@ -32,6 +36,19 @@ interface ExplorerService {
   lease_expires_at: number;
   host: string;
   port: number;
+}
+
+interface BuildingRef { id: string; name?: string; osm?: string }
+interface LevelRef { name: string; ordinal: number; altitude: { min_m: number; max_m: number; datum?: string } }
+
+/** One building as the page groups it: by its OpenStreetMap element when a service names one,
+ * else by its id; each level (an ordinal) with the services that cover it. */
+interface BuildingGroup {
+  key: string;
+  id: string;
+  name: string | null;
+  osm: string | null;
+  levels: { ordinal: number; names: string[]; services: string[] }[];
 }
 
 interface Discovered {
@@ -50,8 +67,11 @@ const state: {
   selected: string | null;
   verified: Record<string, { ok: boolean; reason: string; keyids?: string[] }>;
   query: { names: string[]; cells: string[]; answering: string[]; method: string } | null;
+  buildings: BuildingGroup[];
+  /** The level shown of each building (its key -> ordinal). */
+  floor: Record<string, number>;
   errors: string[];
-} = { ready: false, info: null, services: [], selected: null, verified: {}, query: null, errors: [] };
+} = { ready: false, info: null, services: [], selected: null, verified: {}, query: null, buildings: [], floor: {}, errors: [] };
 expose("explorer", state);
 
 let map: Map2D;
@@ -67,19 +87,131 @@ function named(s: ExplorerService): string {
   return `${iso(s.name)} — ${s.organization.domain ? iso(s.organization.domain) : "no verified domain"}`;
 }
 
+function buildingKey(b: BuildingRef): string {
+  return b.osm ? `osm:${b.osm}` : `id:${b.id}`;
+}
+
+function groupBuildings(services: ExplorerService[]): BuildingGroup[] {
+  const groups = new Map<string, BuildingGroup>();
+  for (const s of services) {
+    if (!s.building || !s.levels?.length) continue;
+    const key = buildingKey(s.building);
+    let g = groups.get(key);
+    if (!g) {
+      g = { key, id: s.building.id, name: s.building.name ?? null, osm: s.building.osm ?? null, levels: [] };
+      groups.set(key, g);
+    }
+    g.name ??= s.building.name ?? null;
+    for (const lv of s.levels) {
+      let l = g.levels.find((x) => x.ordinal === lv.ordinal);
+      if (!l) g.levels.push(l = { ordinal: lv.ordinal, names: [], services: [] });
+      if (!l.names.includes(lv.name)) l.names.push(lv.name);
+      if (!l.services.includes(s.service_id)) l.services.push(s.service_id);
+    }
+  }
+  for (const g of groups.values()) g.levels.sort((a, b) => b.ordinal - a.ordinal);  // top floor first
+  return [...groups.values()].sort((a, b) => a.key < b.key ? -1 : a.key > b.key ? 1 : 0);
+}
+
+function levelText(s: ExplorerService, ordinal: number): string {
+  const lv = s.levels?.find((x) => x.ordinal === ordinal);
+  if (!lv) return "";
+  return `${iso(lv.name)}, ${fmt(lv.altitude.min_m, 1)}–${fmt(lv.altitude.max_m, 1)} m (${iso(lv.altitude.datum ?? "wgs84-ellipsoid")})`;
+}
+
+function drawService(s: ExplorerService): void {
+  if (!s.coverage?.geometry) return;
+  const i = state.services.indexOf(s);
+  const layer = map.polygon(`svc:${s.service_id}`, s.coverage.geometry,
+    { color: color(i), weight: 2, fillOpacity: 0.2, className: `of-svc of-svc-${s.service_id}` }, `${named(s)} (${iso(s.service_id)})`);
+  layer.on("click", (e) => { L.DomEvent.stopPropagation(e); void select(s.service_id); });
+}
+
+/** Show level ``ordinal`` of building ``key``: its services drawn, the building's other levels' not. */
+function showFloor(key: string, ordinal: number): void {
+  const g = state.buildings.find((x) => x.key === key);
+  if (!g) return;
+  state.floor[key] = ordinal;
+  const here = new Set(g.levels.find((l) => l.ordinal === ordinal)?.services ?? []);
+  for (const l of g.levels) for (const sid of l.services) if (!here.has(sid)) map.drop(`svc:${sid}`);
+  for (const sid of here) {
+    const s = state.services.find((x) => x.service_id === sid);
+    if (s) drawService(s);
+  }
+  const box = document.querySelector<HTMLElement>(`section.of-building[data-key="${CSS.escape(key)}"]`);
+  if (!box) return;
+  for (const btn of box.querySelectorAll<HTMLButtonElement>("button.of-floor")) {
+    btn.setAttribute("aria-pressed", String(Number(btn.dataset["ordinal"]) === ordinal));
+  }
+  for (const li of box.querySelectorAll<HTMLElement>("li.of-level")) li.classList.toggle("current", Number(li.dataset["ordinal"]) === ordinal);
+  const list = box.querySelector<HTMLElement>("ul.of-floor-services")!;
+  list.replaceChildren(...[...here].map((sid) => {
+    const s = state.services.find((x) => x.service_id === sid)!;
+    const li = document.createElement("li");
+    li.dataset["id"] = sid;
+    li.textContent = `${named(s)} · ${iso(s.organization.name)} · ${levelText(s, ordinal)}`;
+    li.tabIndex = 0;
+    li.addEventListener("click", () => { void select(sid); });
+    return li;
+  }));
+  const lv = g.levels.find((l) => l.ordinal === ordinal);
+  box.querySelector<HTMLElement>(".of-floor-title")!.textContent = `Level ${ordinal}${lv ? ` (${lv.names.map(iso).join(" / ")})` : ""}: ${here.size} service(s)`;
+}
+
+function showBuildings(): void {
+  state.buildings = groupBuildings(state.services);
+  const host = $("bldg-list");
+  host.replaceChildren();
+  $("bldg-card").hidden = state.buildings.length === 0;
+  for (const g of state.buildings) {
+    const sec = document.createElement("section");
+    sec.className = "of-building";
+    sec.dataset["key"] = g.key;
+    const h = document.createElement("h3");
+    h.className = "small";
+    h.textContent = `${g.name ? `${iso(g.name)} (${iso(g.id)})` : iso(g.id)}${g.osm ? ` · OSM ${iso(g.osm)}` : ""}`;
+    const bar = document.createElement("div");
+    bar.className = "of-floorbar";
+    bar.setAttribute("role", "group");
+    bar.setAttribute("aria-label", "floor");
+    const stack = document.createElement("ol");
+    stack.className = "of-levels plain";
+    for (const l of g.levels) {  // top floor first, as a building stands
+      const btn = document.createElement("button");
+      btn.type = "button";
+      btn.className = "of-floor secondary";
+      btn.dataset["ordinal"] = String(l.ordinal);
+      btn.textContent = `${l.ordinal}: ${l.names.join(" / ")}`;
+      btn.addEventListener("click", () => showFloor(g.key, l.ordinal));
+      bar.append(btn);
+      const li = document.createElement("li");
+      li.className = "of-level";
+      li.dataset["ordinal"] = String(l.ordinal);
+      const names = l.services.map((sid) => state.services.find((x) => x.service_id === sid)!).map((s) => `${named(s)} (${levelText(s, l.ordinal)})`);
+      li.textContent = `${l.ordinal} · ${l.names.join(" / ")}: ${names.join("; ")}`;
+      stack.append(li);
+    }
+    const title = document.createElement("p");
+    title.className = "of-floor-title";
+    const list = document.createElement("ul");
+    list.className = "of-floor-services plain";
+    sec.append(h, bar, title, list, stack);
+    host.append(sec);
+  }
+}
+
 function showServices(): void {
   const body = $("svc-list");
   body.replaceChildren();
-  state.services.forEach((s, i) => {
-    if (s.coverage?.geometry) {
-      const layer = map.polygon(`svc:${s.service_id}`, s.coverage.geometry,
-        { color: color(i), weight: 2, fillOpacity: 0.2, className: `of-svc of-svc-${s.service_id}` }, `${named(s)} (${iso(s.service_id)})`);
-      layer.on("click", (e) => { L.DomEvent.stopPropagation(e); void select(s.service_id); });
-    }
+  showBuildings();
+  const inBuilding = new Set(state.buildings.flatMap((g) => g.levels.flatMap((l) => l.services)));
+  state.services.forEach((s) => {
+    if (!inBuilding.has(s.service_id)) drawService(s);
     const tr = document.createElement("tr");
     tr.dataset["id"] = s.service_id;
     tr.tabIndex = 0;
-    for (const text of [s.name, s.organization.domain ?? "—", s.organization.name, String(s.cells.length), String(s.version)]) {
+    const where = s.building && s.levels?.length ? `${s.building.name ?? s.building.id}: ${s.levels.map((l) => l.name).join(", ")}` : "—";
+    for (const text of [s.name, s.organization.domain ?? "—", s.organization.name, String(s.cells.length), String(s.version), where]) {
       const td = document.createElement("td");
       td.textContent = text;
       tr.append(td);
@@ -88,6 +220,11 @@ function showServices(): void {
     tr.addEventListener("keydown", (e) => { if (e.key === "Enter") void select(s.service_id); });
     body.append(tr);
   });
+  // Each building opens on its lowest level at or above the ground (else its highest).
+  for (const g of state.buildings) {
+    const asc = [...g.levels].sort((a, b) => a.ordinal - b.ordinal);
+    showFloor(g.key, (asc.find((l) => l.ordinal >= 0) ?? asc[asc.length - 1]!).ordinal);
+  }
   if (state.services.length) map.fit(state.services.map((s) => `svc:${s.service_id}`));
 }
 
@@ -95,6 +232,10 @@ async function select(sid: string): Promise<void> {
   const s = state.services.find((x) => x.service_id === sid);
   if (!s || !state.info) return;
   state.selected = sid;
+  if (s.building && s.levels?.length) {
+    const key = buildingKey(s.building);
+    if (!s.levels.some((l) => l.ordinal === state.floor[key])) showFloor(key, s.levels[0]!.ordinal);
+  }
   for (const tr of $("svc-list").querySelectorAll("tr")) tr.classList.toggle("selected", (tr as HTMLElement).dataset["id"] === sid);
   $("svc-hint").hidden = true;
   const st = $("svc-status");
@@ -117,6 +258,10 @@ async function select(sid: string): Promise<void> {
     ["endpoint", `${iso(s.host)}:${s.port}`], ["lease until", new Date(s.lease_expires_at * 1000).toISOString()],
     ["manifest", `version ${s.version}, SHA-256 ${s.manifest_sha256.slice(0, 16)}…`],
   ];
+  if (s.building) {
+    rows.push(["building", `${s.building.name ? `${iso(s.building.name)} (${iso(s.building.id)})` : iso(s.building.id)}${s.building.osm ? `, OSM ${iso(s.building.osm)}` : ""}`]);
+    for (const lv of s.levels ?? []) rows.push([`level ${lv.ordinal}`, levelText(s, lv.ordinal)]);
+  }
   let doc: Uint8Array;
   try {
     const r = await fetch(s.manifest_url, { cache: "no-cache" });

@@ -100,9 +100,13 @@ class Service(Base):
     change_seq: Mapped[int] = mapped_column(Integer, default=0, server_default="0", index=True)
     # The coverage as validated at registration (shapely WKB): discovery never re-validates it.
     coverage_wkb: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
+    #: The coverage's building id (issue 28), or None: the altitude-overlap check finds the
+    #: organization's other services in the same building by it (store/levels.py).
+    building_id: Mapped[str | None] = mapped_column(String(64), nullable=True)
 
 
 Index("ix_services_bbox", Service.min_lon, Service.max_lon, Service.min_lat, Service.max_lat)
+Index("ix_services_org_building", Service.org_id, Service.building_id)
 
 
 class ServiceCell(Base):

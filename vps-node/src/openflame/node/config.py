@@ -131,14 +131,47 @@ class RegistrationSettings(BaseModel):
     key_file: Path | None = Field(default=None, description="the node's Ed25519 key (PKCS#8 PEM), enrolled by its org")
     name: str | None = Field(default=None, description="human-readable service name (default: the service id)")
     endpoint_url: str | None = Field(default=None, description="the public base URL clients reach this node at")
-    coverage: dict[str, Any] | None = Field(default=None, description="protocol Coverage: {geometry, floors?, ...}")
+    coverage: dict[str, Any] | None = Field(
+        default=None, description="protocol Coverage: {geometry, building?, levels?, ...}"
+    )
     coverage_file: Path | None = Field(default=None, description="a JSON file holding the coverage instead")
+    building: str | dict[str, Any] | None = Field(
+        default=None,
+        description="the building the coverage lies in: its id, or {id, name?, osm?}; replaces coverage.building",
+    )
+    levels: list[str | dict[str, Any]] | None = Field(
+        default=None,
+        description="the levels covered, each 'NAME:ORDINAL:MIN_M:MAX_M[:DATUM]' or {name, ordinal, altitude}; "
+        "replaces coverage.levels",
+    )
     capabilities: dict[str, Any] = Field(default_factory=dict, description="merged over what the node derives")
     renew_fraction: float = Field(default=0.5, gt=0.05, lt=0.95, description="renew after this part of the lease")
     lease_s: float = Field(default=300.0, ge=10, description="assumed lease when the registry does not say")
     backoff_initial_s: float = Field(default=1.0, gt=0, description="first retry delay while the registry is away")
     backoff_max_s: float = Field(default=60.0, gt=0, description="longest retry delay (doubling from the first)")
     timeout_s: float = Field(default=10.0, gt=0, description="deadline of one request to the registry")
+
+    @field_validator("levels", mode="before")
+    @classmethod
+    def _levels_env(cls, v: Any) -> Any:
+        if isinstance(v, str):  # from the environment: a JSON list, or levels separated by commas
+            v = json.loads(v) if v.lstrip().startswith("[") else [x.strip() for x in v.split(",") if x.strip()]
+        return v
+
+    @model_validator(mode="after")
+    def _levels(self) -> RegistrationSettings:
+        from openflame.cli.levels import LevelSpecError, building_from, levels_from
+
+        try:
+            if self.levels is not None:
+                levels_from(self.levels)
+            if self.building is not None:
+                building_from(self.building)
+        except LevelSpecError as e:
+            raise ValueError(f"registration: {e}") from None
+        if self.levels and self.building is None and self.coverage is None and self.coverage_file is None:
+            raise ValueError("registration.levels need registration.building (or a coverage naming the building)")
+        return self
 
     @model_validator(mode="after")
     def _complete(self) -> RegistrationSettings:
@@ -346,12 +379,23 @@ class NodeSettings(PartSettings):
 def configured_coverage(settings: NodeSettings) -> dict[str, Any] | None:
     """The coverage the node registers (``registration.coverage`` or the file it names), or None."""
     r = settings.registration
-    if r.coverage is None and r.coverage_file is not None:
+    cov = r.coverage
+    if cov is None and r.coverage_file is not None:
         try:
-            return json.loads(Path(r.coverage_file).read_text(encoding="utf-8"))
+            cov = json.loads(Path(r.coverage_file).read_text(encoding="utf-8"))
         except (OSError, ValueError) as e:
             raise SettingsError(f"registration.coverage_file: {r.coverage_file}: {e}") from None
-    return r.coverage
+    if cov is None or (r.building is None and r.levels is None):
+        return cov
+    from openflame.cli.levels import LevelSpecError, building_from, levels_from, merge_into_coverage
+
+    if not isinstance(cov, dict):
+        raise SettingsError("registration.coverage: a JSON object (protocol Coverage)")
+    try:
+        b = building_from(r.building) if r.building is not None else None
+        return merge_into_coverage(cov, b, levels_from(r.levels) if r.levels is not None else None)
+    except LevelSpecError as e:
+        raise SettingsError(f"registration: {e}") from None
 
 
 #: The hot-path settings of before issue 20 (bench/node_bench.py runs them beside the defaults).

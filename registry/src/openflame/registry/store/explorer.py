@@ -1,4 +1,5 @@
-"""What the explorer page draws: every live service with its coverage and published cells."""
+"""What the explorer page draws: every live service with its coverage and published cells, and its
+building and levels (issue 28: the page groups services by building and stacks them by level)."""
 
 from __future__ import annotations
 
@@ -51,12 +52,14 @@ class ExplorerMixin(StoreBase):
             for r in rows:
                 spec = json.loads(r.spec_json)
                 org = orgs[r.org_id]
+                coverage = spec.get("coverage") or {}
                 out.append(
                     {
                         "service_id": r.service_id, "name": spec.get("name") or r.service_id,
                         "organization": {"slug": org.slug, "name": org.name,
                                          "domain": domain_under(proven[r.org_id], r.host)},
-                        "coverage": spec.get("coverage"), "precision": r.precision_used, "cells": sorted(cells[r.id]),
+                        "coverage": spec.get("coverage"), "building": coverage.get("building"),
+                        "levels": coverage.get("levels"), "precision": r.precision_used, "cells": sorted(cells[r.id]),
                         "version": r.version, "manifest_url": self._manifest_url(r.service_id),
                         "manifest_sha256": r.manifest_sha256, "lease_expires_at": r.lease_expires_at,
                         "host": r.host, "port": r.port,

@@ -20,6 +20,7 @@ from openflame.protocol.timefmt import format_time
 
 from ..models import NodeKey, Organization, Service, ServiceCell
 from .base import RegistryError, StoreBase
+from .levels import check_levels
 
 
 class ServicesMixin(StoreBase):
@@ -127,6 +128,9 @@ class ServicesMixin(StoreBase):
             svc = s.scalar(select(Service).where(Service.service_id == spec.service_id).with_for_update())
             if svc is not None and svc.org_id != org_id:  # service ids are global; say no more than that
                 raise RegistryError(409, "unavailable", f"service id {spec.service_id!r} is not available")
+            building = check_levels(
+                s, org_id, spec.service_id, spec.coverage.model_dump(mode="json", exclude_none=True), self.postgis
+            )
             minx, miny, maxx, maxy = mp.bounds
             if svc is None:
                 n = s.scalar(
@@ -148,6 +152,7 @@ class ServicesMixin(StoreBase):
             svc.min_lon, svc.min_lat, svc.max_lon, svc.max_lat = minx, miny, maxx, maxy
             svc.area_m2, svc.precision_used = area, covered.precision
             svc.coverage_wkb = shapely.to_wkb(mp)
+            svc.building_id = building
             svc.lease_expires_at = now + self.settings.lease_seconds
             svc.updated_at, svc.deregistered_at = now, None
             s.flush()
