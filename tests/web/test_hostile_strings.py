@@ -1,18 +1,20 @@
 """Other parties' words on the pages, in Debian's Chromium (issue 31; docs/security.md "The pages").
 
 A hostile party writes the strings the pages show: a service's or an organization's name, an
-endpoint, a waypoint's name, tags and description, a map's fields, a node's error message, an
-answer's status. Here every such field holds markup that would act if it reached the DOM as
-HTML (a script, an event handler, ``<meta refresh>`` to another site, a ``<style>`` that repaints
-the page, a full-screen ``<a>``) and bidi overrides. The pages are the real build
+endpoint, a building and its levels (names, id, OSM element, datum), a waypoint's name, tags and
+description, a map's fields, a node's error message, an answer's status. Here every such field
+holds markup that would act if it reached the DOM as HTML (a script, an event handler,
+``<meta refresh>`` to another site, a ``<style>`` that repaints the page, a full-screen ``<a>``)
+and bidi overrides. The pages are the real build
 (client-sdk/ts/dist/web) served with the parts' own headers (protocol.webpages: the CSP, nosniff)
 by a server that plays the hostile party: it answers the pages' API calls with those strings
 (a real registry refuses bidi controls in names now, so a server that still sends them is the
-case to survive). The explorer's polygon tooltip, details and query answer, the node page's
-coverage tooltip, facts, waypoint list and form and a photo's answer, the AR verifier's service,
-organization, trust table, discovery list and log are all drawn; then the test asserts that no
-element was injected, no script ran, no navigation happened (and no request left this host),
-no style changed, and that each hostile string is on the page as text.
+case to survive). The explorer's polygon tooltip, details, floor switcher and query answer, the
+node page's coverage tooltip, facts (its building and levels), waypoint list and form and a
+photo's answer, the AR verifier's service, organization, trust table, discovery list and log are
+all drawn; then the test asserts that no element was injected, no script ran, no navigation
+happened (and no request left this host), no style changed, and that each hostile string is on
+the page as text.
 """
 
 from __future__ import annotations
@@ -137,6 +139,9 @@ def explorer_app(web: Path) -> Any:
             "service_id": "hostile-svc", "name": hostile("name"),
             "organization": {"slug": hostile("slug"), "name": hostile("org"), "domain": hostile("domain")},
             "coverage": {"geometry": POLY}, "precision": 8, "cells": ["dpppm3qr"], "version": 3,
+            "building": {"id": hostile("building-id"), "name": hostile("building"), "osm": hostile("osm")},
+            "levels": [{"name": hostile("level"), "ordinal": 0,
+                        "altitude": {"min_m": 280.0, "max_m": 283.0, "datum": hostile("datum")}}],
             "manifest_url": "/v1/manifests/hostile-svc", "manifest_sha256": "ab" * 32, "lease_expires_at": 2e9,
             "host": hostile("host"), "port": 443,
         },
@@ -183,7 +188,10 @@ def node_app(web: Path) -> Any:
     }  # fmt: skip
     info = {
         "service_id": "hostile-svc", "name": h("name"), "organization": {"name": h("org"), "domain": h("domain")},
-        "endpoint_url": h("endpoint"), "coverage": {"geometry": POLY, "floors": [h("floor")]}, "map": summary,
+        "endpoint_url": h("endpoint"), "map": summary,
+        "coverage": {"geometry": POLY, "building": {"id": h("building-id"), "name": h("building"), "osm": h("osm")},
+                     "levels": [{"name": h("level"), "ordinal": 0,
+                                 "altitude": {"min_m": 280.0, "max_m": 283.0, "datum": h("datum")}}]},
         "access": {"mode": "public", "issuer": h("issuer"), "write_scope": h("scope"), "waypoint_writes": True},
         "privacy": {"stores_images": False, "retention_days": 0},
         "limits": {"max_image_bytes": 10 << 20, "max_pixels": 12_000_000},
@@ -288,7 +296,8 @@ def test_explorer_shows_hostile_strings_as_text(servers):
         # The signed manifest's text (JSON, so its quotes are escaped) reads back as the document.
         pre = b.eval("() => document.getElementById('svc-manifest').textContent")
         assert json.loads(pre) == MANIFEST, pre
-        check_page(b, url, before, ["name", "domain", "org", "slug", "host", "discovered-org"])
+        check_page(b, url, before, ["name", "domain", "org", "slug", "host", "discovered-org", "building",
+                                    "building-id", "osm", "level", "datum"])  # fmt: skip
         b.screenshot(SHOTS / "hostile-explorer.png", full_page=True)
 
 
@@ -319,8 +328,9 @@ def test_node_page_shows_hostile_strings_as_text(servers, tmp_path: Path):
         b.wait("window.__openflame.node.lastPhoto !== null")
         check_page(
             b, url, before,
-            ["name", "org", "domain", "endpoint", "registry", "last_error", "floor", "frame", "conf", "features",
-             "source", "created", "wp-name", "tag-a", "tag-b", "status", "message"],
+            ["name", "org", "domain", "endpoint", "registry", "last_error", "building", "building-id", "osm",
+             "level", "datum", "frame", "conf", "features", "source", "created", "wp-name", "tag-a", "tag-b",
+             "status", "message"],
         )  # fmt: skip
         b.screenshot(SHOTS / "hostile-node-page.png", full_page=True)
 
