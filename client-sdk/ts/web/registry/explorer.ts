@@ -189,6 +189,7 @@ function showBuildings(): void {
       li.dataset["ordinal"] = String(l.ordinal);
       const names = l.services.map((sid) => state.services.find((x) => x.service_id === sid)!).map((s) => `${named(s)} (${levelText(s, l.ordinal)})`);
       li.textContent = `${l.ordinal} · ${l.names.join(" / ")}: ${names.join("; ")}`;
+      li.addEventListener("click", () => showFloor(g.key, l.ordinal));
       stack.append(li);
     }
     const title = document.createElement("p");

@@ -76,24 +76,24 @@ def check_against(mine: list[Level], service_id: str, other_id: str, theirs: lis
     the same building: 409 naming the other service and both ranges."""
     for a in mine:
         for b in theirs:
-            where = f"in building {building!r} this service's {a.describe()} and service {other_id!r}'s {b.describe()}"
+            where = f"in building {building!r}: this service's {a.describe()} and {b.describe()} of {other_id!r}"
             if a.datum != b.datum:
                 raise RegistryError(
                     409, "level_datum",
-                    f"one organization's levels in one building use one altitude datum: {where}; "
+                    f"one organization's levels in one building use one altitude datum, {where} do not; "
                     "measure both from the same datum",
                 )  # fmt: skip
             if a.min_m < b.max_m and b.min_m < a.max_m:
                 raise RegistryError(
                     409, "level_overlap",
-                    f"altitude ranges overlap {where}: one organization's services in one building must "
+                    f"altitude ranges overlap {where}; one organization's services in one building must "
                     f"not claim the same altitude (deregister {other_id!r}, or change one of the ranges)",
                 )  # fmt: skip
             below = a.max_m <= b.min_m  # a is under b (they do not overlap)
             if a.ordinal == b.ordinal or (a.ordinal < b.ordinal) != below:
                 raise RegistryError(
                     409, "level_order",
-                    f"ordinals do not go up with altitude {where}: within one building an organization's "
+                    f"ordinals do not go up with altitude {where}; within one building an organization's "
                     "ordinals must order its levels as their altitudes do",
                 )  # fmt: skip
 
