@@ -314,6 +314,12 @@ def test_node_page_shows_hostile_strings_as_text(servers, tmp_path: Path):
         errors = b.eval("() => window.__openflame.node.errors")
         assert errors == [], errors
         assert b.eval("() => document.title").startswith(f"\u2068{hostile('name')}\u2069")
+        # The building and its level in the service facts (issue 28), in place of the floors line.
+        facts = b.eval("() => [...document.querySelectorAll('#service dt')].map((d) => [d.textContent, "
+                       "d.nextElementSibling.textContent])")  # fmt: skip
+        keys = [k for k, _ in facts]
+        assert "building" in keys and "level 0" in keys and "floors" not in keys, keys
+        assert "280.0–283.0 m" in dict(facts)["level 0"] and hostile("level") in dict(facts)["level 0"], facts
         b.click("path.of-coverage")  # scrolled into view; the pointer over it opens the tooltip
         tip = b.eval("() => [...document.querySelectorAll('.leaflet-tooltip')].map((t) => t.textContent)")
         assert tip == [hostile("name")], tip

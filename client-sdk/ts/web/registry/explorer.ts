@@ -181,14 +181,14 @@ function showBuildings(): void {
       btn.type = "button";
       btn.className = "of-floor secondary";
       btn.dataset["ordinal"] = String(l.ordinal);
-      btn.textContent = `${l.ordinal}: ${l.names.join(" / ")}`;
+      btn.textContent = `${l.ordinal}: ${l.names.map(iso).join(" / ")}`;
       btn.addEventListener("click", () => showFloor(g.key, l.ordinal));
       bar.append(btn);
       const li = document.createElement("li");
       li.className = "of-level";
       li.dataset["ordinal"] = String(l.ordinal);
       const names = l.services.map((sid) => state.services.find((x) => x.service_id === sid)!).map((s) => `${named(s)} (${levelText(s, l.ordinal)})`);
-      li.textContent = `${l.ordinal} · ${l.names.join(" / ")}: ${names.join("; ")}`;
+      li.textContent = `${l.ordinal} · ${l.names.map(iso).join(" / ")}: ${names.join("; ")}`;
       li.addEventListener("click", () => showFloor(g.key, l.ordinal));
       stack.append(li);
     }
