@@ -122,3 +122,34 @@ def test_the_explorer_answer_carries_building_and_levels(client, orgs):
     assert got["park"]["building"] is None and got["park"]["levels"] is None
     manifest = client.get("/v1/manifests/lab").json()["signed"]
     assert manifest["coverage"]["levels"] == got["lab"]["levels"]
+
+
+def test_migration_0004_keeps_existing_services(settings):
+    """A registry of before levels (schema 0003) with a service upgrades in place: the row stays,
+    its building id is NULL (no building) until it registers again."""
+    from alembic import command
+    from alembic.config import Config
+    from sqlalchemy import inspect, text
+
+    from openflame.registry.db import MIGRATIONS, make_engine, migrate
+
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    engine = make_engine(settings.db_url)
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS))
+    with engine.begin() as conn:
+        cfg.attributes["connection"] = conn
+        command.upgrade(cfg, "0003")
+        assert "building_id" not in {c["name"] for c in inspect(conn).get_columns("services")}
+        conn.execute(text("INSERT INTO organizations (id, slug, name, created_at) VALUES (1, 'old', 'Old', 0)"))
+        conn.execute(text(
+            "INSERT INTO services (id, service_id, org_id, spec_json, host, port, min_lon, min_lat, max_lon, "
+            "max_lat, area_m2, precision_used, version, lease_expires_at, created_at, updated_at) VALUES "
+            "(1, 'old-svc', 1, '{}', 'h.example', 443, 0, 0, 1, 1, 1, 8, 3, 0, 0, 0)"
+        ))  # fmt: skip
+    migrate(engine)
+    with engine.connect() as conn:
+        rows = conn.execute(text("SELECT service_id, version, building_id FROM services")).all()
+        assert rows == [("old-svc", 3, None)]
+        assert "ix_services_org_building" in {i["name"] for i in inspect(conn).get_indexes("services")}
+    engine.dispose()
