@@ -201,6 +201,17 @@ def geo_cells(lat: float, lon: float, radius: float) -> list[str]:
     return json.loads(r.stdout)
 
 
+def show_floor_of(b: Browser, svc: dict) -> None:
+    """Switch the explorer's floor switcher to the service's (first) level; a service without
+    levels is drawn on every floor."""
+    if not (svc.get("building") and svc.get("levels")):
+        return
+    bld = svc["building"]
+    key = f"osm:{bld['osm']}" if bld.get("osm") else f"id:{bld['id']}"
+    ordinal = svc["levels"][0]["ordinal"]
+    b.click(f'section.of-building[data-key="{key}"] button.of-floor[data-ordinal="{ordinal}"]')
+
+
 def test_registry_explorer(fed, building):
     with Browser() as b:
         b.open(viewport=(1280, 1000))
@@ -209,7 +220,9 @@ def test_registry_explorer(fed, building):
         st = b.eval("() => window.__openflame.explorer")
         assert st["errors"] == [], st["errors"]
         assert sorted(s["service_id"] for s in st["services"]) == sorted(fed.sids)
-        for sid in fed.sids:  # every service's coverage polygon is drawn
+        by_id = {s["service_id"]: s for s in st["services"]}
+        for sid in fed.sids:  # every service's coverage polygon is drawn (on its floor, when it has levels)
+            show_floor_of(b, by_id[sid])
             assert b.eval(f"() => document.querySelectorAll('path.of-svc-{sid}').length") == 1, sid
         # A service's manifest, its signature checked in the browser, its published cells.
         lab_sid = fed.sids[0]
@@ -220,6 +233,7 @@ def test_registry_explorer(fed, building):
         assert n_cells == fed.nodes[lab_sid]["cells"] > 0
         # A click on another service's polygon selects that one.
         office = fed.sids[2]
+        show_floor_of(b, by_id[office])
         box = b.call("box", selector=f"path.of-svc-{office}")
         b.call("mouse", x=box["x"] + box["width"] / 2, y=box["y"] + box["height"] / 2)
         b.wait(f"window.__openflame.explorer.verified['{office}']")
