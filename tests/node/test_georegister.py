@@ -172,3 +172,100 @@ def test_over_http_with_the_write_token_the_served_map_is_placed_and_swapped_in(
         r = c.post("/v1/map/georegistration", json=placed, headers=bearer())
         assert r.status_code == 200 and r.json()["version"] == 3
         assert MapBundle(lab).meta.geo_accuracy_m == 0.5
+
+
+def _declare_up(lab, up) -> None:
+    """Write the map's up axis into the served version's metadata (the copy's own file)."""
+    meta_path = resolve(lab).path / "metadata.json"
+    meta = json.loads(meta_path.read_text())
+    meta["up"] = dict(zip("xyz", map(float, up), strict=True))
+    meta_path.unlink()
+    meta_path.write_text(json.dumps(meta))
+
+
+def _room_up() -> np.ndarray:
+    """The lab map's up axis: the building's +z (ENU up at the anchor) in the room frame."""
+    room = living.lab(living.building())
+    return np.linalg.inv(room.T_B_M)[:3, :3] @ np.array([0.0, 0.0, 1.0])
+
+
+def test_two_points_place_a_gravity_aligned_map_about_the_vertical(tmp_path):
+    lab = living.copy_map(living.base_map(), tmp_path / "lab")
+    B, M = _lab_points()
+    lla = [_geo(p) for p in B]
+    two = _csv(tmp_path / "two.csv", M[[0, 2]], [lla[0], lla[2]])
+    r = _cli(lab, "--control-points", two)
+    assert r.returncode == 2 and "at least 3" in r.stderr  # no map.up: two points cannot fix the tilt
+    _declare_up(lab, _room_up())
+    r = _cli(lab, "--control-points", two, "--json")
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    assert len(res["residuals_m"]) == 2 and res["rms_residual_m"] < 0.005
+    # The three points that were not control points land where they are on the Earth.
+    assert _ecef_error(MapBundle(lab).meta.geo_anchor, M, lla) < 0.01
+
+
+def test_two_points_with_the_up_axis_flipped_misplace_the_map(tmp_path):
+    # The convention check: an up axis pointing down turns the map upside down about the line
+    # between the points; the other points then land metres off (or the fit is refused).
+    lab = living.copy_map(living.base_map(), tmp_path / "lab")
+    B, M = _lab_points()
+    lla = [_geo(p) for p in B]
+    _declare_up(lab, -_room_up())
+    r = _cli(
+        lab, "--control-points", _csv(tmp_path / "two.csv", M[[0, 2]], [lla[0], lla[2]]), "--json", "--max-rms", "1000"
+    )
+    assert r.returncode == 0, r.stderr
+    assert _ecef_error(MapBundle(lab).meta.geo_anchor, M, lla) > 0.5
+
+
+def test_two_points_scale_a_map_without_metric_scale(tmp_path):
+    new = living.copy_map(living.rescan_map(), tmp_path / "rescan")
+    S = living.rescan_frame()
+    B, M = _lab_points()
+    X = M @ S[:3, :3].T + S[:3, 3]
+    lla = [_geo(p) for p in B]
+    up = S[:3, :3] @ _room_up()
+    _declare_up(new, up / np.linalg.norm(up))
+    r = _cli(new, "--control-points", _csv(tmp_path / "two.csv", X[[0, 2]], [lla[0], lla[2]]), "--json")
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    assert res["scale"] == pytest.approx(1 / living.RESCAN_SCALE, rel=1e-4)
+    assert _ecef_error(MapBundle(new).meta.geo_anchor, X * res["scale"], lla) < 0.01
+
+
+def test_the_dry_run_previews_the_fit_and_a_placed_anchor_scales_a_map_without_scale(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from openflame.node.config import NodeSettings
+    from openflame.node.server import create_app
+
+    from .test_waypoints import KEY, bearer
+
+    new = living.copy_map(living.rescan_map(), tmp_path / "rescan")
+    S = living.rescan_frame()
+    B, M = _lab_points()
+    X = M @ S[:3, :3].T + S[:3, 3]
+    lla = [_geo(p) for p in B]
+    access = {"issuer_keys": [KEY.public_key.public_hex], "issuer": "https://id.lab.example"}
+    s = NodeSettings(map=new, service_id="lab", web={"enabled": False}, map_watch_s=0, access=access)
+    cps = [
+        {"map": list(map(float, p)), "lat": g[0], "lon": g[1], "h": g[2]} for p, g in zip(X[:4], lla[:4], strict=True)
+    ]
+    with TestClient(create_app(s)) as c:
+        r = c.post("/v1/map/georegistration", json={"control_points": cps, "dry_run": True}, headers=bearer())
+        assert r.status_code == 200, r.text
+        prev = r.json()
+        assert prev["version"] is None and len(prev["residuals_m"]) == 4 and prev["rms_residual_m"] < 0.005
+        assert prev["scale"] == pytest.approx(1 / living.RESCAN_SCALE, rel=1e-6)
+        assert c.get("/health").json()["map"]["version"] == 1  # nothing saved
+        # Placed by hand: the page's anchor and scale (here the preview's) go into version 2.
+        placed = {"anchor": prev["anchor"], "accuracy_m": 0.2}
+        r = c.post("/v1/map/georegistration", json=placed, headers=bearer())
+        assert r.status_code == 422 and "scale" in r.json()["message"]
+        r = c.post("/v1/map/georegistration", json={**placed, "scale": prev["scale"]}, headers=bearer())
+        assert r.status_code == 200, r.text
+        assert r.json()["version"] == 2 and r.json()["scale"] == pytest.approx(prev["scale"])
+        m = MapBundle(new)
+        assert m.meta.metric_scale and m.meta.geo_accuracy_m == 0.2
+        assert _ecef_error(m.meta.geo_anchor, X * prev["scale"], lla) < 0.01

@@ -197,8 +197,9 @@ def georegister_cmd(
     max_rms: float = typer.Option(1.0, help="refuse when the fit's RMS residual exceeds this (metres)"),
     as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
 ) -> None:
-    """Place a map on the Earth from control points (3 or more, not on one line): the anchor and its
-    stated accuracy go into the map's next version; a node serving it re-registers."""
+    """Place a map on the Earth from control points (3 or more, not on one line; 2 for a
+    gravity-aligned map, fitted about the vertical): the anchor and its stated accuracy go into the
+    map's next version; a node serving it re-registers."""
     from .georegister import ControlPointError, georegister_map, read_control_points
 
     try:

@@ -110,33 +110,114 @@ def read_control_points(path) -> tuple[np.ndarray, np.ndarray]:
     return a[:, :3], a[:, 3:]
 
 
+def levelling_rotation(up) -> np.ndarray:
+    """The smallest rotation taking the map's ``up`` axis (map coordinates) to +z."""
+    u = np.asarray(up, float)
+    n = np.linalg.norm(u)
+    if not np.isfinite(n) or n < 1e-9:
+        raise ControlPointError("the map's up axis is not a direction")
+    u = u / n
+    z = np.array([0.0, 0.0, 1.0])
+    c = float(u @ z)
+    if c < -1 + 1e-12:  # upside down: half a turn about x
+        return np.diag([1.0, -1.0, -1.0])
+    v = np.cross(u, z)
+    V = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + V + V @ V / (1 + c)
+
+
+def _fit_about_vertical(q: np.ndarray, enu: np.ndarray, with_scale: bool) -> tuple[np.ndarray, np.ndarray, float]:
+    """Least squares ``enu ~ s Rz(theta) q + t`` for levelled map points ``q`` (z up): a 2D
+    similarity (or rigid motion) in the horizontal plane and a shift along the vertical."""
+    mq, me = q.mean(0), enu.mean(0)
+    p, e = q[:, :2] - mq[:2], enu[:, :2] - me[:2]
+    theta = np.arctan2(np.sum(p[:, 0] * e[:, 1] - p[:, 1] * e[:, 0]), np.sum(p[:, 0] * e[:, 0] + p[:, 1] * e[:, 1]))
+    c, si = np.cos(theta), np.sin(theta)
+    Rz = np.array([[c, -si, 0.0], [si, c, 0.0], [0.0, 0.0, 1.0]])
+    s = 1.0
+    if with_scale:
+        rp = p @ Rz[:2, :2].T
+        s = float(np.sum(rp * e) / np.sum(p * p))
+    t = me - s * Rz @ mq
+    return Rz, t, s
+
+
 def fit_control_points(
-    xyz: np.ndarray, lla: np.ndarray, metric: bool, min_spread_m: float = 0.5
+    xyz: np.ndarray, lla: np.ndarray, metric: bool, min_spread_m: float = 0.5, up=None
 ) -> tuple[GeoPose, float, np.ndarray]:
     """The map's anchor from control points: (GeoPose of the map origin, scale, residuals in m).
 
-    Rigid (Umeyama without scale) for a metric map; with scale otherwise: the map is then to be
-    scaled by the returned factor (map units to metres) before the anchor applies to it.
+    Three or more points not on one line: Umeyama, rigid for a metric map, with scale otherwise
+    (the map is then to be scaled by the returned factor, map units to metres, before the anchor
+    applies to it). Two points, for a gravity-aligned map (``up``, its up axis in map
+    coordinates): the map is levelled and fitted about the vertical only (a 2D similarity, or a
+    rigid motion for a metric map, in the horizontal plane and a vertical shift). With two points
+    the residuals are a lower bound of the error: a metric fit has one redundant distance, a fit
+    with scale none in the horizontal (its residuals are the vertical disagreement only).
     """
+    xyz = np.asarray(xyz, float)
     n = len(xyz)
-    if n < 3:
-        raise ControlPointError(f"{n} control points: at least 3, not all on one line, are needed")
+    if n < 2 or (n < 3 and up is None):
+        need = (
+            "2 (the map is gravity-aligned)"
+            if up is not None
+            else "3, not all on one line (2 for a gravity-aligned map)"
+        )
+        raise ControlPointError(f"{n} control points: at least {need} are needed")
     ref = lla.mean(0)
     R_e = ecef_from_enu_rotation(ref[0], ref[1])
     o = geodetic_to_ecef(*ref)
     enu = np.array([R_e.T @ (geodetic_to_ecef(*p) - o) for p in lla])
-    sv = np.linalg.svd(enu - enu.mean(0), compute_uv=False)
-    if sv[1] / np.sqrt(n) < min_spread_m:
-        raise ControlPointError(f"the control points lie on a line or a point (spread under {min_spread_m} m)")
-    fit = umeyama(np.asarray(xyz, float), enu, with_scale=not metric)
-    resid = np.linalg.norm(enu - fit.apply(xyz), axis=1)
+    if n == 2:
+        L = levelling_rotation(up)
+        q = xyz @ L.T
+        if np.linalg.norm(enu[1, :2] - enu[0, :2]) < min_spread_m or np.linalg.norm(q[1, :2] - q[0, :2]) < 1e-9:
+            raise ControlPointError(f"the two control points are closer than {min_spread_m} m apart (seen from above)")
+        Rz, t, s = _fit_about_vertical(q, enu, with_scale=not metric)
+        R = Rz @ L
+        resid = np.linalg.norm(enu - (s * xyz @ R.T + t), axis=1)
+    else:
+        sv = np.linalg.svd(enu - enu.mean(0), compute_uv=False)
+        if sv[1] / np.sqrt(n) < min_spread_m:
+            raise ControlPointError(f"the control points lie on a line or a point (spread under {min_spread_m} m)")
+        fit = umeyama(xyz, enu, with_scale=not metric)
+        R, t, s = fit.R, fit.t, float(fit.s)
+        resid = np.linalg.norm(enu - fit.apply(xyz), axis=1)
+    if not (np.isfinite(s) and s > 0):
+        raise ControlPointError("the control points give no positive scale")
     # Anchor of the scaled map (x_m = s x): ENU = R x_m + t; the origin is t, the rotation R.
-    p0 = o + R_e @ fit.t
+    p0 = o + R_e @ t
     lat0, lon0, h0 = ecef_to_geodetic(p0)
-    R_enu0_map = ecef_from_enu_rotation(lat0, lon0).T @ R_e @ fit.R
+    R_enu0_map = ecef_from_enu_rotation(lat0, lon0).T @ R_e @ R
     x, y, z, w = matrix_to_quat(R_enu0_map)
     anchor = GeoPose(position=GeoPosition(lat=lat0, lon=lon0, h=h0), quaternion=QuaternionXYZW(x=x, y=y, z=z, w=w))
-    return anchor, float(fit.s), resid
+    return anchor, float(s), resid
+
+
+def map_metadata(map_dir):
+    """The served version's metadata (cheap: the reconstruction is not read)."""
+    from pathlib import Path
+
+    from . import versions
+    from .bundle import MapMetadata
+
+    path = versions.resolve(Path(map_dir)).path
+    return MapMetadata.model_validate_json((path / "metadata.json").read_text(encoding="utf-8"))
+
+
+def _up(meta) -> list[float] | None:
+    return None if meta.up is None else [meta.up.x, meta.up.y, meta.up.z]
+
+
+def preview_control_points(map_dir, xyz: np.ndarray, lla: np.ndarray) -> dict:
+    """What :func:`georegister_map` would save for these points, without saving (the node page's
+    live residual preview)."""
+    meta = map_metadata(map_dir)
+    anchor, s, resid = fit_control_points(xyz, lla, meta.metric_scale, up=_up(meta))
+    rms = float(np.sqrt(np.mean(resid**2)))
+    return {"version": None, "anchor": anchor.model_dump(mode="json"), "rms_residual_m": rms,
+            "residuals_m": resid.round(4).tolist(), "scale": 1.0 if meta.metric_scale else s,
+            "waypoints_scaled": 0}  # fmt: skip
 
 
 def georegister_map(
@@ -147,6 +228,7 @@ def georegister_map(
     max_rms_m: float = 1.0,
     anchor: GeoPose | None = None,
     accuracy_m: float | None = None,
+    scale: float | None = None,
 ) -> dict:
     """Geo-register the map at ``map_dir`` from control points: its next version (versions.py)
     carries the anchor and its stated accuracy (the fit's RMS residual); a map without metric
@@ -170,14 +252,18 @@ def georegister_map(
         if anchor is None:
             if xyz is None or lla is None:
                 raise ControlPointError("give control points or an anchor")
-            anchor, s, resid = fit_control_points(xyz, lla, old.meta.metric_scale)
+            anchor, s, resid = fit_control_points(xyz, lla, old.meta.metric_scale, up=_up(old.meta))
             rms = float(np.sqrt(np.mean(resid**2)))
         else:  # placed by hand (the node page's footprint): the caller states the accuracy
-            if not old.meta.metric_scale:
+            if old.meta.metric_scale and scale is not None and abs(scale - 1.0) > 1e-12:
+                raise ControlPointError("this map has metric scale: a placed anchor takes no scale")
+            if not old.meta.metric_scale and scale is None:
                 raise ControlPointError(
-                    "a map without metric scale is placed with control points (they give the scale)"
+                    "a map without metric scale is placed with its scale (map units to metres) or with control points"
                 )
-            s, resid, rms = 1.0, np.zeros(0), float(accuracy_m if accuracy_m is not None else 0.0)
+            s, resid, rms = float(scale or 1.0), np.zeros(0), float(accuracy_m if accuracy_m is not None else 0.0)
+            if not (np.isfinite(s) and s > 0):
+                raise ControlPointError("the scale is not a positive number")
             xyz = np.zeros((0, 3))
         if len(resid) and rms > max_rms_m:
             raise ControlPointError(

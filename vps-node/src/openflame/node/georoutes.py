@@ -4,12 +4,19 @@ node page's geo-registration tool, or any client with the write token, calls).
 The body is bounded (``waypoints.max_body_bytes``) and is one of::
 
     {"control_points": [{"map": [x, y, z], "lat": .., "lon": .., "h": ..}, ...], "max_rms_m": 1.0}
-    {"anchor": <GeoPose>, "accuracy_m": 0.5}        (placed by hand: a metric map only)
+    {"control_points": [...], "dry_run": true}      (the fit and its residuals, nothing saved)
+    {"anchor": <GeoPose>, "accuracy_m": 0.5}        (placed by hand, a metric map)
+    {"anchor": <GeoPose>, "accuracy_m": 0.5, "scale": 2.5}   (a map without metric scale)
+
+Three or more control points not on one line, or two for a gravity-aligned map (``map.up``: a
+fit about the vertical). ``scale`` (map units to metres) scales a map without metric scale in
+the saved version; the anchor applies to the scaled map.
 
 It needs the waypoint write token (the same issuer, audience and ``access.write_scope``). The map's
 next version is written with the anchor and its stated accuracy (georegister.py), swapped in at
 once (maps.py), and the registrar registers again: the manifest's ``map.geo_anchor`` follows.
-Answers: 200 ``{"version", "anchor", "rms_residual_m", "residuals_m", "scale"}``; 403/401 as a
+Answers: 200 ``{"version", "anchor", "rms_residual_m", "residuals_m", "scale"}`` (``version``
+null for a dry run); 403/401 as a
 waypoint write; 409 when the node serves no map directory; 413 past the bound; 422 for points
 that cannot place the map (with the reason).
 """
@@ -48,10 +55,12 @@ class GeoRegistrationIn(BaseModel):
     max_rms_m: float = Field(default=1.0, gt=0, le=1000)
     anchor: GeoPose | None = None
     accuracy_m: float | None = Field(default=None, ge=0, le=10000)
+    scale: float | None = Field(default=None, gt=0, le=1e6)
+    dry_run: bool = False
 
 
 def install(app: FastAPI, settings: Any, maps: Any) -> None:
-    from .georegister import ControlPointError, georegister_map
+    from .georegister import ControlPointError, georegister_map, preview_control_points
     from .web import WaypointError, _inline_schema, read_bounded
 
     refused = {s: {"model": ErrorOut, "description": "refused"} for s in (401, 403, 409, 413, 422)}
@@ -84,9 +93,20 @@ def install(app: FastAPI, settings: Any, maps: Any) -> None:
             if not np.all(np.isfinite(xyz)):
                 return error_response(422, ErrorOut(error="invalid", message="control_points: map is not finite"))
 
+        if body.dry_run and xyz is None:
+            return error_response(422, ErrorOut(error="invalid", message="dry_run previews control points"))
+
         def work() -> dict:
+            if body.dry_run:
+                return preview_control_points(settings.map, xyz, lla)
             res = georegister_map(
-                settings.map, xyz, lla, max_rms_m=body.max_rms_m, anchor=body.anchor, accuracy_m=body.accuracy_m
+                settings.map,
+                xyz,
+                lla,
+                max_rms_m=body.max_rms_m,
+                anchor=body.anchor,
+                accuracy_m=body.accuracy_m,
+                scale=body.scale,
             )
             maps.check()  # in service now, not at the next look: the registrar re-registers
             return res
@@ -95,6 +115,7 @@ def install(app: FastAPI, settings: Any, maps: Any) -> None:
             res = await anyio.to_thread.run_sync(work)
         except (ControlPointError, ValueError) as e:  # also a fit that overflows to no valid anchor
             return error_response(422, ErrorOut(error="invalid", message=str(e)[:500]))
-        log.info("map: geo-registered as version %s (RMS %.3f m)", res["version"], res["rms_residual_m"])
+        if not body.dry_run:
+            log.info("map: geo-registered as version %s (RMS %.3f m)", res["version"], res["rms_residual_m"])
         keep = ("version", "anchor", "rms_residual_m", "residuals_m", "scale", "waypoints_scaled")
         return JSONResponse({k: res[k] for k in keep})
