@@ -7,7 +7,7 @@
 //   {"id": 2, "op": "goto", "url": "http://127.0.0.1:8080/"}
 //   {"id": 3, "op": "wait", "js": "window.__openflame?.node?.ready", "timeout": 60}
 //   {"id": 4, "op": "eval", "js": "() => document.title"}
-//   {"id": 5, "op": "click", "selector": "#wp-add"}   (also: fill, files, mouse, screenshot, logs, close)
+//   {"id": 5, "op": "click", "selector": "#wp-add"}   (also: fill, files, mouse, drag, screenshot, logs, close)
 import { mkdtempSync, rmSync } from "node:fs";
 import { tmpdir } from "node:os";
 import { join } from "node:path";
@@ -76,6 +76,13 @@ async function run(cmd) {
     case "fill": await page.fill(cmd.selector, cmd.value, { timeout }); return null;
     case "files": await page.setInputFiles(cmd.selector, cmd.path, { timeout }); return null;
     case "mouse": await page.mouse.click(cmd.x, cmd.y); return null;
+    case "drag": { // press at `from`, move in `steps` mouse events to `to`, release (real mouse events)
+      await page.mouse.move(cmd.from[0], cmd.from[1]);
+      await page.mouse.down();
+      await page.mouse.move(cmd.to[0], cmd.to[1], { steps: cmd.steps ?? 12 });
+      await page.mouse.up();
+      return null;
+    }
     case "text": return await page.textContent(cmd.selector, { timeout });
     case "screenshot": {
       const opts = { path: cmd.path, fullPage: !!cmd.fullPage, timeout };

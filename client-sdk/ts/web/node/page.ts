@@ -2,8 +2,10 @@
  * The node page (served by the node at /): the service, its coverage on a map, the map's
  * statistics, access mode and retention; the 3D map with waypoint tagging; try a photo.
  * Everything comes from this node (same origin): /v1/node, /v1/map, /v1/map/points,
- * /v1/waypoints, /v1/localize; placing the map on the Earth from control points picked between the
- * 3D map and the world map: POST /v1/map/georegistration (with the write token).
+ * /v1/waypoints, /v1/localize; placing the map on the Earth (POST /v1/map/georegistration, with
+ * the write token) from control points picked between the 3D map and the world map (their fit
+ * previewed by a dry run before saving), or by hand: the footprint dragged, turned and, for a map
+ * without metric scale, stretched over the tile layer.
  */
 import "../common.css";
 import "./style.css";
@@ -67,6 +69,34 @@ interface GeoAnswer {
   scale: number;
 }
 
+/** A placement by hand: the map's centre (``GeoState.centre``, map coordinates) at lat/lon/h, the
+ * levelled map turned by ``yaw`` about the vertical (radians, counter-clockwise seen from above:
+ * from East towards North) and scaled by ``scale`` (map units to metres; 1 for a metric map). */
+interface Placement {
+  lat: number;
+  lon: number;
+  h: number;
+  yaw: number;
+  scale: number;
+}
+
+interface GeoState {
+  adding: boolean;
+  map: Pick | null;
+  world: { lat: number; lon: number } | null;
+  points: ControlPoint[];
+  saved: GeoAnswer | null;
+  preview: GeoAnswer | null; // the node's fit of the control points, not saved (a dry run)
+  previewing: number; // dry runs asked for (a later answer replaces an earlier one only)
+  up: [number, number, number] | null; // the map's up axis (a gravity-aligned map), else null
+  metric: boolean;
+  place: Placement | null; // placing by hand (the footprint is dragged), else null
+  dragging: { kind: "move" | "turn"; start: L.LatLng; from: Placement } | null;
+  centre: [number, number, number] | null; // the map's centre: its cameras' mean
+  handle_map: [number, number, number] | null; // the map point the turn handle is drawn at
+  outline: [number, number, number][]; // map points seen from above (a sample of the map's points)
+}
+
 interface MapInfo extends MapSummary {
   points: { url: string; count: number; total: number };
   cameras: MapCamera[];
@@ -101,10 +131,13 @@ const state: {
   lastPhoto: unknown;
   errors: string[];
   cameras: MapCamera[];
-  geo: { adding: boolean; map: Pick | null; world: { lat: number; lon: number } | null; points: ControlPoint[]; saved: GeoAnswer | null };
+  geo: GeoState;
 } = {
   info: null, viewer: null, map2d: null, waypoints: [], revision: 0, editing: null, pick: null, ready: false, ready_ms: null, lastPhoto: null, errors: [],
-  cameras: [], geo: { adding: false, map: null, world: null, points: [], saved: null },
+  cameras: [], geo: {
+    adding: false, map: null, world: null, points: [], saved: null, preview: null, previewing: 0,
+    up: null, metric: true, place: null, dragging: null, centre: null, handle_map: null, outline: [],
+  },
 };
 expose("node", state);
 
@@ -187,9 +220,19 @@ async function loadMap(): Promise<void> {
   const n = buf.byteLength / 15;
   if (!Number.isInteger(n)) throw new Error(`map points: ${buf.byteLength} bytes is not 15 bytes a point`);
   const viewer = (state.viewer ??= new MapViewer($("viewer")));
-  viewer.setPoints(new Float32Array(buf, 0, n * 3), new Uint8Array(buf, n * 12, n * 3));
+  const xyz = new Float32Array(buf, 0, n * 3);
+  viewer.setPoints(xyz, new Uint8Array(buf, n * 12, n * 3));
   viewer.setCameras(info.cameras, info.up ? [info.up.x, info.up.y, info.up.z] : null);
   state.cameras = info.cameras;
+  const g = state.geo;
+  g.up = info.up ? [info.up.x, info.up.y, info.up.z] : null;
+  g.metric = info.metric_scale;
+  const step = Math.max(1, Math.floor(n / 400));
+  g.outline = [];
+  for (let i = 0; i < n; i += step) g.outline.push([xyz[3 * i]!, xyz[3 * i + 1]!, xyz[3 * i + 2]!]);
+  g.centre = info.cameras.length > 0 ? [0, 1, 2].map((k) => info.cameras.reduce((a, c) => a + c.t[k]!, 0) / info.cameras.length) as [number, number, number] : null;
+  ($("geo-place") as HTMLButtonElement).disabled = g.up === null || g.centre === null;
+  if (g.up === null) $("geo-place-info").textContent = "This map is not gravity-aligned (no map.up): place it with three or more control points.";
   showFootprint();
   viewer.onPick = onPick;
   viewer.onPickMarker = (id) => edit(id);
@@ -342,6 +385,7 @@ function geoProgress(): void {
     g.map = g.world = null;
     g.adding = false;
     $("geo-add").setAttribute("aria-pressed", "false");
+    previewFit();
   }
   const parts: string[] = [];
   if (g.adding) {
@@ -352,13 +396,63 @@ function geoProgress(): void {
   showControlPoints();
 }
 
+/** The fewest control points the node fits: two for a gravity-aligned map (about the vertical). */
+function minPoints(): number {
+  return state.geo.up ? 2 : 3;
+}
+
+/** The node's fit of the control points without saving (a dry run): the live residual preview. */
+function previewFit(): void {
+  const g = state.geo;
+  g.preview = null;
+  if (g.points.length < minPoints() || !token()) {
+    showControlPoints();
+    return;
+  }
+  const ask = ++g.previewing;
+  const body = { control_points: g.points.map((p) => ({ map: p.map, lat: p.lat, lon: p.lon, h: p.h })), dry_run: true };
+  fetch("/v1/map/georegistration", { method: "POST", headers: { ...auth(true), "Content-Type": "application/json" }, body: JSON.stringify(body) })
+    .then(async (r) => {
+      if (!r.ok) throw await apiError(r, "the node cannot fit these points");
+      const out = (await r.json()) as GeoAnswer;
+      if (ask !== g.previewing) return;
+      g.preview = out;
+      showControlPoints();
+    })
+    .catch((e: unknown) => { if (ask === g.previewing) say($("geo-status"), (e as Error).message, "error"); });
+}
+
+/** A control point's residual under a placement by hand: metres between where the placement puts
+ * its map spot and where it was clicked on the world map. */
+function placedResidual(a: GeoAnchor, scale: number, p: ControlPoint): number {
+  const q = mapToGeo(a, { x: p.map[0] * scale, y: p.map[1] * scale, z: p.map[2] * scale });
+  const phi = (p.lat * Math.PI) / 180;
+  const dn = ((q.lat - p.lat) * Math.PI) / 180 * WGS84_A, de = ((q.lon - p.lon) * Math.PI) / 180 * WGS84_A * Math.cos(phi);
+  return Math.hypot(dn, de, q.h - p.h);
+}
+
+function residualsNow(): { residuals: number[]; rms: number; source: "placement" | "preview" | "saved" } | null {
+  const g = state.geo;
+  if (g.place) {
+    if (g.points.length === 0) return null;
+    const a = placementAnchor(g.place);
+    const r = g.points.map((p) => placedResidual(a, g.place!.scale, p));
+    return { residuals: r, rms: Math.sqrt(r.reduce((x, v) => x + v * v, 0) / r.length), source: "placement" };
+  }
+  const f = g.saved ?? g.preview;
+  if (!f || f.residuals_m.length !== g.points.length) return null;
+  return { residuals: f.residuals_m, rms: f.rms_residual_m, source: g.saved ? "saved" : "preview" };
+}
+
 function showControlPoints(): void {
   const g = state.geo, body = $("geo-list"), m2 = state.map2d;
   body.replaceChildren();
   m2?.dropPrefix("cp-");
+  const now = residualsNow();
   g.points.forEach((p, i) => {
     const tr = document.createElement("tr");
-    const res = p.residual_m === null ? "—" : `${p.residual_m.toFixed(3)} m`;
+    const r = now?.residuals[i];
+    const res = r === undefined ? "—" : `${r.toFixed(3)} m`;
     for (const text of [String(i + 1), p.map.map((v) => v.toFixed(2)).join(", "), `${p.lat.toFixed(7)}, ${p.lon.toFixed(7)}, ${p.h.toFixed(2)}`, res]) {
       const td = document.createElement("td");
       td.textContent = text;
@@ -368,12 +462,196 @@ function showControlPoints(): void {
     m2?.dot(`cp-${i}`, p.lat, p.lon, { color: "#e91e63", radius: 5, className: "of-control-point" }, `control point ${i + 1}`);
   });
   if (g.world) m2?.dot("cp-pending", g.world.lat, g.world.lon, { color: "#ff9800", radius: 5 }, "the next control point");
-  ($("geo-save") as HTMLButtonElement).disabled = g.points.length < 3;
+  const rmsEl = $("geo-rms");
+  rmsEl.textContent = now
+    ? `${now.source === "saved" ? "saved" : "preview, not saved"}: RMS residual ${now.rms.toFixed(3)} m, worst ${Math.max(...now.residuals).toFixed(3)} m` +
+      (now.source === "preview" && g.points.length === 2 ? (g.metric ? " (two points: one distance checks the fit)" : " (two points with scale: the residual is the vertical only)") : "")
+    : "";
+  rmsEl.dataset["source"] = now?.source ?? "";
+  ($("geo-save") as HTMLButtonElement).disabled = g.place === null && g.points.length < minPoints();
   const st = $("geo-status");
   if (g.saved) return;
-  if (g.points.length > 0 && g.points.length < 3) say(st, `${g.points.length} control point${g.points.length > 1 ? "s" : ""}: at least 3, not on one line, are needed.`);
-  else if (g.points.length >= 3) say(st, `${g.points.length} control points: “Save placement” fits the map to them.`);
+  const need = minPoints();
+  if (g.place) say(st, g.points.length > 0 ? "Placing by hand: the residuals are the control points' distances under this placement." : "Placing by hand: drag the footprint, turn it by its orange handle; “Save placement” stores it.");
+  else if (g.points.length > 0 && g.points.length < need) say(st, `${g.points.length} control point: at least ${need}${need === 3 ? ", not on one line," : ""} are needed.`);
+  else if (g.points.length >= need) say(st, `${g.points.length} control points: “Save placement” fits the map to them${token() ? "" : " (paste the write token for the preview)"}.`);
   else say(st, "");
+}
+
+// ---- placing by hand: the footprint dragged and turned (and scaled, without metric scale)
+
+/** The smallest rotation taking the map's up axis to +z (row-major 3x3); georegister.py's twin. */
+function levelling(up: [number, number, number]): number[] {
+  const n = Math.hypot(...up), u = up.map((v) => v / n) as [number, number, number];
+  const c = u[2];
+  if (c < -1 + 1e-12) return [1, 0, 0, 0, -1, 0, 0, 0, -1];
+  const v = [u[1], -u[0], 0]; // u x z
+  const V = [0, -v[2]!, v[1]!, v[2]!, 0, -v[0]!, -v[1]!, v[0]!, 0];
+  const VV = matMul(V, V), k = 1 / (1 + c);
+  return [0, 1, 2, 3, 4, 5, 6, 7, 8].map((i) => (i % 4 === 0 ? 1 : 0) + V[i]! + VV[i]! * k);
+}
+
+function matMul(A: number[], B: number[]): number[] {
+  const out = new Array<number>(9).fill(0);
+  for (let r = 0; r < 3; r++) for (let c = 0; c < 3; c++) for (let k = 0; k < 3; k++) out[3 * r + c]! += A[3 * r + k]! * B[3 * k + c]!;
+  return out;
+}
+
+function mulVec(A: number[], v: number[]): [number, number, number] {
+  return [0, 1, 2].map((r) => A[3 * r]! * v[0]! + A[3 * r + 1]! * v[1]! + A[3 * r + 2]! * v[2]!) as [number, number, number];
+}
+
+/** Map axes to ENU under a placement: Rz(yaw) times the levelling rotation. */
+function placementRotation(p: Placement): number[] {
+  const c = Math.cos(p.yaw), s = Math.sin(p.yaw);
+  return matMul([c, -s, 0, s, c, 0, 0, 0, 1], levelling(state.geo.up!));
+}
+
+/** Metres east, north, up to latitude, longitude, height, from a point (local tangent plane). */
+function fromEnu(lat: number, lon: number, h: number, e: number[]): { lat: number; lon: number; h: number } {
+  const phi = (lat * Math.PI) / 180, s2 = Math.sin(phi) ** 2;
+  const N = WGS84_A / Math.sqrt(1 - WGS84_E2 * s2), M = (WGS84_A * (1 - WGS84_E2)) / (1 - WGS84_E2 * s2) ** 1.5;
+  return { lat: lat + ((e[1]! / (M + h)) * 180) / Math.PI, lon: lon + ((e[0]! / ((N + h) * Math.cos(phi))) * 180) / Math.PI, h: h + e[2]! };
+}
+
+/** Where a placement puts a map point (map units: the scale applies). */
+function placedGeo(p: Placement, x: number[]): { lat: number; lon: number; h: number } {
+  const c = state.geo.centre!, R = placementRotation(p);
+  const e = mulVec(R, [x[0]! - c[0], x[1]! - c[1], x[2]! - c[2]]).map((v) => v * p.scale);
+  return fromEnu(p.lat, p.lon, p.h, e);
+}
+
+/** The anchor a placement gives: the (scaled) map's origin and its map-to-ENU rotation. */
+function placementAnchor(p: Placement): GeoAnchor {
+  const position = placedGeo(p, [0, 0, 0]);
+  return { position, quaternion: rToQuat(placementRotation(p)) };
+}
+
+function rToQuat(m: number[]): { x: number; y: number; z: number; w: number } {
+  const [m00, m01, m02, m10, m11, m12, m20, m21, m22] = m as [number, number, number, number, number, number, number, number, number];
+  const tr = m00 + m11 + m22;
+  let x, y, z, w;
+  if (tr > 0) {
+    const S = Math.sqrt(tr + 1) * 2;
+    w = 0.25 * S; x = (m21 - m12) / S; y = (m02 - m20) / S; z = (m10 - m01) / S;
+  } else if (m00 > m11 && m00 > m22) {
+    const S = Math.sqrt(1 + m00 - m11 - m22) * 2;
+    w = (m21 - m12) / S; x = 0.25 * S; y = (m01 + m10) / S; z = (m02 + m20) / S;
+  } else if (m11 > m22) {
+    const S = Math.sqrt(1 + m11 - m00 - m22) * 2;
+    w = (m02 - m20) / S; x = (m01 + m10) / S; y = 0.25 * S; z = (m12 + m21) / S;
+  } else {
+    const S = Math.sqrt(1 + m22 - m00 - m11) * 2;
+    w = (m10 - m01) / S; x = (m02 + m20) / S; y = (m12 + m21) / S; z = 0.25 * S;
+  }
+  return { x, y, z, w };
+}
+
+/** Where to start placing: the saved anchor's placement, else the coverage's (or view's) centre. */
+function initialPlacement(): Placement {
+  const g = state.geo, a = state.info?.map.geo_anchor, c = g.centre!;
+  const h = Number(($("geo-h") as HTMLInputElement).value);
+  if (a?.quaternion && a.position) {
+    const at = mapToGeo(a, { x: c[0], y: c[1], z: c[2] });
+    // The anchor's rotation is Rz(yaw) L when the anchor levels the map: yaw from R L^T.
+    const RL = matMul(quatToR(a.quaternion), transpose(levelling(g.up!)));
+    return { lat: at.lat, lon: at.lon, h: at.h, yaw: Math.atan2(RL[3]!, RL[0]!), scale: 1 };
+  }
+  const ll = state.map2d!.map.getCenter();
+  return { lat: ll.lat, lon: ll.lng, h: Number.isFinite(h) ? h : 0, yaw: 0, scale: 1 };
+}
+
+function transpose(A: number[]): number[] {
+  return [A[0]!, A[3]!, A[6]!, A[1]!, A[4]!, A[7]!, A[2]!, A[5]!, A[8]!];
+}
+
+/** The turn handle: a map point straight out from the centre along the levelled map's x axis,
+ * at the outline's radius (seen from above). */
+function handlePoint(): [number, number, number] {
+  const g = state.geo, c = g.centre!, L0 = levelling(g.up!);
+  let r = 1;
+  for (const x of g.outline) {
+    const q = mulVec(L0, [x[0] - c[0], x[1] - c[1], x[2] - c[2]]);
+    r = Math.max(r, Math.hypot(q[0], q[1]));
+  }
+  const d = mulVec(transpose(L0), [r, 0, 0]);
+  return [c[0] + d[0], c[1] + d[1], c[2] + d[2]];
+}
+
+function showPlacement(): void {
+  const g = state.geo, m2 = state.map2d;
+  if (!m2) return;
+  m2.drop("place");
+  if (!g.place) {
+    $("geo-place-info").textContent = "";
+    return;
+  }
+  const group = L.featureGroup();
+  for (const x of g.outline) {
+    const q = placedGeo(g.place, x);
+    L.circleMarker([q.lat, q.lon], { radius: 1.5, color: "#6a1b9a", weight: 1, fillOpacity: 0.5, className: "of-place", interactive: false }).addTo(group);
+  }
+  const c = placedGeo(g.place, g.centre!), hp = placedGeo(g.place, g.handle_map!);
+  L.polyline([[c.lat, c.lon], [hp.lat, hp.lon]], { color: "#ff9800", weight: 2, interactive: false }).addTo(group);
+  L.circleMarker([c.lat, c.lon], { radius: 5, color: "#6a1b9a", weight: 2, fillOpacity: 0.9, className: "of-place-centre", interactive: false }).addTo(group);
+  L.circleMarker([hp.lat, hp.lon], { radius: 8, color: "#ff9800", weight: 2, fillOpacity: 0.9, className: "of-place-handle", interactive: false }).addTo(group);
+  m2.put("place", group);
+  const p = g.place, deg = (((90 - (p.yaw * 180) / Math.PI) % 360) + 360) % 360;
+  $("geo-place-info").textContent = `centre ${p.lat.toFixed(7)}, ${p.lon.toFixed(7)}, h ${p.h.toFixed(2)} m · map x axis heading ${deg.toFixed(1)}° (clockwise from north)` +
+    (g.metric ? "" : ` · scale ${p.scale.toFixed(4)} m per map unit`);
+}
+
+function placeOn(on: boolean): void {
+  const g = state.geo, m2 = state.map2d!;
+  g.place = on ? initialPlacement() : null;
+  g.dragging = null;
+  g.handle_map = on ? handlePoint() : null;
+  $("geo-place").setAttribute("aria-pressed", String(on));
+  if (on) {
+    m2.map.dragging.disable();
+    g.adding = false;
+    $("geo-add").setAttribute("aria-pressed", "false");
+    g.saved = null;
+  } else m2.map.dragging.enable();
+  showPlacement();
+  showControlPoints();
+}
+
+/** East and north metres from ``a`` to ``b``. */
+function enuDelta(a: L.LatLng, b: L.LatLng): [number, number] {
+  const phi = (a.lat * Math.PI) / 180;
+  return [((b.lng - a.lng) * Math.PI) / 180 * WGS84_A * Math.cos(phi), ((b.lat - a.lat) * Math.PI) / 180 * WGS84_A];
+}
+
+function onPlaceDown(e: L.LeafletMouseEvent): void {
+  const g = state.geo;
+  if (!g.place) return;
+  const m = state.map2d!.map, hp = placedGeo(g.place, g.handle_map!);
+  const near = m.latLngToContainerPoint([hp.lat, hp.lon]).distanceTo(e.containerPoint) <= 12;
+  g.dragging = { kind: near ? "turn" : "move", start: e.latlng, from: { ...g.place } };
+}
+
+function onPlaceMove(e: L.LeafletMouseEvent): void {
+  const g = state.geo, d = g.dragging;
+  if (!g.place || !d) return;
+  const f = d.from;
+  if (d.kind === "move") {
+    g.place = { ...f, lat: f.lat + (e.latlng.lat - d.start.lat), lon: f.lon + (e.latlng.lng - d.start.lng) };
+  } else {
+    // Turn (and, without metric scale, stretch) about the centre: the handle follows the mouse.
+    const c = L.latLng(f.lat, f.lon);
+    const [e0, n0] = enuDelta(c, d.start), [e1, n1] = enuDelta(c, e.latlng);
+    const r0 = Math.hypot(e0, n0), r1 = Math.hypot(e1, n1);
+    if (r0 < 1e-6 || r1 < 1e-6) return;
+    const yaw = f.yaw + Math.atan2(n1, e1) - Math.atan2(n0, e0);
+    g.place = { ...f, yaw, scale: g.metric ? 1 : f.scale * (r1 / r0) };
+  }
+  showPlacement();
+  showControlPoints();
+}
+
+function onPlaceUp(): void {
+  state.geo.dragging = null;
 }
 
 async function saveGeo(): Promise<void> {
@@ -383,19 +661,33 @@ async function saveGeo(): Promise<void> {
     return;
   }
   const max = Number(($("geo-max") as HTMLInputElement).value);
-  const body = {
-    control_points: g.points.map((p) => ({ map: p.map, lat: p.lat, lon: p.lon, h: p.h })),
-    max_rms_m: Number.isFinite(max) && max > 0 ? max : 1,
-  };
-  say(st, `Fitting the map to ${g.points.length} control points…`);
+  let body: Record<string, unknown>;
+  if (g.place) {
+    // The stated accuracy: the control points' RMS under this placement, else what the organization states.
+    const now = residualsNow();
+    const stated = Number(($("geo-acc") as HTMLInputElement).value);
+    const accuracy = now ? now.rms : Number.isFinite(stated) && stated >= 0 ? stated : 1;
+    body = { anchor: placementAnchor(g.place), accuracy_m: accuracy, ...(g.metric ? {} : { scale: g.place.scale }) };
+    say(st, "Saving the placement…");
+  } else {
+    body = { control_points: g.points.map((p) => ({ map: p.map, lat: p.lat, lon: p.lon, h: p.h })), max_rms_m: Number.isFinite(max) && max > 0 ? max : 1 };
+    say(st, `Fitting the map to ${g.points.length} control points…`);
+  }
   const r = await fetch("/v1/map/georegistration", { method: "POST", headers: { ...auth(true), "Content-Type": "application/json" }, body: JSON.stringify(body) });
   if (!r.ok) throw await apiError(r, "the node refused the placement");
   const out = (await r.json()) as GeoAnswer;
-  out.residuals_m.forEach((v, i) => { if (g.points[i]) g.points[i]!.residual_m = v; });
+  const byHand = g.place !== null;
+  if (byHand) {
+    const now = residualsNow();
+    out.residuals_m = now?.residuals ?? [];
+    placeOn(false);
+  }
   g.saved = out;
   showControlPoints();
-  const worst = Math.max(...out.residuals_m);
-  say(st, `Saved as map version ${out.version}: RMS residual ${out.rms_residual_m.toFixed(3)} m (worst ${worst.toFixed(3)} m), the placement's stated accuracy.`, "ok");
+  const worst = out.residuals_m.length ? Math.max(...out.residuals_m) : 0;
+  say(st, byHand
+    ? `Saved as map version ${out.version}: placed by hand, stated accuracy ${out.rms_residual_m.toFixed(3)} m${out.residuals_m.length ? ` (the control points' RMS residual; worst ${worst.toFixed(3)} m)` : ""}.`
+    : `Saved as map version ${out.version}: RMS residual ${out.rms_residual_m.toFixed(3)} m (worst ${worst.toFixed(3)} m), the placement's stated accuracy.`, "ok");
   await refreshInfo();
   // The registrar registers the new anchor in the background: show the manifest version it gets.
   setTimeout(() => { refreshInfo().catch(() => undefined); }, 3000);
@@ -404,6 +696,7 @@ async function saveGeo(): Promise<void> {
 async function refreshInfo(): Promise<void> {
   const info = await fetchJson<NodeInfo>("/v1/node", {}, "node");
   state.info = info;
+  state.geo.metric = info.map.metric_scale;
   showInfo(info);
   showControlPoints();
 }
@@ -501,6 +794,7 @@ async function main(): Promise<void> {
   tok.addEventListener("change", () => {
     sessionStorage.setItem(TOKEN_KEY, tok.value.trim());
     if (state.info?.access.mode === "token") guard($("viewer-status"), async () => { await loadMap(); await loadWaypoints(); })();
+    previewFit();
   });
   $("home").addEventListener("click", () => state.viewer?.home());
   $("wp-add").addEventListener("click", () => {
@@ -520,8 +814,9 @@ async function main(): Promise<void> {
     if (g.adding) closeForm();
     geoProgress();
   });
+  $("geo-place").addEventListener("click", () => placeOn(state.geo.place === null));
   $("geo-clear").addEventListener("click", () => {
-    Object.assign(state.geo, { adding: false, map: null, world: null, points: [], saved: null });
+    Object.assign(state.geo, { adding: false, map: null, world: null, points: [], saved: null, preview: null });
     $("geo-add").setAttribute("aria-pressed", "false");
     geoProgress();
   });
@@ -537,6 +832,18 @@ async function main(): Promise<void> {
   state.info = info;
   showInfo(info);
   state.map2d?.map.on("click", onWorldClick);
+  state.map2d?.map.on("mousedown", onPlaceDown);
+  state.map2d?.map.on("mousemove", onPlaceMove);
+  state.map2d?.map.on("mouseup", onPlaceUp);
+  document.addEventListener("mouseup", onPlaceUp);
+  ($("geo-h") as HTMLInputElement).addEventListener("input", () => {
+    const g = state.geo, h = Number(($("geo-h") as HTMLInputElement).value);
+    if (g.place && Number.isFinite(h)) {
+      g.place = { ...g.place, h };
+      showPlacement();
+      showControlPoints();
+    }
+  });
   const h0 = info.map.geo_anchor?.position.h ?? info.coverage?.altitude?.min_m;
   if (h0 !== undefined) ($("geo-h") as HTMLInputElement).value = h0.toFixed(2);
   try {
