@@ -32,6 +32,8 @@ export interface Reply {
   /** A 503's Retry-After, in milliseconds (capped at MAX_RETRY_AFTER_MS); the session sends the
    * service nothing until then. */
   retryAfterMs?: number | null;
+  /** The map version that answered (the node's ``OpenFLAME-Map-Version`` header), when it said. */
+  mapVersion?: number;
   elapsedMs: number;
   ok: boolean;
 }
@@ -106,7 +108,9 @@ async function one(f: FetchLike, frame: Frame, t: Target, sem: Semaphore, timeou
     if (resp.service_id != null && resp.service_id !== t.serviceId) {
       return reply(t.serviceId, null, `answer names service '${resp.service_id}'`, t0, { errorKind: "bad_answer", httpStatus: r.status });
     }
-    return reply(t.serviceId, resp, null, t0, { httpStatus: r.status });
+    const raw = r.headers.get("openflame-map-version"), mv = raw === null ? NaN : Number(raw);
+    const version = raw !== null && /^\d{1,15}$/.test(raw.trim()) && Number.isSafeInteger(mv) ? { mapVersion: mv } : {};
+    return reply(t.serviceId, resp, null, t0, { httpStatus: r.status, ...version });
   } catch (e) {
     if (timedOut) return reply(t.serviceId, null, `timeout after ${Math.round(timeoutMs)} ms`, t0, { errorKind: "timeout" });
     if (ctl.signal.aborted) return reply(t.serviceId, null, "aborted", t0, { errorKind: "aborted" });

@@ -6,6 +6,12 @@
  * service, every service's trust score (ATE after alignment) and the node's confidence shown, so
  * an organization walking its space sees whether its map holds.
  *
+ * An app's content anchored to landmarks (``content`` in config.json: ``[{id, landmark, label}]``)
+ * is drawn where the SDK's ``waypoints.resolveLandmark`` places the landmark id in the app frame,
+ * through the selected service: the landmarks are fetched again whenever that service's answers
+ * come from another map version (the node's ``OpenFLAME-Map-Version``), so content stays on its
+ * landmark after the node swaps in an updated or re-scanned map.
+ *
  * Camera poses (the device's VIO) come from ``window.openflameSupplyPose()`` or, in replay mode
  * (``?replay=FILE.json`` beside the page), from a recorded walk: one camera-to-VIO pose per video
  * frame, the frame's number coded in rows below the image (see ``decodeFrame``). Between answers
@@ -32,6 +38,15 @@ interface AppConfig {
   focal_px?: number;
   period_s?: number;
   timeout_s?: number;
+  content?: { id: string; landmark: string; label?: string }[];
+}
+
+interface Placed {
+  id: string;
+  landmark: string;
+  u: number;
+  v: number;
+  z: number;
 }
 
 interface Waypoint {
@@ -56,10 +71,15 @@ const state: {
   cycles: number;
   answers: Record<string, { ok: number; failed: number; confidence: number | null; status: string }>;
   waypoints: Record<string, Waypoint[]>;
-  overlay: { frame: number | null; service: string | null; marks: Mark[]; at: number } | null;
+  overlay: { frame: number | null; service: string | null; marks: Mark[]; content: Placed[]; map_version: number | null; landmarks_version: number | null; at: number } | null;
+  map_versions: Record<string, { last: number | null; counts: Record<string, number> }>;
+  landmarks: Record<string, { doc: of.waypoints.WaypointDocument; map_version: number | null }>;
   frames_drawn: number;
   errors: string[];
-} = { ready: false, started: false, selected: null, cycles: 0, answers: {}, waypoints: {}, overlay: null, frames_drawn: 0, errors: [] };
+} = {
+  ready: false, started: false, selected: null, cycles: 0, answers: {}, waypoints: {}, overlay: null, frames_drawn: 0, errors: [],
+  map_versions: {}, landmarks: {},
+};
 expose("ar", state);
 
 const log = (s: string): void => {
@@ -201,7 +221,39 @@ async function main(): Promise<void> {
         v.fillText(label, x + 5, s.v - 9);
       }
     }
-    state.overlay = { frame: index, service: sid, marks, at: performance.now() };
+    const content: Placed[] = [];
+    const lm = sid ? state.landmarks[sid] : undefined;
+    const appPose = session && sid && lm ? session.graph.appPose(vio) : null;
+    if (sid && lm && appPose) {
+      const frameId = session!.services.get(sid)?.manifest.map.frame_id;
+      for (const c of cfg.content ?? []) {
+        let p: [number, number, number] | null = null;
+        try {
+          p = of.waypoints.resolveLandmark(session!, lm.doc, c.landmark, frameId);
+        } catch (e) {
+          if (!state.errors.includes(String(e))) state.errors.push(String(e));
+        }
+        if (!p) continue;
+        const s = project(appPose, { x: p[0], y: p[1], z: p[2] }, K);
+        if (!s) continue;
+        content.push({ id: c.id, landmark: c.landmark, u: s.u, v: s.v, z: s.z });
+        v.lineWidth = 3;
+        v.strokeStyle = "#00e5ff";
+        v.strokeRect(s.u - 9, s.v - 9, 18, 18);
+        v.font = "600 15px system-ui, sans-serif";
+        const label = `${iso(c.label ?? c.id)} @ ${iso(c.landmark)}`;
+        const width = v.measureText(label).width + 10;
+        const x = s.u + 12 + width <= v.canvas.width ? s.u + 12 : Math.max(0, s.u - 12 - width);
+        v.fillStyle = "rgba(0, 60, 70, 0.75)";
+        v.fillRect(x, s.v + 4, width, 20);
+        v.fillStyle = "#fff";
+        v.fillText(label, x + 5, s.v + 19);
+      }
+    }
+    state.overlay = {
+      frame: index, service: sid, marks, content, map_version: sid ? state.map_versions[sid]?.last ?? null : null,
+      landmarks_version: lm?.map_version ?? null, at: performance.now(),
+    };
   };
 
   const nextFrame = (): Promise<of.Frame> => new Promise((resolve) => { waiting = resolve; });
@@ -246,6 +298,14 @@ async function main(): Promise<void> {
     if (doc.frame_id !== svc.manifest.map.frame_id) throw new Error(`${sid}'s waypoints are for frame ${doc.frame_id}, its manifest says ${svc.manifest.map.frame_id}`);
     state.waypoints[sid] = doc.waypoints;
     log(`${iso(sid)}: ${doc.waypoints.length} waypoints`);
+    if ((cfg.content ?? []).length > 0) {
+      const version = state.map_versions[sid]?.last ?? null;
+      const lm = await of.waypoints.fetchWaypoints(base, {
+        ...(tok ? { token: tok } : {}), fetch: (u, init) => fetch(u, { ...init, cache: "no-store" }),
+      });
+      state.landmarks[sid] = { doc: lm, map_version: version };
+      log(`${iso(sid)}: landmarks of map version ${version ?? "?"}`);
+    }
   };
 
   const start = async (): Promise<void> => {
@@ -272,6 +332,17 @@ async function main(): Promise<void> {
       else a.failed++;
       a.status = rep.ok ? "ok" : rep.response?.status ?? rep.error ?? "error";
       a.confidence = rep.response?.confidence?.value ?? a.confidence;
+      if (rep.ok && rep.mapVersion !== undefined) {
+        const mv = (state.map_versions[rep.serviceId] ??= { last: null, counts: {} });
+        const changed = mv.last !== null && mv.last !== rep.mapVersion;
+        mv.last = rep.mapVersion;
+        mv.counts[String(rep.mapVersion)] = (mv.counts[String(rep.mapVersion)] ?? 0) + 1;
+        // Another map version answers: its waypoints (the landmarks moved with it) replace the old ones.
+        if (changed && rep.serviceId === state.selected) {
+          log(`${iso(rep.serviceId)}: map version ${rep.mapVersion} answers`);
+          loadWaypoints(rep.serviceId).catch((err: unknown) => { state.errors.push(String(err)); say($("msg"), (err as Error).message, "error"); });
+        }
+      }
     });
     session.addEventListener("selected", (e) => {
       const sid = (e as CustomEvent).detail.serviceId as string;
