@@ -160,6 +160,29 @@ def _check_saved(b, node, health0: int, manifest0: int, tolerance_m: float) -> G
     return anchor
 
 
+def _drag_into_place(b, node, g: dict) -> dict:
+    """With "Place by hand" on (placement ``g``): drag the footprint, pressed at its centre, to where
+    the centre is on the Earth, then its turn handle onto the true place of the map point it stands
+    for, with real mouse events. Returns the placement."""
+    c_true = _true_geo(node, b.eval("() => window.__openflame.node.geo.centre"))
+    b.eval("() => window.__openflame.node.map2d.map.getContainer().scrollIntoView({ block: 'center' })")
+    # 1. Drag the footprint (pressed at its centre) to where the centre is on the Earth.
+    b.call("drag", **{"from": _screen(b, g["lat"], g["lon"]), "to": _screen(b, c_true.lat, c_true.lon)}, steps=15)
+    g = b.eval("() => window.__openflame.node.geo.place")
+    moved = np.linalg.norm(_ecef(c_true) - geodetic_to_ecef(g["lat"], g["lon"], g["h"]))
+    assert moved < TOLERANCE_M, f"the dragged centre is {moved:.3f} m off"
+    assert g["yaw"] == 0  # a move turns nothing
+    # 2. Drag the turn handle onto the true place of the map point it stands for.
+    handle = b.eval(
+        """() => { let ll = null; window.__openflame.node.map2d.map.eachLayer((l) => {
+          if (l.options?.className === "of-place-handle") ll = l.getLatLng(); }); return [ll.lat, ll.lng]; }"""
+    )
+    h_true = _true_geo(node, b.eval("() => window.__openflame.node.geo.handle_map"))
+    b.call("drag", **{"from": _screen(b, *handle), "to": _screen(b, h_true.lat, h_true.lon)}, steps=20)
+    g = b.eval("() => window.__openflame.node.geo.place")
+    return g
+
+
 def test_the_footprint_dragged_and_turned_on_the_page_places_the_map(geo_node):
     node, base = geo_node, geo_node["base"]
     health0 = httpx.get(f"{base}/health").json()["map"]["version"]
@@ -176,21 +199,7 @@ def test_the_footprint_dragged_and_turned_on_the_page_places_the_map(geo_node):
         b.click("#geo-place")
         g = b.wait("window.__openflame.node.geo.place", timeout=15)
         assert g["yaw"] == 0 and g["scale"] == 1
-        b.eval("() => window.__openflame.node.map2d.map.getContainer().scrollIntoView({ block: 'center' })")
-        # 1. Drag the footprint (pressed at its centre) to where the centre is on the Earth.
-        b.call("drag", **{"from": _screen(b, g["lat"], g["lon"]), "to": _screen(b, c_true.lat, c_true.lon)}, steps=15)
-        g = b.eval("() => window.__openflame.node.geo.place")
-        moved = np.linalg.norm(_ecef(c_true) - geodetic_to_ecef(g["lat"], g["lon"], g["h"]))
-        assert moved < TOLERANCE_M, f"the dragged centre is {moved:.3f} m off"
-        assert g["yaw"] == 0  # a move turns nothing
-        # 2. Drag the turn handle onto the true place of the map point it stands for.
-        handle = b.eval(
-            """() => { let ll = null; window.__openflame.node.map2d.map.eachLayer((l) => {
-              if (l.options?.className === "of-place-handle") ll = l.getLatLng(); }); return [ll.lat, ll.lng]; }"""
-        )
-        h_true = _true_geo(node, b.eval("() => window.__openflame.node.geo.handle_map"))
-        b.call("drag", **{"from": _screen(b, *handle), "to": _screen(b, h_true.lat, h_true.lon)}, steps=20)
-        g = b.eval("() => window.__openflame.node.geo.place")
+        g = _drag_into_place(b, node, g)
         assert g["yaw"] != 0
         if node["metric"]:
             assert g["scale"] == 1
@@ -241,6 +250,12 @@ def _pick(b, node, spot: list[float]) -> None:
     b.wait(f"window.__openflame.node.geo.points.length === {n + 1}", timeout=15)
 
 
+def _shown_residuals(b) -> list[float]:
+    cells = b.eval("() => [...document.querySelectorAll('#geo-list tr')].map((tr) => tr.lastChild.textContent)")
+    assert all(c.endswith(" m") for c in cells), cells
+    return [float(c[:-2]) for c in cells]
+
+
 @pytest.mark.parametrize("geo_node", [True], indirect=True, ids=["metric"])  # the scale: the CLI's test
 def test_two_control_points_are_previewed_then_saved(geo_node):
     node, base = geo_node, geo_node["base"]
@@ -260,6 +275,21 @@ def test_two_control_points_are_previewed_then_saved(geo_node):
         assert shown == [f"{r:.3f} m" for r in prev["residuals_m"]], shown
         assert f"RMS residual {prev['rms_residual_m']:.3f} m" in b.call("text", selector="#geo-rms")
         assert httpx.get(f"{base}/health").json()["map"]["version"] == health0  # nothing saved yet
+        # Placing by hand with the points picked: their residuals under the placement, live.
+        c_true = _true_geo(node, b.eval("() => window.__openflame.node.geo.centre"))
+        b.fill("#geo-h", f"{c_true.h:.3f}")
+        b.click("#geo-place")
+        g = b.wait("window.__openflame.node.geo.place", timeout=15)
+        assert b.eval("() => document.getElementById('geo-rms').dataset.source") == "placement"
+        start = _shown_residuals(b)
+        assert len(start) == 2 and max(start) > 1.0, start  # the start (the view's centre, heading east) is off
+        _drag_into_place(b, node, g)
+        placed = _shown_residuals(b)
+        assert max(placed) < TOLERANCE_M, placed  # dragged into place, the points agree: shown as it moved
+        assert httpx.get(f"{base}/health").json()["map"]["version"] == health0
+        b.click("#geo-place")  # back to the control points' fit
+        assert b.eval("() => window.__openflame.node.geo.place") is None
+        assert b.eval("() => document.getElementById('geo-rms').dataset.source") == "preview"
         assert b.eval("() => document.getElementById('geo-save').disabled") is False
         b.click("#geo-save")
         b.wait("document.getElementById('geo-status').dataset.kind === 'ok'", timeout=120)
