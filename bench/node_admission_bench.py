@@ -25,7 +25,6 @@ import io
 import json
 import math
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -40,6 +39,9 @@ import httpx
 import numpy as np
 from PIL import Image
 
+from openflame.dns.coredns import free_port
+from openflame.testbed.processes import wait_healthy
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -48,11 +50,6 @@ OPEN = {  # admission opened up: roughly the node of before (8 threads, an unbou
     "max_decoded_pixels": 1_000_000_000, "trim_memory": False,
 }  # fmt: skip
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def tree(pid: int) -> list[int]:
@@ -147,15 +144,13 @@ def run(label: str, map_dir: Path, extra: dict, building: Any, room: Any, args: 
     proc = subprocess.Popen([str(Path(sys.executable).parent / "openflame"), "node", "serve", "--config", str(cfg)],
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
     try:
-        for _ in range(600):
-            try:
-                if httpx.get(url + "/health", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.2)
-        else:
+        try:
+            wait_healthy(url + "/health", proc, 180.0, f"{label}: the node")
+        except RuntimeError as e:
+            if proc.poll() is None:
+                proc.kill()
             err = proc.stderr.read().decode()[-2000:] if proc.stderr else ""
-            raise RuntimeError(f"{label}: the node did not start: {err}")
+            raise RuntimeError(f"{e}: {err}") from None
         sampler = Sampler(proc.pid)
         sampler.start()
         # Warm-up: models, caches and every SIFT worker process (the pools start their workers as

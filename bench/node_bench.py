@@ -26,7 +26,6 @@ import io
 import json
 import multiprocessing as mp
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -37,6 +36,9 @@ from typing import Any
 
 import cv2
 import numpy as np
+
+from openflame.dns.coredns import free_port
+from openflame.testbed.processes import wait_healthy
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("OPENFLAME_SHARED", ROOT.parent / "shared"))
@@ -100,17 +102,12 @@ def _worker_mem(_: int) -> tuple[int, dict[str, float]]:
     return os.getpid(), mem_mb()
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 def http_run(map_path: Path, overrides: dict, jpegs: list[tuple[bytes, dict]], clients_list, per_client: int) -> dict:
     """Serve ``map_path`` in a subprocess (the real server) and drive it with 1/2/4 HTTP clients."""
     import httpx
 
-    port = _free_port()
+    port = free_port()
     with tempfile.TemporaryDirectory() as tmp:
         cfg = Path(tmp) / "node.json"
         cfg.write_text(json.dumps({"map": str(map_path), "port": port, "estimate_focal_length": True, **overrides}))
@@ -122,14 +119,7 @@ def http_run(map_path: Path, overrides: dict, jpegs: list[tuple[bytes, dict]], c
         proc = subprocess.Popen([sys.executable, "-c", code, str(cfg)])
         url = f"http://127.0.0.1:{port}"
         try:
-            for _ in range(600):
-                try:
-                    if httpx.get(url + "/health", timeout=2).status_code == 200:
-                        break
-                except httpx.HTTPError:
-                    time.sleep(0.1)
-            else:
-                raise RuntimeError("node server did not start")
+            wait_healthy(url + "/health", proc, 180.0, "node server")
 
             def post(client: httpx.Client, k: int) -> dict:
                 data, req = jpegs[k % len(jpegs)]

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
-from datetime import UTC, datetime, timedelta
+from datetime import timedelta
 from pathlib import Path
 
 import pytest
@@ -16,42 +16,11 @@ from openflame.client.config import ClientConfig, ConfigError, RegistryPin, Reso
 from openflame.client.discovery import Discoverer
 from openflame.client.policy import Policy
 from openflame.protocol import coverage, covering, dnssd, geocell
-from openflame.protocol.keys import KeySet, SigningKey
-from openflame.protocol.manifest import ServiceManifest
+from openflame.protocol.keys import KeySet
 from openflame.protocol.signing import manifest_digest, sign_manifest
-from openflame.protocol.timefmt import format_time
 from openflame.testbed.peers import DnsServer, HttpServer
 
-APEX = "vps.test.openflame.example"
-LAT, LON = 40.44334, -79.94372
-REG = SigningKey.from_seed(b"r" * 32)
-OTHER = SigningKey.from_seed(b"o" * 32)
-
-
-def _room(lon0: float, lat0: float = 40.44330) -> dict:
-    d, e = 0.00014, 0.00009
-    return {
-        "type": "Polygon",
-        "coordinates": [[[lon0, lat0], [lon0 + d, lat0], [lon0 + d, lat0 + e], [lon0, lat0 + e], [lon0, lat0]]],
-    }
-
-
-def _manifest(sid: str, domain: str, geom: dict, version: int = 1, expires_in: timedelta = timedelta(days=1)):
-    now = datetime.now(UTC)
-    return ServiceManifest(
-        service_id=sid,
-        version=version,
-        issued=format_time(now - timedelta(days=2)),
-        expires=format_time(now + expires_in),
-        registry=APEX,
-        organization={"domain": domain, "name": sid},
-        endpoint={"url": f"https://vps.{domain}/"},
-        node_key={"keyval": {"public": SigningKey.from_seed(sid.encode().ljust(32, b"x")).public_key.public_hex}},
-        coverage={"geometry": geom},
-        map={"frame_id": f"{sid}-map", "metric_scale": True},
-        capabilities={"apis": ["openflame-localize/1"]},
-        access={"mode": "public"},
-    )
+from .helpers import APEX, LAT, LON, OTHER, REG, room_polygon, service_manifest
 
 
 class Federation:
@@ -61,18 +30,18 @@ class Federation:
         self.docs: dict[str, bytes] = {}
         self.http = HttpServer({("GET", "/v1/manifests/"): self._manifest, ("GET", "/v1/discover"): self._discover})
         specs = {
-            "lab-a": ("robotics.example.edu", _room(-79.94380), REG, {}),
-            "museum-b": ("museum.example.org", _room(-79.94366), REG, {}),
-            "tampered": ("t.example.com", _room(-79.94370), REG, {"tamper": True}),
-            "expired": ("e.example.com", _room(-79.94372), REG, {"expires_in": timedelta(days=-1)}),
-            "forged": ("f.example.com", _room(-79.94374), OTHER, {}),
+            "lab-a": ("robotics.example.edu", room_polygon(-79.94380), REG, {}),
+            "museum-b": ("museum.example.org", room_polygon(-79.94366), REG, {}),
+            "tampered": ("t.example.com", room_polygon(-79.94370), REG, {"tamper": True}),
+            "expired": ("e.example.com", room_polygon(-79.94372), REG, {"expires_in": timedelta(days=-1)}),
+            "forged": ("f.example.com", room_polygon(-79.94374), OTHER, {}),
             # Published at a cell the fix queries, but its polygon stays 60 m away: out of range.
-            "far": ("far.example.org", _room(-79.94300, 40.44390), REG, {}),
+            "far": ("far.example.org", room_polygon(-79.94300, 40.44390), REG, {}),
         }
         records = []
         self.rows = []
         for sid, (domain, geom, key, opt) in specs.items():
-            m = _manifest(sid, domain, geom, expires_in=opt.get("expires_in", timedelta(days=1)))
+            m = service_manifest(sid, domain, geom, expires_in=opt.get("expires_in", timedelta(days=1)))
             doc = sign_manifest(m, [key])
             digest = manifest_digest(doc)
             if opt.get("tamper"):
@@ -164,7 +133,7 @@ def test_rollback_is_refused_across_restarts(fed, tmp_path) -> None:
     old_doc, old_rows = fed.docs["lab-a"], fed.rows
     try:
         # Version 2 is accepted and remembered on disk...
-        m2 = _manifest("lab-a", "robotics.example.edu", _room(-79.94380), version=2)
+        m2 = service_manifest("lab-a", "robotics.example.edu", room_polygon(-79.94380), version=2)
         doc2 = sign_manifest(m2, [REG])
         fed.docs["lab-a"] = doc2
         fed.rows = [

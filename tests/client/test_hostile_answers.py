@@ -15,14 +15,14 @@ from openflame.protocol.keys import KeySet
 from openflame.protocol.signing import manifest_digest, sign_manifest
 from openflame.testbed.peers import DnsServer, HttpServer
 
-from .test_discovery import APEX, LAT, LON, REG, _manifest, _room
+from .helpers import APEX, LAT, LON, REG, room_polygon, service_manifest
 
 
 def _world(records_for, registry: HttpServer) -> tuple[DnsServer, ClientConfig]:
     records = []
     for sid, url, digest, host in records_for:
         inst = dnssd.ServiceInstance(sid, host, 443, url, digest, 1)
-        cells = covering.cover_polygon(coverage.parse_coverage(_room(-79.94380))).cells
+        cells = covering.cover_polygon(coverage.parse_coverage(room_polygon(-79.94380))).cells
         records += dnssd.records_for_service(inst, cells, APEX)
     dns_server = DnsServer(APEX, records)
     ks = KeySet()
@@ -44,7 +44,7 @@ def _discover(cfg: ClientConfig, tmp_path, radius: float = 10.0, policy: Policy 
 def test_a_txt_url_outside_the_pinned_registry_is_never_fetched(tmp_path) -> None:
     """A forged DNS answer points the manifest URL at the attacker's server (which would learn the
     device's address and rough location); the client drops the service without a request."""
-    m = _manifest("lab-a", "robotics.example.edu", _room(-79.94380), expires_in=timedelta(days=1))
+    m = service_manifest("lab-a", "robotics.example.edu", room_polygon(-79.94380), expires_in=timedelta(days=1))
     doc = sign_manifest(m, [REG])
     attacker = HttpServer({("GET", "/"): lambda h, b: (200, "application/json", doc)})
     registry = HttpServer({("GET", "/v1/manifests/"): lambda h, b: (200, "application/json", doc)})
@@ -69,7 +69,7 @@ def test_plain_http_endpoints_are_dropped_unless_on_loopback(tmp_path) -> None:
         ("plain", "robotics.example.edu", "http://vps.robotics.example.edu/"),
         ("local", "lab.localhost", "http://vps.lab.localhost:8080/"),  # RFC 6761: always loopback
     ):
-        m = _manifest(sid, domain, _room(-79.94380), expires_in=timedelta(days=1))
+        m = service_manifest(sid, domain, room_polygon(-79.94380), expires_in=timedelta(days=1))
         m = m.model_copy(update={"endpoint": m.endpoint.model_copy(update={"url": url})})
         docs[sid] = sign_manifest(m, [REG])
     def manifest(h, b):
@@ -127,7 +127,7 @@ def test_an_endless_manifest_is_cut_at_the_cap(tmp_path) -> None:
     too_large; the other service of the same answer is found."""
     from openflame.client.discovery import MAX_MANIFEST_BYTES
 
-    good = sign_manifest(_manifest("lab-a", "robotics.example.edu", _room(-79.94380)), [REG])
+    good = sign_manifest(service_manifest("lab-a", "robotics.example.edu", room_polygon(-79.94380)), [REG])
     sent = {"bytes": 0}
 
     def manifest(handler, body):

@@ -31,7 +31,7 @@ from openflame.protocol.keys import KeySet
 from openflame.protocol.signing import manifest_digest, sign_manifest
 from openflame.testbed.peers import DnsServer, HttpServer
 
-from .test_discovery import APEX, LAT, LON, REG, _manifest, _room
+from .helpers import APEX, LAT, LON, REG, room_polygon, service_manifest
 
 DIGEST = "ab" * 32
 URL = "https://registry.example.org/v1/manifests/lab-a"
@@ -243,11 +243,11 @@ class World:
             ("lab-a", "robotics.example.edu", -79.94380),
             ("victim", "museum.example.org", -79.94366),
         ):
-            doc = sign_manifest(_manifest(sid, domain, _room(lon), expires_in=timedelta(days=1)), [REG])
+            doc = sign_manifest(service_manifest(sid, domain, room_polygon(lon), expires_in=timedelta(days=1)), [REG])
             self.docs[sid] = doc
             url = f"{self.registry.url}/v1/manifests/{sid}"
             inst = dnssd.ServiceInstance(sid, f"vps.{domain}", 443, url, manifest_digest(doc), 1)
-            cells = covering.cover_polygon(coverage.parse_coverage(_room(lon))).cells
+            cells = covering.cover_polygon(coverage.parse_coverage(room_polygon(lon))).cells
             records += dnssd.records_for_service(inst, cells, APEX)
         self.dns = DnsServer(APEX, records)
         self.victim_name = dnssd.instance_name("victim", APEX) + "."

@@ -25,7 +25,7 @@ from openflame.protocol.signing import manifest_digest, sign_manifest
 from openflame.testbed.peers import DnsServer, HttpServer
 from tests.conftest import ROOT
 
-from .test_discovery import APEX, LAT, LON, REG, _manifest, _room
+from .helpers import APEX, LAT, LON, REG, room_polygon, service_manifest
 
 SDK = ROOT / "client-sdk"
 NEVER = {"cv2", "matplotlib", "pycolmap", "tqdm", "fastapi", "sqlalchemy", "onnxruntime"}
@@ -109,8 +109,8 @@ def test_the_sdk_alone_installs_and_discovers(tmp_path: Path) -> None:
     # A real discovery: the SDK's `openflame discover` against DNS and manifest servers on loopback.
     docs: dict[str, bytes] = {}
     http = HttpServer({("GET", "/v1/manifests/"): lambda h, b: (200, "application/json", docs["lab-a"])})
-    geom = _room(-79.94380)
-    doc = sign_manifest(_manifest("lab-a", "robotics.example.edu", geom, expires_in=timedelta(days=1)), [REG])
+    geom = room_polygon(-79.94380)
+    doc = sign_manifest(service_manifest("lab-a", "robotics.example.edu", geom, expires_in=timedelta(days=1)), [REG])
     docs["lab-a"] = doc
     inst = dnssd.ServiceInstance("lab-a", "vps.robotics.example.edu", 443, f"{http.url}/v1/manifests/lab-a",
                                  manifest_digest(doc), 1)  # fmt: skip

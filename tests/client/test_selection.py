@@ -26,7 +26,7 @@ from openflame.protocol.pose import RigidPose
 from openflame.testbed.simulator import Federation as SimFederation
 from openflame.testbed.simulator import random_rotation
 
-from .test_discovery import APEX, LAT, LON, _manifest, _room
+from .helpers import APEX, LAT, LON, room_polygon, service_manifest
 
 INTR = Intrinsics(model="PINHOLE", width=640, height=480, params=[500, 500, 320, 240])
 
@@ -63,7 +63,7 @@ def test_a_new_service_is_selected_within_three_cycles_of_its_first_good_answer(
     frames = {sid: Sim3(random_rotation(rng), rng.normal(size=3) * 3) for sid in ("lab", "museum", "office")}
     services = {}
     for i, sid in enumerate(frames):
-        m = _manifest(sid, f"{sid}.example.test", _room(-79.94380 + 0.0001 * i))
+        m = service_manifest(sid, f"{sid}.example.test", room_polygon(-79.94380 + 0.0001 * i))
         inst = dnssd.ServiceInstance(sid, m.endpoint.host, 443, f"https://reg.example/{sid}", "0" * 64, 1)
         services[sid] = DiscoveredService(sid, APEX, inst, m, "0" * 64, "dns")
     disc = _Discoverer(services)
@@ -191,7 +191,7 @@ def test_the_nearest_subset_goes_by_distance_to_each_coverage() -> None:
     # Four rooms 0, 20, 40 and 60 m east of the fix; listed out of order and named against it.
     names = ["d-room", "b-room", "a-room", "c-room"]
     services = {
-        sid: _service(sid, _manifest(sid, f"{sid}.example.test", _room(LON + 0.00024 * k, LAT - 0.00004)))
+        sid: _service(sid, service_manifest(sid, f"{sid}.example.test", room_polygon(LON + 0.00024 * k, LAT - 0.00004)))
         for k, sid in zip((2, 0, 3, 1), names, strict=True)
     }
     sent: list[str] = []
@@ -222,7 +222,7 @@ def test_an_answer_whose_geopose_contradicts_the_signed_anchor_is_dropped() -> N
 
     anchor = GeoPose.model_validate({"position": {"lat": LAT, "lon": LON, "h": 280.0},
                                      "quaternion": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}})  # fmt: skip
-    m = _manifest("geo", "geo.example.test", _room(LON - 0.00005, LAT - 0.00004))
+    m = service_manifest("geo", "geo.example.test", room_polygon(LON - 0.00005, LAT - 0.00004))
     m = m.model_copy(update={"map": m.map.model_copy(update={"geo_anchor": anchor})})
     services = {"geo": _service("geo", m)}
     shift = {"m": 0.0}

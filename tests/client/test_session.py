@@ -22,7 +22,7 @@ from openflame.protocol.signing import manifest_digest, sign_manifest
 from openflame.testbed.peers import DnsServer, HttpServer
 from openflame.testbed.simulator import Federation as SimFederation
 
-from .test_discovery import APEX, LAT, LON, REG, _manifest, _room
+from .helpers import APEX, LAT, LON, REG, room_polygon, service_manifest
 
 
 def test_session_selects_the_honest_service_quarantines_the_liar_and_emits_poses(tmp_path) -> None:
@@ -68,14 +68,14 @@ def _run_session(tmp_path, seed: int) -> None:
     )
     records = []
     for sid, lon0 in (("room-0", -79.94380), ("malicious", -79.94366)):
-        m = _manifest(sid, f"{sid}.example.test", _room(lon0))
+        m = service_manifest(sid, f"{sid}.example.test", room_polygon(lon0))
         doc = sign_manifest(m, [REG])
         docs[sid] = doc
         inst = dnssd.ServiceInstance(
             sid, m.endpoint.host, 443, f"{http.url}/v1/manifests/{sid}", manifest_digest(doc), 1
         )
         records += dnssd.records_for_service(
-            inst, covering.cover_polygon(coverage.parse_coverage(_room(lon0))).cells, APEX
+            inst, covering.cover_polygon(coverage.parse_coverage(room_polygon(lon0))).cells, APEX
         )
     dns_server = DnsServer(APEX, records)
     from .test_discovery import Federation as DiscFed

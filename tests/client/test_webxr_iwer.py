@@ -28,10 +28,11 @@ from openflame.protocol.access import issue_token
 from openflame.protocol.keys import SigningKey
 from openflame.protocol.pose import matrix_to_quat
 from openflame.testbed import building as bld
-from openflame.testbed.federation import DEMO_NODE_ENV, LocalFederation, geo_of
-from tests import ts_sdk
 from tests.browser import CHROMIUM, Browser
+from openflame.testbed.federation import geo_of
+from tests import ts_sdk
 from tests.fakecamera import CODE_BITS, CODE_ROWS, frame_code, walk, write_y4m
+from tests.pagefed import page_federation
 
 FPS, FRAMES = 10, 60
 ISSUER = "https://id.xr-test.test"
@@ -45,24 +46,8 @@ def fed(tmp_path_factory, building, demo_maps):
         pytest.fail("Debian's chromium is not installed (apt-get install chromium; .ci/run does)")
     ts_sdk.build()
     work = tmp_path_factory.mktemp("xr-fed")
-    f = LocalFederation(work / "fed", DEMO_NODE_ENV, doh=True).start()
-    try:
-        sids = []
-        for room in building.rooms:
-            settings = {
-                "access": {"issuer_keys": [ISSUER_KEY.public_key.public_hex], "issuer": ISSUER},
-                "waypoints": {"file": str(work / f"{room.name}.waypoints.json")},
-            }
-            sids.append(f.add_room(room, demo_maps[room.name], node_settings=settings))
-        for sid, room in zip(sids, building.rooms, strict=True):
-            f.wait_published(sid, room)
-        f.sids = sids  # type: ignore[attr-defined]
+    with page_federation(work, building, demo_maps, issuer=ISSUER, issuer_key=ISSUER_KEY) as f:
         yield f
-    finally:
-        f.stop()
-
-
-
 
 
 def project(view: dict, p: np.ndarray) -> tuple[float, float]:

@@ -18,16 +18,11 @@ from pathlib import Path
 
 import pytest
 
+from openflame.dns.coredns import free_port
 from tests.deploy.deployfiles import DEPLOY, as_list, container_env, load_compose, parse_env_file
 
 VENV_BIN = Path(sys.executable).parent
 OPENFLAME = str(VENV_BIN / "openflame")
-
-
-def free_port() -> int:
-    from openflame.dns.coredns import free_port as udp_tcp_free_port
-
-    return udp_tcp_free_port()
 
 
 class Layout:

@@ -36,6 +36,7 @@ import httpx
 import numpy as np
 import pytest
 
+from openflame.dns.coredns import free_port
 from tests.deploy.deployfiles import ROOT
 from tests.deploy.stack import IMAGES, Stack, base_images, image_info, write_settings
 
@@ -84,12 +85,6 @@ class State:
         return dt
 
 
-def _free_port() -> int:
-    from openflame.dns.coredns import free_port  # free for both UDP and TCP on 127.0.0.1
-
-    return free_port()
-
-
 def _coverage(room) -> dict[str, Any]:
     from openflame.testbed.federation import geo_of
 
@@ -127,7 +122,7 @@ def st(tmp_path_factory) -> Iterator[State]:
     report["bases"] = bases
     report["stages_s"]["base_images"] = round(time.monotonic() - t0, 1)
 
-    ports = {"registry": _free_port(), "dns": _free_port(), "node": _free_port()}
+    ports = {"registry": free_port(), "dns": free_port(), "node": free_port()}
     building = bld.Building(SEED)
     lab = building.rooms[0]
     registration = {

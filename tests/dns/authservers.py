@@ -15,14 +15,10 @@ from __future__ import annotations
 
 import shutil
 import subprocess
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import dns.exception
-import dns.message
-import dns.query
-import dns.rdatatype
+from openflame.dns.coredns import ServerProcess, answers_soa
 
 NSD = shutil.which("nsd") or "/usr/sbin/nsd"
 KNOTD = shutil.which("knotd") or "/usr/sbin/knotd"
@@ -34,7 +30,9 @@ def available() -> list[str]:
 
 
 @dataclass
-class AuthServer:
+class AuthServer(ServerProcess):
+    """NSD or Knot in the foreground; start() waits until it answers the SOA of ``probe``."""
+
     name: str
     port: int
     workdir: Path
@@ -47,42 +45,14 @@ class AuthServer:
         self.log_path = self.workdir / f"{self.name}.log"
 
     def start(self, timeout: float = 30.0) -> AuthServer:
-        self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen(self.cmd, stdout=self._log, stderr=subprocess.STDOUT, cwd=self.workdir)
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"{self.name} exited with {self.proc.returncode}:\n{self.log_text()[-3000:]}")
-            if self.answers(self.probe):
-                return self
-            time.sleep(0.05)
-        self.stop()
-        raise RuntimeError(f"{self.name} did not answer within {timeout} s:\n{self.log_text()[-3000:]}")
+        self._launch(self.cmd, self.workdir, lambda: self.answers(self.probe), timeout)
+        return self
 
     def answers(self, zone: str) -> bool:
-        q = dns.message.make_query(zone + ".", dns.rdatatype.SOA)
-        try:
-            r = dns.query.udp(q, "127.0.0.1", port=self.port, timeout=0.3)
-        except (dns.exception.Timeout, OSError):
-            return False
-        return any(rr.rdtype == dns.rdatatype.SOA for rr in r.answer)
-
-    def log_text(self) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")
-        except OSError:
-            return ""
+        return answers_soa(zone, "127.0.0.1", self.port)
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        if getattr(self, "_log", None):
-            self._log.close()
+        self._terminate(timeout=10)
 
 
 def nsd(

@@ -10,7 +10,6 @@ import asyncio
 import io
 import json
 import math
-import socket
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -24,6 +23,7 @@ import pytest
 import uvicorn
 from PIL import Image
 
+from openflame.dns.coredns import free_port
 from openflame.node.admission import Admission, Busy
 from openflame.node.images import ImageError, decode_query
 from openflame.protocol.localization import LocalizationRequest
@@ -177,11 +177,6 @@ def test_the_client_key_is_the_token_or_the_address():
 # ----------------------------------------------------------------------------- over HTTP
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 @pytest.fixture(scope="module")
 def busy_node(demo_maps, building):
@@ -190,7 +185,7 @@ def busy_node(demo_maps, building):
 
     lab = building.rooms[0]
     settings = NodeSettings(
-        map=demo_maps[lab.name], port=_free_port(), service_id="busy-node",
+        map=demo_maps[lab.name], port=free_port(), service_id="busy-node",
         max_inflight=1, max_queued=2, max_per_client=2, queue_wait_s=60.0,
     )  # fmt: skip
     app = create_app(settings)

@@ -19,13 +19,14 @@ from pathlib import Path
 import httpx
 import pytest
 
+from openflame.dns.coredns import free_port
 from openflame.protocol.keys import SigningKey
 from openflame.testbed.onboarding import bearer, spec
 from openflame.testbed.peers import TxtDnsServer
 from tests.registry.test_restart import RegistryProcess
 
 from .conftest import SACRE, need
-from .test_server import _free_port, good_request
+from .test_server import good_request
 
 LAT, LON = 40.4433, -79.9436
 LEASE = 10
@@ -106,7 +107,7 @@ def test_node_registers_renews_survives_registry_outage_and_deregisters(sacre_ma
             r = c.post("/v1/org/node-keys", json={"public_hex": key.public_key.public_hex, "label": "lab"}, headers=h)
             assert r.status_code == 201, r.text
         key.save(tmp_path / "node.pem")
-        port = _free_port()
+        port = free_port()
         cfg = {
             "node": {
                 "map": str(sacre_map),
@@ -199,7 +200,7 @@ def test_unreachable_registry_backs_off_without_blocking(sacre_map, tmp_path):
     from openflame.node.registration import Registrar, service_spec
     from openflame.protocol.manifest import PrivacyPolicy
 
-    s = _lab_settings(sacre_map, tmp_path, f"http://127.0.0.1:{_free_port()}", backoff_initial_s=0.5, backoff_max_s=4.0)
+    s = _lab_settings(sacre_map, tmp_path, f"http://127.0.0.1:{free_port()}", backoff_initial_s=0.5, backoff_max_s=4.0)
     r = Registrar(s, service_spec(s, MapBundle(sacre_map).meta, PrivacyPolicy(), ["inlier-logistic"]))
     waits = [r.step() for _ in range(5)]
     assert not r.registered and r.counts["errors"] == 5 and "unreachable" in r.last_error

@@ -15,6 +15,7 @@ import pytest
 import uvicorn
 from PIL import Image
 
+from openflame.dns.coredns import free_port
 from openflame.node.config import NodeSettings
 from openflame.node.server import create_app
 from openflame.protocol.localization import LocalizationRequest, LocalizationResponse
@@ -22,18 +23,12 @@ from openflame.protocol.localization import LocalizationRequest, LocalizationRes
 from .conftest import SACRE, SHARED, guess_intrinsics, need
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def server(sacre_map):
     # One client sends four at once below (test_concurrent_requests_and_metrics): admission
     # control's per-client share (tests/node/test_admission.py) is set to let it.
     settings = NodeSettings(
-        map=sacre_map, port=_free_port(), estimate_focal_length=True, max_pixels=30_000_000, service_id="test-node",
+        map=sacre_map, port=free_port(), estimate_focal_length=True, max_pixels=30_000_000, service_id="test-node",
         max_queued=4, max_per_client=4,
     )
     app = create_app(settings)

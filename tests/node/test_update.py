@@ -30,19 +30,19 @@ import numpy as np
 import pycolmap
 import pytest
 
+from openflame.dns.coredns import free_port
 from openflame.node.bundle import MapBundle
 from openflame.node.config import NodeSettings
 from openflame.node.localizer import Localizer
 from openflame.node.server import MAP_VERSION_HEADER
 from openflame.node.versions import known_versions, resolve
 from openflame.protocol.keys import SigningKey
+from . import living
 from openflame.testbed.onboarding import bearer, spec
 from openflame.testbed.peers import TxtDnsServer
 from tests.registry.test_restart import RegistryProcess
 
-from . import living
 from .test_registration import NodeProcess, wait_for
-from .test_server import _free_port
 
 LAT, LON = 40.4433, -79.9436
 
@@ -111,7 +111,7 @@ def live(tmp_path_factory):
             r = c.post("/v1/org/node-keys", json={"public_hex": key.public_key.public_hex, "label": "lab"}, headers=h)
             assert r.status_code == 201, r.text
         key.save(root / "node.pem")
-        port = _free_port()
+        port = free_port()
         cfg = {"node": {
             "map": str(lab), "service_id": "lab", "port": port, "map_watch_s": 0.5, "workers_threads": 2,
             "registration": {

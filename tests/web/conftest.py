@@ -11,9 +11,9 @@ import pytest
 
 from openflame.protocol.access import issue_token
 from openflame.protocol.keys import SigningKey
-from openflame.testbed.federation import DEMO_NODE_ENV, LocalFederation
-from tests import ts_sdk
 from tests.browser import CHROMIUM
+from tests import ts_sdk
+from tests.pagefed import page_federation
 
 ROOT = Path(__file__).resolve().parents[2]
 #: Where the tests write the pages' screenshots (linked from docs/node-guide.md and docs/registry.md).
@@ -40,19 +40,5 @@ def web_build() -> Path:
 @pytest.fixture(scope="module")
 def fed(tmp_path_factory, building, demo_maps, web_build):
     work = tmp_path_factory.mktemp("web-fed")
-    f = LocalFederation(work / "fed", DEMO_NODE_ENV, doh=True).start()
-    try:
-        sids = []
-        for room in building.rooms:
-            settings = {
-                "access": {"issuer_keys": [ISSUER_KEY.public_key.public_hex], "issuer": ISSUER},
-                "waypoints": {"file": str(work / f"{room.name}.waypoints.json")},
-                "web": {"assets_dir": str(web_build)},
-            }
-            sids.append(f.add_room(room, demo_maps[room.name], node_settings=settings))
-        for sid, room in zip(sids, building.rooms, strict=True):
-            f.wait_published(sid, room)
-        f.sids = sids  # type: ignore[attr-defined]
+    with page_federation(work, building, demo_maps, issuer=ISSUER, issuer_key=ISSUER_KEY, assets_dir=web_build) as f:
         yield f
-    finally:
-        f.stop()

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import math
-import socket
 import threading
 import time
 from pathlib import Path
@@ -31,6 +30,7 @@ from starlette.requests import Request
 from starlette.responses import JSONResponse, Response
 from starlette.routing import Route
 
+from openflame.dns.coredns import free_port
 from openflame.protocol.asgi import SecurityHeaders
 from openflame.protocol.webpages import content_security_policy, serve_page
 from tests.browser import Browser, BrowserError
@@ -90,11 +90,6 @@ INJECTED = """() => ({
   text: document.body.textContent,
 })"""
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Served:

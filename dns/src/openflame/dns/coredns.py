@@ -24,9 +24,10 @@ import tempfile
 import time
 import urllib.request
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import dns.exception
 import dns.message
@@ -286,8 +287,64 @@ def free_port() -> int:
     raise CoreDnsError("no free port on 127.0.0.1")
 
 
-class CoreDnsServer:
+def answers_soa(zone: str, host: str, port: int, timeout: float = 0.3) -> bool:
+    """Whether the DNS server at host:port answers the SOA of ``zone`` over UDP."""
+    q = dns.message.make_query(zone.rstrip(".") + ".", dns.rdatatype.SOA)
+    try:
+        r = dns.query.udp(q, host, port=port, timeout=timeout)
+    except (dns.exception.Timeout, OSError):
+        return False
+    return any(rr.rdtype == dns.rdatatype.SOA for rr in r.answer)
+
+
+class ServerProcess:
+    """A server process with its output in ``log_path``: started and waited on until it is ready,
+    stopped with SIGTERM, then SIGKILL. CoreDnsServer is one; so are the tests' NSD and Knot
+    (tests/dns/authservers.py)."""
+
+    name: str  # in the errors
+    proc: subprocess.Popen | None
+    log_path: Path
+
+    def _launch(
+        self, cmd: Sequence[str], cwd: Path, ready: Callable[[], bool], timeout: float, **popen: Any
+    ) -> None:
+        """Start ``cmd`` and wait until ``ready()``; a process that exits or is not ready within
+        ``timeout`` seconds raises CoreDnsError with the end of its log (and is stopped)."""
+        self._log = open(self.log_path, "wb")
+        self.proc = subprocess.Popen(list(cmd), stdout=self._log, stderr=subprocess.STDOUT, cwd=cwd, **popen)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise CoreDnsError(f"{self.name} exited with {self.proc.returncode}:\n{self.log_text()[-3000:]}")
+            if ready():
+                return
+            time.sleep(0.05)
+        self._terminate()
+        raise CoreDnsError(f"{self.name} did not answer within {timeout} s:\n{self.log_text()[-3000:]}")
+
+    def log_text(self) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def _terminate(self, timeout: float = 5.0) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        if getattr(self, "_log", None):
+            self._log.close()
+
+
+class CoreDnsServer(ServerProcess):
     """A CoreDNS process on a zone directory; start() waits until it answers for the apex."""
+
+    name = "CoreDNS"
 
     def __init__(
         self,
@@ -311,33 +368,19 @@ class CoreDnsServer:
     def start(self, timeout: float = 20.0) -> CoreDnsServer:
         corefile = self.workdir / "Corefile"
         write_atomic(corefile, render_corefile(self.opts).encode())
-        self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen(
+        atexit.register(self.stop)  # a caller that crashes before stop() must not leave CoreDNS running
+        self._launch(
             [str(self.binary), "-conf", str(corefile)],
-            stdout=self._log,
-            stderr=subprocess.STDOUT,
-            cwd=self.workdir,
+            self.workdir,
+            lambda: self._answers() and self._ready() and self._doh_ready(),
+            timeout,
             env=coredns_env(self.env),
             preexec_fn=die_with_parent,
         )
-        atexit.register(self.stop)  # a caller that crashes before stop() must not leave CoreDNS running
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise CoreDnsError(f"CoreDNS exited with {self.proc.returncode}:\n{self.log_text()[-3000:]}")
-            if self._answers() and self._ready() and self._doh_ready():
-                return self
-            time.sleep(0.05)
-        self.stop()
-        raise CoreDnsError(f"CoreDNS did not answer within {timeout} s:\n{self.log_text()[-3000:]}")
+        return self
 
     def _answers(self) -> bool:
-        q = dns.message.make_query(self.apex + ".", dns.rdatatype.SOA)
-        try:
-            r = dns.query.udp(q, self.opts.bind, port=self.opts.port, timeout=0.3)
-        except (dns.exception.Timeout, OSError):
-            return False
-        return any(rr.rdtype == dns.rdatatype.SOA for rr in r.answer)
+        return answers_soa(self.apex, self.opts.bind, self.opts.port)
 
     def _ready(self) -> bool:
         if not self.opts.ready_port:
@@ -358,22 +401,8 @@ class CoreDnsServer:
         except OSError:
             return False
 
-    def log_text(self) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")
-        except OSError:
-            return ""
-
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        if getattr(self, "_log", None):
-            self._log.close()
+        self._terminate()
         atexit.unregister(self.stop)
         if self._own_workdir:
             shutil.rmtree(self.workdir, ignore_errors=True)

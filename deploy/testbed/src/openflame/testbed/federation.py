@@ -28,6 +28,7 @@ import dns.rdatatype
 import httpx
 import numpy as np
 
+from openflame.dns.coredns import free_port
 from openflame.protocol import covering, dnssd
 from openflame.protocol.keys import KeySet, SigningKey
 from openflame.protocol.pose import GeoPose, GeoPosition, QuaternionXYZW, RigidPose, map_pose_to_geopose
@@ -49,12 +50,6 @@ MAP_VERSION = "2"  # bump when the building or the scan changes, to invalidate c
 
 def say(msg: str = "") -> None:
     print(msg, flush=True)
-
-
-def free_port() -> int:
-    from openflame.dns.coredns import free_port as fp
-
-    return fp()
 
 
 def geo_of(p_B: np.ndarray) -> tuple[float, float]:

@@ -16,6 +16,22 @@ import httpx
 from openflame.dns.coredns import free_port
 
 
+def wait_healthy(url: str, proc: subprocess.Popen | None = None, timeout: float = 60.0, what: str = "server") -> None:
+    """Wait until ``GET url`` answers 200 (a server's ``/health``); RuntimeError when ``proc`` exits
+    first or nothing answers within ``timeout`` seconds."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if proc is not None and proc.poll() is not None:
+            raise RuntimeError(f"{what} exited with {proc.returncode} before {url} answered")
+        try:
+            if httpx.get(url, timeout=2).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.1)
+    raise RuntimeError(f"{what} did not answer {url} within {timeout} s")
+
+
 class RegistryProcess:
     def __init__(self, data_dir: Path, db_url: str | None, dns_address: str, **env: str) -> None:
         self.port = free_port()
@@ -50,14 +66,7 @@ class RegistryProcess:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "openflame.cli", "registry", "serve", "--log-level", "warning"], env=self.env
         )
-        end = time.time() + 60
-        while time.time() < end:
-            try:
-                if httpx.get(f"{self.url}/health", timeout=1).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                time.sleep(0.1)
-        raise RuntimeError("registry did not start within 60 s")
+        wait_healthy(f"{self.url}/health", self.proc, 60.0, "registry")
 
     def kill(self) -> None:
         assert self.proc is not None
