@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.openflame-setup
 PYTEST_ARGS ?=
 
-.PHONY: docs setup demo test test-ts deploy-test lint bench bench-dns bench-registry bench-client bench-ts bench-web bench-capture bench-update bench-node bench-node-admission bench-node-federation bench-federation eval-client vectors schema web clean
+.PHONY: docs setup demo test test-quick test-ts deploy-test lint bench bench-dns bench-registry bench-client bench-ts bench-web bench-capture bench-update bench-node bench-node-admission bench-node-federation bench-federation eval-client vectors schema web clean
 
 setup: $(STAMP)
 
@@ -19,6 +19,11 @@ demo: setup
 
 test: setup
 	$(PY) -m tests.run_groups $(PYTEST_ARGS)
+
+# The suite without the tests marked slow (map builds, browsers, federations, compose, fuzzing,
+# NSD/Knot comparisons: tests/conftest.py's SLOW_*), for a quick check while working. CI runs `make test`.
+test-quick: setup
+	$(PY) -m tests.run_groups -m "not slow" $(PYTEST_ARGS)
 
 # The TypeScript SDK's suite alone (make test runs it too, through tests/client/test_ts_sdk.py).
 test-ts: setup
