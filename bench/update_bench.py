@@ -1,6 +1,6 @@
 """Map update against a rebuild, side by side in one run (issue 27).
 
-The generated building's lab (tests/node/living.py: an 18-view posed scan, cached), changed (a
+The generated building's lab (openflame.testbed.living: an 18-view posed scan, cached), changed (a
 new wall texture, a new panel), and 14 photos of the change. Timed, each ``--repeats`` times,
 alternating which goes first:
 
@@ -20,13 +20,9 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 
 def main() -> None:
@@ -42,7 +38,7 @@ def main() -> None:
     from openflame.node.build import build, build_from_kapture
     from openflame.node.update import update_map
     from openflame.testbed import building as bld
-    from tests.node import living
+    from openflame.testbed import living
 
     base = living.base_map()
     photos_views = living.cached_views("update")

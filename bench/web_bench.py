@@ -1,4 +1,4 @@
-"""The web pages in headless Chromium (Debian's, through playwright-core: tests/browser.py): the node
+"""The web pages in headless Chromium (Debian's, through playwright-core: openflame.testbed.browser): the node
 page's 3D viewer frame time at 100k points (and at 10k, side by side in the same browser), and the
 node page's load time against a real node serving the demo lab map.
 
@@ -33,12 +33,12 @@ import threading
 from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from openflame.dns.coredns import free_port
+from openflame.testbed import building as bld
+from openflame.testbed.browser import Browser
+from openflame.testbed.federation import Proc, build_maps, cli, maps_cache
 
-from openflame.testbed import building as bld  # noqa: E402
-from openflame.testbed.federation import Proc, build_maps, cli, free_port, maps_cache  # noqa: E402
-from tests.browser import Browser  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 TS = ROOT / "client-sdk" / "ts"
 

@@ -28,7 +28,7 @@ from openflame.protocol.access import issue_token
 from openflame.protocol.keys import SigningKey
 from openflame.protocol.pose import matrix_to_quat
 from openflame.testbed import building as bld
-from tests.browser import CHROMIUM, Browser
+from openflame.testbed.browser import CHROMIUM, Browser
 from openflame.testbed.federation import geo_of
 from tests import ts_sdk
 from tests.fakecamera import CODE_BITS, CODE_ROWS, frame_code, walk, write_y4m

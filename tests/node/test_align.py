@@ -26,8 +26,8 @@ from openflame.protocol.geometry import Sim3
 from openflame.protocol.localization import LocalizationRequest
 from openflame.protocol.pose import GeoPose, RigidPose
 from openflame.protocol.waypoints import WaypointDocument, landmark_position, parse_document
+from openflame.testbed import living
 
-from . import living
 from .conftest import rotation_error_deg
 
 

@@ -22,9 +22,8 @@ from openflame.node.georegister import ControlPointError, read_control_points
 from openflame.node.versions import resolve
 from openflame.node.waypoints import default_path
 from openflame.protocol.pose import RigidPose, geodetic_to_ecef, map_pose_to_geopose
+from openflame.testbed import living
 from openflame.testbed.federation import ANCHOR
-
-from . import living
 
 
 def _geo(p_B: np.ndarray) -> tuple[float, float, float]:

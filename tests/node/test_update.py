@@ -37,7 +37,7 @@ from openflame.node.localizer import Localizer
 from openflame.node.server import MAP_VERSION_HEADER
 from openflame.node.versions import known_versions, resolve
 from openflame.protocol.keys import SigningKey
-from . import living
+from openflame.testbed import living
 from openflame.testbed.onboarding import bearer, spec
 from openflame.testbed.peers import TxtDnsServer
 from tests.registry.test_restart import RegistryProcess

@@ -16,8 +16,7 @@ from openflame.node import versions
 from openflame.node.bundle import MapBundle
 from openflame.node.maps import MapHolder
 from openflame.node.update import update_map
-
-from . import living
+from openflame.testbed import living
 
 
 def _fake_bundle(path: Path, version: int = 1) -> Path:

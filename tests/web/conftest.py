@@ -11,7 +11,7 @@ import pytest
 
 from openflame.protocol.access import issue_token
 from openflame.protocol.keys import SigningKey
-from tests.browser import CHROMIUM
+from openflame.testbed.browser import CHROMIUM
 from tests import ts_sdk
 from tests.pagefed import page_federation
 

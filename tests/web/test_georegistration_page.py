@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 from openflame.protocol.pose import GeoPose, RigidPose, geodetic_to_ecef, map_pose_to_geopose
+from openflame.testbed.browser import Browser
 from openflame.testbed.federation import DEMO_NODE_ENV, LocalFederation
-from tests.browser import Browser
 from tests.web.conftest import ISSUER, ISSUER_KEY, SHOTS, write_token
 from tests.web.test_pages import assert_clean
 

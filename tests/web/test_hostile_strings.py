@@ -33,7 +33,7 @@ from starlette.routing import Route
 from openflame.dns.coredns import free_port
 from openflame.protocol.asgi import SecurityHeaders
 from openflame.protocol.webpages import content_security_policy, serve_page
-from tests.browser import Browser, BrowserError
+from openflame.testbed.browser import Browser, BrowserError
 from tests.web.conftest import SHOTS
 
 #: What a hostile party puts in every field: each piece would act if it were parsed as HTML.

@@ -1,4 +1,4 @@
-"""The web pages in Debian's Chromium (headless, through playwright-core: tests/browser.py) against
+"""The web pages in Debian's Chromium (headless, through playwright-core: openflame.testbed.browser) against
 the demo federation: the node page draws the map (pixels read back), a waypoint placed by a
 scripted click is stored through the API, survives a node restart and is drawn again; a photo
 tried on the page localizes within 5 cm / 1 deg; the registry explorer draws every service's
@@ -21,8 +21,8 @@ import httpx
 import numpy as np
 
 from openflame.testbed import building as bld
+from openflame.testbed.browser import Browser
 from openflame.testbed.federation import APEX, geo_of
-from tests.browser import Browser
 from tests.fakecamera import CODE_BITS, CODE_ROWS, frame_code, walk, write_y4m
 from tests.web.conftest import SHOTS, write_token
 

@@ -23,9 +23,9 @@ from openflame.node.localizer import Localizer
 from openflame.node.server import create_app
 from openflame.protocol.localization import LocalizationRequest
 from openflame.protocol.pose import RigidPose, matrix_to_quat
+from openflame.testbed.browser import Browser
 from openflame.testbed.building import Building, raycast
 from tests import ts_sdk
-from tests.browser import Browser
 from tests.fakecamera import CODE_BITS, CODE_ROWS, frame_code, write_y4m
 from tests.node import capture_apps as ca
 from tests.node.conftest import rotation_error_deg

@@ -3,7 +3,9 @@
 See docs/app-guide.md. Modules: :mod:`config` (trusted registries, resolver), :mod:`discovery`
 (DNS-SD, manifest fetch and verification), :mod:`policy`, :mod:`fanout`, :mod:`selector`,
 :mod:`stitcher`, :mod:`session`, :mod:`timing` (time offsets), :mod:`trajectory` (TUM/EuRoC, ATE),
-:mod:`resolve` (a development resolver override), :mod:`cli` (``openflame discover``). The
-geometry (Umeyama, rotation averages) is :mod:`openflame.protocol.geometry`; the simulator and
-evaluation are in the testbed (:mod:`openflame.testbed`).
+:mod:`landmarks` (waypoints placed in the app's frame), :mod:`cli` (``openflame discover``). The
+development resolver override (curl's ``--resolve``) is :mod:`openflame.protocol.resolve`, shared
+with the node's ``openflame node localize``. The geometry (Umeyama, rotation averages) is
+:mod:`openflame.protocol.geometry`; the simulator and evaluation are in the testbed
+(:mod:`openflame.testbed`).
 """

@@ -41,8 +41,9 @@ def discover(
     ),
 ) -> None:
     """Discover and verify the services around a fix; prints JSON (services, and dropped ones with reasons)."""
+    from openflame.protocol.resolve import parse_resolve
+
     from .discovery import Discoverer
-    from .resolve import parse_resolve
 
     try:
         if config is not None:

@@ -23,8 +23,7 @@ from typing import Any
 from openflame.protocol import covering, geocell
 from openflame.protocol.files import write_atomic
 from openflame.protocol.keys import KeyFormatError, KeySet
-
-from .resolve import ResolveError, parse_resolve
+from openflame.protocol.resolve import ResolveError, parse_resolve
 
 
 class ConfigError(ValueError):
@@ -125,7 +124,7 @@ class ClientConfig:
     registries: tuple[RegistryPin, ...]
     resolver: ResolverConfig = field(default_factory=ResolverConfig)
     state_dir: Path = Path(os.environ.get("XDG_STATE_HOME", "~/.local/state")).expanduser() / "openflame"
-    #: development only: (host, port) -> loopback address, as curl's --resolve (client.resolve)
+    #: development only: (host, port) -> loopback address, as curl's --resolve (protocol.resolve)
     resolve: dict[tuple[str, int], str] = field(default_factory=dict)
 
 

@@ -44,12 +44,12 @@ from openflame.protocol import covering, dnssd
 from openflame.protocol.api import DiscoveredService as DiscoveryRow
 from openflame.protocol.api import DiscoveryAnswer
 from openflame.protocol.manifest import MAX_MANIFEST_BYTES, ServiceManifest
+from openflame.protocol.resolve import async_client, is_overridden
 from openflame.protocol.signing import ManifestRejected, ManifestVerifier, VersionStore
 from openflame.protocol.timefmt import parse_time
 
 from .config import ClientConfig, FileVersionStore, RegistryPin, ResolverConfig
 from .policy import Policy
-from .resolve import async_client, is_overridden
 
 #: The largest HTTP discovery answer read (the registry lists at most 1000 services of ~300 bytes).
 MAX_DISCOVERY_BYTES = 1 << 20

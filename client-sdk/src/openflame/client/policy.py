@@ -62,7 +62,7 @@ class Policy:
         self, service_id: str, domain: str, host: str, scheme: str = "https", on_loopback: bool = False
     ) -> str | None:
         """None when the service may be used, else the reason it may not. ``on_loopback``: the
-        endpoint is reached on a loopback address by a development override (client.resolve)."""
+        endpoint is reached on a loopback address by a development override (protocol.resolve)."""
         if service_id in self.quarantined:
             return "policy: quarantined"
         if self.https_only and scheme != "https" and not (on_loopback or _loopback(host)):

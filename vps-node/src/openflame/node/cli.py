@@ -315,7 +315,7 @@ def localize_cmd(
     import httpx
     from PIL import Image
 
-    from openflame.client.resolve import ResolveError, client, parse_resolve
+    from openflame.protocol.resolve import ResolveError, client, parse_resolve
 
     try:
         overrides = parse_resolve(resolve)

@@ -1,4 +1,5 @@
-"""The generated building's lab as a map that lives (issue 27): its scan, the lab changed, views.
+"""The generated building's lab as a map that lives: its scan, the lab changed, views (for the
+node's update, align and geo-registration tests and bench/update_bench.py).
 
 * ``base_map()``: the lab scanned as the demo scans it (posed capture, metric, SIFT), built once
   into the shared maps cache (under a lock) and copied by each test that changes it.
@@ -19,9 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
+from openflame.protocol.geometry import rotation_angle_deg
 from openflame.testbed import building as bld
 
-from ..conftest import DEMO_SEED
+#: The demo building's seed (tests/conftest.py's DEMO_SEED: the demo's maps are built from it).
+DEMO_SEED = 2026
 
 ROOM = "lab"
 CONF = "sift"
@@ -166,8 +169,6 @@ def pose_errors(localizer, views) -> list[tuple[str, float, float]]:
     from openflame.protocol.localization import LocalizationRequest
     from openflame.protocol.pose import RigidPose
 
-    from .conftest import rotation_error_deg
-
     out = []
     for _, img, T in views:
         r = localizer.localize(img, LocalizationRequest.model_validate({"intrinsics": INTRINSICS}))
@@ -175,7 +176,7 @@ def pose_errors(localizer, views) -> list[tuple[str, float, float]]:
             out.append((r.status, math.inf, math.inf))
             continue
         p = RigidPose.from_wire(r.pose)
-        out.append((r.status, float(np.linalg.norm(p.t - T[:3, 3])), rotation_error_deg(p.R, T[:3, :3])))
+        out.append((r.status, float(np.linalg.norm(p.t - T[:3, 3])), rotation_angle_deg(p.R.T @ T[:3, :3])))
     return out
 
 

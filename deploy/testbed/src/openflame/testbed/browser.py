@@ -12,7 +12,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-TS = Path(__file__).resolve().parent.parent / "client-sdk" / "ts"
+TS = Path(__file__).resolve().parents[5] / "client-sdk" / "ts"  # deploy/testbed/src/openflame/testbed/browser.py
 CHROMIUM = Path("/usr/bin/chromium")
 
 
