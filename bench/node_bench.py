@@ -1,10 +1,11 @@
-"""VPS node benchmark: today's hot path against the one before issue 20, side by side in one run.
+"""VPS node benchmark: today's hot path against the one before (the hot-path work), side by side in one run.
 
 Builds sacre_coeur maps (sift, xfeat; cached under $OPENFLAME_CACHE_DIR/node-bench, else
 $TMPDIR/openflame-node-bench), then, in one process:
 
 - latency: every sacre_coeur image at each size through two Localizers on the same map, the
-  ``baseline`` (``config.BASELINE_HOT_PATH``: the settings of before) and ``new`` (the defaults),
+  ``baseline`` (``openflame.testbed.baselines.NODE_HOT_PATH_BEFORE``: the settings of before) and
+  ``new`` (the defaults),
   alternating which goes first; p50/p95 of each stage (global descriptor, features, matching,
   pose, total) and the ratio of the p50 totals;
 - throughput (xfeat, 800 px) with 1/2/4 clients sending back to back: threads sharing one
@@ -187,16 +188,17 @@ def main() -> None:
     args = ap.parse_args()
     from openflame.node.build import build
     from openflame.node.bundle import MapBundle
-    from openflame.node.config import BASELINE_HOT_PATH, NodeSettings, get_conf
+    from openflame.node.config import NodeSettings, get_conf
     from openflame.node.images import read_image
     from openflame.node.localizer import Localizer
     from openflame.protocol.localization import LocalizationRequest
+    from openflame.testbed.baselines import NODE_HOT_PATH_BEFORE
 
     image_dir = SHARED / "data" / "sacre_coeur" / "mapping"
     names = sorted(p.name for p in image_dir.iterdir())
     cache_root = os.environ.get("OPENFLAME_CACHE_DIR") or tempfile.gettempdir()
     cache = Path(cache_root) / ("node-bench" if os.environ.get("OPENFLAME_CACHE_DIR") else "openflame-node-bench")
-    overrides: dict[str, dict[str, Any]] = {"baseline": dict(BASELINE_HOT_PATH), "new": {}}
+    overrides: dict[str, dict[str, Any]] = {"baseline": dict(NODE_HOT_PATH_BEFORE), "new": {}}
     for item in args.set:
         field, _, value = item.partition("=")
         overrides["new"][field] = json.loads(value)
@@ -207,7 +209,7 @@ def main() -> None:
         "machine": f"{os.cpu_count()} cpu, load average {os.getloadavg()[0]:.2f} at start",
         "repeats": args.repeats,
         "settings": {
-            p: {k: getattr(settings[p], k) for k in {**BASELINE_HOT_PATH, **overrides["new"]}} for p in PIPELINES
+            p: {k: getattr(settings[p], k) for k in {**NODE_HOT_PATH_BEFORE, **overrides["new"]}} for p in PIPELINES
         },
         "latency_ms": {},
     }

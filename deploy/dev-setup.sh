@@ -53,7 +53,7 @@ fi
 log "installing Python packages (pinned by constraints.txt)"
 "$VENV/bin/python" -m pip install -q --upgrade pip
 "$VENV/bin/python" -m pip install -q -c constraints.txt \
-  -e client-sdk -e registry -e dns -e vps-node -e deploy/testbed -r requirements-dev.txt
+  -e client-sdk -e deploy/server -e registry -e dns -e vps-node -e deploy/testbed -r requirements-dev.txt
 log "done: $("$VENV/bin/openflame" --help >/dev/null && echo 'openflame command ready')"
 # DNS part: the slim CoreDNS, built once per machine into ~/.cache/openflame (needs Go >= 1.26).
 "$VENV/bin/openflame" dns build >/dev/null || log "CoreDNS build failed (see above): the DNS tests will fail"

@@ -31,8 +31,8 @@ class Rule:
 
 
 _SERVER_RULE = (
-    "the servers import only the protocol (and the one command's host, openflame.cli.main, whose"
-    " --verbose sets their log level)"
+    "the servers import only the protocol and the servers' plumbing (openflame.server), and the one"
+    " command's host (openflame.cli.main, whose --verbose sets their log level)"
 )
 RULES: tuple[Rule, ...] = (
     Rule("bench", "benchmarks never import tests (their peers live in the testbed)", deny=("tests",)),
@@ -46,6 +46,12 @@ RULES: tuple[Rule, ...] = (
         deny=("tests",),
     ),
     Rule(
+        "deploy/server/src",
+        "the servers' plumbing imports the protocol only (the servers install it, the SDK does not)",
+        allow=("openflame.protocol", "openflame.server"),
+        deny=("tests",),
+    ),
+    Rule(
         "client-sdk/src",
         "the SDK holds nothing an app does not need: no server part, no testbed",
         allow=("openflame.protocol", "openflame.client", "openflame.cli"),
@@ -55,7 +61,7 @@ RULES: tuple[Rule, ...] = (
         Rule(
             folder,
             _SERVER_RULE,
-            allow=("openflame.protocol", "openflame.cli.main", f"openflame.{name}"),
+            allow=("openflame.protocol", "openflame.server", "openflame.cli.main", f"openflame.{name}"),
             deny=("tests",),
         )
         for name, folder in SERVERS.items()
@@ -161,6 +167,8 @@ def test_a_clean_tree_passes(tmp_path: Path) -> None:
         ("dns/src/openflame/dns/x.py", "from openflame.testbed import peers\n", "openflame.testbed.peers"),
         ("client-sdk/src/openflame/protocol/x.py", "from ..client import session\n", "openflame.client.session"),
         ("client-sdk/src/openflame/client/x.py", "from openflame.node import server\n", "openflame.node.server"),
+        ("client-sdk/src/openflame/cli/x.py", "from openflame.server import asgi\n", "openflame.server.asgi"),
+        ("deploy/server/src/openflame/server/x.py", "from openflame.client import config\n", "openflame.client.config"),
         ("deploy/testbed/src/openflame/testbed/x.py", "import tests.conftest\n", "tests.conftest"),
     ],
 )  # fmt: skip

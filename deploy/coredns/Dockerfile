@@ -27,9 +27,10 @@ ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /src
 COPY constraints.txt ./
 COPY client-sdk/ client-sdk/
+COPY deploy/server/ deploy/server/
 COPY dns/ dns/
 RUN python3 -m venv /opt/openflame/venv \
- && /opt/openflame/venv/bin/pip install -q -c constraints.txt ./client-sdk ./dns \
+ && /opt/openflame/venv/bin/pip install -q -c constraints.txt ./client-sdk ./deploy/server ./dns \
  && /opt/openflame/venv/bin/pip uninstall -q -y pip setuptools \
  && find /opt/openflame/venv -depth -type d \( -name tests -o -name test \) -path '*/site-packages/*' \
         ! -path '*/openflame/*' -exec rm -rf {} +

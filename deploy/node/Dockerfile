@@ -7,7 +7,7 @@
 # PYTHON_IMAGE: python:3.11-slim, or a local stand-in (deploy/base-images.sh).
 ARG PYTHON_IMAGE=python:3.11-slim
 
-# Stage 1: a virtual environment with client-sdk and vps-node, every version pinned by the
+# Stage 1: a virtual environment with client-sdk, deploy/server and vps-node, every version pinned by the
 # repository's constraints.txt (pycolmap, onnxruntime and OpenCV included), so that map bundles
 # built by the set-up's environment load here. Only the environment reaches the image.
 FROM ${PYTHON_IMAGE} AS build
@@ -15,9 +15,10 @@ ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /src
 COPY constraints.txt ./
 COPY client-sdk/ client-sdk/
+COPY deploy/server/ deploy/server/
 COPY vps-node/ vps-node/
 RUN python3 -m venv /opt/openflame/venv \
- && /opt/openflame/venv/bin/pip install -q -c constraints.txt ./client-sdk ./vps-node \
+ && /opt/openflame/venv/bin/pip install -q -c constraints.txt ./client-sdk ./deploy/server ./vps-node \
  && /opt/openflame/venv/bin/pip uninstall -q -y pip setuptools \
  && find /opt/openflame/venv -depth -type d \( -name tests -o -name test \) -path '*/site-packages/*' \
         ! -path '*/openflame/*' -exec rm -rf {} +

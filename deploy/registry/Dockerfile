@@ -13,10 +13,11 @@ ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /src
 COPY constraints.txt ./
 COPY client-sdk/ client-sdk/
+COPY deploy/server/ deploy/server/
 COPY registry/ registry/
 COPY dns/ dns/
 RUN python3 -m venv /opt/openflame/venv \
- && /opt/openflame/venv/bin/pip install -q -c constraints.txt ./client-sdk ./registry ./dns \
+ && /opt/openflame/venv/bin/pip install -q -c constraints.txt ./client-sdk ./deploy/server ./registry ./dns \
  && /opt/openflame/venv/bin/pip uninstall -q -y pip setuptools \
  && find /opt/openflame/venv -depth -type d \( -name tests -o -name test \) -path '*/site-packages/*' \
         ! -path '*/openflame/*' -exec rm -rf {} +

@@ -29,10 +29,6 @@ from .helpers import APEX, LAT, LON, REG, room_polygon, service_manifest
 
 SDK = ROOT / "client-sdk"
 NEVER = {"cv2", "matplotlib", "pycolmap", "tqdm", "fastapi", "sqlalchemy", "onnxruntime"}
-#: Modules of the SDK's distribution that only the servers (registry, node) import: they may use
-#: what the servers install. No other SDK module may import them (checked below), so an app's
-#: code never reaches them.
-SERVER_ONLY = {"src/openflame/protocol/asgi.py", "src/openflame/protocol/webpages.py"}
 
 
 def _declared() -> set[str]:
@@ -44,8 +40,6 @@ def _imports() -> dict[str, set[str]]:
     """Top-level modules the SDK's code imports, with the files that import them."""
     out: dict[str, set[str]] = {}
     for path in (SDK / "src").rglob("*.py"):
-        if str(path.relative_to(SDK)) in SERVER_ONLY:
-            continue
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             names = []
             if isinstance(node, ast.Import):
@@ -69,7 +63,7 @@ def test_declared_dependencies_cover_what_the_sdk_imports() -> None:
         if top == "openflame":
             part = module.split(".")[1] if "." in module else ""
             if part not in ("protocol", "client", "cli"):
-                forbidden[module] = sorted(files)  # a server part or the testbed
+                forbidden[module] = sorted(files)  # a server part, the servers' plumbing or the testbed
             continue
         if top in NEVER:
             forbidden[module] = sorted(files)
@@ -77,9 +71,6 @@ def test_declared_dependencies_cover_what_the_sdk_imports() -> None:
         if not owners & declared:
             missing[module] = sorted(files)
     assert not forbidden, f"the SDK imports what an app must not need: {forbidden}"
-    server_only = {"openflame." + f.removeprefix("src/openflame/").removesuffix(".py").replace("/", ".")
-                   for f in SERVER_ONLY}  # fmt: skip
-    assert not {m: f for m, f in imports.items() if m in server_only}, "an SDK module imports a server-only one"
     assert not missing, f"imported but not declared in client-sdk/pyproject.toml: {missing}"
     # And nothing declared that the code does not use (every dependency is imported somewhere).
     used = {d.lower().replace("_", "-") for m in imports for d in dists.get(m.split(".")[0], [])}
@@ -101,7 +92,8 @@ def test_the_sdk_alone_installs_and_discovers(tmp_path: Path) -> None:
     installed = {p["name"].lower() for p in json.loads(listed.stdout)}
     assert "openflame-sdk" in installed
     bad = installed & {"opencv-python-headless", "opencv-python", "matplotlib", "pycolmap", "tqdm",
-                       "openflame-registry", "openflame-dns", "openflame-vps-node", "openflame-testbed"}  # fmt: skip
+                       "openflame-registry", "openflame-dns", "openflame-vps-node", "openflame-testbed",
+                       "openflame-server", "pydantic-settings", "fastapi", "starlette"}  # fmt: skip
     assert not bad, f"the SDK pulled in {sorted(bad)}"
     imp = subprocess.run([str(py), "-c", "import openflame.client.session, openflame.protocol"], capture_output=True)
     assert imp.returncode == 0, imp.stderr

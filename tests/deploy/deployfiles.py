@@ -19,7 +19,7 @@ import yaml
 ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "deploy"
 COMPOSE = ROOT / "compose.yaml"
-PART_SOURCES = [ROOT / p / "src" for p in ("client-sdk", "registry", "dns", "vps-node")]
+PART_SOURCES = [ROOT / p / "src" for p in ("client-sdk", "deploy/server", "registry", "dns", "vps-node")]
 
 _VAR = re.compile(r"\bOPENFLAME_[A-Z0-9_]*[A-Z0-9]\b")
 _LITERAL = re.compile(r"""["'](OPENFLAME_[A-Z0-9_]*[A-Z0-9])["']""")

@@ -1,4 +1,4 @@
-"""The hot-path settings of issue 20: query keypoint cap, per-extractor query options, point
+"""The hot-path settings (docs/node-guide.md "Hot path"): query keypoint cap, per-extractor query options, point
 matching, library threads. Speed is measured in bench/node_bench.py, not here; these tests check
 that each setting does what it says."""
 
@@ -11,11 +11,12 @@ import numpy as np
 import pytest
 from threadpoolctl import threadpool_info
 
-from openflame.node.config import BASELINE_HOT_PATH, CONFS, NodeSettings, get_conf, load_settings
+from openflame.node.config import CONFS, NodeSettings, get_conf, load_settings
 from openflame.node.extract_features import QueryFeaturizer
 from openflame.node.images import read_image
 from openflame.node.localizer import mean_point_descriptors
 from openflame.node.threads import use_library_threads
+from openflame.testbed.baselines import NODE_HOT_PATH_BEFORE
 
 from .conftest import SACRE, need
 
@@ -40,7 +41,7 @@ def test_library_threads_one_then_back_to_the_default() -> None:
 
 
 def test_baseline_hot_path_is_a_valid_settings_override() -> None:
-    base = NodeSettings(**BASELINE_HOT_PATH)
+    base = NodeSettings(**NODE_HOT_PATH_BEFORE)
     assert base.query_max_keypoints is None and base.query_options == {} and base.point_matching == []
     new = NodeSettings()
     assert new.query_max_keypoints == 2048 and new.library_threads == 1
@@ -136,7 +137,7 @@ def test_a_weak_fast_query_is_extracted_again_the_configuration_s_way() -> None:
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr("openflame.node.localizer.load_calibration", lambda path: None)
         assert Localizer(bundle, NodeSettings()).retry_featurizer is not None
-        assert Localizer(bundle, NodeSettings(**BASELINE_HOT_PATH)).retry_featurizer is None
+        assert Localizer(bundle, NodeSettings(**NODE_HOT_PATH_BEFORE)).retry_featurizer is None
         assert Localizer(bundle, NodeSettings(query_retry=False)).retry_featurizer is None
 
 

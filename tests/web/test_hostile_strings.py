@@ -1,11 +1,11 @@
-"""Other parties' words on the pages, in Debian's Chromium (issue 31; docs/security.md "The pages").
+"""Other parties' words on the pages, in Debian's Chromium (docs/security.md "The pages").
 
 A hostile party writes the strings the pages show: a service's or an organization's name, an
 endpoint, a waypoint's name, tags and description, a map's fields, a node's error message, an
 answer's status. Here every such field holds markup that would act if it reached the DOM as
 HTML (a script, an event handler, ``<meta refresh>`` to another site, a ``<style>`` that repaints
 the page, a full-screen ``<a>``) and bidi overrides. The pages are the real build
-(client-sdk/ts/dist/web) served with the parts' own headers (protocol.webpages: the CSP, nosniff)
+(client-sdk/ts/dist/web) served with the parts' own headers (openflame.server.webpages: the CSP, nosniff)
 by a server that plays the hostile party: it answers the pages' API calls with those strings
 (a real registry refuses bidi controls in names now, so a server that still sends them is the
 case to survive). The explorer's polygon tooltip, details and query answer, the node page's
@@ -31,8 +31,8 @@ from starlette.responses import JSONResponse, Response
 from starlette.routing import Route
 
 from openflame.dns.coredns import free_port
-from openflame.protocol.asgi import SecurityHeaders
-from openflame.protocol.webpages import content_security_policy, serve_page
+from openflame.server.asgi import SecurityHeaders
+from openflame.server.webpages import content_security_policy, serve_page
 from openflame.testbed.browser import Browser, BrowserError
 from tests.web.conftest import SHOTS
 

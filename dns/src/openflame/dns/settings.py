@@ -1,6 +1,6 @@
 """Settings of the DNS part: the apex, its name servers, SOA timers and delegated prefixes.
 
-One style with every server part (:class:`openflame.protocol.settings.PartSettings`): a TOML
+One style with every server part (:class:`openflame.server.settings.PartSettings`): a TOML
 (table ``[dns]``, or the whole file) or JSON file (``--config`` or ``$OPENFLAME_DNS_CONFIG``),
 overridden by ``OPENFLAME_DNS_*`` variables. Every error names the setting that is wrong, so an
 operator can fix the file without reading code. Every setting: docs/dns.md#settings.
@@ -20,7 +20,7 @@ import dns.exception
 import dns.name
 from openflame.protocol import geocell
 from openflame.protocol.dnssd import NEGATIVE_TTL
-from openflame.protocol.settings import PartSettings, SettingsError
+from openflame.server.settings import PartSettings, SettingsError
 
 CONFIG_ENV = "OPENFLAME_DNS_CONFIG"
 __all__ = ["DnsSettings", "SettingsError", "load_settings"]

@@ -11,7 +11,7 @@ from starlette.middleware.cors import CORSMiddleware
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from openflame.protocol.api import ErrorOut
-from openflame.protocol.asgi import (
+from openflame.server.asgi import (
     BodyLimit,
     SecurityHeaders,
     complete_openapi_with,

@@ -1,4 +1,4 @@
-"""Registry configuration: one typed object (:class:`openflame.protocol.settings.PartSettings`).
+"""Registry configuration: one typed object (:class:`openflame.server.settings.PartSettings`).
 
 Precedence: explicit arguments > ``OPENFLAME_REGISTRY_*`` environment variables > the settings
 file (``--config`` or ``$OPENFLAME_REGISTRY_CONFIG``; TOML table ``[registry]`` or JSON) >
@@ -14,7 +14,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
 from openflame.protocol import covering, plugins
-from openflame.protocol.settings import PartSettings
+from openflame.server.settings import PartSettings
 
 BUILTIN_PUBLISHERS = ("json", "none")
 

@@ -18,7 +18,7 @@ from pydantic_settings import SettingsConfigDict
 
 from openflame.protocol.access import DEFAULT_MAX_LIFETIME_S
 from openflame.protocol.manifest import DEFAULT_MAX_IMAGE_BYTES, DEFAULT_MAX_PIXELS
-from openflame.protocol.settings import PartSettings, SettingsError
+from openflame.server.settings import PartSettings, SettingsError
 
 CONFS: dict[str, dict[str, Any]] = {
     # The default: COLMAP SIFT, no model files; retrieval ranks every map image (small maps).
@@ -203,7 +203,7 @@ class WebSettings(BaseModel):
 
 
 class NodeSettings(PartSettings):
-    """The localization server's settings (:class:`openflame.protocol.settings.PartSettings`):
+    """The localization server's settings (:class:`openflame.server.settings.PartSettings`):
     ``--config`` or ``$OPENFLAME_NODE_CONFIG`` (TOML table ``[node]``, or JSON), then
     ``OPENFLAME_NODE_*`` variables (a section as JSON, or ``OPENFLAME_NODE_ACCESS__MODE``), then
     flags. Every setting: docs/node-guide.md#settings."""
@@ -264,7 +264,7 @@ class NodeSettings(PartSettings):
     )
     pnp_threads: int = Field(default=1, ge=1, description="threads of one PnP RANSAC")
     workers_threads: int = Field(default=8, ge=1, description="requests processed at once")
-    # Admission control on /v1/localize (issue 31; docs/node-guide.md "Admission").
+    # Admission control on /v1/localize (docs/node-guide.md "Admission").
     max_decoded_pixels: int = Field(
         default=4_194_304,
         ge=1024,
@@ -292,8 +292,8 @@ class NodeSettings(PartSettings):
         "/openapi.json is always served",
     )
     trim_memory: bool = Field(default=True, description="give freed memory back to the system when the node is idle")
-    # The hot path (issue 20; docs/node-guide.md "Hot path"). Each request runs on one core, so
-    # concurrent requests use the others; the values of before are BASELINE_HOT_PATH.
+    # The hot path (docs/node-guide.md "Hot path"). Each request runs on one core, so concurrent
+    # requests use the others; the values of before are openflame.testbed.baselines'.
     query_max_keypoints: int | None = Field(
         default=2048, ge=64, description="local features kept per query, best first (None: the configuration's)"
     )
@@ -354,17 +354,7 @@ def configured_coverage(settings: NodeSettings) -> dict[str, Any] | None:
     return r.coverage
 
 
-#: The hot-path settings of before issue 20 (bench/node_bench.py runs them beside the defaults).
-BASELINE_HOT_PATH: dict[str, Any] = {
-    "query_max_keypoints": None,
-    "query_options": {},
-    "point_matching": [],
-    "query_retry": False,
-    "library_threads": 0,
-}
-
-
 def load_settings(path: Path | None = None, overrides: dict[str, Any] | None = None) -> NodeSettings:
     """Settings from defaults, then ``path`` (.toml or .json), then the environment, then ``overrides``;
-    a wrong one raises :class:`~openflame.protocol.settings.SettingsError` in one line."""
+    a wrong one raises :class:`~openflame.server.settings.SettingsError` in one line."""
     return NodeSettings.load(path, **(overrides or {}))

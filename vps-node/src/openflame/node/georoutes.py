@@ -26,8 +26,8 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from openflame.protocol.api import ErrorOut, validation_error
-from openflame.protocol.asgi import error_response
 from openflame.protocol.pose import GeoPose
+from openflame.server.asgi import error_response
 
 log = logging.getLogger(__name__)
 

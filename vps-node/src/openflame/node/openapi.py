@@ -11,8 +11,8 @@ from __future__ import annotations
 import copy
 from typing import Any
 
-from openflame.protocol.asgi import openapi_errors
 from openflame.protocol.localization import LocalizationRequest, LocalizationResponse
+from openflame.server.asgi import openapi_errors
 
 
 def complete_openapi(served: dict[str, Any]) -> dict[str, Any]:

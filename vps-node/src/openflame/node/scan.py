@@ -43,7 +43,7 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from openflame.protocol.api import ErrorOut, validation_error
-from openflame.protocol.asgi import error_response
+from openflame.server.asgi import error_response
 
 from .config import NodeSettings
 from .waypoints import WaypointError
@@ -277,7 +277,7 @@ def install(app: FastAPI, settings: NodeSettings) -> None:
         return error_response(e.status, ErrorOut(error=e.code, message=e.message))
 
     if settings.web.enabled:
-        from openflame.protocol.webpages import assets_dir, content_security_policy, serve_page
+        from openflame.server.webpages import assets_dir, content_security_policy, serve_page
 
         page_root = assets_dir(settings.web.assets_dir) / "node"
         csp = content_security_policy(settings.web.tile_url)

@@ -32,7 +32,9 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 
 from openflame.protocol.access import AccessDenied, bearer_token, verify_token
 from openflame.protocol.api import ErrorOut, status_error
-from openflame.protocol.asgi import (
+from openflame.protocol.keys import PublicKey
+from openflame.protocol.localization import LocalizationRequest, LocalizationResponse
+from openflame.server.asgi import (
     BodyLimit,
     BodyTooLarge,
     SecurityHeaders,
@@ -40,8 +42,6 @@ from openflame.protocol.asgi import (
     error_response,
     install_error_handlers,
 )
-from openflame.protocol.keys import PublicKey
-from openflame.protocol.localization import LocalizationRequest, LocalizationResponse
 
 from . import web
 from .admission import Admission, Busy, default_inflight

@@ -35,9 +35,9 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 
 from openflame.protocol.access import AccessDenied, bearer_token, verify_token
 from openflame.protocol.api import ErrorOut, status_error, validation_error
-from openflame.protocol.asgi import BodyTooLarge, error_response
 from openflame.protocol.keys import PublicKey
-from openflame.protocol.webpages import assets_dir, content_security_policy, serve_page
+from openflame.server.asgi import BodyTooLarge, error_response
+from openflame.server.webpages import assets_dir, content_security_policy, serve_page
 
 from .config import NodeSettings, configured_coverage
 from .privacy import manifest_policy

@@ -12,7 +12,7 @@ import re
 import sys
 from pathlib import Path
 
-from openflame.protocol.settings import settings_table
+from openflame.server.settings import settings_table
 
 ROOT = Path(__file__).resolve().parents[5]
 #: name -> (guide, settings class)

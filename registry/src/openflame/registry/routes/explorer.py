@@ -10,7 +10,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Query
 from fastapi.responses import Response
 
-from openflame.protocol.webpages import assets_dir, content_security_policy, serve_page
+from openflame.server.webpages import assets_dir, content_security_policy, serve_page
 
 from ..store import RegistryError
 from .deps import ERRORS, Settings, Store

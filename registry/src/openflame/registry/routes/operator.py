@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 
 from openflame.protocol.api import OrgCreate, OrgOut, TokenCreate, TokenOut
-from openflame.protocol.asgi import NO_STORE
+from openflame.server.asgi import NO_STORE
 
 from .deps import ERRORS, Admin, Store
 

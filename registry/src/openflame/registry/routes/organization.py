@@ -14,7 +14,7 @@ from openflame.protocol.api import (
     TokenInfo,
     TokenOut,
 )
-from openflame.protocol.asgi import NO_STORE
+from openflame.server.asgi import NO_STORE
 
 from .. import challenges
 from ..store import RegistryError

@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
 
-from .api import ErrorOut, status_error, validation_error
+from openflame.protocol.api import ErrorOut, status_error, validation_error
 
 Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]

@@ -13,10 +13,10 @@ import re
 from pathlib import Path
 from typing import Any
 
-from .api import ErrorOut, status_error
+from openflame.protocol.api import ErrorOut, status_error
 
 #: The repository's build (an editable install); ``$OPENFLAME_WEB_DIR`` or a part's setting name another.
-REPO_WEB = Path(__file__).resolve().parents[4] / "client-sdk" / "ts" / "dist" / "web"
+REPO_WEB = Path(__file__).resolve().parents[5] / "client-sdk" / "ts" / "dist" / "web"
 ASSET_RE = re.compile(r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$")
 TYPES = {
     ".js": "text/javascript; charset=utf-8", ".css": "text/css; charset=utf-8", ".html": "text/html; charset=utf-8",
