@@ -7,8 +7,8 @@ of the earlier benchmark) and ``noisy`` ones (5 cm, 1 degree: what a real node s
 robust averages iterate there).
 
 The baseline is the selector, stitcher and geometry of a git revision (default ``765c384``, the
-code issue 12 measured), loaded from git into a throwaway package, so both run in one process,
-alternating configuration by configuration: the ratio holds on a noisy machine. Times are this
+code before the per-cycle work of docs/decisions.md), loaded from git into a throwaway package, so
+both run in one process, alternating configuration by configuration: the ratio holds on a noisy machine. Times are this
 process's CPU time (``time.process_time``), so other processes on the machine do not count; the
 best of ``--repeats`` runs is kept.
 

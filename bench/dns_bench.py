@@ -1,4 +1,4 @@
-"""DNS benchmark (issue 16): publication, serving near CoreDNS's own ceiling, change to answer.
+"""DNS benchmark: publication, serving near CoreDNS's own ceiling, change to answer.
 
 Run: ``make bench-dns`` (``.venv/bin/python bench/dns_bench.py``; ``--sizes 10000`` or ``--quick``
 for a shorter run). Prints one JSON object and a final ``summary:`` line. For each size (10k and

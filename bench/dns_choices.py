@@ -1,4 +1,4 @@
-"""The CoreDNS choices behind docs/dns.md, measured side by side on one zone set (issue 16):
+"""The CoreDNS choices behind docs/dns.md, measured side by side on one zone set:
 shard length (zones of one or two geohash characters), CoreDNS's ``cache`` in front of each zone,
 Go's ``GOGC`` for CoreDNS's memory, and the version-1 names (on in this version) off. Each
 variant is loaded by ``dnsperf`` right after the one-record ceiling, so each ratio compares two

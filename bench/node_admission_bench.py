@@ -1,4 +1,4 @@
-"""The node under load (issue 31; docs/node-guide.md "Admission"): 50 concurrent clients, a tenth
+"""The node under load (docs/node-guide.md "Admission"): 50 concurrent clients, a tenth
 of them hostile, against the real server (``openflame node serve``, a subprocess) on the demo
 lab's map, with admission control (the defaults) and, side by side in the same run, with it
 opened up (``--compare``: the limits of before: 8 at once, an unbounded queue, no decode budget,

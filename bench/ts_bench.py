@@ -9,7 +9,7 @@ that only discovers (``configFromDict`` + ``createDiscoverer``) or runs a sessio
 client-sdk/ts from ``git archive``, this checkout's node_modules), built and run in the same run on
 the same machine, side by side (ratios this / REV).
 
-Goals (issue 14): per cycle for 5 services and window 10 under 1 ms (the paper's phone: 1.43 ms
+Goals: per cycle for 5 services and window 10 under 1 ms (the paper's phone: 1.43 ms
 selector + 0.03 ms stitcher); bundle under 60 KB gzipped.
 
 Cold discovery: a new discoverer (empty DNS cache, no manifest seen; the HTTP connections of the

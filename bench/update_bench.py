@@ -1,4 +1,4 @@
-"""Map update against a rebuild, side by side in one run (issue 27).
+"""Map update against a rebuild, side by side in one run (docs/node-guide.md "Maps that live").
 
 The generated building's lab (openflame.testbed.living: an 18-view posed scan, cached), changed (a
 new wall texture, a new panel), and 14 photos of the change. Timed, each ``--repeats`` times,

@@ -1,5 +1,5 @@
 """Every answer's security headers, route by route, on the registry, the node and the DoH front
-(issue 31; docs/security.md "Headers").
+(docs/security.md "Headers").
 
 Each server's own route table (FastAPI's ``app.routes``: every path and method, the ones left out
 of the OpenAPI document included) is walked with a request that has no credentials and junk path

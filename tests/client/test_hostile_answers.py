@@ -1,5 +1,5 @@
-"""Hostile DNS answers and registry answers against the client (issue 17, finding 4 and the
-smaller ones): a TXT url that points elsewhere, a plain-http endpoint, an endless discovery answer.
+"""Hostile DNS answers and registry answers against the client (docs/security.md, finding 4
+and the smaller ones): a TXT url that points elsewhere, a plain-http endpoint, an endless discovery answer.
 Real DNS and HTTP servers on loopback; the attacker's server counts what reaches it."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Issue 17, finding 4, as a property: random and mutated TXT, SRV and PTR records against the
+"""docs/security.md's finding 4 as a property: random and mutated TXT, SRV and PTR records against the
 client's parser (``openflame.protocol.dnssd``) and against ``Discoverer.discover`` over a real DNS
 server on loopback. The parser raises nothing but ``RecordError``; whatever one service's records
 say, discovery returns, the other services are found, and the bad one is dropped with a reason.

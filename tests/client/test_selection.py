@@ -1,6 +1,6 @@
 """Selection that never gets stuck: usable services only, ageing trust, one wrong answer trimmed.
 
-The session test replays the demo failure of issue 12: two services are scored and then stop
+The session test replays a failure the demo once had (docs/decisions.md): two services are scored and then stop
 answering (one fails, one leaves the discovery), and a third answers well after one bad first
 answer. The nodes answer over HTTP through httpx (a mock transport: the session's own fan-out
 code runs); the discoverer is a stand-in that returns the services in range at each fix.

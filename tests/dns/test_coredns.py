@@ -228,8 +228,8 @@ def _unchecked(svc: PublishedService, **fields) -> PublishedService:
 
 
 def test_a_service_that_cannot_be_rendered_is_skipped_and_never_blocks_the_others(dns_env: DnsEnv):
-    """Issue 17 finding 2: one organization's bad endpoint froze publication for everyone. Now the
-    renderer skips that one service, says why, and publishes every other change."""
+    """One organization's bad endpoint must not freeze publication for everyone (docs/security.md,
+    finding 2): the renderer skips that one service, says why, and publishes every other change."""
     good = service("lab-a")
     other = service("museum-b", lat=LAT + 0.01)
     dns_env.publish([good, other])

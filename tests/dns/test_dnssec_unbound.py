@@ -1,4 +1,4 @@
-"""DNSSEC through a real validating resolver (issue 17, finding 9).
+"""DNSSEC through a real validating resolver (docs/security.md, finding 9).
 
 unbound (Debian's package, installed by deploy/dev-setup.sh) runs with the apex's DS as its only
 trust anchor and a stub zone pointing at the project's CoreDNS serving the publisher's signed

@@ -108,7 +108,7 @@ def _written(result) -> set[str]:
 
 
 def test_one_changed_service_rewrites_only_the_zones_it_touches(tmp_path: Path):
-    """Issue 16: a change of one service rewrites the small zones it touches and nothing else; the
+    """A change of one service rewrites the small zones it touches and nothing else; the
     version-1 zone follows at most every legacy_interval seconds (maintain() writes it)."""
     now = [1_800_000_000.0]
     pub = ZonePublisher(tmp_path, make_settings(legacy_interval=30), clock=lambda: now[0])
@@ -177,7 +177,7 @@ def test_version_1_ptrs_wait_for_their_instance_records(tmp_path: Path):
 
 
 def test_a_change_that_finds_the_version_1_zone_due_is_written_before_it(tmp_path: Path, monkeypatch):
-    """Issue 16 (change to answer): when a change arrives after legacy_interval, its own zones
+    """Change to answer: when a change arrives after legacy_interval, its own zones
     are renamed into place before the version-1 zone is rendered and written, so the version-2
     answer does not wait for that zone (29 MB at 100k services). At every rename, every PTR of the
     file put in place points at a name that some file on disk already holds (version 1 or 2)."""
@@ -652,7 +652,7 @@ def _body_digests(zone_dir: Path) -> dict[str, str]:
 
 
 def test_a_restarted_publisher_renders_only_what_changed_since_its_saved_state(tmp_path: Path):
-    """Issue 16 (restart): a publisher saves, beside the zones, each service's digest and the
+    """Restart: a publisher saves, beside the zones, each service's digest and the
     zones it touches. A restarted one on the same set renders no zone at all; on a changed set it
     renders the zones the changes touch, and its files are what a publisher without the saved
     state writes (compared zone by zone); a zone edited behind its back is rendered again; a torn

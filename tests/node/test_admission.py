@@ -1,4 +1,4 @@
-"""Admission control on the node (issue 31; docs/node-guide.md "Admission"): an upload's decoded
+"""Admission control on the node (docs/node-guide.md "Admission"): an upload's decoded
 cost is bounded before it is decoded (a JPEG decoded reduced to the size localization uses, with
 its intrinsics rescaled, so the pose is the same; a PNG over the decode budget refused), at most
 ``max_inflight`` localizations run and ``max_queued`` wait, one client holds at most its share,

@@ -63,7 +63,7 @@ def test_confidence_separates_right_and_wrong_maps(federation):
         + "\n".join(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()}) for r in rows)
     )
     assert all(0.0 <= r.get(m, 0.0) <= 1.0 for r in rows for m in METHODS)
-    # The calibrated values spread: not every right answer 1.00 and every wrong one 0 (issue 18).
+    # The calibrated values spread: not every right answer 1.00 and every wrong one 0.
     for m in METHODS:
         vals = [r[m] for r in rows if r["posed"]]
         assert sum(0.02 < v < 0.98 for v in vals) >= len(vals) / 2, (m, vals)

@@ -1,5 +1,5 @@
 """Names and labels refuse bidi controls and invisible characters (protocol/text.py, after UTS #39;
-issue 31), at every model that takes one from another party: an organization's name, a token's
+docs/security.md), at every model that takes one from another party: an organization's name, a token's
 and a node key's label, a service's name, a waypoint's name and description."""
 
 from __future__ import annotations

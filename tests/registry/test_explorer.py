@@ -66,7 +66,7 @@ def test_explorer_off(tmp_path: Path):
 
 
 def test_each_service_comes_with_its_verified_domain_and_names_refuse_invisible_characters(client, store, dns_server):
-    """The explorer shows the proven domain beside every name (issue 31): the services list says
+    """The explorer shows the proven domain beside every name (docs/security.md): the services list says
     which one the endpoint lies under, the one its manifest names. A name with a bidi override or
     a zero-width space is refused where it is written (protocol/text.py)."""
     from openflame.testbed.onboarding import admin, enroll, make_org, prove_domain_dns, spec

@@ -1,4 +1,4 @@
-"""Hostile organizations against the registry (issue 17), each the way an attacker would come:
+"""Hostile organizations against the registry (docs/security.md), each the way an attacker would come:
 real servers on loopback that trickle, never end, redirect, or sit on addresses the registry
 must never reach."""
 

@@ -1,4 +1,4 @@
-"""Several registry processes on one PostGIS (issue 16): all serve the API, exactly one publishes
+"""Several registry processes on one PostGIS (docs/dns.md): all serve the API, exactly one publishes
 the zones, and when it dies or hangs another takes over within a lease, without a lost or
 doubled change. Real processes (``openflame registry serve``), a real PostGIS, the DNS part's
 real publisher writing one zone directory; kill -9 and SIGSTOP as an operator's bad day brings."""

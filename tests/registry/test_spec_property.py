@@ -1,4 +1,4 @@
-"""Issue 17, finding 2, as a property: random service specs registered through the registry's API,
+"""docs/security.md's finding 2 as a property: random service specs registered through the registry's API,
 published by the DNS part, served by a real CoreDNS. Every spec the registry accepts renders into
 zones CoreDNS loads (its SRV and TXT are served, its digest included), and no spec, accepted or
 refused, stops another organization's change from being published."""

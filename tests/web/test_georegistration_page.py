@@ -1,4 +1,4 @@
-"""Geo-registration on the node page (issue 27), in Debian's Chromium: the lab's map with its geo
+"""Geo-registration on the node page (docs/node-guide.md), in Debian's Chromium: the lab's map with its geo
 anchor taken away is served by a node of the demo federation; the organization, with its write
 token, picks four control points on the page (a spot of the 3D map by a click on its canvas, the
 same spot on the world map by a click on the Leaflet map: its true latitude and longitude, from the

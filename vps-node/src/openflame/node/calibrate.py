@@ -113,7 +113,7 @@ def calibrate_map(bundle_path: Path, image_dir: Path, negatives: list[Path], hea
     bundle_path = bundle.path  # the version in service of a map with versions (versions.py)
     negatives = image_paths(negatives)
     # Samples are localized with the map configuration's own query extraction, not the server's
-    # faster query options (issue 20): the calibration then does not move with serving speed-ups,
+    # faster query options (docs/node-guide.md "Hot path"): the calibration then does not move with serving speed-ups,
     # and answers from the faster extraction (fewer inliers) score conservatively.
     settings = NodeSettings(
         place_gate=-1.0, min_inliers=6, query_options={}, query_max_keypoints=None, query_retry=False

@@ -41,7 +41,7 @@ class _Handler(SimpleHTTPRequestHandler):
         self.send_header("X-Content-Type-Options", "nosniff")
         if self.path.split("?", 1)[0].endswith("ar.html"):
             # The AR verifier: its own scripts and styles only (no 'unsafe-inline'); it talks to
-            # DoH, registries and nodes on other hosts (docs/security.md, issue 31).
+            # DoH, registries and nodes on other hosts (docs/security.md).
             self.send_header("Content-Security-Policy", AR_CSP)
             self.send_header("Referrer-Policy", "no-referrer")
         super().end_headers()

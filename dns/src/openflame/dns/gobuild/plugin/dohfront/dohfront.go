@@ -102,7 +102,7 @@ func (f *dohFront) allow(w http.ResponseWriter, r *http.Request) bool {
 }
 
 func (f *dohFront) ServeHTTP(w http.ResponseWriter, r *http.Request) {
-	// Every answer, refusals and preflights included: no content sniffing (issue 31).
+	// Every answer, refusals and preflights included: no content sniffing (docs/security.md, "Headers").
 	w.Header().Set("X-Content-Type-Options", "nosniff")
 	if r.URL.Path != dohPath {
 		http.Error(w, "not found: DoH is at "+dohPath, http.StatusNotFound)
