@@ -35,6 +35,7 @@ from openflame.protocol.pose import GeoPose, GeoPosition, QuaternionXYZW, RigidP
 from openflame.protocol.registration import ServiceSpec, sign_node_request
 
 from . import building as bld
+from .processes import wait_healthy
 
 APEX = "vps.test"
 ORGS = {  # room -> (organization slug, name, domain)
@@ -132,17 +133,10 @@ class Proc:
         return self
 
     def wait_http(self, url: str, timeout: float = 90.0) -> None:
-        end = time.time() + timeout
-        while time.time() < end:
-            if self.proc is not None and self.proc.poll() is not None:
-                raise RuntimeError(f"{self.name} exited ({self.proc.returncode}); see {self.log}")
-            try:
-                if httpx.get(url, timeout=1.0).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        raise RuntimeError(f"{self.name} did not answer {url} within {timeout} s; see {self.log}")
+        try:
+            wait_healthy(url, self.proc, timeout, self.name)
+        except RuntimeError as e:
+            raise RuntimeError(f"{e}; see {self.log}") from None
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
