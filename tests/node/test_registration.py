@@ -19,13 +19,14 @@ from pathlib import Path
 import httpx
 import pytest
 
+from openflame.dns.coredns import free_port
 from openflame.protocol.keys import SigningKey
 from openflame.testbed.onboarding import bearer, spec
 from openflame.testbed.peers import TxtDnsServer
 from tests.registry.test_restart import RegistryProcess
 
 from .conftest import SACRE, need
-from .test_server import _free_port, good_request
+from .test_server import good_request
 
 LAT, LON = 40.4433, -79.9436
 LEASE = 10
@@ -106,7 +107,7 @@ def test_node_registers_renews_survives_registry_outage_and_deregisters(sacre_ma
             r = c.post("/v1/org/node-keys", json={"public_hex": key.public_key.public_hex, "label": "lab"}, headers=h)
             assert r.status_code == 201, r.text
         key.save(tmp_path / "node.pem")
-        port = _free_port()
+        port = free_port()
         cfg = {
             "node": {
                 "map": str(sacre_map),
@@ -138,7 +139,7 @@ def test_node_registers_renews_survives_registry_outage_and_deregisters(sacre_ma
         assert manifest["node_key"]["keyval"]["public"] == key.public_key.public_hex
         assert manifest["map"]["frame_id"] == "sacre" and manifest["privacy"]["stores_images"] is False
         assert manifest["capabilities"]["confidence_methods"]
-        # The settings' building and levels are in the manifest's coverage (issue 28).
+        # The settings' building and levels are in the manifest's coverage.
         assert manifest["coverage"]["building"] == {"id": "cmu-ghc", "name": "Gates Hall"}
         assert manifest["coverage"]["levels"] == [
             {"name": "Ground", "ordinal": 0, "altitude": {"min_m": 280.0, "max_m": 283.5, "datum": "wgs84-ellipsoid"}}
@@ -181,12 +182,12 @@ def test_registration_settings_are_checked():
 
 
 def test_building_and_levels_settings(tmp_path, monkeypatch):
-    """registration.building and registration.levels (issue 28): the same forms as the org
+    """registration.building and registration.levels: the same forms as the org
     command's flags, from a file or the environment, put in the coverage; written wrong, refused
     at start in one line."""
     from openflame.node.config import NodeSettings, configured_coverage
     from openflame.protocol.manifest import Coverage
-    from openflame.protocol.settings import SettingsError
+    from openflame.server.settings import SettingsError
 
     cov = spec("lab", "cmu.edu")["coverage"]
     (tmp_path / "cov.json").write_text(json.dumps(cov))
@@ -241,7 +242,7 @@ def test_unreachable_registry_backs_off_without_blocking(sacre_map, tmp_path):
     from openflame.node.registration import Registrar, service_spec
     from openflame.protocol.manifest import PrivacyPolicy
 
-    s = _lab_settings(sacre_map, tmp_path, f"http://127.0.0.1:{_free_port()}", backoff_initial_s=0.5, backoff_max_s=4.0)
+    s = _lab_settings(sacre_map, tmp_path, f"http://127.0.0.1:{free_port()}", backoff_initial_s=0.5, backoff_max_s=4.0)
     r = Registrar(s, service_spec(s, MapBundle(sacre_map).meta, PrivacyPolicy(), ["inlier-logistic"]))
     waits = [r.step() for _ in range(5)]
     assert not r.registered and r.counts["errors"] == 5 and "unreachable" in r.last_error

@@ -1,4 +1,4 @@
-"""Buildings and levels in the registry (issue 28, docs/registry.md "Buildings and levels"), on
+"""Buildings and levels in the registry (docs/registry.md "Buildings and levels"), on
 both backends: one organization's services in one building may not claim the same altitude
 (409 naming the other service and both ranges), their ordinals go up with altitude, they share
 one datum; another organization may overlap (a different tenant); an update of the service itself,

@@ -66,7 +66,7 @@ def test_an_organization_onboards_with_the_org_command(tmp_path: Path) -> None:
         (tmp_path / "other.json").write_text(json.dumps(other))
         refused = _org(env, "service", "register", str(tmp_path / "other.json"), "--node-key", key.keyid, check=False)
         assert refused.returncode == 1 and "domain_not_verified" in refused.stderr
-        # Building and levels as flags (issue 28): put in the spec's coverage, shown back.
+        # Building and levels as flags: put in the spec's coverage, shown back.
         lv = ["--building", "acme-hq", "--building-name", "ACME HQ", "--osm", "way/42",
               "--level", "Ground:0:280:283.5", "--level", "Mezz:1:283.5:286:wgs84-ellipsoid"]  # fmt: skip
         shown = _org(env, "service", "register", str(tmp_path / "spec.json"), *lv).stdout

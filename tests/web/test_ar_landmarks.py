@@ -1,5 +1,5 @@
-"""Content anchored to a landmark, in the AR verifier, before and after a re-scan replaced the map
-(issue 27), in Debian's Chromium with its fake camera (tests/fakecamera.py).
+"""Content anchored to a landmark, in the AR verifier, before and after a re-scan replaced the map,
+in Debian's Chromium with its fake camera (tests/fakecamera.py).
 
 The lab's node serves the lab map (tests/node/living.py's 18-view scan, copied from the shared
 cache) with two landmarks in its waypoints file: the exit sign the app's content is anchored to

@@ -1,4 +1,4 @@
-"""The explorer's floor switcher in Chromium (issue 28, docs/registry.md "Buildings and levels"): a
+"""The explorer's floor switcher in Chromium (docs/registry.md "Buildings and levels"): a
 real registry (SQLite, served by uvicorn) with two organizations' services on two floors of one
 building, on one footprint, and one service without levels elsewhere. The page groups the four
 by their building, stacks its two levels, lists and draws the shown level's services only, and

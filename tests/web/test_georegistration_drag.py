@@ -1,4 +1,4 @@
-"""Geo-registration on the node page by hand and from two control points (issue 27), in Debian's
+"""Geo-registration on the node page by hand and from two control points, in Debian's
 Chromium: the lab's map, its geo anchor taken away and its up axis declared (a gravity-aligned
 map: the building's frame is East-North-Up), is served by a node of the demo federation.
 

@@ -1,4 +1,4 @@
-"""Geo-registration on the node page (issue 27), in Debian's Chromium: the lab's map with its geo
+"""Geo-registration on the node page (docs/node-guide.md), in Debian's Chromium: the lab's map with its geo
 anchor taken away is served by a node of the demo federation; the organization, with its write
 token, picks four control points on the page (a spot of the 3D map by a click on its canvas, the
 same spot on the world map by a click on the Leaflet map: its true latitude and longitude, from the
@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 from openflame.protocol.pose import GeoPose, RigidPose, geodetic_to_ecef, map_pose_to_geopose
+from openflame.testbed.browser import Browser
 from openflame.testbed.federation import DEMO_NODE_ENV, LocalFederation
-from tests.browser import Browser
 from tests.web.conftest import ISSUER, ISSUER_KEY, SHOTS, write_token
 from tests.web.test_pages import assert_clean
 

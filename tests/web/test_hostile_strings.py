@@ -1,4 +1,4 @@
-"""Other parties' words on the pages, in Debian's Chromium (issue 31; docs/security.md "The pages").
+"""Other parties' words on the pages, in Debian's Chromium (docs/security.md "The pages").
 
 A hostile party writes the strings the pages show: a service's or an organization's name, an
 endpoint, a building and its levels (names, id, OSM element, datum), a waypoint's name, tags and
@@ -6,7 +6,7 @@ description, a map's fields, a node's error message, an answer's status. Here ev
 holds markup that would act if it reached the DOM as HTML (a script, an event handler,
 ``<meta refresh>`` to another site, a ``<style>`` that repaints the page, a full-screen ``<a>``)
 and bidi overrides. The pages are the real build
-(client-sdk/ts/dist/web) served with the parts' own headers (protocol.webpages: the CSP, nosniff)
+(client-sdk/ts/dist/web) served with the parts' own headers (openflame.server.webpages: the CSP, nosniff)
 by a server that plays the hostile party: it answers the pages' API calls with those strings
 (a real registry refuses bidi controls in names now, so a server that still sends them is the
 case to survive). The explorer's polygon tooltip, details, floor switcher and query answer, the
@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import math
-import socket
 import threading
 import time
 from pathlib import Path
@@ -33,9 +32,10 @@ from starlette.requests import Request
 from starlette.responses import JSONResponse, Response
 from starlette.routing import Route
 
-from openflame.protocol.asgi import SecurityHeaders
-from openflame.protocol.webpages import content_security_policy, serve_page
-from tests.browser import Browser, BrowserError
+from openflame.dns.coredns import free_port
+from openflame.server.asgi import SecurityHeaders
+from openflame.server.webpages import content_security_policy, serve_page
+from openflame.testbed.browser import Browser, BrowserError
 from tests.web.conftest import SHOTS
 
 #: What a hostile party puts in every field: each piece would act if it were parsed as HTML.
@@ -92,11 +92,6 @@ INJECTED = """() => ({
   text: document.body.textContent,
 })"""
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Served:
@@ -314,7 +309,7 @@ def test_node_page_shows_hostile_strings_as_text(servers, tmp_path: Path):
         errors = b.eval("() => window.__openflame.node.errors")
         assert errors == [], errors
         assert b.eval("() => document.title").startswith(f"\u2068{hostile('name')}\u2069")
-        # The building and its level in the service facts (issue 28), in place of the floors line.
+        # The building and its level in the service facts, in place of the floors line.
         facts = b.eval("() => [...document.querySelectorAll('#service dt')].map((d) => [d.textContent, "
                        "d.nextElementSibling.textContent])")  # fmt: skip
         keys = [k for k, _ in facts]

@@ -1,4 +1,4 @@
-"""Buildings and levels as one writes them on a command line or in a settings file (issue 28).
+"""Buildings and levels as one writes them on a command line or in a settings file.
 
 ``openflame org service register --building ID --level "NAME:ORDINAL:MIN_M:MAX_M[:DATUM]"`` and
 the node's ``registration.building`` / ``registration.levels`` settings take the same forms; both

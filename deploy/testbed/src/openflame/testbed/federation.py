@@ -28,12 +28,14 @@ import dns.rdatatype
 import httpx
 import numpy as np
 
+from openflame.dns.coredns import free_port
 from openflame.protocol import covering, dnssd
 from openflame.protocol.keys import KeySet, SigningKey
 from openflame.protocol.pose import GeoPose, GeoPosition, QuaternionXYZW, RigidPose, map_pose_to_geopose
 from openflame.protocol.registration import ServiceSpec, sign_node_request
 
 from . import building as bld
+from .processes import wait_healthy
 
 APEX = "vps.test"
 ORGS = {  # room -> (organization slug, name, domain)
@@ -49,12 +51,6 @@ MAP_VERSION = "2"  # bump when the building or the scan changes, to invalidate c
 
 def say(msg: str = "") -> None:
     print(msg, flush=True)
-
-
-def free_port() -> int:
-    from openflame.dns.coredns import free_port as fp
-
-    return fp()
 
 
 def geo_of(p_B: np.ndarray) -> tuple[float, float]:
@@ -137,17 +133,10 @@ class Proc:
         return self
 
     def wait_http(self, url: str, timeout: float = 90.0) -> None:
-        end = time.time() + timeout
-        while time.time() < end:
-            if self.proc is not None and self.proc.poll() is not None:
-                raise RuntimeError(f"{self.name} exited ({self.proc.returncode}); see {self.log}")
-            try:
-                if httpx.get(url, timeout=1.0).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        raise RuntimeError(f"{self.name} did not answer {url} within {timeout} s; see {self.log}")
+        try:
+            wait_healthy(url, self.proc, timeout, self.name)
+        except RuntimeError as e:
+            raise RuntimeError(f"{e}; see {self.log}") from None
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:

@@ -1,5 +1,5 @@
 """What the explorer page draws: every live service with its coverage and published cells, and its
-building and levels (issue 28: the page groups services by building and stacks them by level)."""
+building and levels (the page groups services by building and stacks them by level)."""
 
 from __future__ import annotations
 

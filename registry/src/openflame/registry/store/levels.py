@@ -1,4 +1,4 @@
-"""Levels across services (issue 28, docs/registry.md "Buildings and levels").
+"""Levels across services (docs/registry.md "Buildings and levels").
 
 The protocol model checks one service's levels (ordinals unique and ascending, altitude ranges
 ascending and apart). The registry checks what no single manifest can: within one building, one

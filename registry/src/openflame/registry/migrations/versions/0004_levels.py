@@ -1,4 +1,4 @@
-"""Levels (issue 28): each service's building id, so the registry finds an organization's other
+"""Levels: each service's building id, so the registry finds an organization's other
 services in the same building (the altitude-overlap check) with one indexed query.
 
 Existing rows predate levels and keep NULL (no building); a re-registration fills it in.
