@@ -160,7 +160,7 @@ class RegistrationSettings(BaseModel):
 
     @model_validator(mode="after")
     def _levels(self) -> RegistrationSettings:
-        from openflame.cli.levels import LevelSpecError, building_from, levels_from
+        from openflame.protocol.levels import LevelSpecError, building_from, levels_from
 
         try:
             if self.levels is not None:
@@ -387,7 +387,7 @@ def configured_coverage(settings: NodeSettings) -> dict[str, Any] | None:
             raise SettingsError(f"registration.coverage_file: {r.coverage_file}: {e}") from None
     if cov is None or (r.building is None and r.levels is None):
         return cov
-    from openflame.cli.levels import LevelSpecError, building_from, levels_from, merge_into_coverage
+    from openflame.protocol.levels import LevelSpecError, building_from, levels_from, merge_into_coverage
 
     if not isinstance(cov, dict):
         raise SettingsError("registration.coverage: a JSON object (protocol Coverage)")
