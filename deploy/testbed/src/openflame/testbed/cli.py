@@ -22,16 +22,18 @@ def demo(
     conf: str = typer.Option("sift", help="the nodes' named configuration"),
     step: float = typer.Option(1.0, help="metres walked per cycle"),
     keep: bool = typer.Option(False, help="keep the zone files after the run"),
+    floors: int = typer.Option(2, min=1, max=2, help="storeys: 1 (three rooms) or 2 (and a studio upstairs)"),
     protocol_only: bool = typer.Option(False, "--protocol-only", help="only the in-process protocol walkthrough"),
     lat: float = typer.Option(40.44334, help="--protocol-only: the client's GPS latitude"),
     lon: float = typer.Option(-79.94372, help="--protocol-only: the client's GPS longitude"),
     accuracy: float = typer.Option(8.0, help="--protocol-only: the client's GPS accuracy radius, metres"),
 ) -> None:
-    """Run a whole federation on this machine: registry, CoreDNS, three nodes and a walking client."""
+    """Run a whole federation on this machine: registry, CoreDNS, a node per room (four rooms on two
+    floors) and a walking client."""
     if not protocol_only:
         from .demo import run
 
-        raise typer.Exit(run(work_dir, cycles, seed, conf, step, keep))
+        raise typer.Exit(run(work_dir, cycles, seed, conf, step, keep, storeys=floors))
     from .walkthrough import walkthrough
 
     walkthrough(lat, lon, accuracy)

@@ -40,10 +40,27 @@ ORGS = {  # room -> (organization slug, name, domain)
     "lab": ("robotics-lab", "Robotics Lab", "robotics-lab.test"),
     "museum": ("city-museum", "City Museum", "city-museum.test"),
     "office": ("acme-offices", "ACME Offices", "acme-offices.test"),
+    "studio": ("design-studio", "Design Studio", "design-studio.test"),  # upstairs (Building(storeys=2))
 }
 ANCHOR = GeoPose(
     position=GeoPosition(lat=40.44330, lon=-79.94360, h=280.0), quaternion=QuaternionXYZW(x=0.0, y=0.0, z=0.0, w=1.0)
 )
+#: The building every organization's room lies in (protocol 1.3 coverage ``building``): one id,
+#: chosen alike by the four organizations, so the explorer stacks their services by level.
+BUILDING = {"id": "openflame-demo-hall", "name": "OpenFLAME demo hall"}
+LEVEL_NAMES = {0: "Ground", 1: "1"}
+
+
+def level_of(room: bld.Room) -> dict[str, Any]:
+    """The room's storey as a coverage level: its ordinal and its floor-to-floor altitude range
+    (WGS 84 ellipsoidal heights: the geo anchor's ``h`` is ellipsoidal, the building frame's z = 0
+    is the anchor's height)."""
+    z0 = ANCHOR.position.h + room.z0
+    return {
+        "name": LEVEL_NAMES[room.level],
+        "ordinal": room.level,
+        "altitude": {"min_m": z0, "max_m": z0 + bld.HEIGHT, "datum": "wgs84-ellipsoid"},
+    }
 MAP_VERSION = "2"  # bump when the building or the scan changes, to invalidate cached maps
 
 
@@ -92,7 +109,8 @@ def _build_room_map(
     if (target / "metadata.json").exists():
         say(f"  map {room.name}: cached ({target})")
         return target
-    rng = np.random.default_rng([seed, len(room.name)])
+    # (The ground-floor rooms' scans keep their seeds, and so their cached maps, as they were.)
+    rng = np.random.default_rng([seed, len(room.name)] if room.level == 0 else [seed, len(room.name), room.level])
     poses = bld.scan_views(room, 20, rng)
     shots = []
     for i, T_B_C in enumerate(tqdm(poses, desc=f"  scanning {room.name}", unit="view", file=sys.stdout)):
@@ -339,8 +357,11 @@ class LocalFederation:
                 "endpoint_url": f"http://vps.{domain}:{port}/",
                 "coverage": {
                     "geometry": {"type": "Polygon", "coordinates": [ring]},
-                    "altitude": {"min_m": 280.0, "max_m": 283.0},
-                    "floors": ["1"],
+                    "building": BUILDING,
+                    "levels": [level_of(room)],
+                    # The deprecated 1.2 fields, for display by older tools: the same storey.
+                    "altitude": level_of(room)["altitude"],
+                    "floors": [str(room.level + 1)],
                 },
                 "map": {
                     "frame_id": f"{room.name}-scan",
@@ -466,6 +487,18 @@ class LocalFederation:
                 pass
             time.sleep(0.02)
         raise RuntimeError(f"{sid} did not {'appear in' if present else 'leave'} DNS within {timeout} s")
+
+    def images_received(self, sid: str) -> int:
+        """How many localization requests (images) node ``sid`` has received, by its own count:
+        the sum of its ``/metrics`` counters ``openflame_localize_requests`` (every outcome) and
+        ``openflame_localize_busy`` (refused by admission control before the body was read)."""
+        from prometheus_client.parser import text_string_to_metric_families
+
+        text = httpx.get(f"http://127.0.0.1:{self.nodes[sid]['port']}/metrics", timeout=10).text
+        wanted = {"openflame_localize_requests_total", "openflame_localize_busy_total"}
+        return int(
+            sum(s.value for fam in text_string_to_metric_families(text) for s in fam.samples if s.name in wanted)
+        )
 
     def client_config(self, state_dir: Path):
         from openflame.client.config import ClientConfig, RegistryPin, ResolverConfig
