@@ -125,7 +125,8 @@ class Walker:
         return Frame(jpg.tobytes(), intr, self.vio[self.i], float(self.i), "image/jpeg", self.fix(lat, lon))
 
     def fix(self, lat: float, lon: float) -> GpsFix:
-        return GpsFix(lat=lat, lon=lon, accuracy_m=6.0, h=self.altitude[self.i])
+        alt = self.altitude[self.i]
+        return GpsFix(lat=lat, lon=lon, accuracy_m=6.0, altitude_m=alt, vertical_accuracy_m=VERTICAL_ACCURACY_M)
 
 
 def rot_err_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
@@ -149,16 +150,27 @@ async def _client(fed: LocalFederation, walker: Walker, cycles: int, out: dict) 
     async with httpx.AsyncClient() as http, Discoverer(cfg, http=http) as disc:
         # An honest node can be wrong once (a glimpse through a door): quarantine takes two
         # disagreeing windows in a row here.
-        session = fed.session(disc, http, walker.next_frame, selector=Selector(quarantine=QuarantineRule(strikes=2)))
+        # The VIO frame is the first camera's (OpenCV axes, level): up is its -y.
+        session = fed.session(
+            disc, http, walker.next_frame, selector=Selector(quarantine=QuarantineRule(strikes=2)), vio_up=(0, -1, 0)
+        )
         switches, last = [], None
         received = {sid: fed.images_received(sid) for sid in fed.nodes}
+        dropped: dict[str, str] = {}
         floor_shown: int | None = walker.floor(0)
         for _ in range(cycles):
             t0 = time.perf_counter()
             rep = await session.step()
             if rep.rediscovered and session.discovery is not None:
-                for d in session.discovery.dropped:
-                    say(f"  discovery dropped {d.name}: {d.reason}")
+                # Said once per change: discovery runs again as the altitude moves.
+                now_dropped = {d.name: d for d in session.discovery.dropped}
+                for name, d in now_dropped.items():
+                    if dropped.get(name) != d.reason:
+                        say(f"  discovery dropped {name}: {d.reason} ({d.message})" if d.message else
+                            f"  discovery dropped {name}: {d.reason}")  # fmt: skip
+                for name in set(dropped) - set(now_dropped):
+                    say(f"  discovery keeps {name} again")
+                dropped = {name: d.reason for name, d in now_dropped.items()}
             dt = time.perf_counter() - t0
             i = walker.i
             T_gt = walker.gt[i]
@@ -181,6 +193,8 @@ async def _client(fed: LocalFederation, walker: Walker, cycles: int, out: dict) 
                 "images_sent": sorted(r.service_id for r in rep.replies if not (r.error or "").startswith("not sent")),
                 "images_received": got,
                 "selected": rep.selected,
+                "level": rep.level.to_json() if rep.level is not None else None,
+                "floor_change_m": None if rep.floor_change is None else round(rep.floor_change, 2),
                 "status": rep.status,
                 "seconds": round(dt, 2),
                 "replies": {},
@@ -216,6 +230,8 @@ async def _client(fed: LocalFederation, walker: Walker, cycles: int, out: dict) 
                 f"cycle {rep.cycle:3d} [{at}] found {len(row['found'])} | sent {len(rep.sent_to)} | "
                 f"{replies} | selected {rep.selected or '-'}"
                 f"{f' (ATE {trust[rep.selected]:.3f} m)' if rep.selected in trust else ''}{err}"
+                + (f" | floor {rep.level.ordinal}" if rep.level is not None else "")
+                + (f" | VIO climbed {rep.floor_change:+.1f} m: rediscovered" if rep.floor_change is not None else "")
             )
         stitch = []
         for a in session.stitcher.services():
