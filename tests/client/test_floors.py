@@ -97,7 +97,7 @@ def _vio_from_world(T: np.ndarray) -> np.ndarray:
     return V @ T
 
 
-def _session(f: TwoFloors, tmp_path, path: list[np.ndarray], fix_alt: float | None, **kw):
+def _session(f: TwoFloors, tmp_path, path: list[np.ndarray], fix_alt: float | None, level=None, **kw):
     k = {"i": -1}
 
     async def next_frame() -> Frame:
@@ -117,6 +117,8 @@ def _session(f: TwoFloors, tmp_path, path: list[np.ndarray], fix_alt: float | No
             )  # fmt: skip
             events: list = []
             s.on("*", events.append)
+            if level is not None:
+                s.name_level(*level)
             reports = [await s.step() for _ in range(len(path))]
             return s, reports, events
 
@@ -149,16 +151,22 @@ def test_without_altitude_both_floors_get_images(tmp_path):
         f.close()
 
 
-@pytest.mark.parametrize("vio_up", [None, (0.0, 0.0, 1.0)], ids=["up-from-the-map", "vio-up-given"])
-def test_a_scripted_climb_reselects_within_three_cycles(tmp_path, vio_up):
+@pytest.mark.parametrize(
+    ("vio_up", "named"),
+    [(None, False), ((0.0, 0.0, 1.0), False), ((0.0, 0.0, 1.0), True)],
+    ids=["up-from-the-map", "vio-up-given", "named-level-no-altitude"],
+)
+def test_a_scripted_climb_reselects_within_three_cycles(tmp_path, vio_up, named):
     """Six frames on the ground floor, the stairs (z rises 3.5 m over four frames), six upstairs;
-    the fix's altitude stays what it was downstairs (a GPS altitude that does not follow)."""
+    the fix's altitude stays what it was downstairs (a GPS altitude that does not follow), or
+    there is none and the app named the ground floor."""
     ground = _walk(6, EYE_M)
     stairs = [camera(np.array([13.0 + 0.8 * i, 11.0, EYE_M + STOREY_M * (i + 1) / 4]), 0.2) for i in range(4)]
     upstairs = _walk(6, EYE_M + STOREY_M, x0=17.0)
     f = TwoFloors()
     try:
-        _s, reports, events = _session(f, tmp_path, ground + stairs + upstairs, GROUND_ALT_M + EYE_M, vio_up=vio_up)
+        alt, level = (None, ("gates", 0)) if named else (GROUND_ALT_M + EYE_M, None)
+        s, reports, events = _session(f, tmp_path, ground + stairs + upstairs, alt, level, vio_up=vio_up)
         assert [r.selected for r in reports[:6]][-1] == "ground"
         up_at = next(i for i, r in enumerate(reports) if r.selected == "upstairs")
         top = 6 + len(stairs) - 1  # the frame at the top of the stairs
@@ -174,5 +182,113 @@ def test_a_scripted_climb_reselects_within_three_cycles(tmp_path, vio_up):
         assert gone <= top + 1
         assert all("ground" not in r.sent_to for r in reports[gone:]), [r.sent_to for r in reports]
         assert reports[-1].level == levels.LevelRef("gates", 1, "1")
+        if named:
+            assert s.level == levels.NamedLevel("gates", 1)  # the named level followed the climb
+    finally:
+        f.close()
+
+
+# ------------------------------------------------------------------ the shared vectors (client_floors.json)
+
+
+@pytest.mark.parametrize("hint", [True, False], ids=["hint", "no-hint"])
+def test_the_shared_two_floor_vectors(tmp_path, hint):
+    """What the TypeScript client checks too (client-sdk/ts/test/floors.test.ts): the vector's
+    signed manifests behind a real UDP DNS server and HTTP server, discovered at each fix."""
+    from openflame.client.config import ClientConfig, RegistryPin, ResolverConfig
+    from openflame.protocol import dnssd
+    from openflame.protocol.keys import KeySet
+    from openflame.protocol.signing import MemoryVersionStore
+    from openflame.protocol.timefmt import parse_time
+    from openflame.testbed.peers import DnsServer, HttpServer
+    from tests.conftest import load_vectors
+
+    V = load_vectors("client_floors.json")
+    docs = {s["service_id"]: s["document"].encode() for s in V["services"]}
+    gets: list[str] = []
+
+    def manifest(handler, body):
+        sid = handler.path.rsplit("/", 1)[-1]
+        gets.append(sid)
+        return 200, "application/json", docs[sid]
+
+    http = HttpServer({("GET", "/v1/manifests/"): manifest})
+    records = []
+    for s in V["services"]:
+        h = (
+            dnssd.LevelHint.from_txt({k: v for k, _, v in (x.partition("=") for x in s["hint_strings"])})
+            if hint
+            else None
+        )
+        url = f"{http.url}/v1/manifests/{s['service_id']}"
+        inst = dnssd.ServiceInstance(s["service_id"], s["host"], s["port"], url, s["manifest_sha256"], 1, h)
+        records += dnssd.records_for_service(inst, V["cells"], V["apex"])
+    dns_server = DnsServer(V["apex"], records)
+    keys = KeySet.from_dict(load_vectors("manifest_signatures.json")["keyset"])
+    now = parse_time(V["now"])
+    try:
+        for c in V["cases"]:
+            gets.clear()
+            cfg = ClientConfig((RegistryPin(V["apex"], keys, url=http.url),),
+                               ResolverConfig(("127.0.0.1",), dns_server.port, 0.5), tmp_path)  # fmt: skip
+            lv = c.get("level")
+            vt = levels.Vertical(c.get("altitude_m"), c.get("vertical_accuracy_m"),
+                                 level=levels.NamedLevel(lv["building"], lv["ordinal"]) if lv else None)  # fmt: skip
+
+            async def go(cfg=cfg, vt=vt, c=c):
+                async with Discoverer(cfg, version_stores={V["apex"]: MemoryVersionStore()}) as d:
+                    d.verifier(cfg.registries[0]).clock = lambda: now
+                    return await d.discover(c["lat"], c["lon"], c["accuracy_m"], Policy(https_only=False), vertical=vt)
+
+            res = asyncio.run(go())
+            assert sorted(s.service_id for s in res.services) == c["kept"], c["fix"]
+            assert len(gets) == (c["fetched_with_hint"] if hint else c["fetched_without_hint"]), c["fix"]
+    finally:
+        dns_server.close()
+        http.close()
+
+
+def test_the_altitude_never_leaves_the_device():
+    """share_gps sends the horizontal fix only: a node needs no more, and one before 1.3 refuses
+    unknown fields."""
+    from openflame.client.fanout import build_request
+
+    fix = GpsFix(lat=40.4, lon=-79.9, accuracy_m=5.0, altitude_m=281.5, vertical_accuracy_m=0.5)
+    frame = Frame(b"x", INTR, np.eye(4), 1.0, gps=fix)
+    wire = build_request(frame, "r", share_gps=True).model_dump(mode="json", exclude_none=True)
+    assert wire["gps"] == {"lat": 40.4, "lon": -79.9, "accuracy_m": 5.0}
+    assert "gps" not in build_request(frame, "r").model_dump(mode="json", exclude_none=True)
+
+
+def test_a_named_level_keeps_the_session_on_it(tmp_path):
+    """No altitude, but the app names the upstairs level: only the upstairs node gets frames;
+    naming none again brings both floors back."""
+    f = TwoFloors()
+    try:
+        path = _walk(6, EYE_M + STOREY_M)
+        k = {"i": -1}
+
+        async def next_frame() -> Frame:
+            k["i"] += 1
+            T = path[k["i"] % len(path)]
+            f.truth[k["i"]] = T
+            lat, lon = geo_of(T[:3, 3])
+            return Frame(f"frame-{k['i']}".encode(), INTR, _vio_from_world(T), float(k["i"]),
+                         gps=GpsFix(lat=lat, lon=lon, accuracy_m=5.0))  # fmt: skip
+
+        async def go():
+            async with httpx.AsyncClient() as http, Discoverer(f.config(tmp_path), http=http) as d:
+                s = Session(d, http, next_frame, policy=Policy(https_only=False, max_services_per_cycle=2),
+                            period_s=0.0, timeout_s=10.0, endpoint_for=f.endpoint_for)  # fmt: skip
+                s.name_level("gates", 1)
+                first = [await s.step() for _ in range(4)]
+                s.name_level(None)
+                second = await s.step()
+                return s, first, second
+
+        s, first, second = asyncio.run(go())
+        assert f.images["ground"] == 0 and f.images["upstairs"] >= 4
+        assert all(r.sent_to == ["upstairs"] for r in first)
+        assert second.rediscovered and sorted(s.services) == ["ground", "upstairs"]
     finally:
         f.close()
