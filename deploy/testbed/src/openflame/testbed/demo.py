@@ -168,8 +168,9 @@ async def _client(fed: LocalFederation, walker: Walker, cycles: int, out: dict) 
                     if dropped.get(name) != d.reason:
                         say(f"  discovery dropped {name}: {d.reason} ({d.message})" if d.message else
                             f"  discovery dropped {name}: {d.reason}")  # fmt: skip
-                for name in set(dropped) - set(now_dropped):
-                    say(f"  discovery keeps {name} again")
+                for name in sorted(set(dropped) - set(now_dropped)):
+                    if name in session.services:  # (not merely out of the queried cells now)
+                        say(f"  discovery keeps {name} again")
                 dropped = {name: d.reason for name, d in now_dropped.items()}
             dt = time.perf_counter() - t0
             i = walker.i
