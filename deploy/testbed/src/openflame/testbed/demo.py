@@ -1,15 +1,19 @@
 """``openflame demo``: a whole federation on this machine, driven end to end.
 
-1. Generate the building (``building.py``) and build each room's map from a posed scan with the
-   node's posed-capture builder (cached: a second run skips it).
+1. Generate the building (``building.py``: two storeys, four rooms, a staircase; ``--floors 1``:
+   the ground floor alone) and build each room's map from a posed scan with the node's
+   posed-capture builder (cached: a second run skips it).
 2. Start CoreDNS (built if missing) on the registry's zone directory and on each organization's
    own zone (its A records and its dns-01 challenge), and the registry (SQLite) publishing to it.
-3. Three organizations prove their domains, enroll their node keys, and their nodes start and
-   self-register with signed requests.
-4. A client walks through the rooms with a drifting VIO and a noisy GPS: it discovers services
-   by DNS, verifies manifests, sends frames, selects by trust and stitches the maps' frames.
-5. It prints each cycle and a summary (pose and stitching errors against the ground truth),
-   writes a trajectory plot, and stops every process it started.
+3. Four organizations prove their domains, enroll their node keys, and their nodes start and
+   self-register with signed requests, each service with its building and level.
+4. A client walks through the ground-floor rooms, up the stairs and round the studio with a
+   drifting VIO and a noisy GPS whose fix carries an altitude: it discovers the services of its
+   floor by DNS, verifies manifests, sends frames, selects by trust and stitches the maps' frames.
+5. It prints each cycle, the images each node received per floor (by the node's own counters)
+   and a summary (pose and stitching errors against the ground truth), writes a plot per floor,
+   checks its pass conditions (:func:`checks`; exit 1 when one fails) and stops every process it
+   started.
 """
 
 from __future__ import annotations
@@ -149,8 +153,8 @@ async def _client(fed: LocalFederation, walker: Walker, cycles: int, out: dict) 
     rows: list[dict] = []
     async with httpx.AsyncClient() as http, Discoverer(cfg, http=http) as disc:
         # An honest node can be wrong once (a glimpse through a door): quarantine takes two
-        # disagreeing windows in a row here.
-        # The VIO frame is the first camera's (OpenCV axes, level): up is its -y.
+        # disagreeing windows in a row here. The VIO frame is the first camera's (OpenCV axes,
+        # level): up is its -y.
         session = fed.session(
             disc, http, walker.next_frame, selector=Selector(quarantine=QuarantineRule(strikes=2)), vio_up=(0, -1, 0)
         )
