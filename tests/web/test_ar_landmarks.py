@@ -32,10 +32,10 @@ import numpy as np
 import pytest
 
 from openflame.testbed import building as bld
+from openflame.testbed import living
+from openflame.testbed.browser import Browser
 from openflame.testbed.federation import DEMO_NODE_ENV, LocalFederation, geo_of
-from tests.browser import Browser
 from tests.fakecamera import CODE_BITS, CODE_ROWS, frame_code, walk, write_y4m
-from tests.node import living
 from tests.web.conftest import SHOTS
 from tests.web.test_pages import assert_clean
 

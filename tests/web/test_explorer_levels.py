@@ -22,9 +22,9 @@ from openflame.registry.api import create_app
 from openflame.registry.db import migrate
 from openflame.registry.settings import RegistrySettings
 from openflame.registry.store import RegistryStore
+from openflame.testbed.browser import Browser
 from openflame.testbed.onboarding import admin, make_org, prove_domain_dns, spec
 from openflame.testbed.peers import TxtDnsServer
-from tests.browser import Browser
 
 from .conftest import SHOTS
 

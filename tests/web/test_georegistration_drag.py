@@ -27,8 +27,8 @@ import pycolmap
 import pytest
 
 from openflame.protocol.pose import GeoPose, RigidPose, geodetic_to_ecef, map_pose_to_geopose, quat_to_matrix
+from openflame.testbed.browser import Browser
 from openflame.testbed.federation import DEMO_NODE_ENV, LocalFederation
-from tests.browser import Browser
 from tests.web.conftest import ISSUER, ISSUER_KEY, SHOTS, write_token
 from tests.web.test_pages import assert_clean
 
