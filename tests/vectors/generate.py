@@ -1036,8 +1036,159 @@ def client_floors_vectors() -> dict:
     }
 
 
+def _body_cases(valid: list[tuple[str, dict]], invalid: list[tuple[str, dict, str]], models: dict) -> dict:
+    """Bodies every reader accepts, each checked here by its model, and ones it refuses, each with
+    the field path (or a word of the reason) the refusal names."""
+    from pydantic import ValidationError
+
+    for kind, body in valid:
+        assert models[kind].model_validate(body).model_dump(mode="json") == body, kind
+    bad = []
+    for kind, body, word in invalid:
+        try:
+            models[kind].model_validate(body)
+        except ValidationError as e:
+            assert word in str(e), (word, str(e))
+            bad.append({"kind": kind, "body": body, "error": word})
+        else:  # pragma: no cover
+            raise AssertionError(f"accepted: {word}")
+    return {"valid": [{"kind": k, "body": b} for k, b in valid], "invalid": bad}
+
+
+def nodeinfo_vectors() -> dict:
+    """The node page's bodies (protocol section 19): GET /v1/node and GET /v1/map."""
+    from openflame.protocol.nodeinfo import POINTS_LAYOUT, MapInfo, NodeInfo
+
+    anchor = {"position": {"lat": 40.443347759578735, "lon": -79.94352787473672, "h": 279.75},
+              "quaternion": {"x": 0.0, "y": 0.0, "z": -0.846116493166282, "w": 0.5329980112454359}}  # fmt: skip
+    summary = {
+        "frame_id": "lab-scan", "conf": "sift", "features": "sift", "retrieval": "none", "masking": None,
+        "metric_scale": True, "geo_anchor": anchor, "geo_accuracy_m": 0.3, "version": 2, "up": None,
+        "source": "posed", "created": 1798059701.091487, "created_utc": "2026-12-23T21:01:41Z", "images": 20,
+        "points3D": 6302,
+    }  # fmt: skip
+    bare = {**summary, "geo_anchor": None, "geo_accuracy_m": None, "metric_scale": False, "features": None,
+            "retrieval": None, "up": {"x": 0.0, "y": 0.0, "z": 1.0}, "version": None}  # fmt: skip
+    node = {
+        "service_id": "lab", "name": "The lab", "organization": {"name": "CMU", "domain": "cmu.example.org"},
+        "endpoint_url": "https://lab.cmu.example.org", "map": summary,
+        "coverage": {"geometry": {"type": "Polygon", "coordinates": [[[-79.9436, 40.4433], [-79.9434, 40.4433],
+                     [-79.9434, 40.4435], [-79.9436, 40.4433]]]}, "building": {"id": "ghc", "name": "Gates Hall"},
+                     "levels": [{"name": "Ground", "ordinal": 0, "altitude": {"min_m": 279.0, "max_m": 283.0,
+                     "datum": "wgs84-ellipsoid"}}]},
+        "access": {"mode": "token", "issuer": "https://id.cmu.example.org", "write_scope": "waypoints:write",
+                   "waypoint_writes": True},
+        "privacy": {"stores_images": True, "retention_days": 7},
+        "limits": {"max_image_bytes": 8388608, "max_pixels": 12000000},
+        "registration": {"registered": True, "registry": "https://registry.example.org", "last_error": None},
+        "manifest": {"url": "https://registry.example.org/v1/manifests/lab", "version": 3,
+                     "organization": {"name": "CMU", "domain": "cmu.example.org"}, "expires": "2026-12-30T00:00:00Z",
+                     "registry": "vps.example.org"},
+        "manifest_error": None,
+        "tiles": {"url": "https://tiles.example.org/{z}/{x}/{y}.png", "attribution": "(c) OpenStreetMap"},
+        "waypoints": {"count": 2, "revision": 5, "max": 1000, "geojson": True},
+    }  # fmt: skip
+    alone = {**node, "service_id": None, "name": None, "organization": None, "endpoint_url": None, "coverage": None,
+             "map": bare, "access": {"mode": "public", "issuer": None, "write_scope": "waypoints:write",
+             "waypoint_writes": False}, "privacy": {"stores_images": False, "retention_days": 0},
+             "registration": None, "manifest": None, "manifest_error": "not registered yet",
+             "tiles": {"url": None, "attribution": ""}, "waypoints": {"count": 0, "revision": 0, "max": 1000,
+             "geojson": False}}  # fmt: skip
+    cam = {"name": "img-000.jpg", "width": 640, "height": 480, "fx": 500.0, "fy": 500.0, "cx": 320.0, "cy": 240.0,
+           "R": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], "t": [0.5, -0.25, 1.5]}  # fmt: skip
+    mapinfo = {**summary, "bounds": {"min": [-3.1, -2.0, -0.5], "max": [4.25, 6.0, 2.75]},
+               "points": {"url": "/v1/map/points", "count": 5000, "total": 6302, "layout": POINTS_LAYOUT},
+               "cameras": [cam, {**cam, "name": "img-001.jpg"}]}  # fmt: skip
+    empty = {
+        **bare,
+        "images": 0,
+        "points3D": 0,
+        "bounds": {"min": [0.0, 0.0, 0.0], "max": [0.0, 0.0, 0.0]},
+        "points": {"url": "/v1/map/points", "count": 0, "total": 0, "layout": POINTS_LAYOUT},
+        "cameras": [],
+    }
+
+    def drop(d: dict, k: str) -> dict:
+        return {x: v for x, v in d.items() if x != k}
+
+    invalid = [
+        ("node", {**node, "extra": 1}, "extra"),
+        ("node", drop(node, "manifest_error"), "manifest_error"),
+        ("node", {**node, "map": drop(summary, "frame_id")}, "map.frame_id"),
+        ("node", {**node, "map": {**summary, "images": -1}}, "map.images"),
+        ("node", {**node, "map": {**summary, "metric_scale": "yes"}}, "map.metric_scale"),
+        ("node", {**node, "access": {**node["access"], "waypoint_writes": 1}}, "access.waypoint_writes"),
+        ("node", {**node, "access": {**node["access"], "role": "admin"}}, "access.role"),
+        ("node", {**node, "privacy": {"stores_images": False, "retention_days": 7}}, "stores_images must be true"),
+        ("node", {**node, "limits": {**node["limits"], "max_pixels": "12000000"}}, "limits.max_pixels"),
+        ("node", {**node, "coverage": [1, 2]}, "coverage"),
+        ("node", {**node, "manifest": {**node["manifest"], "version": "3"}}, "manifest.version"),
+        ("node", {**node, "tiles": {"url": None}}, "tiles.attribution"),
+        ("node", {**node, "waypoints": {**node["waypoints"], "revision": -1}}, "waypoints.revision"),
+        ("node", {**node, "service_id": 7}, "service_id"),
+        ("map", drop(mapinfo, "cameras"), "cameras"),
+        ("map", {**mapinfo, "bounds": {"min": [0.0, 0.0], "max": [1.0, 1.0, 1.0]}}, "bounds.min"),
+        ("map", {**mapinfo, "points": {**mapinfo["points"], "count": -5}}, "points.count"),
+        ("map", {**mapinfo, "cameras": [{**cam, "R": cam["R"][:8]}]}, "cameras.0.R"),
+        ("map", {**mapinfo, "cameras": [{**cam, "width": 640.5}]}, "cameras.0.width"),
+        ("map", {**mapinfo, "cameras": [{**cam, "K": [1.0]}]}, "cameras.0.K"),
+        ("map", {**mapinfo, "points3D": None}, "points3D"),
+    ]  # fmt: skip
+    out = _body_cases([("node", node), ("node", alone), ("map", mapinfo), ("map", empty)], invalid,
+                      {"node": NodeInfo, "map": MapInfo})  # fmt: skip
+    return {"description": "bodies of GET /v1/node (kind node) and GET /v1/map (kind map), protocol section 19: "
+            "accepted as they are, refused naming the field", **out}  # fmt: skip
+
+
+def explorer_vectors() -> dict:
+    """The explorer's answers (protocol section 19): GET /v1/explorer/services and /v1/explorer/config."""
+    from openflame.protocol.explorer import ExplorerConfig, ExplorerServices
+
+    building = {"id": "ghc", "name": "Gates Hall", "osm": "way/123"}
+    levels = [
+        {"name": "Ground", "ordinal": 0, "altitude": {"min_m": 280.0, "max_m": 283.0, "datum": "wgs84-ellipsoid"}}
+    ]
+    ring = [[-79.9436, 40.4433], [-79.9434, 40.4433], [-79.9434, 40.4435], [-79.9436, 40.4433]]
+    svc = {
+        "service_id": "lab", "name": "The lab",
+        "organization": {"slug": "cmu", "name": "CMU", "domain": "cmu.example.org"},
+        "coverage": {"geometry": {"type": "Polygon", "coordinates": [ring]}, "altitude": None, "floors": None,
+                     "building": building, "levels": levels},
+        "building": building, "levels": levels,
+        "precision": 7, "cells": ["dppnhf6", "dppnhf7"], "version": 1,
+        "manifest_url": "https://registry.example.org/v1/manifests/lab", "manifest_sha256": "ab" * 32,
+        "lease_expires_at": 1798073504.658815, "host": "lab.cmu.example.org", "port": 443,
+    }  # fmt: skip
+    park = {**svc, "service_id": "park", "organization": {**svc["organization"], "domain": None},
+            "coverage": None, "building": None, "levels": None, "cells": []}  # fmt: skip
+    answer = {"apex": "vps.example.org", "precision": 7, "truncated": False, "services": [svc, park]}
+    config = {"tiles": {"url": "https://tiles.example.org/{z}/{x}/{y}.png", "attribution": "(c) OpenStreetMap"}}
+    invalid = [
+        ("services", {**answer, "next": None}, "next"),
+        ("services", {k: v for k, v in answer.items() if k != "truncated"}, "truncated"),
+        ("services", {**answer, "truncated": "false"}, "truncated"),
+        ("services", {**answer, "services": [{**svc, "port": 70000}]}, "services.0.port"),
+        ("services", {**answer, "services": [{**svc, "manifest_sha256": "AB" * 32}]}, "services.0.manifest_sha256"),
+        ("services", {**answer, "services": [{**svc, "organization": {"slug": "cmu", "name": "CMU"}}]},
+         "services.0.organization.domain"),
+        ("services", {**answer, "services": [svc, {**park, "cells": "dppnhf6"}]}, "services.1.cells"),
+        ("services", {**answer, "services": [{**svc, "levels": {"name": "Ground"}}]}, "services.0.levels"),
+        ("services", {**answer, "services": [{**svc, "version": 0}]}, "services.0.version"),
+        ("services", {**answer, "services": [{**svc, "secret": "x"}]}, "services.0.secret"),
+        ("config", {"tiles": {"url": 5, "attribution": ""}}, "tiles.url"),
+        ("config", {}, "tiles"),
+    ]  # fmt: skip
+    out = _body_cases([("services", answer), ("services", {**answer, "truncated": True, "services": []}),
+                       ("config", config), ("config", {"tiles": {"url": None, "attribution": ""}})], invalid,
+                      {"services": ExplorerServices, "config": ExplorerConfig})  # fmt: skip
+    return {"description": "answers of GET /v1/explorer/services (kind services) and GET /v1/explorer/config "
+            "(kind config), protocol section 19: accepted as they are, refused naming the field", **out}  # fmt: skip
+
+
 def build_all() -> dict[str, dict]:
     return {
+        "nodeinfo_bodies.json": nodeinfo_vectors(),
+        "explorer_answers.json": explorer_vectors(),
         "waypoints.json": waypoint_vectors(),
         "geocell_names.json": geocell_vectors(),
         "query_cells.json": query_vectors(),

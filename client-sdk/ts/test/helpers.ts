@@ -55,6 +55,8 @@ export const OWNERS: Record<string, string> = {
   "manifest_urls.json": "client-vectors.test.js",
   "client_timing.json": "client-vectors.test.js",
   "waypoints.json": "waypoints.test.js",
+  "nodeinfo_bodies.json": "bodies.test.js",
+  "explorer_answers.json": "bodies.test.js",
 };
 
 export const NOT_CLIENT: Record<string, string> = {

@@ -12,18 +12,10 @@
  */
 import * as THREE from "three";
 import { OrbitControls } from "three/examples/jsm/controls/OrbitControls.js";
+import type { MapCamera } from "../src/protocol/nodeinfo.js";
 
-export interface MapCamera {
-  name: string;
-  width: number;
-  height: number;
-  fx: number;
-  fy: number;
-  cx: number;
-  cy: number;
-  R: number[]; // camera-to-map rotation, row-major 3x3, OpenCV camera axes
-  t: number[]; // camera centre in the map
-}
+/** A map image's camera as ``GET /v1/map`` serves it (protocol/nodeinfo.ts). */
+export type { MapCamera };
 
 export interface Marker {
   id: string;

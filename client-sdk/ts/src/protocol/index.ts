@@ -12,3 +12,5 @@ export * from "./verify.js";
 export { toHex, fromHex, sha256Hex } from "./bytes.js";
 export * as waypoints from "./waypoints.js";
 export * as levels from "./levels.js";
+export * as nodeinfo from "./nodeinfo.js";
+export * as explorer from "./explorer.js";

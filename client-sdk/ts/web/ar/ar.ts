@@ -49,11 +49,7 @@ interface Placed {
   z: number;
 }
 
-interface Waypoint {
-  id: string;
-  name: string;
-  position: { x: number; y: number; z: number };
-}
+type Waypoint = of.waypoints.Waypoint;
 
 interface Mark {
   id: string;
@@ -294,7 +290,7 @@ async function main(): Promise<void> {
     const svc = session!.services.get(sid)!;
     const base = endpointFor(svc).replace(/\/+$/, "");
     const tok = cfg.tokens?.[sid];
-    const doc = await fetchJson<{ waypoints: Waypoint[]; frame_id: string }>(`${base}/v1/waypoints`, { headers: tok ? { Authorization: `Bearer ${tok}` } : {} }, `${sid}'s waypoints`);
+    const doc = await fetchJson<of.waypoints.WaypointDocument>(`${base}/v1/waypoints`, { headers: tok ? { Authorization: `Bearer ${tok}` } : {} }, `${sid}'s waypoints`);
     if (doc.frame_id !== svc.manifest.map.frame_id) throw new Error(`${sid}'s waypoints are for frame ${doc.frame_id}, its manifest says ${svc.manifest.map.frame_id}`);
     state.waypoints[sid] = doc.waypoints;
     log(`${iso(sid)}: ${doc.waypoints.length} waypoints`);

@@ -12,49 +12,12 @@ import "./style.css";
 import { $, ApiError, apiError, expose, fetchJson, fillFacts, fmt, iso, say } from "../common.js";
 import { L, Map2D, type Geometry } from "../map2d.js";
 import { MapViewer, type MapCamera, type Pick } from "../viewer.js";
+import type { MapInfo, NodeInfo } from "../../src/protocol/nodeinfo.js";
+import type { GeoPose } from "../../src/protocol/pose.js";
+import type { Waypoint, WaypointDocument } from "../../src/protocol/waypoints.js";
 
-interface NodeInfo {
-  service_id: string | null;
-  name: string | null;
-  organization: { name?: string; domain?: string } | null;
-  endpoint_url: string | null;
-  coverage: {
-    geometry?: Geometry; floors?: string[]; altitude?: { min_m: number; max_m: number };
-    building?: { id: string; name?: string; osm?: string };
-    levels?: { name: string; ordinal: number; altitude: { min_m: number; max_m: number; datum?: string } }[];
-  } | null;
-  map: MapSummary;
-  access: { mode: string; issuer: string | null; write_scope: string; waypoint_writes: boolean };
-  privacy: { stores_images: boolean; retention_days: number };
-  limits: { max_image_bytes: number; max_pixels: number };
-  registration: { registered: boolean; registry: string; last_error: string | null } | null;
-  manifest: { url: string; version: number } | null;
-  manifest_error: string | null;
-  tiles: { url: string | null; attribution: string };
-  waypoints: { count: number; revision: number; max: number; geojson: boolean };
-}
-
-interface MapSummary {
-  frame_id: string;
-  conf: string;
-  features: string | null;
-  retrieval: string | null;
-  masking: string | null;
-  metric_scale: boolean;
-  geo_anchor: GeoAnchor | null;
-  geo_accuracy_m?: number | null;
-  version?: number;
-  up: { x: number; y: number; z: number } | null;
-  source: string;
-  created_utc: string;
-  images: number;
-  points3D: number;
-}
-
-interface GeoAnchor {
-  position: { lat: number; lon: number; h: number };
-  quaternion: { x: number; y: number; z: number; w: number };
-}
+/** The map origin's GeoPose (protocol §10). */
+type GeoAnchor = GeoPose;
 
 /** A control point: a spot of the map (map coordinates) and where it is on the Earth. */
 interface ControlPoint {
@@ -99,27 +62,6 @@ interface GeoState {
   centre: [number, number, number] | null; // the map's centre: its cameras' mean
   handle_map: [number, number, number] | null; // the map point the turn handle is drawn at
   outline: [number, number, number][]; // map points seen from above (a sample of the map's points)
-}
-
-interface MapInfo extends MapSummary {
-  points: { url: string; count: number; total: number };
-  cameras: MapCamera[];
-}
-
-interface Waypoint {
-  id: string;
-  name: string;
-  tags: string[];
-  description: string;
-  position: { x: number; y: number; z: number };
-  created: string;
-  updated: string;
-}
-
-interface WaypointDoc {
-  revision: number;
-  frame_id: string;
-  waypoints: Waypoint[];
 }
 
 const state: {
@@ -264,7 +206,7 @@ async function loadMap(): Promise<void> {
 // ------------------------------------------------------------------ waypoints
 
 async function loadWaypoints(): Promise<void> {
-  const doc = await fetchJson<WaypointDoc>("/v1/waypoints", { headers: auth() }, "waypoints");
+  const doc = await fetchJson<WaypointDocument>("/v1/waypoints", { headers: auth() }, "waypoints");
   state.waypoints = doc.waypoints;
   state.revision = doc.revision;
   showWaypoints();

@@ -12,6 +12,8 @@ import "./style.css";
 import { ManifestRejected, ManifestVerifier, covering, geocell, keys } from "../../src/index.js";
 import { $, expose, fetchJson, fillFacts, fmt, iso, say } from "../common.js";
 import { L, Map2D, type Geometry } from "../map2d.js";
+import type { ExplorerConfig, ExplorerService, ExplorerServices } from "../../src/protocol/explorer.js";
+import type { BuildingRef } from "../../src/protocol/nodeinfo.js";
 
 interface RegistryInfo {
   apex: string;
@@ -20,26 +22,6 @@ interface RegistryInfo {
   max_publish_cells: number;
   keys_url: string;
 }
-
-interface ExplorerService {
-  service_id: string;
-  name: string;
-  organization: { slug: string; name: string; domain?: string | null };
-  coverage: { geometry: Geometry } | null;
-  building?: BuildingRef | null;
-  levels?: LevelRef[] | null;
-  precision: number;
-  cells: string[];
-  version: number;
-  manifest_url: string;
-  manifest_sha256: string;
-  lease_expires_at: number;
-  host: string;
-  port: number;
-}
-
-interface BuildingRef { id: string; name?: string; osm?: string }
-interface LevelRef { name: string; ordinal: number; altitude: { min_m: number; max_m: number; datum?: string } }
 
 /** One building as the page groups it: by its OpenStreetMap element when a service names one,
  * else by its id; each level (an ordinal) with the services that cover it. */
@@ -337,11 +319,11 @@ async function main(): Promise<void> {
   const info = await fetchJson<RegistryInfo>("/.well-known/openflame/registry.json", {}, "registry description");
   state.info = info;
   $("apex").textContent = `${iso(info.apex)} · precision ${info.precision} · at most ${info.max_query_cells} query cells`;
-  const cfg = await fetchJson<{ tiles: { url: string | null; attribution: string } }>("/v1/explorer/config", {}, "explorer settings");
+  const cfg = await fetchJson<ExplorerConfig>("/v1/explorer/config", {}, "explorer settings");
   map = new Map2D($("map"), cfg.tiles);
   if (!cfg.tiles.url) say($("map-status"), "No map tiles configured: coverage polygons and geohash cells on a plain background.");
   keyset = await keys.keySetFromDict(await fetchJson<unknown>(info.keys_url.replace(/^https?:\/\/[^/]+/, ""), {}, "registry keys"));
-  const list = await fetchJson<{ services: ExplorerService[]; truncated: boolean }>("/v1/explorer/services", {}, "services");
+  const list = await fetchJson<ExplorerServices>("/v1/explorer/services", {}, "services");
   state.services = list.services;
   $("counts").textContent = `${list.services.length}${list.truncated ? "+" : ""} live services`;
   showServices();

@@ -36,6 +36,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 from openflame.protocol.access import AccessDenied, bearer_token, verify_token
 from openflame.protocol.api import ErrorOut, status_error, validation_error
 from openflame.protocol.keys import PublicKey
+from openflame.protocol.nodeinfo import POINTS_LAYOUT, MapInfo, NodeInfo
 from openflame.server.asgi import BodyTooLarge, error_response
 from openflame.server.webpages import assets_dir, content_security_policy, serve_page
 
@@ -367,13 +368,13 @@ def _install_page(
     def asset(name: str) -> Response:
         return serve_page(root, name, csp)
 
-    @app.get("/v1/node", tags=["node page"])
-    def node_info() -> dict[str, Any]:
+    @app.get("/v1/node", tags=["node page"], response_model=NodeInfo)
+    def node_info() -> NodeInfo:
         """The service as the node page shows it: names, coverage, map statistics, access, retention."""
         manifest, manifest_error = manifests.get()
         meta = current()[0].meta
         org = (manifest or {}).get("organization")
-        return {
+        return NodeInfo.model_validate({
             "service_id": settings.service_id,
             "name": settings.registration.name or settings.service_id,
             "organization": org,
@@ -390,9 +391,9 @@ def _install_page(
             "waypoints": {"count": len(store.document().waypoints), "revision": store.document().revision,
                           "max": settings.waypoints.max_waypoints, "geojson": meta.geo_anchor is not None
                           and meta.metric_scale},
-        }  # fmt: skip
+        })  # fmt: skip
 
-    @app.get("/v1/map", tags=["node page"], responses=refused)
+    @app.get("/v1/map", tags=["node page"], responses=refused, response_model=MapInfo)
     def map_info(request: Request) -> Any:
         """Map statistics and the map images' cameras (camera-to-map, OpenCV axes)."""
         if (r := may_read(request)) is not None:
@@ -402,13 +403,12 @@ def _install_page(
         _, n = data.points()
         xyz = np.asarray(b.xyz).reshape(-1, 3)
         lo, hi = (xyz.min(axis=0), xyz.max(axis=0)) if len(xyz) else (np.zeros(3), np.zeros(3))
-        return {
+        return MapInfo.model_validate({
             **_map_summary(meta),
             "bounds": {"min": lo.round(4).tolist(), "max": hi.round(4).tolist()},
-            "points": {"url": "/v1/map/points", "count": n, "total": len(xyz),
-                       "layout": "float32 xyz[count][3] little-endian, then uint8 rgb[count][3]"},
+            "points": {"url": "/v1/map/points", "count": n, "total": len(xyz), "layout": POINTS_LAYOUT},
             "cameras": data.cameras(),
-        }  # fmt: skip
+        })  # fmt: skip
 
     @app.get("/v1/map/points", tags=["node page"], responses={200: {"content": {"application/octet-stream": {}}}})
     def map_points(request: Request) -> Response:

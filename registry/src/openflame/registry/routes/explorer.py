@@ -10,6 +10,8 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Query
 from fastapi.responses import Response
 
+from openflame.protocol.explorer import ExplorerConfig, ExplorerServices
+from openflame.protocol.nodeinfo import TileSource
 from openflame.server.webpages import assets_dir, content_security_policy, serve_page
 
 from ..store import RegistryError
@@ -38,14 +40,14 @@ def explorer_asset(name: str, cfg: Settings) -> Response:
         cfg.explorer_tile_url))  # fmt: skip
 
 
-@router.get("/v1/explorer/config")
-def explorer_config(cfg: Settings) -> dict[str, Any]:
+@router.get("/v1/explorer/config", response_model=ExplorerConfig)
+def explorer_config(cfg: Settings) -> ExplorerConfig:
     """What the page needs beyond /.well-known/openflame/registry.json: the tile source."""
     _enabled(cfg)
-    return {"tiles": {"url": cfg.explorer_tile_url, "attribution": cfg.explorer_tile_attribution}}
+    return ExplorerConfig(tiles=TileSource(url=cfg.explorer_tile_url, attribution=cfg.explorer_tile_attribution))
 
 
-@router.get("/v1/explorer/services")
+@router.get("/v1/explorer/services", response_model=ExplorerServices)
 def explorer_services(
     st: Store,
     cfg: Settings,
@@ -53,7 +55,7 @@ def explorer_services(
         str | None, Query(description="min_lon,min_lat,max_lon,max_lat: services whose coverage box meets it")
     ] = None,
     limit: Annotated[int, Query(ge=1, le=MAX_EXPLORER_LIMIT)] = 1000,
-) -> dict[str, Any]:
+) -> ExplorerServices:
     """Live services with their coverage (GeoJSON), name, organization, published cells and manifest
     digest, by service id; ``truncated`` says more matched."""
     _enabled(cfg)
@@ -66,4 +68,4 @@ def explorer_services(
         if len(box) != 4 or not (-180 <= box[0] <= box[2] <= 180 and -90 <= box[1] <= box[3] <= 90):
             raise RegistryError(422, "invalid", "bbox: min_lon,min_lat,max_lon,max_lat within [-180, 180] x [-90, 90]")
     services, truncated = st.explorer_services(limit, box)  # type: ignore[arg-type]
-    return {"apex": cfg.apex, "precision": cfg.precision, "truncated": truncated, "services": services}
+    return ExplorerServices(apex=cfg.apex, precision=cfg.precision, truncated=truncated, services=services)

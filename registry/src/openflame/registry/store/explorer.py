@@ -4,9 +4,10 @@ building and levels (the page groups services by building and stacks them by lev
 from __future__ import annotations
 
 import json
-from typing import Any
 
 from sqlalchemy import select
+
+from openflame.protocol.explorer import ExplorerService
 
 from ..models import Domain, Organization, Service, ServiceCell
 from .base import StoreBase
@@ -16,7 +17,7 @@ from .domains import domain_under
 class ExplorerMixin(StoreBase):
     def explorer_services(
         self, limit: int, bbox: tuple[float, float, float, float] | None = None
-    ) -> tuple[list[dict[str, Any]], bool]:
+    ) -> tuple[list[ExplorerService], bool]:
         """Live, published services (by service id), at most ``limit``, those whose coverage box
         meets ``bbox`` (min_lon, min_lat, max_lon, max_lat) when given; and whether more matched."""
         now = self.clock()
@@ -54,7 +55,7 @@ class ExplorerMixin(StoreBase):
                 org = orgs[r.org_id]
                 coverage = spec.get("coverage") or {}
                 out.append(
-                    {
+                    ExplorerService.model_validate({
                         "service_id": r.service_id, "name": spec.get("name") or r.service_id,
                         "organization": {"slug": org.slug, "name": org.name,
                                          "domain": domain_under(proven[r.org_id], r.host)},
@@ -63,6 +64,6 @@ class ExplorerMixin(StoreBase):
                         "version": r.version, "manifest_url": self._manifest_url(r.service_id),
                         "manifest_sha256": r.manifest_sha256, "lease_expires_at": r.lease_expires_at,
                         "host": r.host, "port": r.port,
-                    }
+                    })
                 )  # fmt: skip
             return out, truncated
