@@ -17,7 +17,8 @@ from openflame.protocol.nodeinfo import POINTS_LAYOUT, MapInfo, NodeInfo
 
 
 def _schema_name(doc: dict, path: str) -> str:
-    return doc["paths"][path]["get"]["responses"]["200"]["content"]["application/json"]["schema"]["$ref"].rsplit("/")[-1]
+    ok = doc["paths"][path]["get"]["responses"]["200"]
+    return ok["content"]["application/json"]["schema"]["$ref"].rsplit("/")[-1]
 
 
 def test_node_and_map_answers_are_their_models(demo_maps, building, tmp_path: Path):
