@@ -33,6 +33,8 @@ from starlette.responses import JSONResponse, Response
 from starlette.routing import Route
 
 from openflame.dns.coredns import free_port
+from openflame.protocol.explorer import ExplorerConfig, ExplorerServices
+from openflame.protocol.nodeinfo import POINTS_LAYOUT, MapInfo, NodeInfo
 from openflame.server.asgi import SecurityHeaders
 from openflame.server.webpages import content_security_policy, serve_page
 from openflame.testbed.browser import Browser, BrowserError
@@ -154,13 +156,18 @@ def explorer_app(web: Path) -> Any:
         "apex": "vps.hostile.example", "precision": 8, "max_query_cells": 64, "max_publish_cells": 512,
         "keys_url": "/.well-known/openflame/keys.json",
     }  # fmt: skip
+    # The stand-ins are the protocol's bodies (§19), hostile strings in every text field.
+    answer = ExplorerServices.model_validate(
+        {"apex": info["apex"], "precision": 8, "truncated": False, "services": services}
+    ).model_dump(mode="json")
+    config = ExplorerConfig.model_validate({"tiles": {"url": None, "attribution": hostile("tiles")}}).model_dump()
     routes = [
         Route("/", lambda _r: serve_page(root, "index.html", csp)),
         Route("/explorer/{name}", lambda r: serve_page(root, r.path_params["name"], csp)),
         Route("/.well-known/openflame/registry.json", lambda _r: json_answer(info)),
         Route("/.well-known/openflame/keys.json", lambda _r: json_answer(keyset.to_dict())),
-        Route("/v1/explorer/config", lambda _r: json_answer({"tiles": {"url": None, "attribution": hostile("tiles")}})),
-        Route("/v1/explorer/services", lambda _r: json_answer({"services": services, "truncated": False})),
+        Route("/v1/explorer/config", lambda _r: json_answer(config)),
+        Route("/v1/explorer/services", lambda _r: json_answer(answer)),
         Route("/v1/manifests/hostile-svc", lambda _r: json_answer(MANIFEST)),
         Route("/v1/discover", discover),
     ]
@@ -178,7 +185,9 @@ def node_app(web: Path) -> Any:
     summary = {
         "frame_id": h("frame"), "conf": h("conf"), "features": h("features"), "retrieval": h("retrieval"),
         "masking": h("masking"), "metric_scale": True,
-        "geo_anchor": {"position": {"lat": LAT - 0.0002, "lon": LON - 0.0003, "h": 0.0}},
+        "geo_anchor": {"position": {"lat": LAT - 0.0002, "lon": LON - 0.0003, "h": 0.0},
+                       "quaternion": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
+        "geo_accuracy_m": None, "version": 1, "created": 1.7e9,
         "up": {"x": 0, "y": 0, "z": 1}, "source": h("source"), "created_utc": h("created"), "images": 2, "points3D": 50,
     }  # fmt: skip
     info = {
@@ -191,7 +200,9 @@ def node_app(web: Path) -> Any:
         "privacy": {"stores_images": False, "retention_days": 0},
         "limits": {"max_image_bytes": 10 << 20, "max_pixels": 12_000_000},
         "registration": {"registered": False, "registry": h("registry"), "last_error": h("last_error")},
-        "manifest": {"url": h("manifest_url"), "version": 1}, "manifest_error": h("manifest_error"),
+        "manifest": {"url": h("manifest_url"), "version": 1, "organization": {"name": h("manifest-org")},
+                     "expires": h("expires"), "registry": h("manifest-registry")},
+        "manifest_error": h("manifest_error"),
         "tiles": {"url": None, "attribution": h("tiles")},
         "waypoints": {"count": 1, "revision": 7, "max": 100, "geojson": True},
     }  # fmt: skip
@@ -207,6 +218,13 @@ def node_app(web: Path) -> Any:
     }  # fmt: skip
 
     waypoints = {"revision": 7, "frame_id": h("frame"), "waypoints": [waypoint]}
+    # The stand-ins are the protocol's bodies (§19), hostile strings in every text field (the
+    # waypoints' are not: a node refuses them at the write, protocol/text.py; the page must not trust that).
+    info = NodeInfo.model_validate(info).model_dump(mode="json")
+    mapinfo = MapInfo.model_validate({
+        **summary, "bounds": {"min": [-2.0, -2.0, -2.0], "max": [2.0, 2.0, 2.0]},
+        "points": {"url": "/v1/map/points", "count": 50, "total": 50, "layout": POINTS_LAYOUT}, "cameras": cams,
+    }).model_dump(mode="json")  # fmt: skip
 
     async def localize(r: Request) -> Response:
         await r.body()
@@ -216,8 +234,7 @@ def node_app(web: Path) -> Any:
         Route("/", lambda _r: serve_page(root, "index.html", csp)),
         Route("/web/{name}", lambda r: serve_page(root, r.path_params["name"], csp)),
         Route("/v1/node", lambda _r: json_answer(info)),
-        Route("/v1/map", lambda _r: json_answer({**summary, "points": {"url": "/v1/map/points", "count": 50,
-                                                                          "total": 50}, "cameras": cams})),
+        Route("/v1/map", lambda _r: json_answer(mapinfo)),
         Route("/v1/map/points", lambda _r: Response(points, media_type="application/octet-stream")),
         Route("/v1/waypoints", lambda _r: json_answer(waypoints)),
         Route("/v1/localize", localize, methods=["POST"]),
