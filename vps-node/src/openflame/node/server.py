@@ -30,9 +30,8 @@ from pydantic import ValidationError
 from starlette.middleware.cors import CORSMiddleware
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from openflame.protocol.access import AccessDenied, bearer_token, verify_token
+from openflame.protocol.access import AccessDenied
 from openflame.protocol.api import ErrorOut, status_error
-from openflame.protocol.keys import PublicKey
 from openflame.protocol.localization import LocalizationRequest, LocalizationResponse
 from openflame.server.asgi import (
     BodyLimit,
@@ -52,6 +51,7 @@ from .localizer import CONFIDENCE_METHOD, INLIER_CALIBRATED, RENDER_COMPARE, Loc
 from .maps import MapHolder
 from .privacy import QueryStore, manifest_policy
 from .reconstruction import quiet_colmap
+from .tokens import NodeTokens, challenge
 
 log = logging.getLogger(__name__)
 
@@ -69,13 +69,8 @@ def _error(status: int, message: str) -> JSONResponse:
 
 def _unauthorized(e: AccessDenied, service_id: str | None) -> JSONResponse:
     body = LocalizationResponse(status="unauthorized", service_id=service_id, message=f"{e.reason}: {e.message}")
-    # RFC 6750: say why in WWW-Authenticate too.
-    err = "invalid_request" if e.reason == "missing" else "invalid_token"
-    return JSONResponse(
-        body.model_dump(mode="json", exclude_none=True),
-        status_code=401,
-        headers={"WWW-Authenticate": f'Bearer error="{err}", error_description="{e.reason}"'},
-    )
+    # RFC 6750: say why in WWW-Authenticate too (the node's one form, tokens.py).
+    return JSONResponse(body.model_dump(mode="json", exclude_none=True), status_code=401, headers=challenge(e))
 
 
 def create_app(settings: NodeSettings, localizer: Localizer | None = None, registrar=None) -> FastAPI:
@@ -85,7 +80,7 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
             raise ValueError("settings.map: no map bundle given")
         localizer = Localizer(MapBundle(settings.map), settings)
     access = settings.access
-    issuer_keys = [PublicKey(k) for k in access.issuer_keys]
+    tokens = NodeTokens(settings)  # the node's one token check (tokens.py), as the write routes'
     if access.mode == "token" and not settings.service_id:
         raise ValueError("access.mode 'token' needs service_id (the tokens' audience)")
     store = QueryStore(settings.privacy)
@@ -211,14 +206,7 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
         if access.mode == "token":
             # Before reading the body: an unauthorized caller costs a header parse and a signature check.
             try:
-                verify_token(
-                    bearer_token(request.headers.get("authorization")),
-                    issuer_keys,
-                    audience=settings.service_id,
-                    issuer=access.issuer,
-                    leeway_s=access.leeway_s,
-                    max_lifetime_s=access.max_token_lifetime_s,
-                )
+                tokens.verify(request)
             except AccessDenied as e:
                 requests.labels("unauthorized").inc()
                 return _unauthorized(e, settings.service_id)
