@@ -6,8 +6,6 @@ import asyncio
 import json
 import threading
 import time
-from email.parser import BytesParser
-from email.policy import default as email_policy
 
 import httpx
 import numpy as np
@@ -16,21 +14,14 @@ import pytest
 from openflame.client.fanout import Frame, Target, fan_out
 from openflame.protocol.localization import GpsFix, Intrinsics, LocalizationRequest, LocalizationResponse
 from openflame.protocol.pose import RigidPose
-from openflame.testbed.peers import HttpServer
+from openflame.testbed.peers import HttpServer, form_parts
 
 RELEASE = threading.Event()
 
 
-def _parts(handler, body: bytes) -> dict[str, bytes]:
-    msg = BytesParser(policy=email_policy).parsebytes(
-        f"Content-Type: {handler.headers['Content-Type']}\r\n\r\n".encode() + body
-    )
-    return {p.get_param("name", header="content-disposition"): p.get_payload(decode=True) for p in msg.iter_parts()}
-
-
 def _answer(service_id: str, status: str = "ok", http: int = 200):
     def route(handler, body):
-        parts = _parts(handler, body)
+        parts = form_parts(handler, body)
         req = LocalizationRequest.model_validate_json(parts["request"])  # protocol-valid or 500
         assert parts["image"] == b"\xff\xd8fake-jpeg"
         if status == "ok":
@@ -117,7 +108,7 @@ def test_request_part_is_protocol_json(server) -> None:
     got = {}
 
     def capture(handler, body):
-        got.update(_parts(handler, body))
+        got.update(form_parts(handler, body))
         return _answer("cap")(handler, body)
 
     server.routes[("POST", "/cap/v1/localize")] = capture

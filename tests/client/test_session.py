@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-from email.parser import BytesParser
-from email.policy import default as email_policy
 
 import httpx
 import numpy as np
@@ -19,7 +17,7 @@ from openflame.protocol import coverage, covering, dnssd
 from openflame.protocol.localization import GpsFix, Intrinsics, LocalizationResponse
 from openflame.protocol.pose import RigidPose
 from openflame.protocol.signing import manifest_digest, sign_manifest
-from openflame.testbed.peers import DnsServer, HttpServer
+from openflame.testbed.peers import DnsServer, HttpServer, form_parts
 from openflame.testbed.simulator import Federation as SimFederation
 
 from .helpers import APEX, LAT, LON, REG, room_polygon, service_manifest
@@ -37,12 +35,7 @@ def _run_session(tmp_path, seed: int) -> None:
 
     def node(sid):
         def route(handler, body):
-            msg = BytesParser(policy=email_policy).parsebytes(
-                f"Content-Type: {handler.headers['Content-Type']}\r\n\r\n".encode() + body
-            )
-            parts = {
-                p.get_param("name", header="content-disposition"): p.get_payload(decode=True) for p in msg.iter_parts()
-            }
+            parts = form_parts(handler, body)
             k = int(parts["image"].decode().split("-")[1])
             req = json.loads(parts["request"])
             # One generator per (service, frame): the answers do not depend on the order in

@@ -14,8 +14,6 @@ import json
 import math
 import threading
 from datetime import UTC, datetime, timedelta
-from email.parser import BytesParser
-from email.policy import default as email_policy
 
 import numpy as np
 
@@ -27,7 +25,7 @@ from openflame.protocol.pose import RigidPose
 from openflame.protocol.signing import manifest_digest, sign_manifest
 from openflame.protocol.timefmt import format_time
 
-from .peers import DnsServer, HttpServer
+from .peers import DnsServer, HttpServer, form_parts
 
 APEX = "vps.floors.openflame.example"
 LAT0, LON0 = 40.44330, -79.94372  # the footprint's south-west corner
@@ -154,12 +152,7 @@ class TwoFloors:
 
     def _node(self, sid: str):
         def route(handler, body):
-            msg = BytesParser(policy=email_policy).parsebytes(
-                f"Content-Type: {handler.headers['Content-Type']}\r\n\r\n".encode() + body
-            )
-            parts = {
-                p.get_param("name", header="content-disposition"): p.get_payload(decode=True) for p in msg.iter_parts()
-            }
+            parts = form_parts(handler, body)
             k = int(parts["image"].decode().split("-")[1])
             req = json.loads(parts["request"])
             with self._lock:

@@ -9,6 +9,8 @@ from __future__ import annotations
 import socket
 import threading
 from collections.abc import Callable
+from email.parser import BytesParser
+from email.policy import default as email_policy
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import dns.flags
@@ -182,3 +184,11 @@ class WellKnownServer(HttpServer):
             return (200, "text/plain", tok.encode()) if tok in self.tokens else (404, "text/plain", b"no such token")
 
         super().__init__({("GET", self.PREFIX): challenge})
+
+
+def form_parts(handler: BaseHTTPRequestHandler, body: bytes) -> dict[str, bytes]:
+    """A multipart/form-data body (a localization request's ``request`` and ``image``) by part name."""
+    msg = BytesParser(policy=email_policy).parsebytes(
+        f"Content-Type: {handler.headers['Content-Type']}\r\n\r\n".encode() + body
+    )
+    return {p.get_param("name", header="content-disposition"): p.get_payload(decode=True) for p in msg.iter_parts()}
