@@ -80,13 +80,15 @@ export interface MapInfo extends MapSummary {
 
 // ---------------------------------------------------------------- validation
 
-/** A field that must be present and may be null (pydantic's ``X | None`` without a default). */
+/** A field that must be present and may be null (pydantic's ``X | None`` without a default).
+ * @internal (shared with explorer.ts) */
 export function nullable<T>(o: Obj, k: string, loc: string, f: (v: unknown, loc: string) => T): T | null {
   const v = req(o, k, loc);
   return v === null ? null : f(v, join(loc, k));
 }
 
-/** Any JSON object (another document's, carried as it is). */
+/** Any JSON object (another document's, carried as it is).
+ * @internal (shared with explorer.ts) */
 export function record(v: unknown, loc: string): Record<string, unknown> {
   if (typeof v !== "object" || v === null || Array.isArray(v)) fail(loc, "Input should be a valid dictionary");
   return v as Record<string, unknown>;
@@ -96,6 +98,7 @@ const s = (v: unknown, l: string): string => str(v, l);
 const nat = (v: unknown, l: string): number => int(v, l, { ge: 0 });
 const fixed = (n: number) => (v: unknown, l: string): number[] => list(v, l, (x, lx) => num(x, lx), { min: n, max: n });
 
+/** A page's tile layer (`tiles` of /v1/node and /v1/explorer/config). */
 export function parseTileSource(v: unknown, loc: string): TileSource {
   const o = obj(v, loc, ["url", "attribution"]);
   return { url: nullable(o, "url", loc, s), attribution: s(req(o, "attribution", loc), join(loc, "attribution")) };
