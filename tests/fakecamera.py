@@ -4,14 +4,19 @@ number coded in its bottom rows so a page (web/ar/ar.ts ``decodeFrame``) or the 
 
 from __future__ import annotations
 
+import functools
 import math
+import threading
 from collections.abc import Iterable
+from http.server import ThreadingHTTPServer
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from openflame.dns.tlscert import spki_sha256_b64
 from openflame.testbed import building as bld
+from openflame.testbed import web as tweb
 
 #: The code's blocks across a row and the rows it takes at the bottom of a frame.
 CODE_BITS, CODE_ROWS = 16, 16
@@ -48,3 +53,20 @@ def write_y4m(path: Path, frames: Iterable[np.ndarray], fps: int) -> None:
                 h, w = rgb.shape[:2]
                 f.write(f"YUV4MPEG2 W{w} H{h} F{fps}:1 Ip A1:1 C420jpeg\n".encode())
             f.write(b"FRAME\n" + cv2.cvtColor(rgb, cv2.COLOR_RGB2YUV_I420).tobytes())
+
+
+def camera_args(video: Path, doh_cert: Path) -> list[str]:
+    """Chromium's flags for a page fed by ``video`` (a Y4M walk) as its camera, permission granted,
+    trusting the local DoH front's self-signed certificate."""
+    return [
+        "--use-fake-ui-for-media-stream", "--use-fake-device-for-media-stream",
+        f"--use-file-for-fake-video-capture={video}",
+        f"--ignore-certificate-errors-spki-list={spki_sha256_b64(doh_cert)}",
+    ]  # fmt: skip
+
+
+def serve_site(root: Path) -> ThreadingHTTPServer:
+    """A page site (``openflame.testbed.web.site``) served on 127.0.0.1 in a thread; the caller shuts it down."""
+    httpd = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(tweb._Handler, directory=str(root)))
+    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    return httpd

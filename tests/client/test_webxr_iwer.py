@@ -12,12 +12,9 @@ stitch, and draw the lab's known waypoint in XR space within 20 px of its true p
 
 from __future__ import annotations
 
-import functools
 import json
 import math
 import shutil
-import threading
-from http.server import ThreadingHTTPServer
 from pathlib import Path
 
 import httpx
@@ -31,7 +28,7 @@ from openflame.testbed import building as bld
 from openflame.testbed.browser import CHROMIUM, Browser
 from openflame.testbed.federation import geo_of
 from tests import ts_sdk
-from tests.fakecamera import CODE_BITS, CODE_ROWS, frame_code, walk, write_y4m
+from tests.fakecamera import CODE_BITS, CODE_ROWS, camera_args, frame_code, serve_site, walk, write_y4m
 from tests.pagefed import page_federation
 
 FPS, FRAMES = 10, 60
@@ -60,7 +57,6 @@ def project(view: dict, p: np.ndarray) -> tuple[float, float]:
 
 
 def test_webxr_example_in_an_emulated_immersive_ar_session(fed, building, tmp_path: Path):
-    from openflame.dns.tlscert import spki_sha256_b64
     from openflame.testbed import web as tweb
 
     lab_sid, lab = fed.sids[0], building.rooms[0]
@@ -114,16 +110,11 @@ def test_webxr_example_in_an_emulated_immersive_ar_session(fed, building, tmp_pa
             '<script type="module" src="./xr-harness.js"></script>\n<script type="module" src="./app.js">',
         )
     )
-    httpd = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(tweb._Handler, directory=str(root)))
-    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    httpd = serve_site(root)
     try:
         with Browser() as b:
             b.open(
-                args=[
-                    "--use-fake-ui-for-media-stream", "--use-fake-device-for-media-stream",
-                    f"--use-file-for-fake-video-capture={video}",
-                    f"--ignore-certificate-errors-spki-list={spki_sha256_b64(fed.doh_cert)}",
-                ],
+                args=camera_args(video, fed.doh_cert),
                 viewport=(1280, 900),
             )  # fmt: skip
             b.goto(f"http://127.0.0.1:{httpd.server_address[1]}/index.html")

@@ -17,14 +17,11 @@ fails."""
 
 from __future__ import annotations
 
-import functools
 import json
 import math
 import subprocess
 import sys
-import threading
 import time
-from http.server import ThreadingHTTPServer
 from pathlib import Path
 
 import httpx
@@ -35,7 +32,7 @@ from openflame.testbed import building as bld
 from openflame.testbed import living
 from openflame.testbed.browser import Browser
 from openflame.testbed.federation import DEMO_NODE_ENV, LocalFederation, geo_of
-from tests.fakecamera import CODE_BITS, CODE_ROWS, frame_code, walk, write_y4m
+from tests.fakecamera import CODE_BITS, CODE_ROWS, camera_args, frame_code, serve_site, walk, write_y4m
 from tests.web.conftest import SHOTS
 from tests.web.test_pages import assert_clean
 
@@ -109,7 +106,6 @@ def _errors(b: Browser, sid: str, poses, T_M_B, marks, version: int | None, n: i
 
 
 def test_content_on_a_landmark_stays_in_place_when_a_rescan_replaces_the_map(lab_node, building, tmp_path: Path):
-    from openflame.dns.tlscert import spki_sha256_b64
     from openflame.testbed import web as tweb
 
     f, sid, room = lab_node["fed"], lab_node["sid"], lab_node["room"]
@@ -137,16 +133,11 @@ def test_content_on_a_landmark_stays_in_place_when_a_rescan_replaces_the_map(lab
                        "params": [bld.FOCAL, bld.FOCAL, bld.W / 2, bld.H / 2]},
         "code": {"bits": CODE_BITS, "rows": CODE_ROWS},
     }))  # fmt: skip
-    httpd = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(tweb._Handler, directory=str(root)))
-    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    httpd = serve_site(root)
     try:
         with Browser() as b:
             b.open(
-                args=[
-                    "--use-fake-ui-for-media-stream", "--use-fake-device-for-media-stream",
-                    f"--use-file-for-fake-video-capture={video}",
-                    f"--ignore-certificate-errors-spki-list={spki_sha256_b64(f.doh_cert)}",
-                ],
+                args=camera_args(video, f.doh_cert),
                 viewport=(1280, 900),
             )  # fmt: skip
             b.goto(f"http://127.0.0.1:{httpd.server_address[1]}/ar.html?replay=replay.json")

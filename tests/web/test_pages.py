@@ -23,7 +23,7 @@ import numpy as np
 from openflame.testbed import building as bld
 from openflame.testbed.browser import Browser
 from openflame.testbed.federation import APEX, geo_of
-from tests.fakecamera import CODE_BITS, CODE_ROWS, frame_code, walk, write_y4m
+from tests.fakecamera import CODE_BITS, CODE_ROWS, camera_args, frame_code, serve_site, walk, write_y4m
 from tests.web.conftest import SHOTS, write_token
 
 
@@ -263,11 +263,7 @@ FPS, FRAMES = 10, 60
 
 
 def test_ar_verifier_draws_a_known_waypoint(fed, building, tmp_path: Path):
-    import functools
-    import threading
-    from http.server import ThreadingHTTPServer
 
-    from openflame.dns.tlscert import spki_sha256_b64
     from openflame.testbed import web as tweb
 
     lab_sid, lab = fed.sids[0], building.rooms[0]
@@ -313,16 +309,11 @@ def test_ar_verifier_draws_a_known_waypoint(fed, building, tmp_path: Path):
             }
         )
     )
-    httpd = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(tweb._Handler, directory=str(root)))
-    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    httpd = serve_site(root)
     try:
         with Browser() as b:
             b.open(
-                args=[
-                    "--use-fake-ui-for-media-stream", "--use-fake-device-for-media-stream",
-                    f"--use-file-for-fake-video-capture={video}",
-                    f"--ignore-certificate-errors-spki-list={spki_sha256_b64(fed.doh_cert)}",
-                ],
+                args=camera_args(video, fed.doh_cert),
                 viewport=(1280, 900),
             )  # fmt: skip
             b.goto(f"http://127.0.0.1:{httpd.server_address[1]}/ar.html?replay=replay.json")
