@@ -1,6 +1,6 @@
 """``openflame node align NEW --to OLD`` on the generated building.
 
-OLD is the lab's scan (metric; tests/node/living.py). NEW is a second scan of the same lab from
+OLD is the lab's scan (metric; openflame.testbed.living). NEW is a second scan of the same lab from
 other places, expressed in a random frame (any rotation, an offset, scale 0.4) and declared
 without metric scale, with its own landmarks placed in that frame. Aligned, NEW must land within
 2 cm / 0.2 deg of the truth and its landmarks within 2 cm of where they belong; ``--replace``
@@ -42,17 +42,6 @@ def _truth_landmarks() -> dict[str, tuple[str, np.ndarray]]:
     return {k: (kind, T_M_B[:3, :3] @ p + T_M_B[:3, 3]) for k, (kind, p) in pts.items()}
 
 
-def _doc(frame_id: str, pts: dict[str, tuple[str, np.ndarray]], service_id: str | None = None) -> dict:
-    t = "2026-12-23T00:00:00.000000Z"
-    wps = [
-        {"id": k, "name": k, "kind": kind, "tags": [], "description": "", "created": t, "updated": t,
-         "position": {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])}}
-        for k, (kind, p) in pts.items()
-    ]  # fmt: skip
-    return {"format": "openflame-waypoints/1", "service_id": service_id, "frame_id": frame_id, "revision": 1,
-            "updated": t, "waypoints": wps}  # fmt: skip
-
-
 @pytest.fixture(scope="module")
 def maps(tmp_path_factory):
     root = tmp_path_factory.mktemp("align")
@@ -62,7 +51,7 @@ def maps(tmp_path_factory):
     truth = _truth_landmarks()
     # The re-scan's own landmarks, placed in its frame (where its organization put them).
     in_new = {k: (kind, S[:3, :3] @ p + S[:3, 3]) for k, (kind, p) in truth.items()}
-    default_path(new).write_text(json.dumps(_doc("lab-rescan", in_new)))
+    default_path(new).write_text(json.dumps(living.landmark_document("lab-rescan", in_new)))
     return root, old, new, S, truth
 
 
@@ -106,7 +95,7 @@ def test_replace_serves_the_rescan_as_the_next_version_with_anchor_and_waypoints
     meta["geo_anchor"] = anchor
     (old / "metadata.json").write_text(json.dumps(meta))
     kiosk = {"kiosk": ("custom", np.array([0.3, -0.2, 0.1]))}
-    default_path(old).write_text(json.dumps(_doc("lab-scan", kiosk, "lab")))
+    default_path(old).write_text(json.dumps(living.landmark_document("lab-scan", kiosk, "lab")))
     same = living.cached_views("same")
     before = living.pose_errors(Localizer(MapBundle(old), NodeSettings()), same)
     res = align_map(new, old, replace=True)

@@ -1,7 +1,7 @@
 """Content anchored to a landmark, in the AR verifier, before and after a re-scan replaced the map,
 in Debian's Chromium with its fake camera (tests/fakecamera.py).
 
-The lab's node serves the lab map (tests/node/living.py's 18-view scan, copied from the shared
+The lab's node serves the lab map (openflame.testbed.living's 18-view scan, copied from the shared
 cache) with two landmarks in its waypoints file: the exit sign the app's content is anchored to
 and another sign beside it. The verifier (client-sdk/ts/web/ar/) is configured with one piece of
 content, ``{"landmark": "exit-sign"}``, and plays a walk rendered from the building; it places the
@@ -50,17 +50,6 @@ def _landmarks(room: bld.Room) -> dict[str, tuple[str, np.ndarray]]:
     return out
 
 
-def _doc(frame_id: str, pts: dict[str, tuple[str, np.ndarray]]) -> dict:
-    t = "2026-12-23T00:00:00.000000Z"
-    wps = [
-        {"id": k, "name": k, "kind": kind, "tags": [], "description": "", "created": t, "updated": t,
-         "position": {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])}}
-        for k, (kind, p) in pts.items()
-    ]  # fmt: skip
-    return {"format": "openflame-waypoints/1", "service_id": None, "frame_id": frame_id, "revision": 1,
-            "updated": t, "waypoints": wps}  # fmt: skip
-
-
 @pytest.fixture
 def lab_node(tmp_path, building, web_build):
     from openflame.node.waypoints import default_path
@@ -70,7 +59,7 @@ def lab_node(tmp_path, building, web_build):
     rescan = living.copy_map(living.rescan_map(), tmp_path / "rescan")
     frame_id = json.loads((lab / "metadata.json").read_text())["frame_id"]
     marks = _landmarks(room)
-    default_path(lab).write_text(json.dumps(_doc(frame_id, marks)))
+    default_path(lab).write_text(json.dumps(living.landmark_document(frame_id, marks)))
     f = LocalFederation(tmp_path / "fed", DEMO_NODE_ENV, doh=True).start()
     try:
         sid = f.add_room(room, lab, node_settings={"map_watch_s": 0.5, "web": {"assets_dir": str(web_build)}})

@@ -268,3 +268,15 @@ def other_room_map() -> Path:
         return scan(b, room, 10, [DEMO_SEED, 2731])
 
     return _posed_map("museum-small", views, "museum-scan", metric=True)
+
+
+def landmark_document(frame_id: str, pts: dict[str, tuple[str, np.ndarray]], service_id: str | None = None) -> dict:
+    """A waypoints file (``openflame-waypoints/1``) holding one landmark per ``id -> (kind, position)``."""
+    t = "2026-12-23T00:00:00.000000Z"
+    wps = [
+        {"id": k, "name": k, "kind": kind, "tags": [], "description": "", "created": t, "updated": t,
+         "position": {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])}}
+        for k, (kind, p) in pts.items()
+    ]  # fmt: skip
+    return {"format": "openflame-waypoints/1", "service_id": service_id, "frame_id": frame_id, "revision": 1,
+            "updated": t, "waypoints": wps}  # fmt: skip
