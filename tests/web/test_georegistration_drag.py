@@ -30,6 +30,7 @@ from openflame.protocol.pose import GeoPose, RigidPose, geodetic_to_ecef, map_po
 from openflame.testbed.browser import Browser
 from openflame.testbed.federation import DEMO_NODE_ENV, LocalFederation
 from tests.web.conftest import ISSUER, ISSUER_KEY, SHOTS, write_token
+from tests.web.nodepage import NEAREST_MAP_POINT_JS
 from tests.web.test_pages import assert_clean
 
 #: A drag ends on a whole pixel (about 3 cm at the page's zoom) and the handle is about 4 m from the
@@ -224,21 +225,7 @@ def _pick(b, node, spot: list[float]) -> None:
     """One control point: a map point near ``spot`` of the 3D canvas (fractions of its size), then
     the same point's true place on the world map."""
     b.click("#geo-add")
-    t = b.eval(
-        """([a, c]) => {
-        const v = window.__openflame.node.viewer, xyz = v.xyz;
-        v.canvas.scrollIntoView({ block: "center" });
-        const r = v.canvas.getBoundingClientRect(), sx = a * r.width, sy = c * r.height;
-        let best = null, bd = Infinity;
-        for (let i = 0; i < xyz.length / 3; i += 3) {
-          const s = v.project({ x: xyz[3 * i], y: xyz[3 * i + 1], z: xyz[3 * i + 2] });
-          const d = Math.hypot(s.x - sx, s.y - sy);
-          if (s.visible && d < bd) { bd = d; best = { x: r.left + s.x, y: r.top + s.y }; }
-        }
-        return best;
-    }""",
-        spot,
-    )
+    t = b.eval(NEAREST_MAP_POINT_JS, spot)
     n = b.eval("() => window.__openflame.node.geo.points.length")
     b.call("mouse", x=t["x"], y=t["y"])
     p = b.wait("window.__openflame.node.geo.map", timeout=15)

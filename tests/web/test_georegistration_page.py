@@ -21,6 +21,7 @@ from openflame.protocol.pose import GeoPose, RigidPose, geodetic_to_ecef, map_po
 from openflame.testbed.browser import Browser
 from openflame.testbed.federation import DEMO_NODE_ENV, LocalFederation
 from tests.web.conftest import ISSUER, ISSUER_KEY, SHOTS, write_token
+from tests.web.nodepage import NEAREST_MAP_POINT_JS
 from tests.web.test_pages import assert_clean
 
 TOLERANCE_M = 0.25  # a click on the world map is about 3 cm a pixel at the page's zoom; the 3D pick is a map point
@@ -74,22 +75,10 @@ def test_control_points_picked_on_the_page_place_the_map(geo_node):
         b.fill("#token", write_token(sid))
         # Four map points drawn near four spots of the canvas, far apart (not on one line); the
         # screen positions are read after each press (which may scroll), the canvas scrolled into view.
-        spot_js = """([a, c]) => {
-            const v = window.__openflame.node.viewer, xyz = v.xyz;
-            v.canvas.scrollIntoView({ block: "center" });
-            const r = v.canvas.getBoundingClientRect(), sx = a * r.width, sy = c * r.height;
-            let best = null, bd = Infinity;
-            for (let i = 0; i < xyz.length / 3; i += 3) {
-              const s = v.project({ x: xyz[3 * i], y: xyz[3 * i + 1], z: xyz[3 * i + 2] });
-              const d = Math.hypot(s.x - sx, s.y - sy);
-              if (s.visible && d < bd) { bd = d; best = { x: r.left + s.x, y: r.top + s.y }; }
-            }
-            return best;
-        }"""
         picked = []
         for k, spot in enumerate([[0.3, 0.3], [0.7, 0.3], [0.7, 0.7], [0.3, 0.7]]):
             b.click("#geo-add")
-            t = b.eval(spot_js, spot)
+            t = b.eval(NEAREST_MAP_POINT_JS, spot)
             b.call("mouse", x=t["x"], y=t["y"])
             p = b.wait("window.__openflame.node.geo.map", timeout=15)
             assert p["kind"] == "point", p
