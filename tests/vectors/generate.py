@@ -1186,7 +1186,10 @@ def explorer_vectors() -> dict:
 
 
 def build_all() -> dict[str, dict]:
+    from tests.vectors.generate_bodies import build_bodies
+
     return {
+        **build_bodies(),
         "nodeinfo_bodies.json": nodeinfo_vectors(),
         "explorer_answers.json": explorer_vectors(),
         "waypoints.json": waypoint_vectors(),

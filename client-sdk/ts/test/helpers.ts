@@ -57,6 +57,9 @@ export const OWNERS: Record<string, string> = {
   "waypoints.json": "waypoints.test.js",
   "nodeinfo_bodies.json": "bodies.test.js",
   "explorer_answers.json": "bodies.test.js",
+  "scan_bodies.json": "server-bodies.test.js",
+  "georegistration_bodies.json": "server-bodies.test.js",
+  "health_bodies.json": "server-bodies.test.js",
 };
 
 export const NOT_CLIENT: Record<string, string> = {

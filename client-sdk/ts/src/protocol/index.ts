@@ -14,3 +14,6 @@ export * as waypoints from "./waypoints.js";
 export * as levels from "./levels.js";
 export * as nodeinfo from "./nodeinfo.js";
 export * as explorer from "./explorer.js";
+export * as scans from "./scans.js";
+export * as georegistration from "./georegistration.js";
+export * as health from "./health.js";

@@ -15,8 +15,8 @@ the saved version; the anchor applies to the scaled map.
 It needs the waypoint write token (the same issuer, audience and ``access.write_scope``). The map's
 next version is written with the anchor and its stated accuracy (georegister.py), swapped in at
 once (maps.py), and the registrar registers again: the manifest's ``map.geo_anchor`` follows.
-Answers: 200 ``{"version", "anchor", "rms_residual_m", "residuals_m", "scale"}`` (``version``
-null for a dry run); 403/401 as a
+The bodies are ``openflame.protocol.georegistration``'s: ``GeoRegistrationIn`` read, answered
+200 ``GeoRegistration`` (``version`` null for a dry run); 403/401 as a
 waypoint write; 409 when the node serves no map directory; 413 past the bound; 422 for points
 that cannot place the map (with the reason).
 """
@@ -29,34 +29,13 @@ from typing import Any
 import anyio
 import numpy as np
 from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import ValidationError
 
 from openflame.protocol.api import ErrorOut, validation_error
-from openflame.protocol.pose import GeoPose
+from openflame.protocol.georegistration import GeoRegistration, GeoRegistrationIn
 from openflame.server.asgi import error_response
 
 log = logging.getLogger(__name__)
-
-
-class ControlPoint(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    map: list[float] = Field(min_length=3, max_length=3)
-    lat: float = Field(ge=-90, le=90)
-    lon: float = Field(ge=-180, le=180)
-    h: float = Field(default=0.0, allow_inf_nan=False)
-
-
-class GeoRegistrationIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    control_points: list[ControlPoint] | None = Field(default=None, max_length=1000)
-    max_rms_m: float = Field(default=1.0, gt=0, le=1000)
-    anchor: GeoPose | None = None
-    accuracy_m: float | None = Field(default=None, ge=0, le=10000)
-    scale: float | None = Field(default=None, gt=0, le=1e6)
-    dry_run: bool = False
 
 
 def install(app: FastAPI, settings: Any, maps: Any) -> None:
@@ -67,7 +46,13 @@ def install(app: FastAPI, settings: Any, maps: Any) -> None:
     body_doc = {"requestBody": {"required": True, "content": {"application/json": {
         "schema": _inline_schema(GeoRegistrationIn.model_json_schema())}}}}  # fmt: skip
 
-    @app.post("/v1/map/georegistration", tags=["map"], responses=refused, openapi_extra=body_doc)
+    @app.post(
+        "/v1/map/georegistration",
+        tags=["map"],
+        responses=refused,
+        openapi_extra=body_doc,
+        response_model=GeoRegistration,
+    )
     async def georegistration(request: Request) -> Any:
         """Geo-register the map from control points or a placed anchor (a write token)."""
         may_write = getattr(app.state, "may_write", None)
@@ -117,5 +102,4 @@ def install(app: FastAPI, settings: Any, maps: Any) -> None:
             return error_response(422, ErrorOut(error="invalid", message=str(e)[:500]))
         if not body.dry_run:
             log.info("map: geo-registered as version %s (RMS %.3f m)", res["version"], res["rms_residual_m"])
-        keep = ("version", "anchor", "rms_residual_m", "residuals_m", "scale", "waypoints_scaled")
-        return JSONResponse({k: res[k] for k in keep})
+        return GeoRegistration.model_validate({k: res[k] for k in GeoRegistration.model_fields})

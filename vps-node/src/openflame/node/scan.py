@@ -38,11 +38,12 @@ from typing import Any
 
 import cv2
 import numpy as np
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, Request, Response
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import ValidationError
 
 from openflame.protocol.api import ErrorOut, validation_error
+from openflame.protocol.scans import SCAN_ID_PATTERN, FrameStored, GpsStored, ScanFrame, ScanGps, ScanJob, ScanStatus
 from openflame.server.asgi import error_response
 
 from .config import NodeSettings
@@ -51,51 +52,9 @@ from .web import read_bounded
 
 log = logging.getLogger(__name__)
 
-SCAN_RE = re.compile(r"^[0-9a-f]{16}$")
+SCAN_RE = re.compile(SCAN_ID_PATTERN)
 MAX_HEADER = 4096
 MAX_GPS_BYTES = 1_000_000
-
-
-class FrameIn(BaseModel):
-    """One frame's pose and intrinsics (pixels of the uploaded JPEG)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    transform_matrix: list[list[float]] = Field(description="4x4 camera-to-world, row-major, OpenGL camera axes")
-    fl_x: float = Field(gt=0, lt=1e6)
-    fl_y: float = Field(gt=0, lt=1e6)
-    cx: float = Field(gt=-1e6, lt=1e6)
-    cy: float = Field(gt=-1e6, lt=1e6)
-    w: int = Field(ge=16, le=8192)
-    h: int = Field(ge=16, le=8192)
-    t: float | None = Field(default=None, description="the frame's time, seconds")
-
-    @field_validator("transform_matrix")
-    @classmethod
-    def _four_by_four(cls, m: list[list[float]]) -> list[list[float]]:
-        a = np.asarray(m, float)
-        if a.shape != (4, 4) or not np.all(np.isfinite(a)) or not np.allclose(a[3], [0, 0, 0, 1], atol=1e-6):
-            raise ValueError("a 4x4 rigid transform (last row 0 0 0 1) is needed")
-        R = a[:3, :3]
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0:
-            raise ValueError("the rotation part is not a rotation")
-        return m
-
-
-class GpsFix(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    t: float
-    lat: float = Field(ge=-90, le=90)
-    lon: float = Field(ge=-180, le=180)
-    accuracy_m: float = Field(ge=0, le=1e5)
-    alt: float | None = None
-
-
-class GpsIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    fixes: list[GpsFix] = Field(max_length=10_000)
 
 
 class ScanStore:
@@ -133,7 +92,7 @@ class ScanStore:
                 out[int(p.stem)] = img.stat().st_size
         return out
 
-    def put_frame(self, sid: str, index: int, meta: FrameIn, jpeg: bytes) -> dict[str, Any]:
+    def put_frame(self, sid: str, index: int, meta: ScanFrame, jpeg: bytes) -> FrameStored:
         d = self.path(sid)
         if not 0 <= index < self.s.max_frames:
             raise WaypointError(
@@ -161,14 +120,14 @@ class ScanStore:
             _write_atomic(d / "images" / f"{name}.jpg", jpeg)
             _write_atomic(d / "frames" / f"{name}.json", json.dumps(entry).encode())
             held[index] = len(jpeg)
-        return {"index": index, "frames": len(held), "bytes": sum(held.values())}
+        return FrameStored(index=index, frames=len(held), bytes=sum(held.values()))
 
-    def put_gps(self, sid: str, gps: GpsIn) -> int:
+    def put_gps(self, sid: str, gps: ScanGps) -> int:
         d = self.path(sid)
         _write_atomic(d / "gps.json", gps.model_dump_json().encode())
         return len(gps.fixes)
 
-    def status(self, sid: str) -> dict[str, Any]:
+    def status(self, sid: str) -> ScanStatus:
         d = self.path(sid)
         held = self.frames(d)
         gps = d / "gps.json"
@@ -176,15 +135,15 @@ class ScanStore:
             job = dict(self.jobs[sid]) if sid in self.jobs else None
         if job is None and (d / "job.json").is_file():
             job = json.loads((d / "job.json").read_text())
-        return {
+        return ScanStatus.model_validate({
             "id": sid, "frames": sorted(held), "bytes": sum(held.values()),
             "gps_fixes": len(json.loads(gps.read_text())["fixes"]) if gps.is_file() else 0,
             "limits": {"max_frames": self.s.max_frames, "max_frame_bytes": self.s.max_frame_bytes,
                        "max_scan_bytes": self.s.max_scan_bytes},
             "job": job or {"state": "recording"},
-        }  # fmt: skip
+        })  # fmt: skip
 
-    def start_build(self, sid: str) -> dict[str, Any]:
+    def start_build(self, sid: str) -> ScanJob:
         d = self.path(sid)
         with self.lock:
             if self.building is not None:
@@ -197,8 +156,9 @@ class ScanStore:
             self.building = sid
             job = {"state": "building", "stage": "queued", "frames": len(held), "started": time.time()}
             self.jobs[sid] = job
+            answer = ScanJob.model_validate(job)  # before the thread changes it
         threading.Thread(target=self._build, args=(sid, d, held, job), name=f"scan-{sid}", daemon=True).start()
-        return job
+        return answer
 
     def _build(self, sid: str, d: Path, held: list[int], job: dict[str, Any]) -> None:
         from .build import build_from_capture
@@ -286,7 +246,9 @@ def install(app: FastAPI, settings: NodeSettings) -> None:
         def scan_page() -> Any:
             return serve_page(page_root, "scan.html", csp)
 
-    @app.post("/v1/scans", tags=["scans"], status_code=201, responses=refused)
+    keys = {"response_model_exclude_unset": True}  # a job's keys are its state's (protocol/scans.py)
+
+    @app.post("/v1/scans", tags=["scans"], status_code=201, responses=refused, response_model=ScanStatus, **keys)
     def create_scan(request: Request) -> Any:
         """A new scan (a write token); answers its id and the caps."""
         if (r := may_write(request)) is not None:
@@ -295,19 +257,21 @@ def install(app: FastAPI, settings: NodeSettings) -> None:
             sid = store.create()
         except WaypointError as e:
             return err(e)
-        return JSONResponse(store.status(sid), status_code=201)
+        return store.status(sid)
 
-    @app.get("/v1/scans/{scan_id}", tags=["scans"], responses=refused)
-    def scan_status(scan_id: str, request: Request) -> Any:
+    @app.get("/v1/scans/{scan_id}", tags=["scans"], responses=refused, response_model=ScanStatus, **keys)
+    def scan_status(scan_id: str, request: Request, response: Response) -> Any:
         """The frames held and the build job's state (``recording``, ``building``, ``done``, ``failed``)."""
         if (r := may_write(request)) is not None:
             return r
         try:
-            return JSONResponse(store.status(scan_id), headers={"Cache-Control": "no-store"})
+            answer = store.status(scan_id)
         except WaypointError as e:
             return err(e)
+        response.headers["Cache-Control"] = "no-store"
+        return answer
 
-    @app.put("/v1/scans/{scan_id}/frames/{index}", tags=["scans"], responses=refused)
+    @app.put("/v1/scans/{scan_id}/frames/{index}", tags=["scans"], responses=refused, response_model=FrameStored)
     async def put_frame(scan_id: str, index: int, request: Request) -> Any:
         """One frame: the JPEG as the body, its pose and intrinsics in ``X-OpenFLAME-Frame``."""
         if (r := may_write(request)) is not None:
@@ -323,7 +287,7 @@ def install(app: FastAPI, settings: NodeSettings) -> None:
                     422, "bad_frame", f"the X-OpenFLAME-Frame header (JSON, at most {MAX_HEADER} bytes) is needed"
                 )
             try:
-                meta = FrameIn.model_validate_json(header)
+                meta = ScanFrame.model_validate_json(header)
             except ValidationError as e:
                 return error_response(422, validation_error(list(e.errors())))
             jpeg = await read_bounded(request, settings.scan.max_frame_bytes)
@@ -331,7 +295,7 @@ def install(app: FastAPI, settings: NodeSettings) -> None:
         except WaypointError as e:
             return err(e)
 
-    @app.put("/v1/scans/{scan_id}/gps", tags=["scans"], responses=refused)
+    @app.put("/v1/scans/{scan_id}/gps", tags=["scans"], responses=refused, response_model=GpsStored)
     async def put_gps(scan_id: str, request: Request) -> Any:
         """The scan's GPS fixes (``{"fixes": [{t, lat, lon, accuracy_m, alt?}]}``), kept with the scan."""
         if (r := may_write(request)) is not None:
@@ -340,19 +304,21 @@ def install(app: FastAPI, settings: NodeSettings) -> None:
             store.path(scan_id)
             raw = await read_bounded(request, MAX_GPS_BYTES)
             try:
-                gps = GpsIn.model_validate_json(raw)
+                gps = ScanGps.model_validate_json(raw)
             except ValidationError as e:
                 return error_response(422, validation_error(list(e.errors())))
-            return {"gps_fixes": store.put_gps(scan_id, gps)}
+            return GpsStored(gps_fixes=store.put_gps(scan_id, gps))
         except WaypointError as e:
             return err(e)
 
-    @app.post("/v1/scans/{scan_id}/build", tags=["scans"], status_code=202, responses=refused)
+    @app.post(
+        "/v1/scans/{scan_id}/build", tags=["scans"], status_code=202, responses=refused, response_model=ScanJob, **keys
+    )
     def build_scan(scan_id: str, request: Request) -> Any:
         """Build a map from the scan's frames in the background; poll ``GET /v1/scans/{id}``."""
         if (r := may_write(request)) is not None:
             return r
         try:
-            return JSONResponse(store.start_build(scan_id), status_code=202)
+            return store.start_build(scan_id)
         except WaypointError as e:
             return err(e)

@@ -32,6 +32,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 
 from openflame.protocol.access import AccessDenied
 from openflame.protocol.api import ErrorOut, status_error
+from openflame.protocol.health import NodeHealth
 from openflame.protocol.localization import LocalizationRequest, LocalizationResponse
 from openflame.server.asgi import (
     BodyLimit,
@@ -164,11 +165,12 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
         "openflame_localize_busy", "localizations refused 503 by admission control", ["why"], registry=registry
     )
 
-    @app.get("/health")
-    def health() -> dict:
+    @app.get("/health", response_model=NodeHealth)
+    def health() -> NodeHealth:
+        """The map in service, how it localizes, access, retention, registration and admission."""
         localizer, version = maps.current()
         m = localizer.bundle.meta
-        return {
+        return NodeHealth.model_validate({
             "status": "ok",
             "map": {
                 "version": version,
@@ -185,7 +187,7 @@ def create_app(settings: NodeSettings, localizer: Localizer | None = None, regis
             "privacy": manifest_policy(settings.privacy).model_dump(),
             "registration": registrar.status() if registrar is not None else None,
             "admission": admission.status(),
-        }
+        })
 
     from .openapi import complete_openapi
 

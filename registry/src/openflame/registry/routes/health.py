@@ -5,15 +5,18 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 
 from openflame.protocol.api import RegistryInfo
+from openflame.protocol.health import RegistryHealth
 
 from .deps import Settings, Store, Worker
 
 router = APIRouter()
 
 
-@router.get("/health", tags=["operations"])
-def health(st: Store, w: Worker) -> dict:
-    return {"status": "ok", "publication": w.status(), **st.counts()}
+@router.get("/health", tags=["operations"], response_model=RegistryHealth, response_model_exclude_unset=True)
+def health(st: Store, w: Worker) -> RegistryHealth:
+    """The publication worker's state and the registry's counts (``publication.dns``: only with a
+    publisher that reports one)."""
+    return RegistryHealth.model_validate({"status": "ok", "publication": w.status(), **st.counts()})
 
 
 @router.get("/.well-known/openflame/registry.json", response_model=RegistryInfo, tags=["discovery"])
