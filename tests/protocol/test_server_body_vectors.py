@@ -47,8 +47,11 @@ def test_nan_and_infinity_in_the_text_are_refused(model, case):
     assert case["error"] in str(e.value)
 
 
-@pytest.mark.parametrize(("file", "kind"), [("health_bodies.json", "node"), ("health_bodies.json", "registry"),
-                                            ("scan_bodies.json", "status"), ("georegistration_bodies.json", "answer")])  # fmt: skip
+ANSWERS = [("health_bodies.json", "node"), ("health_bodies.json", "registry"), ("scan_bodies.json", "status"),
+           ("georegistration_bodies.json", "answer")]  # fmt: skip
+
+
+@pytest.mark.parametrize(("file", "kind"), ANSWERS)
 def test_every_field_of_an_answer_is_required(file, kind):
     """An answer without any one of its fields is refused (a scan job's keys are its state's)."""
     model = FILES[file][kind]

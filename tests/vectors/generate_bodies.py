@@ -59,7 +59,7 @@ def scan_vectors() -> dict:
              "t": 12.25}  # fmt: skip
     bare = {k: v for k, v in frame.items() if k != "t"}
     gps = {"fixes": [{"t": 1798000000.5, "lat": 40.4433, "lon": -79.9436, "accuracy_m": 4.5},
-                     {"t": 1798000001.5, "lat": 40.4434, "lon": -79.9435, "accuracy_m": 3.0, "alt": 281.25}]}  # fmt: skip
+                     {"t": 1798000001.5, "lat": 40.4434, "lon": -79.9435, "accuracy_m": 3.0, "alt": 281.25}]}
     limits = {"max_frames": 200, "max_frame_bytes": 2000000, "max_scan_bytes": 200000000}
     building = {"state": "building", "stage": "matching features", "frames": 24, "started": 1798000000.25}
     done = {**building, "state": "done", "stage": "done", "map": "/srv/maps/lab.scans/0123456789abcdef/map",
@@ -125,7 +125,8 @@ def scan_vectors() -> dict:
     return {"description": "the node's scan API, protocol section 20: the X-OpenFLAME-Frame header (kind frame), "
             "PUT /v1/scans/{id}/gps's body (gps), a scan's status (status), a build job (job), a stored frame "
             "(stored), the fixes kept (gps_stored): accepted as they are (keys left out stay out), refused naming "
-            "the field; invalid_text: JSON texts with NaN or Infinity, refused", **_cases(models, valid, invalid, texts)}  # fmt: skip
+            "the field; invalid_text: JSON texts with NaN or Infinity, refused",
+            **_cases(models, valid, invalid, texts)}
 
 
 def georegistration_vectors() -> dict:
@@ -201,10 +202,10 @@ def health_vectors() -> dict:
     dns = {"zones": 1026, "services": 3, "cursor": 17, "skipped": [{"service_id": "far", "reason": "no cells"}],
            "legacy_pending": False, "signed": True}  # fmt: skip
     publication = {"role": "publisher", "published": 4, "cursor": 17, "generation": 5, "services": 3,
-                   "last_error": None, "skipped": [{"service_id": "far", "reason": "no cells"}], "dns": dns}  # fmt: skip
+                   "last_error": None, "skipped": [{"service_id": "far", "reason": "no cells"}], "dns": dns}
     registry = {"status": "ok", "publication": publication, "organizations": 2, "services_live": 4}
     standby = {**registry, "publication": {"role": "standby", "published": 0, "cursor": None, "generation": None,
-               "services": None, "last_error": "the publication lease is held by another registry", "skipped": []}}  # fmt: skip
+               "services": None, "last_error": "the publication lease is held by another registry", "skipped": []}}
     invalid: Cases = [
         ("node", {**node, "status": "degraded"}, "status"),
         ("node", {k: v for k, v in node.items() if k != "admission"}, "admission"),
@@ -232,7 +233,7 @@ def health_vectors() -> dict:
         ("node", _nan(node, ["admission", "wait_s"], "Infinity"), "admission.wait_s"),
     ]
     valid = [("node", node), ("node", alone), ("registry", registry), ("registry", standby),
-             ("registry", {**registry, "publication": {k: v for k, v in publication.items() if k != "dns"}})]  # fmt: skip
+             ("registry", {**registry, "publication": {k: v for k, v in publication.items() if k != "dns"}})]
     return {"description": "GET /health of the node (kind node) and the registry (kind registry), protocol section "
             "22: accepted as they are (publication.dns only with a publisher's report), refused naming the field; "
             "invalid_text: JSON texts with NaN or Infinity, refused",
