@@ -1,7 +1,8 @@
 """The servers' other bodies on the shared vectors: the scan API (openflame.protocol.scans), the
 geo-registration request and answer (openflame.protocol.georegistration) and the /health answers
-(openflame.protocol.health), in tests/vectors/scan_bodies.json, georegistration_bodies.json and
-health_bodies.json; the TypeScript twins check the same files (client-sdk/ts/test/server-bodies.test.ts)."""
+(openflame.protocol.health) and the waypoint writes' answers (openflame.protocol.waypoints), in
+tests/vectors/scan_bodies.json, georegistration_bodies.json, health_bodies.json and
+waypoint_writes.json; the TypeScript twins check the same files (client-sdk/ts/test/server-bodies.test.ts)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from pydantic import ValidationError
 from openflame.protocol.georegistration import GeoRegistration, GeoRegistrationIn
 from openflame.protocol.health import NodeHealth, RegistryHealth
 from openflame.protocol.scans import FrameStored, GpsStored, ScanFrame, ScanGps, ScanJob, ScanStatus
+from openflame.protocol.waypoints import WaypointDeleted, WaypointWritten
 from tests.conftest import load_vectors
 
 FILES = {
@@ -18,6 +20,7 @@ FILES = {
                          "stored": FrameStored, "gps_stored": GpsStored},
     "georegistration_bodies.json": {"request": GeoRegistrationIn, "answer": GeoRegistration},
     "health_bodies.json": {"node": NodeHealth, "registry": RegistryHealth},
+    "waypoint_writes.json": {"written": WaypointWritten, "deleted": WaypointDeleted},
 }  # fmt: skip
 
 
@@ -48,7 +51,8 @@ def test_nan_and_infinity_in_the_text_are_refused(model, case):
 
 
 ANSWERS = [("health_bodies.json", "node"), ("health_bodies.json", "registry"), ("scan_bodies.json", "status"),
-           ("georegistration_bodies.json", "answer")]  # fmt: skip
+           ("georegistration_bodies.json", "answer"), ("waypoint_writes.json", "written"),
+           ("waypoint_writes.json", "deleted")]  # fmt: skip
 
 
 @pytest.mark.parametrize(("file", "kind"), ANSWERS)

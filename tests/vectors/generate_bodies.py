@@ -1,9 +1,10 @@
 """The server bodies' vectors: the node's scan API (scan_bodies.json), the geo-registration request
-and answer (georegistration_bodies.json) and the /health answers (health_bodies.json), protocol
-sections 20-22. ``generate.py`` writes them with the others; each valid body is checked here by its
-model and written back unchanged (keys a body leaves out stay out: a scan job's), each invalid one
-refused naming the field. ``invalid_text`` holds JSON texts that JSON itself refuses (NaN,
-Infinity): every reader refuses them."""
+and answer (georegistration_bodies.json), the /health answers (health_bodies.json), protocol
+sections 20-22, and the waypoint writes' answers (waypoint_writes.json, section 18).
+``generate.py`` writes them with the others; each valid body is checked here by its model and
+written back unchanged (keys a body leaves out stay out: a scan job's), each invalid one refused
+naming the field. ``invalid_text`` holds JSON texts that JSON itself refuses (NaN, Infinity):
+every reader refuses them."""
 
 from __future__ import annotations
 
@@ -240,9 +241,41 @@ def health_vectors() -> dict:
             **_cases({"node": NodeHealth, "registry": RegistryHealth}, valid, invalid, texts)}  # fmt: skip
 
 
+def waypoint_write_vectors() -> dict:
+    from openflame.protocol.waypoints import WaypointDeleted, WaypointWritten
+
+    wp = {"id": "wp-af2f728aebe0", "name": "Fire exit", "tags": ["exit", "safety"], "description": "",
+          "position": {"x": 1.0, "y": 2.0, "z": 0.5}, "created": "2026-12-24T03:00:00.000000Z",
+          "updated": "2026-12-24T03:00:00.000000Z"}  # fmt: skip
+    door = {**wp, "id": "wp-1c647c0e2e84", "name": "Door", "kind": "door", "description": "the east door"}
+    written = {"waypoint": wp, "revision": 1}
+    invalid: Cases = [
+        ("written", {"waypoint": wp}, "revision"),
+        ("written", {**written, "revision": 0}, "revision"),
+        ("written", {**written, "revision": "1"}, "revision"),
+        ("written", {**written, "etag": '"r1"'}, "etag"),
+        ("written", {**written, "waypoint": {**wp, "id": "../x"}}, "waypoint.id"),
+        ("written", {**written, "waypoint": {**wp, "name": "n" * 81}}, "waypoint.name"),
+        ("written", {**written, "waypoint": {**wp, "kind": "window"}}, "waypoint.kind"),
+        ("written", {**written, "waypoint": {k: v for k, v in wp.items() if k != "position"}}, "waypoint.position"),
+        ("deleted", {"deleted": "wp-af2f728aebe0"}, "revision"),
+        ("deleted", {"deleted": "wp/../../x", "revision": 4}, "deleted"),
+        ("deleted", {"deleted": "d" * 65, "revision": 4}, "deleted"),
+        ("deleted", {"deleted": 7, "revision": 4}, "deleted"),
+    ]
+    texts: Cases = [("written", _nan(written, ["waypoint", "position", "x"]), "waypoint.position.x")]
+    valid = [("written", written), ("written", {"waypoint": door, "revision": 12}),
+             ("deleted", {"deleted": "wp-af2f728aebe0", "revision": 4})]  # fmt: skip
+    return {"description": "the answers of the waypoint writes, protocol section 18: POST and PUT /v1/waypoints "
+            "(kind written), DELETE /v1/waypoints/{id} (kind deleted): accepted as they are, refused naming the "
+            "field; invalid_text: JSON texts with NaN, refused",
+            **_cases({"written": WaypointWritten, "deleted": WaypointDeleted}, valid, invalid, texts)}  # fmt: skip
+
+
 def build_bodies() -> dict[str, dict]:
     return {
         "scan_bodies.json": scan_vectors(),
         "georegistration_bodies.json": georegistration_vectors(),
         "health_bodies.json": health_vectors(),
+        "waypoint_writes.json": waypoint_write_vectors(),
     }

@@ -60,6 +60,7 @@ export const OWNERS: Record<string, string> = {
   "scan_bodies.json": "server-bodies.test.js",
   "georegistration_bodies.json": "server-bodies.test.js",
   "health_bodies.json": "server-bodies.test.js",
+  "waypoint_writes.json": "server-bodies.test.js",
 };
 
 export const NOT_CLIENT: Record<string, string> = {

@@ -139,6 +139,25 @@ class WaypointDocument(BaseModel):
     waypoints: list[Waypoint] = Field(default_factory=list)
 
 
+class WaypointWritten(BaseModel):
+    """The answer of ``POST /v1/waypoints`` (201) and ``PUT /v1/waypoints/{id}``: the waypoint as
+    stored and the document's revision now (its ETag is ``"r<revision>"``)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    waypoint: Waypoint
+    revision: int = Field(ge=1)
+
+
+class WaypointDeleted(BaseModel):
+    """The answer of ``DELETE /v1/waypoints/{id}``: the id deleted and the document's revision now."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    deleted: str = Field(pattern=ID_RE.pattern)
+    revision: int = Field(ge=1)
+
+
 def to_geojson(doc: WaypointDocument, anchor: GeoPose) -> dict[str, Any]:
     """The waypoints as a GeoJSON FeatureCollection (RFC 7946: [lon, lat, h], WGS 84), each point
     placed by the map's geo anchor exactly as a pose's GeoPose is (protocol §10)."""

@@ -97,6 +97,24 @@ export function parseWaypointDocument(v: unknown): WaypointDocument {
   };
 }
 
+/** The answer of ``POST /v1/waypoints`` (201) and ``PUT /v1/waypoints/{id}``: the waypoint as stored
+ * and the document's revision now (as openflame.protocol.waypoints.WaypointWritten). */
+export interface WaypointWritten { waypoint: Waypoint; revision: number }
+/** The answer of ``DELETE /v1/waypoints/{id}`` (WaypointDeleted). */
+export interface WaypointDeleted { deleted: string; revision: number }
+
+/** A write's answer; a ``ValidationError`` names the field at fault. */
+export function parseWaypointWritten(v: unknown): WaypointWritten {
+  const o = obj(typeof v === "string" ? JSON.parse(v) : v, "", ["waypoint", "revision"]);
+  return { waypoint: waypoint(req(o, "waypoint", ""), "waypoint"), revision: int(req(o, "revision", ""), "revision", { ge: 1 }) };
+}
+
+/** A delete's answer; a ``ValidationError`` names the field at fault. */
+export function parseWaypointDeleted(v: unknown): WaypointDeleted {
+  const o = obj(typeof v === "string" ? JSON.parse(v) : v, "", ["deleted", "revision"]);
+  return { deleted: str(req(o, "deleted", ""), "deleted", { pattern: ID_RE }), revision: int(req(o, "revision", ""), "revision", { ge: 1 }) };
+}
+
 export function findLandmark(doc: WaypointDocument, id: string): Waypoint {
   const w = doc.waypoints.find((x) => x.id === id);
   if (!w) throw new LandmarkError(`no landmark '${id.slice(0, 64)}' in the waypoints of frame '${doc.frame_id}'`);

@@ -20,6 +20,7 @@ from starlette.middleware.cors import CORSMiddleware
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from openflame.protocol.api import ErrorOut, status_error, validation_error
+from openflame.protocol.waypoints import WaypointDeleted, WaypointDocument, WaypointWritten
 from openflame.server.asgi import BodyTooLarge, error_response
 
 from .config import NodeSettings
@@ -92,7 +93,7 @@ def install_waypoints(
 
     # ------------------------------------------------------------------ waypoints (§18)
 
-    @app.get("/v1/waypoints", tags=["waypoints"], responses=refused)
+    @app.get("/v1/waypoints", tags=["waypoints"], responses=refused, response_model=WaypointDocument)
     def list_waypoints(request: Request) -> Any:
         """The map's waypoints document (``openflame-waypoints/1``); ETag = its revision."""
         if (r := may_read(request)) is not None:
@@ -119,7 +120,8 @@ def install_waypoints(
             headers={"ETag": store.etag(), "Cache-Control": "no-cache"},
         )  # fmt: skip
 
-    @app.post("/v1/waypoints", tags=["waypoints"], status_code=201, responses=refused, openapi_extra=write_body)
+    @app.post("/v1/waypoints", tags=["waypoints"], status_code=201, responses=refused, openapi_extra=write_body,
+              response_model=WaypointWritten)  # fmt: skip
     async def create_waypoint(request: Request) -> Any:
         """Add a waypoint (a write token); answers it and the new revision."""
         if (r := may_write(request)) is not None:
@@ -131,9 +133,10 @@ def install_waypoints(
             return refused_write(e)
         except _Invalid as e:
             return error_response(422, validation_error(list(e.error.errors())))
-        return doc_response(201, {"waypoint": new.model_dump(mode="json"), "revision": doc.revision})
+        return doc_response(201, WaypointWritten(waypoint=new, revision=doc.revision).model_dump(mode="json"))
 
-    @app.put("/v1/waypoints/{waypoint_id}", tags=["waypoints"], responses=refused, openapi_extra=write_body)
+    @app.put("/v1/waypoints/{waypoint_id}", tags=["waypoints"], responses=refused, openapi_extra=write_body,
+             response_model=WaypointWritten)  # fmt: skip
     async def replace_waypoint(waypoint_id: str, request: Request) -> Any:
         """Rename, retag or move a waypoint (a write token)."""
         if (r := may_write(request)) is not None:
@@ -146,9 +149,9 @@ def install_waypoints(
             return refused_write(e)
         except _Invalid as e:
             return error_response(422, validation_error(list(e.error.errors())))
-        return doc_response(200, {"waypoint": new.model_dump(mode="json"), "revision": doc.revision})
+        return doc_response(200, WaypointWritten(waypoint=new, revision=doc.revision).model_dump(mode="json"))
 
-    @app.delete("/v1/waypoints/{waypoint_id}", tags=["waypoints"], responses=refused)
+    @app.delete("/v1/waypoints/{waypoint_id}", tags=["waypoints"], responses=refused, response_model=WaypointDeleted)
     def delete_waypoint(waypoint_id: str, request: Request) -> Any:
         """Delete a waypoint (a write token)."""
         if (r := may_write(request)) is not None:
@@ -158,7 +161,7 @@ def install_waypoints(
             doc = store.delete(waypoint_id, request.headers.get("if-match"))
         except WaypointError as e:
             return refused_write(e)
-        return doc_response(200, {"deleted": waypoint_id, "revision": doc.revision})
+        return doc_response(200, WaypointDeleted(deleted=waypoint_id, revision=doc.revision).model_dump(mode="json"))
 
 
 def _inline_schema(schema: dict[str, Any]) -> dict[str, Any]:
