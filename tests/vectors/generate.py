@@ -1036,13 +1036,16 @@ def client_floors_vectors() -> dict:
     }
 
 
-def _body_cases(valid: list[tuple[str, dict]], invalid: list[tuple[str, dict, str]], models: dict) -> dict:
-    """Bodies every reader accepts, each checked here by its model, and ones it refuses, each with
-    the field path (or a word of the reason) the refusal names."""
+def _body_cases(
+    valid: list[tuple[str, dict]], invalid: list[tuple[str, dict, str]], models: dict, exclude_unset: bool = False
+) -> dict:
+    """Bodies every reader accepts, each checked here by its model (``exclude_unset``: keys a body
+    leaves out stay out), and ones it refuses, each with the field path (or a word of the reason)
+    the refusal names."""
     from pydantic import ValidationError
 
     for kind, body in valid:
-        assert models[kind].model_validate(body).model_dump(mode="json") == body, kind
+        assert models[kind].model_validate(body).model_dump(mode="json", exclude_unset=exclude_unset) == body, kind
     bad = []
     for kind, body, word in invalid:
         try:

@@ -17,17 +17,8 @@ Cases = list[tuple[str, object, str]]
 
 
 def _cases(models: dict[str, type[BaseModel]], valid: list[tuple[str, dict]], invalid: Cases, texts: Cases) -> dict:
-    for kind, body in valid:
-        assert models[kind].model_validate(body).model_dump(mode="json", exclude_unset=True) == body, kind
-    bad = []
-    for kind, body, word in invalid:
-        try:
-            models[kind].model_validate(body)
-        except ValidationError as e:
-            assert word in str(e), (word, str(e))
-            bad.append({"kind": kind, "body": body, "error": word})
-        else:  # pragma: no cover
-            raise AssertionError(f"accepted: {kind} {word}")
+    from tests.vectors.generate import _body_cases
+
     refused = []
     for kind, text, word in texts:
         try:
@@ -37,7 +28,7 @@ def _cases(models: dict[str, type[BaseModel]], valid: list[tuple[str, dict]], in
             refused.append({"kind": kind, "text": text, "error": word})
         else:  # pragma: no cover
             raise AssertionError(f"accepted: {kind} {word}")
-    return {"valid": [{"kind": k, "body": b} for k, b in valid], "invalid": bad, "invalid_text": refused}
+    return {**_body_cases(valid, invalid, models, exclude_unset=True), "invalid_text": refused}  # type: ignore[arg-type]
 
 
 def _nan(body: dict, path: list[str | int], token: str = "NaN") -> str:

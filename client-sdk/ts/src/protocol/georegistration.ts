@@ -7,7 +7,7 @@
  */
 import type { GeoPose } from "./pose.js";
 import { parseGeoPose } from "./pose.js";
-import { bool, fail, int, join, list, num, obj, req, type Obj } from "./validate.js";
+import { bool, fail, finite, fromText, int, join, list, num, obj, req, type Obj } from "./validate.js";
 
 /** The most control points one request may give. */
 export const MAX_CONTROL_POINTS = 1000;
@@ -38,12 +38,6 @@ export interface GeoRegistration {
 
 // ---------------------------------------------------------------- validation
 
-const text = (v: unknown): unknown => (typeof v === "string" ? JSON.parse(v) : v);
-const finite = (v: unknown, l: string): number => {
-  const x = num(v, l);
-  if (!Number.isFinite(x)) fail(l, "Input should be a finite number");
-  return x;
-};
 function positive(v: unknown, l: string, le: number): number {
   const x = num(v, l, { le });
   if (!(x > 0)) fail(l, "Input should be greater than 0");
@@ -69,7 +63,7 @@ function controlPoint(v: unknown, loc: string): ControlPoint {
 /** The request body (an object or its JSON text); a ``ValidationError`` names the field at fault.
  * Which of control points and anchor is given, and how many points, the node checks. */
 export function parseGeoRegistrationIn(v: unknown): GeoRegistrationIn {
-  const o = obj(text(v), "", ["control_points", "max_rms_m", "anchor", "accuracy_m", "scale", "dry_run"]);
+  const o = obj(fromText(v), "", ["control_points", "max_rms_m", "anchor", "accuracy_m", "scale", "dry_run"]);
   const out: Obj = {};
   const orNull = <T>(k: string, f: (x: unknown, l: string) => T) => {
     if (k in o) out[k] = o[k] === null ? null : f(o[k], k);
@@ -85,7 +79,7 @@ export function parseGeoRegistrationIn(v: unknown): GeoRegistrationIn {
 
 /** The node's answer; a ``ValidationError`` names the field at fault. */
 export function parseGeoRegistration(v: unknown): GeoRegistration {
-  const o = obj(text(v), "", ["version", "anchor", "rms_residual_m", "residuals_m", "scale", "waypoints_scaled"]);
+  const o = obj(fromText(v), "", ["version", "anchor", "rms_residual_m", "residuals_m", "scale", "waypoints_scaled"]);
   const version = req(o, "version", "");
   return {
     version: version === null ? null : int(version, "version", { ge: 1 }),

@@ -5,7 +5,7 @@
  * DNS publisher's report, present only when the registry's publisher gives one.
  */
 import { nullable } from "./nodeinfo.js";
-import { bool, fail, int, join, list, lit, num, obj, req, str, type Obj } from "./validate.js";
+import { bool, fail, fromText, int, join, list, lit, num, obj, req, str, type Obj } from "./validate.js";
 
 export interface MapHealth { version: number | null; frame_id: string; metric_scale: boolean; images: number; points3D: number }
 export interface RegistrarStatus {
@@ -65,7 +65,6 @@ export interface RegistryHealth { status: "ok"; publication: PublicationStatus; 
 
 // ---------------------------------------------------------------- validation
 
-const text = (v: unknown): unknown => (typeof v === "string" ? JSON.parse(v) : v);
 const nat = (v: unknown, l: string): number => int(v, l, { ge: 0 });
 const s = (v: unknown, l: string): string => str(v, l);
 const n = (v: unknown, l: string): number => num(v, l);
@@ -96,7 +95,7 @@ function admission(v: unknown, loc: string): AdmissionStatus {
 
 /** The node's ``GET /health`` (an object or its JSON text); a ``ValidationError`` names the field. */
 export function parseNodeHealth(v: unknown): NodeHealth {
-  const o = obj(text(v), "", ["status", "map", "conf", "place_gate", "confidence_method", "masking", "access", "privacy",
+  const o = obj(fromText(v), "", ["status", "map", "conf", "place_gate", "confidence_method", "masking", "access", "privacy",
     "registration", "admission"]);
   const mc = { version: orNull((x, l) => int(x, l, { ge: 1 })), frame_id: s, metric_scale: (x: unknown, l: string) => bool(x, l),
     images: nat, points3D: nat };
@@ -133,7 +132,7 @@ function dnsStatus(v: unknown, loc: string): DnsPublicationStatus {
 
 /** The registry's ``GET /health``; a ``ValidationError`` names the field at fault. */
 export function parseRegistryHealth(v: unknown): RegistryHealth {
-  const o = obj(text(v), "", ["status", "publication", "organizations", "services_live"]);
+  const o = obj(fromText(v), "", ["status", "publication", "organizations", "services_live"]);
   const c = { role: (x: unknown, l: string) => lit(x, l, ["publisher", "standby"] as const), published: nat, cursor: orNull(i),
     generation: orNull(i), services: orNull(nat), last_error: orNull(s), skipped };
   const p = obj(req(o, "publication", ""), "publication", [...Object.keys(c), "dns"]);

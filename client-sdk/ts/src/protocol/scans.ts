@@ -8,7 +8,7 @@
  * ``error``, ``finished``. The request bodies are held to JSON's types here; the Python reader
  * also takes a number written as a string.
  */
-import { fail, int, join, list, lit, num, obj, req, str, type Obj } from "./validate.js";
+import { fail, finite, fromText, int, join, list, lit, num, obj, req, str, type Obj } from "./validate.js";
 
 /** A scan's id: 16 lowercase hex digits. */
 export const SCAN_ID_PATTERN = /^[0-9a-f]{16}$/;
@@ -64,13 +64,7 @@ export interface GpsStored { gps_fixes: number }
 
 // ---------------------------------------------------------------- validation
 
-const text = (v: unknown): unknown => (typeof v === "string" ? JSON.parse(v) : v);
 const nat = (v: unknown, l: string): number => int(v, l, { ge: 0 });
-const finite = (v: unknown, l: string): number => {
-  const x = num(v, l);
-  if (!Number.isFinite(x)) fail(l, "Input should be a finite number");
-  return x;
-};
 /** A number strictly between ``lo`` and ``hi`` (pydantic's ``gt``/``lt``). */
 function open(v: unknown, l: string, lo: number, hi: number): number {
   const x = num(v, l);
@@ -97,7 +91,7 @@ function isRotation(m: number[][]): boolean {
 
 /** The ``X-OpenFLAME-Frame`` header (an object or its JSON text); a ``ValidationError`` names the field. */
 export function parseScanFrame(v: unknown): ScanFrame {
-  const o = obj(text(v), "", ["transform_matrix", "fl_x", "fl_y", "cx", "cy", "w", "h", "t"]);
+  const o = obj(fromText(v), "", ["transform_matrix", "fl_x", "fl_y", "cx", "cy", "w", "h", "t"]);
   const m = list(req(o, "transform_matrix", ""), "transform_matrix", (r, lr) => list(r, lr, (x, lx) => num(x, lx)));
   const rigid = "a 4x4 rigid transform (last row 0 0 0 1) is needed";
   if (m.length !== 4 || m.some((r) => r.length !== 4) || !m.every((r) => r.every(Number.isFinite))) fail("transform_matrix", rigid);
@@ -130,7 +124,7 @@ function gpsFix(v: unknown, loc: string): GpsFix {
 
 /** ``PUT /v1/scans/{id}/gps``'s body. */
 export function parseScanGps(v: unknown): ScanGps {
-  const o = obj(text(v), "", ["fixes"]);
+  const o = obj(fromText(v), "", ["fixes"]);
   return { fixes: list(req(o, "fixes", ""), "fixes", gpsFix, { max: 10_000 }) };
 }
 
@@ -138,7 +132,7 @@ const JOB = ["state", "stage", "frames", "started", "map", "images", "points3D",
 
 /** A build job (``job`` of a status, the answer of ``POST /v1/scans/{id}/build``). */
 export function parseScanJob(v: unknown, loc = ""): ScanJob {
-  const o = obj(text(v), loc, JOB);
+  const o = obj(fromText(v), loc, JOB);
   const out: ScanJob = { state: lit(req(o, "state", loc), join(loc, "state"), ["recording", "building", "done", "failed"] as const) };
   const w = out as unknown as Obj;
   maybe(w, o, "stage", loc, (x, l) => str(x, l, { max: MAX_STAGE }));
@@ -154,7 +148,7 @@ export function parseScanJob(v: unknown, loc = ""): ScanJob {
 
 /** ``POST /v1/scans`` and ``GET /v1/scans/{id}``; a ``ValidationError`` names the field at fault. */
 export function parseScanStatus(v: unknown): ScanStatus {
-  const o = obj(text(v), "", ["id", "frames", "bytes", "gps_fixes", "limits", "job"]);
+  const o = obj(fromText(v), "", ["id", "frames", "bytes", "gps_fixes", "limits", "job"]);
   const li = obj(req(o, "limits", ""), "limits", ["max_frames", "max_frame_bytes", "max_scan_bytes"]);
   return {
     id: str(req(o, "id", ""), "id", { pattern: SCAN_ID_PATTERN }),
@@ -172,12 +166,12 @@ export function parseScanStatus(v: unknown): ScanStatus {
 
 /** ``PUT /v1/scans/{id}/frames/{index}``'s answer. */
 export function parseFrameStored(v: unknown): FrameStored {
-  const o = obj(text(v), "", ["index", "frames", "bytes"]);
+  const o = obj(fromText(v), "", ["index", "frames", "bytes"]);
   return { index: nat(req(o, "index", ""), "index"), frames: nat(req(o, "frames", ""), "frames"), bytes: nat(req(o, "bytes", ""), "bytes") };
 }
 
 /** ``PUT /v1/scans/{id}/gps``'s answer. */
 export function parseGpsStored(v: unknown): GpsStored {
-  const o = obj(text(v), "", ["gps_fixes"]);
+  const o = obj(fromText(v), "", ["gps_fixes"]);
   return { gps_fixes: nat(req(o, "gps_fixes", ""), "gps_fixes") };
 }

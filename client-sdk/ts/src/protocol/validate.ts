@@ -37,6 +37,16 @@ export function num(v: unknown, loc: string, opts: { ge?: number; le?: number } 
   return v;
 }
 
+/** A finite number (pydantic's ``allow_inf_nan=False``). */
+export function finite(v: unknown, loc: string): number {
+  const x = num(v, loc);
+  if (!Number.isFinite(x)) fail(loc, "Input should be a finite number");
+  return x;
+}
+
+/** A body as a reader gets it: an object, or its JSON text. */
+export const fromText = (v: unknown): unknown => (typeof v === "string" ? JSON.parse(v) : v);
+
 export function int(v: unknown, loc: string, opts: { ge?: number; le?: number } = {}): number {
   if (typeof v !== "number" || !Number.isInteger(v)) fail(loc, "Input should be a valid integer");
   return num(v, loc, opts);

@@ -8,7 +8,7 @@
  */
 import { Sim3 } from "./geometry.js";
 import { ValidationError } from "./errors.js";
-import { fail, int, join, lit, list, num, obj, opt, req, str, type Obj } from "./validate.js";
+import { fail, finite, int, join, lit, list, obj, opt, req, str, type Obj } from "./validate.js";
 
 export const FORMAT = "openflame-waypoints/1";
 export const LANDMARK_KINDS = ["door", "elevator", "stairs", "exit", "room", "custom"] as const;
@@ -44,12 +44,6 @@ export interface WaypointDocument {
 
 export class LandmarkError extends Error {
   override name = "LandmarkError";
-}
-
-function finite(v: unknown, loc: string): number {
-  const x = num(v, loc);
-  if (!Number.isFinite(x)) fail(loc, "Input should be a finite number");
-  return x;
 }
 
 function position(v: unknown, loc: string): Position {
