@@ -10,7 +10,7 @@ setup: $(STAMP)
 
 $(STAMP): deploy/dev-setup.sh constraints.txt requirements-dev.txt client-sdk/pyproject.toml deploy/server/pyproject.toml \
           registry/pyproject.toml dns/pyproject.toml vps-node/pyproject.toml deploy/testbed/pyproject.toml \
-          client-sdk/ts/package-lock.json
+          package-lock.json
 	VENV=$(VENV) bash deploy/dev-setup.sh
 	@touch $(STAMP)
 

@@ -122,13 +122,13 @@ def sizes(sdk: Path) -> dict:
 
 
 def base_tree(rev: str, work: Path) -> Path:
-    """client-sdk/ts at ``rev``, compiled (tsc), with this checkout's node_modules."""
+    """client-sdk/ts at ``rev``, compiled (tsc), with this checkout's (the root's) node_modules."""
     work.mkdir(parents=True, exist_ok=True)
     arch = subprocess.run(["git", "archive", rev, "client-sdk/ts"], cwd=ROOT, capture_output=True, check=True)
     subprocess.run(["tar", "-x", "-C", str(work)], input=arch.stdout, check=True)
     sdk = work / "client-sdk" / "ts"
-    (sdk / "node_modules").symlink_to(TS / "node_modules")
-    subprocess.run([str(TS / "node_modules" / ".bin" / "tsc"), "-p", "tsconfig.json"], cwd=sdk, check=True)
+    (sdk / "node_modules").symlink_to(ROOT / "node_modules")
+    subprocess.run([str(ROOT / "node_modules" / ".bin" / "tsc"), "-p", "tsconfig.json"], cwd=sdk, check=True)
     return sdk
 
 

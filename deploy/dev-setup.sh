@@ -60,18 +60,20 @@ log "done: $("$VENV/bin/openflame" --help >/dev/null && echo 'openflame command 
 # DNS over HTTPS for browsers on this machine: a self-signed certificate for localhost, made once
 # (openflame dns serve --doh-local-cert uses it; production uses the operator's own, docs/dns.md).
 "$VENV/bin/openflame" dns local-cert >/dev/null || log "could not make the local DoH certificate"
-# The TypeScript SDK (client-sdk/ts): its Node packages, exactly as the lockfile says.
+# The Node workspaces (root package.json: the TypeScript SDK, the pages' shared code, the node
+# page, the registry explorer): their packages, exactly as the one lockfile (package-lock.json) says.
 if ! command -v npm >/dev/null; then
   log "npm (Node 20) is missing: the TypeScript SDK's tests will fail (install Node 20 and npm)"
-elif [[ ! -f client-sdk/ts/node_modules/.package-lock.json ||
-  client-sdk/ts/package-lock.json -nt client-sdk/ts/node_modules/.package-lock.json ]]; then
-  log "installing the TypeScript SDK's Node packages (npm ci)"
-  (cd client-sdk/ts && npm ci --no-audit --no-fund --loglevel=error)
+elif [[ ! -f node_modules/.package-lock.json || package-lock.json -nt node_modules/.package-lock.json ]]; then
+  log "installing the Node workspaces' packages (npm ci at the repository root)"
+  npm ci --no-audit --no-fund --loglevel=error
 fi
-# The web pages the node and the registry serve (client-sdk/ts/dist/web: node page, explorer, AR
-# verifier), built with the SDK; the page tests build them again from the sources they test.
-if [[ -d client-sdk/ts/node_modules ]]; then
-  log "building the SDK and the web pages (npm run build in client-sdk/ts)"
-  (cd client-sdk/ts && npm run --silent build >/dev/null) ||
+# The SDK and every page (npm run build at the root): the node page and the explorer into their
+# parts' package data (vps-node/src/openflame/node/pages, registry/src/openflame/registry/pages),
+# the AR verifier and the benchmark viewer into client-sdk/ts/dist/web; the page tests build them
+# again from the sources they test.
+if [[ -d node_modules ]]; then
+  log "building the SDK and the web pages (npm run build at the repository root)"
+  npm run --silent build >/dev/null ||
     log "the web pages did not build (see above): the node page and the explorer answer 503"
 fi

@@ -57,7 +57,7 @@ def app(tmp_path_factory) -> Path:
     app = work / "app"
     app.mkdir()
     (app / "package.json").write_text(json.dumps({"name": "fresh-app", "private": True, "type": "module"}))
-    # offline: the SDK's dependencies, TypeScript and Node's types packed from the SDK's node_modules
+    # offline: the SDK's dependencies, TypeScript and Node's types packed from the workspaces' node_modules
     # (what `npm ci` installed from the lockfile), with their own dependencies
     todo = [*json.loads((ts_sdk.TS / "package.json").read_text())["dependencies"], "typescript", "@types/node"]
     seen: set[str] = set()
@@ -66,7 +66,7 @@ def app(tmp_path_factory) -> Path:
         if name in seen:
             continue
         seen.add(name)
-        d = ts_sdk.TS / "node_modules" / name
+        d = ts_sdk.ROOT / "node_modules" / name
         todo += list(json.loads((d / "package.json").read_text()).get("dependencies", {}))
         r = _run([npm, "pack", "--pack-destination", str(work), "--ignore-scripts"], d)
         assert r.returncode == 0, r.stderr

@@ -27,13 +27,15 @@ def write_token(sid: str, scope: str = "waypoints:write") -> str:
 
 
 @pytest.fixture(scope="session")
-def web_build() -> Path:
-    """The built pages (client-sdk/ts/dist/web): a missing Chromium, Node or build fails, never skips."""
+def web_build(tmp_path_factory) -> Path:
+    """The built pages, copied from where the build writes them (the parts' package data, the SDK's
+    dist) into one folder with a subfolder per page (node/, registry/, ar/, bench/): what the parts'
+    web assets settings name. A missing Chromium, Node or build fails, never skips."""
     if not CHROMIUM.is_file():
         pytest.fail("Debian's chromium is not installed (apt-get install chromium; .ci/run does)")
-    dist = ts_sdk.build() / "web"
+    dist = ts_sdk.pages(tmp_path_factory.mktemp("pages") / "web")
     for page in ("node/index.html", "node/scan.html", "registry/index.html", "ar/ar.html", "bench/viewer.html"):
-        assert (dist / page).is_file(), f"npm run build wrote no {dist / page}"
+        assert (dist / page).is_file(), f"npm run build wrote no {page}"
     return dist
 
 

@@ -17,10 +17,10 @@
  * frame, the frame's number coded in rows below the image (see ``decodeFrame``). Between answers
  * the marks follow the VIO through the stitched map-from-VIO transform, as an AR app's would.
  */
-import "../common.css";
+import "@openflame/web-common/common.css";
 import "./style.css";
 import * as of from "../../src/index.js";
-import { $, expose, fetchJson, fillFacts, fmt, iso, say } from "../common.js";
+import { $, expose, fetchJson, fillFacts, fmt, iso, say } from "@openflame/web-common/common";
 
 interface Replay {
   poses: number[][]; // per frame: 4x4 row-major camera-to-VIO, OpenCV camera axes

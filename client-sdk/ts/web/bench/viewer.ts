@@ -6,9 +6,8 @@
  * even sample of at most viewer.interactivePoints), and exposes the frame times as
  * window.__openflame.bench.
  */
-import "../node/style.css";
-import { expose } from "../common.js";
-import { MapViewer, type MapCamera } from "../viewer.js";
+import { expose } from "@openflame/web-common/common";
+import { MapViewer, type MapCamera } from "@openflame/web-common/viewer";
 
 // The bench's fixed width through the CSSOM (a style attribute in the HTML would need the CSP's
 // 'unsafe-inline', which the pages do not allow).

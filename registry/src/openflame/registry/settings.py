@@ -105,7 +105,7 @@ class RegistrySettings(PartSettings):
     )
     explorer_tile_attribution: str = Field("", max_length=300, description="attribution shown with the tiles")
     explorer_assets_dir: Path | None = Field(
-        None, description="the built pages (client-sdk/ts/dist/web); default $OPENFLAME_WEB_DIR, else the repository's"
+        None, description="a folder with the built pages in registry/; default $OPENFLAME_WEB_DIR, else the package's",
     )
 
     @field_validator("apex")

@@ -222,7 +222,7 @@ class WebSettings(BaseModel):
     enabled: bool = Field(default=True, description="serve the node page at / and its map data routes")
     assets_dir: Path | None = Field(
         default=None,
-        description="the built pages (client-sdk/ts/dist/web); default $OPENFLAME_WEB_DIR, else the repository's",
+        description="a folder with the built pages in node/; default $OPENFLAME_WEB_DIR, else the package's",
     )
     tile_url: str | None = Field(
         default=None,

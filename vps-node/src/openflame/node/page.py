@@ -3,8 +3,9 @@
 ``GET /v1/map/points`` (the 3D points, binary). ``/`` and ``/v1/node`` are public (they say what
 the manifest says); the map data is read by whoever may use the map (:mod:`.tokens`).
 
-The pages themselves are built at build time (``npm run build`` in client-sdk/ts writes
-``dist/web``) and served from ``web.assets_dir``; they load nothing from any other host.
+The pages themselves (vps-node/web) are built at build time into this package's ``pages/``
+(``npm run build`` at the repository root) and served from there, or from ``web.assets_dir``;
+they load nothing from any other host.
 """
 
 from __future__ import annotations
@@ -142,7 +143,7 @@ def install_page(
         return served["bundle"], served["data"]
 
     manifests = ManifestCache(registrar)
-    root = assets_dir(settings.web.assets_dir) / "node"
+    root = assets_dir("openflame.node", settings.web.assets_dir)
     csp = content_security_policy(settings.web.tile_url)
     refused = {s: {"model": ErrorOut, "description": "refused"} for s in (401, 403)}
 

@@ -279,7 +279,7 @@ def install(app: FastAPI, settings: NodeSettings) -> None:
     if settings.web.enabled:
         from openflame.server.webpages import assets_dir, content_security_policy, serve_page
 
-        page_root = assets_dir(settings.web.assets_dir) / "node"
+        page_root = assets_dir("openflame.node", settings.web.assets_dir)
         csp = content_security_policy(settings.web.tile_url)
 
         @app.get("/scan", include_in_schema=False)

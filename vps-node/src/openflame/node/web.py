@@ -14,8 +14,9 @@ checked before it is parsed, and every refusal is an ErrorOut (§17).
 The page is :mod:`.page`, the waypoints API :mod:`.waypointapi`, the token checks both use
 :mod:`.tokens`; this module puts them on the app (and keeps the names other modules import).
 
-The pages themselves are built at build time (``npm run build`` in client-sdk/ts writes
-``dist/web``) and served from ``web.assets_dir``; they load nothing from any other host.
+The pages themselves (vps-node/web) are built at build time into this package's ``pages/``
+(``npm run build`` at the repository root) and served from there, or from ``web.assets_dir``;
+they load nothing from any other host.
 """
 
 from __future__ import annotations

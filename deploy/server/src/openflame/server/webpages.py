@@ -2,21 +2,23 @@
 pages' Content-Security-Policy, and a file response that serves nothing but plain file names
 from one folder. Only the servers use this module; it imports Starlette lazily.
 
-The pages are built at build time (``npm run build`` in client-sdk/ts writes ``dist/web/<page>/``)
-and load nothing from any other host: the CSP says so to the browser too.
+Each part's pages are its package data: ``npm run build`` at the repository root (``make pages``)
+writes the node's into ``openflame.node``'s ``pages/`` (from vps-node/web) and the explorer into
+``openflame.registry``'s ``pages/`` (from registry/web); the images build them the same way
+(deploy/node/Dockerfile, deploy/registry/Dockerfile). They load nothing from any other host: the
+CSP says so to the browser too.
 """
 
 from __future__ import annotations
 
 import os
 import re
+from importlib.resources import files
 from pathlib import Path
 from typing import Any
 
 from openflame.protocol.api import ErrorOut, status_error
 
-#: The repository's build (an editable install); ``$OPENFLAME_WEB_DIR`` or a part's setting name another.
-REPO_WEB = Path(__file__).resolve().parents[5] / "client-sdk" / "ts" / "dist" / "web"
 ASSET_RE = re.compile(r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$")
 TYPES = {
     ".js": "text/javascript; charset=utf-8", ".css": "text/css; charset=utf-8", ".html": "text/html; charset=utf-8",
@@ -24,13 +26,22 @@ TYPES = {
 }  # fmt: skip
 
 
-def assets_dir(setting: Path | None = None) -> Path:
-    """The built pages: the part's setting, else ``$OPENFLAME_WEB_DIR``, else the repository's build."""
+#: What the 503 of an unbuilt page tells the operator to run.
+BUILD_COMMAND = "`npm ci && npm run build` at the repository root (make pages)"
+
+
+def assets_dir(package: str, setting: Path | None = None) -> Path:
+    """The built pages of the part ``package`` (``openflame.node``, ``openflame.registry``): under
+    the part's setting, else under ``$OPENFLAME_WEB_DIR`` (either a folder with one subfolder per
+    part, named by the package's last name: ``node/``, ``registry/``), else the package's own
+    ``pages/`` data folder. The package must be installed as files (a wheel or an editable
+    install; not a zip import): the folder is served from the file system."""
+    part = package.rsplit(".", 1)[-1]
     if setting is not None:
-        return Path(setting)
+        return Path(setting) / part
     if os.environ.get("OPENFLAME_WEB_DIR"):
-        return Path(os.environ["OPENFLAME_WEB_DIR"])
-    return REPO_WEB
+        return Path(os.environ["OPENFLAME_WEB_DIR"]) / part
+    return Path(str(files(package) / "pages"))
 
 
 def content_security_policy(tile_url: str | None = None) -> str:
@@ -63,7 +74,7 @@ def serve_page(root: Path, name: str, csp: str) -> Any:
         if not (root / "index.html").is_file():
             return error_response(
                 503, ErrorOut(error="unavailable", message=f"the pages are not built ({root} is missing): run "
-                              "`npm ci && npm run build` in client-sdk/ts, or set the part's web assets folder"),
+                              f"{BUILD_COMMAND}, or set the part's web assets folder"),
             )  # fmt: skip
         return error_response(404, status_error(404, f"no asset {name!r}"))
     headers = {"Cache-Control": "no-cache", "X-Content-Type-Options": "nosniff"}

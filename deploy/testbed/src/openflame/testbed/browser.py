@@ -26,7 +26,7 @@ class Browser:
     def __init__(self, timeout_s: float = 120.0) -> None:
         node = shutil.which("node")
         if node is None:
-            raise BrowserError("node is not installed (the page tests need Node 20 and client-sdk/ts/node_modules)")
+            raise BrowserError("node is not installed (the page tests need Node 20 and the root node_modules: npm ci)")
         self.timeout_s = timeout_s
         self.proc = subprocess.Popen(
             [node, "scripts/pages.mjs"], cwd=TS, stdin=subprocess.PIPE, stdout=subprocess.PIPE,

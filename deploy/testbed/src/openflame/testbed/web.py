@@ -55,8 +55,8 @@ def bundle(ts_dir: Path = TS) -> Path:
     out = ts_dir / "dist" / "openflame.min.js"
     if not out.is_file() or not (ts_dir / "dist" / "web" / "ar" / "ar.html").is_file():
         npm = shutil.which("npm")
-        if npm is None or not (ts_dir / "node_modules").is_dir():
-            raise RuntimeError(f"{out} is not built: run `npm ci && npm run build` in {ts_dir} (needs Node 20)")
+        if npm is None or not (REPO / "node_modules").is_dir():
+            raise RuntimeError(f"{out} is not built: run `npm ci && npm run build` at {REPO} (needs Node 20)")
         subprocess.run([npm, "run", "--silent", "build"], cwd=ts_dir, check=True)
     return out
 

@@ -29,14 +29,14 @@ def _enabled(cfg: Any) -> None:
 @router.get("/", include_in_schema=False)
 def explorer_page(cfg: Settings) -> Response:
     _enabled(cfg)
-    return serve_page(assets_dir(cfg.explorer_assets_dir) / "registry", "index.html", content_security_policy(
+    return serve_page(assets_dir("openflame.registry", cfg.explorer_assets_dir), "index.html", content_security_policy(
         cfg.explorer_tile_url))  # fmt: skip
 
 
 @router.get("/explorer/{name}", include_in_schema=False)
 def explorer_asset(name: str, cfg: Settings) -> Response:
     _enabled(cfg)
-    return serve_page(assets_dir(cfg.explorer_assets_dir) / "registry", name, content_security_policy(
+    return serve_page(assets_dir("openflame.registry", cfg.explorer_assets_dir), name, content_security_policy(
         cfg.explorer_tile_url))  # fmt: skip
 
 

@@ -11,10 +11,12 @@
  * axis (the bundle's ``up``, else estimated from the map cameras, which people hold upright).
  */
 import * as THREE from "three";
+import "./viewer.css";
 import { OrbitControls } from "three/examples/jsm/controls/OrbitControls.js";
-import type { MapCamera } from "../src/protocol/nodeinfo.js";
+import type { nodeinfo } from "@openflame/sdk";
 
 /** A map image's camera as ``GET /v1/map`` serves it (protocol/nodeinfo.ts). */
+type MapCamera = nodeinfo.MapCamera;
 export type { MapCamera };
 
 export interface Marker {

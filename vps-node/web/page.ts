@@ -7,14 +7,18 @@
  * previewed by a dry run before saving), or by hand: the footprint dragged, turned and, for a map
  * without metric scale, stretched over the tile layer.
  */
-import "../common.css";
+import "@openflame/web-common/common.css";
 import "./style.css";
-import { $, ApiError, apiError, expose, fetchJson, fillFacts, fmt, iso, say } from "../common.js";
-import { L, Map2D, type Geometry } from "../map2d.js";
-import { MapViewer, type MapCamera, type Pick } from "../viewer.js";
-import type { MapInfo, NodeInfo } from "../../src/protocol/nodeinfo.js";
-import type { GeoPose } from "../../src/protocol/pose.js";
-import type { Waypoint, WaypointDocument } from "../../src/protocol/waypoints.js";
+import { $, ApiError, apiError, expose, fetchJson, fillFacts, fmt, iso, say } from "@openflame/web-common/common";
+import { L, Map2D, type Geometry } from "@openflame/web-common/map2d";
+import { MapViewer, type MapCamera, type Pick } from "@openflame/web-common/viewer";
+import type { nodeinfo, pose, waypoints } from "@openflame/sdk";
+
+type MapInfo = nodeinfo.MapInfo;
+type NodeInfo = nodeinfo.NodeInfo;
+type GeoPose = pose.GeoPose;
+type Waypoint = waypoints.Waypoint;
+type WaypointDocument = waypoints.WaypointDocument;
 
 /** The map origin's GeoPose (protocol §10). */
 type GeoAnchor = GeoPose;

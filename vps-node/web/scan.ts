@@ -9,9 +9,9 @@
  * browser has it, else getUserMedia beside the session (the video assumed to fill the view's
  * height, centred).
  */
-import "../common.css";
+import "@openflame/web-common/common.css";
 import "./style.css";
-import { $, ApiError, apiError, expose, fetchJson, fillFacts, say } from "../common.js";
+import { $, ApiError, apiError, expose, fetchJson, fillFacts, say } from "@openflame/web-common/common";
 
 interface ScanStatus {
   id: string;

@@ -7,13 +7,17 @@
  * Services that name a building (protocol 1.3) are grouped by it, with a floor switcher: the
  * building's levels stacked by ordinal, each with its services; the map draws the chosen level's.
  */
-import "../common.css";
+import "@openflame/web-common/common.css";
 import "./style.css";
-import { ManifestRejected, ManifestVerifier, covering, geocell, keys } from "../../src/index.js";
-import { $, expose, fetchJson, fillFacts, fmt, iso, say } from "../common.js";
-import { L, Map2D, type Geometry } from "../map2d.js";
-import type { ExplorerConfig, ExplorerService, ExplorerServices } from "../../src/protocol/explorer.js";
-import type { BuildingRef } from "../../src/protocol/nodeinfo.js";
+import { ManifestRejected, ManifestVerifier, covering, geocell, keys } from "@openflame/sdk";
+import { $, expose, fetchJson, fillFacts, fmt, iso, say } from "@openflame/web-common/common";
+import { L, Map2D, type Geometry } from "@openflame/web-common/map2d";
+import type { explorer, nodeinfo } from "@openflame/sdk";
+
+type ExplorerConfig = explorer.ExplorerConfig;
+type ExplorerService = explorer.ExplorerService;
+type ExplorerServices = explorer.ExplorerServices;
+type BuildingRef = nodeinfo.BuildingRef;
 
 interface RegistryInfo {
   apex: string;
