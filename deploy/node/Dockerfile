@@ -7,7 +7,28 @@
 # PYTHON_IMAGE: python:3.11-slim, or a local stand-in (deploy/base-images.sh).
 ARG PYTHON_IMAGE=python:3.11-slim
 
-# Stage 1: a virtual environment with client-sdk, deploy/server and vps-node, every version pinned by the
+# Stage 1: the node's pages (vps-node/web), built with Debian's Node and npm (bookworm: Node 18, npm 9;
+# docs/decisions.md) from the repository's one lockfile, only the page build's packages (--omit=dev:
+# no SDK test, docs or browser tooling). Only the built folder leaves this stage.
+FROM ${PYTHON_IMAGE} AS pages
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends nodejs npm \
+ && rm -rf /var/lib/apt/lists/* /var/cache/apt/*.bin
+# Node's own CA list does not hold the certificates the base trusts besides (deploy/base-images.sh).
+ENV NODE_EXTRA_CA_CERTS=/etc/ssl/certs/ca-certificates.crt npm_config_update_notifier=false
+WORKDIR /src
+COPY package.json package-lock.json ./
+COPY client-sdk/ts/package.json client-sdk/ts/
+COPY client-sdk/web-common/package.json client-sdk/web-common/
+COPY vps-node/web/package.json vps-node/web/
+COPY registry/web/package.json registry/web/
+RUN npm ci --omit=dev --no-audit --no-fund --loglevel=error
+COPY client-sdk/ts/src/ client-sdk/ts/src/
+COPY client-sdk/web-common/ client-sdk/web-common/
+COPY vps-node/web/ vps-node/web/
+RUN npm run build -w vps-node/web && test -f vps-node/src/openflame/node/pages/index.html
+
+# Stage 2: a virtual environment with client-sdk, deploy/server and vps-node, every version pinned by the
 # repository's constraints.txt (pycolmap, onnxruntime and OpenCV included), so that map bundles
 # built by the set-up's environment load here. Only the environment reaches the image.
 FROM ${PYTHON_IMAGE} AS build
@@ -17,6 +38,8 @@ COPY constraints.txt ./
 COPY client-sdk/ client-sdk/
 COPY deploy/server/ deploy/server/
 COPY vps-node/ vps-node/
+# The built pages into the package data (pyproject package-data: pages/*), before pip installs it.
+COPY --from=pages /src/vps-node/src/openflame/node/pages/ vps-node/src/openflame/node/pages/
 RUN python3 -m venv /opt/openflame/venv \
  && /opt/openflame/venv/bin/pip install -q -c constraints.txt ./client-sdk ./deploy/server ./vps-node \
  && /opt/openflame/venv/bin/pip uninstall -q -y pip setuptools \

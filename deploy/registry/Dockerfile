@@ -6,7 +6,28 @@
 # PYTHON_IMAGE: python:3.11-slim, or a local stand-in (deploy/base-images.sh).
 ARG PYTHON_IMAGE=python:3.11-slim
 
-# Stage 1: a virtual environment with the three parts, pinned by the repository's constraints.txt
+# Stage 1: the registry explorer (registry/web), built with Debian's Node and npm (bookworm: Node 18, npm 9;
+# docs/decisions.md) from the repository's one lockfile, only the page build's packages (--omit=dev:
+# no SDK test, docs or browser tooling). Only the built folder leaves this stage.
+FROM ${PYTHON_IMAGE} AS pages
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends nodejs npm \
+ && rm -rf /var/lib/apt/lists/* /var/cache/apt/*.bin
+# Node's own CA list does not hold the certificates the base trusts besides (deploy/base-images.sh).
+ENV NODE_EXTRA_CA_CERTS=/etc/ssl/certs/ca-certificates.crt npm_config_update_notifier=false
+WORKDIR /src
+COPY package.json package-lock.json ./
+COPY client-sdk/ts/package.json client-sdk/ts/
+COPY client-sdk/web-common/package.json client-sdk/web-common/
+COPY vps-node/web/package.json vps-node/web/
+COPY registry/web/package.json registry/web/
+RUN npm ci --omit=dev --no-audit --no-fund --loglevel=error
+COPY client-sdk/ts/src/ client-sdk/ts/src/
+COPY client-sdk/web-common/ client-sdk/web-common/
+COPY registry/web/ registry/web/
+RUN npm run build -w registry/web && test -f registry/src/openflame/registry/pages/index.html
+
+# Stage 2: a virtual environment with the three parts, pinned by the repository's constraints.txt
 # (the versions the tests run with). Only the environment reaches the image, not the sources.
 FROM ${PYTHON_IMAGE} AS build
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
@@ -15,6 +36,8 @@ COPY constraints.txt ./
 COPY client-sdk/ client-sdk/
 COPY deploy/server/ deploy/server/
 COPY registry/ registry/
+# The built pages into the package data (pyproject package-data: pages/*), before pip installs it.
+COPY --from=pages /src/registry/src/openflame/registry/pages/ registry/src/openflame/registry/pages/
 COPY dns/ dns/
 RUN python3 -m venv /opt/openflame/venv \
  && /opt/openflame/venv/bin/pip install -q -c constraints.txt ./client-sdk ./deploy/server ./registry ./dns \

@@ -127,8 +127,8 @@ def test_copy_sources_exist_and_reach_the_build(dockerfile):
         assert ignore.is_file(), ignore
         for src in sources:
             assert dockerignore_allows(ignore, src), f"{dockerfile}: COPY {src} is excluded by {ignore}"
-        for junk in ("client-sdk/src/openflame/__pycache__", ".venv", "tests", ".git", "out", "bench",
-                     "client-sdk/ts/node_modules"):  # fmt: skip
+        for junk in ("client-sdk/src/openflame/__pycache__", ".venv", "tests", ".git", "out", "bench", "node_modules",
+                     "client-sdk/ts/node_modules", "client-sdk/ts/dist", "client-sdk/ts/test"):  # fmt: skip
             assert not dockerignore_allows(ignore, junk), f"{dockerfile}: {junk} would enter the build context"
 
 

@@ -18,6 +18,7 @@ import io
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import tarfile
@@ -396,6 +397,24 @@ def test_the_node_registers_itself_from_its_container(st: State):
     reg = _node_health(st)["registration"]
     assert reg["registered"] and reg["register"] >= 1 and reg["registry"] == "http://registry:8700"
     st.node_version = svc["version"]
+
+
+def test_the_node_and_the_registry_serve_the_pages_their_images_built(st: State):
+    """``/`` on the compose node and registry: the page each image built into its package data
+    (deploy/*/Dockerfile's pages stage), not the 503 of an unbuilt page; its script and stylesheet
+    load too, from the same origin."""
+    for base, script in ((st.node, "/web/page.js"), (st.api, "/explorer/explorer.js")):
+        r = httpx.get(f"{base}/", timeout=10)
+        assert r.status_code == 200, (base, r.status_code, r.text[:300])
+        assert r.headers["content-type"].startswith("text/html"), r.headers
+        assert "script-src 'self'" in r.headers["content-security-policy"]
+        scripts = re.findall(r'<script type="module" src="([^"]+)"', r.text)
+        styles = re.findall(r'<link rel="stylesheet" href="([^"]+)"', r.text)
+        assert scripts == [script] and len(styles) == 1, (scripts, styles)
+        for path, kind in ((scripts[0], "text/javascript"), (styles[0], "text/css")):
+            a = httpx.get(f"{base}{path}", timeout=10)
+            assert a.status_code == 200 and a.headers["content-type"].startswith(kind), (path, a.status_code)
+            assert len(a.content) > 1000, (path, len(a.content))
 
 
 def _dns(st: State, name: str, rdtype: str, tcp: bool = False) -> dns.message.Message:
