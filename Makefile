@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.openflame-setup
 PYTEST_ARGS ?=
 
-.PHONY: docs setup demo test test-quick test-ts deploy-test lint bench bench-dns bench-registry bench-client bench-ts bench-web bench-capture bench-update bench-node bench-node-admission bench-node-federation bench-federation eval-client vectors schema web clean
+.PHONY: docs setup demo test test-quick test-ts deploy-test lint bench bench-dns bench-registry bench-client bench-ts bench-web bench-capture bench-update bench-node bench-node-admission bench-node-federation bench-federation eval-client vectors schema web pages clean
 
 setup: $(STAMP)
 
@@ -75,6 +75,12 @@ bench-capture: setup
 
 web: setup
 	$(VENV)/bin/openflame web
+
+# Every page (npm workspaces, root package.json): the node's and the explorer into their parts'
+# package data (vps-node/src/openflame/node/pages, registry/src/openflame/registry/pages), the SDK's
+# examples (AR verifier, benchmark viewer) into client-sdk/ts/dist/web. `make setup` runs it too.
+pages: setup
+	npm run --silent build
 
 eval-client: setup
 	$(VENV)/bin/openflame eval stitching --out out/eval

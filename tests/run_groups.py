@@ -37,7 +37,7 @@ GROUP_A = ("tests/e2e", "tests/registry", "tests/dns")
 #: time (``.ci/run``'s ``--durations`` shows the balance).
 NODE_IN_A = ("test_capture_*.py", "test_update*.py", "test_align.py", "test_georegister.py")
 #: Files of tests/client that go to group ``b`` with the browser tests: they build the TypeScript
-#: SDK into client-sdk/ts/dist, which the pages under test are served from.
+#: SDK and the pages (tests/ts_sdk.py), which the pages under test are served from.
 CLIENT_IN_B = ("test_ts_sdk.py", "test_web_example.py", "test_ts_package.py", "test_webxr_iwer.py")
 NO_TESTS = 5
 

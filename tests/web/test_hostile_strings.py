@@ -5,8 +5,9 @@ endpoint, a building and its levels (names, id, OSM element, datum), a waypoint'
 description, a map's fields, a node's error message, an answer's status. Here every such field
 holds markup that would act if it reached the DOM as HTML (a script, an event handler,
 ``<meta refresh>`` to another site, a ``<style>`` that repaints the page, a full-screen ``<a>``)
-and bidi overrides. The pages are the real build
-(client-sdk/ts/dist/web) served with the parts' own headers (openflame.server.webpages: the CSP, nosniff)
+and bidi overrides. The pages are the real build (the parts' package data and
+client-sdk/ts/dist/web, tests/ts_sdk.py) served with the parts' own headers
+(openflame.server.webpages: the CSP, nosniff)
 by a server that plays the hostile party: it answers the pages' API calls with those strings
 (a real registry refuses bidi controls in names now, so a server that still sends them is the
 case to survive). The explorer's polygon tooltip, details, floor switcher and query answer, the
