@@ -58,6 +58,34 @@ def test_unbuilt_pages_answer_503_with_the_command(tmp_path: Path):
         assert "npm run build" in r.json()["message"]
 
 
+def test_the_page_is_the_package_data_unless_a_setting_or_the_variable_names_a_build(tmp_path: Path, monkeypatch):
+    """No setting: the explorer comes from openflame.registry's pages/ (importlib.resources; the
+    build writes it there, the image installs it there); $OPENFLAME_WEB_DIR and then the setting
+    name a folder with registry/ inside instead."""
+    from importlib.resources import files
+
+    from openflame.server.webpages import BUILD_COMMAND, assets_dir
+
+    monkeypatch.delenv("OPENFLAME_WEB_DIR", raising=False)
+    own = Path(str(files("openflame.registry") / "pages"))
+    assert assets_dir("openflame.registry") == own
+    assert assets_dir("openflame.node") == Path(str(files("openflame.node") / "pages"))
+    monkeypatch.setenv("OPENFLAME_WEB_DIR", str(tmp_path / "env"))
+    assert assets_dir("openflame.registry") == tmp_path / "env" / "registry"
+    web = built(tmp_path)
+    assert assets_dir("openflame.registry", web) == web / "registry"
+    with make_client(tmp_path, explorer_assets_dir=web) as c:
+        assert c.get("/").text == "<!doctype html><title>x</title>"
+    with make_client(tmp_path / "b") as c:  # the variable's folder is missing: the 503 names the build
+        r = c.get("/")
+        assert r.status_code == 503 and BUILD_COMMAND in r.json()["message"] and "env/registry" in r.json()["message"]
+    monkeypatch.delenv("OPENFLAME_WEB_DIR")
+    if (own / "index.html").is_file():  # built (make setup, the page tests): served from the package
+        with make_client(tmp_path / "c") as c:
+            r = c.get("/")
+            assert r.status_code == 200 and r.content == (own / "index.html").read_bytes()
+
+
 def test_explorer_off(tmp_path: Path):
     with make_client(tmp_path, explorer=False, explorer_assets_dir=built(tmp_path)) as c:
         for path in ("/", "/explorer/explorer.js", "/v1/explorer/services", "/v1/explorer/config"):
