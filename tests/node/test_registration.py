@@ -248,6 +248,13 @@ def test_unreachable_registry_backs_off_without_blocking(sacre_map, tmp_path):
     assert not r.registered and r.counts["errors"] == 5 and "unreachable" in r.last_error
     # Doubling with +-20 % jitter, capped.
     assert waits[0] < 0.61 and waits[1] > 0.79 and waits[4] <= 4.8 and waits[4] >= 3.2
+    # /health carries the registrar's status as protocol.health's model, before and after a changed
+    # spec (a re-scan, a new anchor) is handed over.
+    from openflame.protocol.health import RegistrarStatus
+
+    assert RegistrarStatus.model_validate(r.status()).updates == 0
+    r.update_spec(r.spec)
+    assert RegistrarStatus.model_validate(r.status()).updates == 1
     r.stop()
 
 

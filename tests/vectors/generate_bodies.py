@@ -183,7 +183,8 @@ def health_vectors() -> dict:
     admission = {"inflight": 2, "queued": 2, "per_client": 2, "wait_s": 5.0, "running": 1, "waiting": 0,
                  "refused": {"queue_full": 0, "client_share": 3, "wait": 0, "early": 1}}  # fmt: skip
     registrar = {"registry": "https://registry.example.org", "registered": True, "lease_expires_at": 1798003600.5,
-                 "last_error": None, "register": 1, "renew": 12, "deregister": 0, "errors": 2}  # fmt: skip
+                 "last_error": None, "register": 1, "renew": 12, "deregister": 0, "errors": 2,
+                 "updates": 1}  # fmt: skip
     node = {"status": "ok", "map": {"version": 3, "frame_id": "lab-scan", "metric_scale": True, "images": 18,
             "points3D": 7130}, "conf": "sift", "place_gate": 0.42, "confidence_method": "inlier-logistic",
             "masking": "people", "access": "token", "privacy": {"stores_images": True, "retention_days": 7},

@@ -49,6 +49,7 @@ class RegistrarStatus(_Body):
     renew: int = Field(ge=0)
     deregister: int = Field(ge=0)
     errors: int = Field(ge=0)
+    updates: int = Field(ge=0, description="changed specs handed to the registrar (a new map version or anchor)")
 
 
 class AdmissionStatus(_Body):

@@ -17,6 +17,8 @@ export interface RegistrarStatus {
   renew: number;
   deregister: number;
   errors: number;
+  /** Changed specs handed to the registrar (a new map version or anchor). */
+  updates: number;
 }
 export interface AdmissionStatus {
   inflight: number;
@@ -79,7 +81,7 @@ const orNull = <T>(f: (v: unknown, l: string) => T) => (v: unknown, l: string): 
 
 function registrar(v: unknown, loc: string): RegistrarStatus {
   const c = { registry: s, registered: (x: unknown, l: string) => bool(x, l), lease_expires_at: orNull(n), last_error: orNull(s),
-    register: nat, renew: nat, deregister: nat, errors: nat };
+    register: nat, renew: nat, deregister: nat, errors: nat, updates: nat };
   return fields(obj(v, loc, Object.keys(c)), loc, c);
 }
 

@@ -87,7 +87,7 @@ class Registrar:
         self.lease_expires_at = 0.0
         self.last_error: str | None = None
         self.service: ServiceOut | None = None  # what the registry last answered for this service
-        self.counts = {"register": 0, "renew": 0, "deregister": 0, "errors": 0}
+        self.counts = {"register": 0, "renew": 0, "deregister": 0, "errors": 0, "updates": 0}
 
     def status(self) -> dict[str, Any]:
         return {
@@ -159,7 +159,7 @@ class Registrar:
         registers again at once, so the registry issues the next manifest version."""
         self.spec = spec
         self._spec_gen += 1
-        self.counts["updates"] = self.counts.get("updates", 0) + 1
+        self.counts["updates"] += 1
         self._wake.set()
 
     def _run(self) -> None:
