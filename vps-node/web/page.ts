@@ -12,7 +12,7 @@ import "./style.css";
 import { $, ApiError, apiError, expose, fetchJson, fillFacts, fmt, iso, say } from "@openflame/web-common/common";
 import { L, Map2D, type Geometry } from "@openflame/web-common/map2d";
 import { MapViewer, type MapCamera, type Pick } from "@openflame/web-common/viewer";
-import type { nodeinfo, pose, waypoints } from "@openflame/sdk";
+import type { georegistration, nodeinfo, pose, waypoints } from "@openflame/sdk";
 
 type MapInfo = nodeinfo.MapInfo;
 type NodeInfo = nodeinfo.NodeInfo;
@@ -32,13 +32,7 @@ interface ControlPoint {
   residual_m: number | null; // from the last fit the node made
 }
 
-interface GeoAnswer {
-  version: number;
-  anchor: GeoAnchor;
-  rms_residual_m: number;
-  residuals_m: number[];
-  scale: number;
-}
+type GeoAnswer = georegistration.GeoRegistration;
 
 /** A placement by hand: the map's centre (``GeoState.centre``, map coordinates) at lat/lon/h, the
  * levelled map turned by ``yaw`` about the vertical (radians, counter-clockwise seen from above:
@@ -297,7 +291,7 @@ async function saveWaypoint(): Promise<void> {
   const headers = { ...auth(true), "Content-Type": "application/json", "If-Match": `"r${state.revision}"` };
   const r = await fetch(url, { method: isNew ? "POST" : "PUT", headers, body: JSON.stringify(body) });
   if (!r.ok) throw await apiError(r, "the node refused the waypoint");
-  const out = (await r.json()) as { waypoint: Waypoint; revision: number };
+  const out = (await r.json()) as waypoints.WaypointWritten;
   say(st, `Saved “${iso(out.waypoint.name)}” (revision ${out.revision}).`, "ok");
   closeForm();
   await loadWaypoints();

@@ -12,19 +12,13 @@
 import "@openflame/web-common/common.css";
 import "./style.css";
 import { $, ApiError, apiError, expose, fetchJson, fillFacts, say } from "@openflame/web-common/common";
+import type { scans } from "@openflame/sdk";
 
-interface ScanStatus {
-  id: string;
-  frames: number[];
-  bytes: number;
-  gps_fixes: number;
-  limits: { max_frames: number; max_frame_bytes: number; max_scan_bytes: number };
-  job: { state: string; stage?: string; error?: string; map?: string; images?: number; points3D?: number };
-}
+type ScanStatus = scans.ScanStatus;
 interface Frame {
   index: number;
   jpeg: Blob;
-  meta: Record<string, unknown>;
+  meta: scans.ScanFrame;
 }
 
 const params = new URLSearchParams(location.search);
@@ -98,7 +92,7 @@ async function pump(): Promise<void> {
 
 // ------------------------------------------------------------------ GPS
 
-const fixes: { t: number; lat: number; lon: number; accuracy_m: number; alt?: number }[] = [];
+const fixes: scans.GpsFix[] = [];
 let watch: number | null = null;
 
 function startGps(): void {
@@ -168,7 +162,7 @@ async function start(): Promise<void> {
   let last: Float32Array | null = null;
   // a frame grabbed, kept only if the viewer is still at the next XR frame too: the camera image and
   // the pose are then of the same moment (getUserMedia's video runs beside the session, not in step)
-  let held: { M: Float32Array; meta: Record<string, unknown> } | null = null;
+  let held: { M: Float32Array; meta: scans.ScanFrame } | null = null;
   const isStill = (a: Float32Array, b: Float32Array): boolean => {
     const [d, r] = moved(a, b);
     return d < 1e-4 && r < 0.05;
