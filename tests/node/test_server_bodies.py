@@ -131,3 +131,38 @@ def test_registry_health_is_its_model_with_and_without_the_dns_report(tmp_path: 
         if dns:
             assert body["publication"]["dns"]["zones"] > 0 and body["publication"]["dns"]["signed"] is False
         assert _named(doc, "/health", "get") == "RegistryHealth"
+
+
+def test_a_publisher_plugin_reporting_another_shape_leaves_health_answering(tmp_path: Path):
+    """A publisher plug-in's ``status()`` is its own code: one that reports another shape, or
+    raises, is left out of ``publication.dns`` (and logged) instead of turning /health into a 500."""
+    from openflame.registry.publication import PublicationWorker
+    from openflame.registry.settings import RegistrySettings
+    from openflame.registry.store import RegistryStore
+
+    class Odd:
+        def __init__(self, report):
+            self.report = report
+
+        def publish(self, snapshot) -> None:
+            pass
+
+        def status(self):
+            return self.report()
+
+    def boom():
+        raise RuntimeError("the plug-in fell over")
+
+    rs = RegistrySettings(data_dir=tmp_path / "registry", apex="vps.test.openflame.example", public_url="http://r")
+    store = RegistryStore(rs)
+    good = {"zones": 3, "services": 1, "cursor": 2, "skipped": [], "legacy_pending": False, "signed": False}
+    try:
+        for report, kept in ((lambda: good, True), (lambda: {**good, "zone_bytes": 10}, False),
+                             (lambda: {"zones": "many"}, False), (boom, False)):  # fmt: skip
+            status = PublicationWorker(store, Odd(report), rs).status()
+            assert ("dns" in status) is kept, status
+            RegistryHealth.model_validate({"status": "ok", "publication": status, "organizations": 0,
+                                           "services_live": 0})  # fmt: skip
+        assert status["skipped"] == []
+    finally:
+        store.close()

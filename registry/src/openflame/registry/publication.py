@@ -41,6 +41,7 @@ from sqlalchemy.pool import NullPool
 
 from openflame.protocol import plugins
 from openflame.protocol.files import write_atomic
+from openflame.protocol.health import DnsPublicationStatus
 from openflame.protocol.publication import PublishedSet, Publisher
 
 from .settings import RegistrySettings
@@ -233,6 +234,7 @@ def load_publisher(settings: RegistrySettings) -> Publisher:
 class PublicationWorker:
     def __init__(self, store: RegistryStore, publisher: Publisher, settings: RegistrySettings) -> None:
         self.store, self.publisher, self.settings = store, publisher, settings
+        self._report_warned = False
         self.lease = PublisherLease(store, settings)
         self.incremental = callable(getattr(publisher, "apply_changes", None))
         if hasattr(publisher, "fence"):
@@ -386,6 +388,19 @@ class PublicationWorker:
                 backoff = min(backoff * 2, 30.0)
                 self._wake.set()
 
+    def _publisher_report(self, report: Any) -> dict[str, Any] | None:
+        """The publisher's own report (``publication.dns`` of /health), or None when a publisher
+        plug-in raises or reports another shape than protocol.health's DnsPublicationStatus: the
+        plug-in's fault is logged and /health still answers."""
+        try:
+            return DnsPublicationStatus.model_validate(report()).model_dump(mode="json")
+        except Exception as e:  # a plug-in's code: anything may come out of it
+            if not self._report_warned:
+                log.warning("publisher %s: its status report is left out of /health: %s",
+                            type(self.publisher).__name__, str(e)[:300])  # fmt: skip
+                self._report_warned = True
+            return None
+
     def status(self) -> dict[str, Any]:
         out: dict[str, Any] = {
             "role": self.role,
@@ -397,8 +412,8 @@ class PublicationWorker:
             "skipped": [{"service_id": s, "reason": r} for s, r in sorted(self._row_skips.items())],
         }
         pub_status = getattr(self.publisher, "status", None)
-        if callable(pub_status):
-            dns = pub_status()
+        dns = self._publisher_report(pub_status) if callable(pub_status) else None
+        if dns is not None:
             out["dns"] = dns
             if self.lease.held and dns.get("services") is not None:
                 out["services"] = dns["services"]
