@@ -4,13 +4,15 @@ too) of every ``.py`` file under a rule's folder. Imports by name at run time (e
 ``importlib.import_module``) are not seen; the entry points are declared in the pyproject files.
 
 A rule is data: the folder it holds for, the ``openflame`` modules it may import (``allow``: any
-other ``openflame.*`` module is refused), or the modules it must not import (``deny``), and the
-sentence of docs/architecture.md it checks."""
+other ``openflame.*`` module is refused), or the modules it must not import (``deny``: a module
+and what is under it; ``deny_like``: dotted names matching a shell pattern, ``*`` spanning dots),
+and the sentence of docs/architecture.md it checks."""
 
 from __future__ import annotations
 
 import ast
 from dataclasses import dataclass
+from fnmatch import fnmatchcase
 from pathlib import Path
 
 import pytest
@@ -28,6 +30,7 @@ class Rule:
     why: str  # the rule as docs/architecture.md states it
     allow: tuple[str, ...] | None = None  # the only openflame.* modules it may import
     deny: tuple[str, ...] = ()  # modules it must not import (any namespace)
+    deny_like: tuple[str, ...] = ()  # fnmatch patterns of dotted names it must not import
 
 
 _SERVER_RULE = (
@@ -36,6 +39,12 @@ _SERVER_RULE = (
 )
 RULES: tuple[Rule, ...] = (
     Rule("bench", "benchmarks never import tests (their peers live in the testbed)", deny=("tests",)),
+    Rule(
+        "tests",
+        "a test module imports nothing from another test module: what tests share lives in a conftest,"
+        " a helpers module beside them or the testbed",
+        deny_like=("tests.test_*", "tests.*.test_*"),
+    ),
     Rule(
         "deploy/testbed/src", "the testbed is what tests and benchmarks share: it never imports tests", deny=("tests",)
     ),
@@ -118,8 +127,10 @@ def violations(root: Path, rules: tuple[Rule, ...] = RULES) -> list[str]:
                 continue
             for line, module in imports_of(path, root):
                 # ``from openflame.cli.main import x`` gives openflame.cli.main.x: allowed by the prefix
-                bad = _within(module, rule.deny) or (
-                    rule.allow is not None and _within(module, ("openflame",)) and not _within(module, rule.allow)
+                bad = (
+                    _within(module, rule.deny)
+                    or any(fnmatchcase(module, p) for p in rule.deny_like)
+                    or (rule.allow is not None and _within(module, ("openflame",)) and not _within(module, rule.allow))
                 )
                 if bad:
                     out.append(f"{path.relative_to(root)}:{line}: imports {module} ({rule.why})")
@@ -170,6 +181,9 @@ def test_a_clean_tree_passes(tmp_path: Path) -> None:
         ("client-sdk/src/openflame/cli/x.py", "from openflame.server import asgi\n", "openflame.server.asgi"),
         ("deploy/server/src/openflame/server/x.py", "from openflame.client import config\n", "openflame.client.config"),
         ("deploy/testbed/src/openflame/testbed/x.py", "import tests.conftest\n", "tests.conftest"),
+        ("tests/node/test_scan.py", "from .test_waypoints import KEY\n", "tests.node.test_waypoints.KEY"),
+        ("tests/dns/test_zones.py", "def f():\n    from tests.dns import test_coredns\n", "tests.dns.test_coredns"),
+        ("tests/node/helpers.py", "import tests.test_docs\n", "tests.test_docs"),
     ],
 )  # fmt: skip
 def test_a_planted_violation_is_caught(tmp_path: Path, rel: str, text: str, module: str) -> None:
@@ -185,4 +199,6 @@ def test_what_the_rules_allow_is_not_caught(tmp_path: Path) -> None:
     _write(root, "vps-node/src/openflame/node/cli.py", allowed)
     _write(root, "client-sdk/src/openflame/protocol/x.py", "from . import geocell\nfrom .files import write_atomic\n")
     _write(root, "bench/x.py", "from openflame.testbed import living\nimport testsuite\n")
+    _write(root, "tests/node/test_scan.py", "from .helpers import KEY\nfrom tests.conftest import ROOT\n")
+    _write(root, "tests/node/test_latest.py", "from tests.node.latest_maps import m\nfrom .conftest import SACRE\n")
     assert violations(root) == []

@@ -4,8 +4,10 @@ and key, a fix near the demo building, and manifests of room-sized services."""
 from __future__ import annotations
 
 from datetime import UTC, datetime, timedelta
+from pathlib import Path
 
-from openflame.protocol.keys import SigningKey
+from openflame.client.config import ClientConfig, RegistryPin, ResolverConfig
+from openflame.protocol.keys import KeySet, SigningKey
 from openflame.protocol.manifest import ServiceManifest
 from openflame.protocol.timefmt import format_time
 
@@ -41,3 +43,12 @@ def service_manifest(sid: str, domain: str, geom: dict, version: int = 1, expire
         capabilities={"apis": ["openflame-localize/1"]},
         access={"mode": "public"},
     )
+
+
+def pinned_config(state_dir: Path, dns_port: int, discovery_url: str) -> ClientConfig:
+    """A client that trusts REG for APEX, asks the DNS server on loopback ``dns_port`` (0.5 s
+    timeout) and falls back to ``discovery_url`` (a registry's ``/v1/discover``)."""
+    ks = KeySet()
+    ks.add(REG.public_key)
+    pin = RegistryPin(APEX, ks, discovery_url=discovery_url)
+    return ClientConfig((pin,), ResolverConfig(("127.0.0.1",), dns_port, 0.5), state_dir)

@@ -12,7 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from openflame.cli.main import app
-from openflame.client.config import ClientConfig, ConfigError, RegistryPin, ResolverConfig, config_from_dict
+from openflame.client.config import ClientConfig, ConfigError, config_from_dict
 from openflame.client.discovery import Discoverer
 from openflame.client.policy import Policy
 from openflame.protocol import coverage, covering, dnssd, geocell
@@ -20,11 +20,12 @@ from openflame.protocol.keys import KeySet
 from openflame.protocol.signing import manifest_digest, sign_manifest
 from openflame.testbed.peers import DnsServer, HttpServer
 
-from .helpers import APEX, LAT, LON, OTHER, REG, room_polygon, service_manifest
+from .helpers import APEX, LAT, LON, OTHER, REG, pinned_config, room_polygon, service_manifest
 
 
-class Federation:
-    """Services: good ones near the fix, one far away in the same cell tree, and attacked ones."""
+class StubPublication:
+    """Services published on a stub DNS server and a manifest server on loopback: good ones near
+    the fix, one far away in the same cell tree, and attacked ones."""
 
     def __init__(self) -> None:
         self.docs: dict[str, bytes] = {}
@@ -66,10 +67,7 @@ class Federation:
         return 200, "application/json", json.dumps(answer).encode()
 
     def config(self, tmp: Path, *, dns_port: int | None = None) -> ClientConfig:
-        ks = KeySet()
-        ks.add(REG.public_key)
-        pin = RegistryPin(APEX, ks, discovery_url=f"{self.http.url}/v1/discover")
-        return ClientConfig((pin,), ResolverConfig(("127.0.0.1",), dns_port or self.dns.port, 0.5), tmp)
+        return pinned_config(tmp, dns_port or self.dns.port, f"{self.http.url}/v1/discover")
 
     def close(self) -> None:
         self.dns.close()
@@ -78,7 +76,7 @@ class Federation:
 
 @pytest.fixture(scope="module")
 def fed():
-    f = Federation()
+    f = StubPublication()
     yield f
     f.close()
 

@@ -20,7 +20,7 @@ from openflame.protocol.signing import manifest_digest, sign_manifest
 from openflame.testbed.peers import DnsServer, HttpServer, form_parts
 from openflame.testbed.simulator import Federation as SimFederation
 
-from .helpers import APEX, LAT, LON, REG, room_polygon, service_manifest
+from .helpers import APEX, LAT, LON, REG, pinned_config, room_polygon, service_manifest
 
 
 def test_session_selects_the_honest_service_quarantines_the_liar_and_emits_poses(tmp_path) -> None:
@@ -71,9 +71,7 @@ def _run_session(tmp_path, seed: int) -> None:
             inst, covering.cover_polygon(coverage.parse_coverage(room_polygon(lon0))).cells, APEX
         )
     dns_server = DnsServer(APEX, records)
-    from .test_discovery import Federation as DiscFed
-
-    cfg = DiscFed.config.__get__(type("X", (), {"dns": dns_server, "http": http})())(tmp_path)
+    cfg = pinned_config(tmp_path, dns_server.port, f"{http.url}/v1/discover")
     intr = Intrinsics(model="PINHOLE", width=640, height=480, params=[500, 500, 320, 240])
     k = {"i": -1}
 

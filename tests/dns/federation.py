@@ -29,7 +29,7 @@ from .conftest import APEX, make_settings
 REG = SigningKey.from_seed(b"d" * 32)
 
 
-class Federation:
+class CoreDnsPublication:
     """A manifest server, a publisher and a CoreDNS; :meth:`publish` replaces the whole set."""
 
     def __init__(self, base: Path, coredns_binary: Path, **settings) -> None:

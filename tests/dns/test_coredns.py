@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import socket
 import threading
 
@@ -19,30 +18,16 @@ import dns.rdatatype
 import dns.rrset
 import dns.zone
 import pytest
-from shapely.geometry import box
 
 from openflame.dns import zones as zones_mod
 from openflame.dns.coredns import CoreDnsServer, CorefileOptions, free_port
 from openflame.dns.zones import RenderError, ZonePublisher, legacy_instance_zone, shard_origin, zone_file_name
 from openflame.protocol import dnssd, geocell
-from openflame.protocol.covering import cover_polygon
 from openflame.protocol.dnssd import NEGATIVE_TTL, browse_name, instance_name, legacy_instance_name, parse_instance
 from openflame.protocol.publication import PublishedChanges, PublishedService, PublishedSet
 
 from .conftest import APEX, DnsEnv, make_settings
-
-# A 100 m x 100 m building in Pittsburgh (geohash dppn...).
-LAT, LON = 40.4433, -79.9436
-DLAT, DLON = 100 / 111_320, 100 / (111_320 * 0.761)
-
-
-def service(sid: str, lat: float = LAT, lon: float = LON, port: int = 443, version: int = 1) -> PublishedService:
-    cov = cover_polygon(box(lon, lat, lon + DLON, lat + DLAT))
-    digest = hashlib.sha256(f"{sid}-{version}".encode()).hexdigest()
-    inst = dnssd.ServiceInstance(
-        sid, f"node.{sid}.example.com", port, f"https://reg.example.org/m/{sid}", digest, version
-    )
-    return PublishedService(inst, cov.cells)
+from .helpers import LAT, service
 
 
 def ptr_targets(env: DnsEnv, cell: str) -> tuple[int, set[str]]:

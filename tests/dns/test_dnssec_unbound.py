@@ -10,8 +10,6 @@ denial of an empty cell; and a record changed in a zone file without re-signing 
 from __future__ import annotations
 
 import re
-import shutil
-import subprocess
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -31,48 +29,7 @@ from openflame.protocol.dnssd import browse_name, instance_name, legacy_instance
 from openflame.protocol.publication import PublishedSet
 
 from .conftest import APEX, make_settings
-from .test_coredns import service
-
-
-def unbound_binary() -> str:
-    path = shutil.which("unbound") or ("/usr/sbin/unbound" if Path("/usr/sbin/unbound").exists() else None)
-    if path is None:  # fail loudly: skipping would hide that DNSSEC is untested
-        pytest.fail("unbound is not installed (deploy/dev-setup.sh installs the Debian package)")
-    return path
-
-
-@dataclass
-class Resolver:
-    conf: Path
-    port: int
-    proc: subprocess.Popen | None = None
-
-    def start(self) -> Resolver:
-        self.proc = subprocess.Popen([unbound_binary(), "-d", "-c", str(self.conf)], stderr=subprocess.DEVNULL)
-        end = time.monotonic() + 15
-        while time.monotonic() < end:
-            try:
-                self.ask(APEX, "SOA", timeout=0.5)
-                return self
-            except Exception:
-                if self.proc.poll() is not None:
-                    raise RuntimeError(f"unbound exited: {self.conf.with_suffix('.log').read_text()[-2000:]}") from None
-                time.sleep(0.1)
-        raise RuntimeError("unbound did not answer")
-
-    def stop(self) -> None:
-        if self.proc and self.proc.poll() is None:
-            self.proc.terminate()
-            self.proc.wait(5)
-
-    def restart(self) -> None:  # a cold cache
-        self.stop()
-        self.start()
-
-    def ask(self, name: str, rdtype: str, timeout: float = 5.0) -> dns.message.Message:
-        q = dns.message.make_query(name.rstrip(".") + ".", rdtype, want_dnssec=True)
-        q.flags |= dns.flags.RD
-        return dns.query.udp(q, "127.0.0.1", port=self.port, timeout=timeout)
+from .helpers import Resolver, service
 
 
 def verdict(r: dns.message.Message) -> tuple[str, bool]:

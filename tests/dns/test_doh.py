@@ -21,7 +21,7 @@ from openflame.dns.zones import ZonePublisher
 from openflame.protocol import dnssd
 from openflame.protocol.publication import PublishedSet
 from tests.dns.conftest import APEX, make_settings
-from tests.dns.test_coredns import service
+from tests.dns.helpers import service
 
 ALLOWED = "https://app.example"
 

@@ -19,10 +19,10 @@ from hypothesis import strategies as st
 
 from openflame.client.discovery import Discoverer
 from openflame.protocol import covering, dnssd
-from tests.protocol.test_covering import destination, star_polygon
+from tests.protocol.helpers import destination, star_polygon
 
 from .conftest import APEX
-from .federation import Federation
+from .federation import CoreDnsPublication
 
 # A fix, a radius within the guarantee, and a polygon with a point at most r from the fix.
 case = st.fixed_dictionaries(
@@ -39,8 +39,8 @@ case = st.fixed_dictionaries(
 
 
 @pytest.fixture(scope="module")
-def fed(coredns_binary: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Federation]:
-    f = Federation(tmp_path_factory.mktemp("guarantee"), coredns_binary)
+def fed(coredns_binary: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[CoreDnsPublication]:
+    f = CoreDnsPublication(tmp_path_factory.mktemp("guarantee"), coredns_binary)
     yield f
     f.close()
 
@@ -54,7 +54,7 @@ def fed(coredns_binary: Path, tmp_path_factory: pytest.TempPathFactory) -> Itera
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
 )
 @given(cases=st.lists(case, min_size=6, max_size=12))
-def test_every_covering_service_is_found_at_every_fix_within_the_bound(fed: Federation, tmp_path: Path, cases):
+def test_every_covering_service_is_found_at_every_fix_within_the_bound(fed: CoreDnsPublication, tmp_path: Path, cases):
     services, fixes = [], []
     for i, c in enumerate(cases):
         x_lat, x_lon = destination(c["lat"], c["lon"], c["bearing"], c["frac"] * c["r"])

@@ -9,7 +9,7 @@ publisher applies a burst of change sets (services added, moved, changed and rem
 per second); when the burst is over every zone's serial on each secondary must reach the
 primary's, and every question of the differential test's kinds gets the same answer (rcode,
 flags, sections with TTLs) from the secondaries as from the primary, apart from the documented
-differences between the servers (tests/dns/test_differential.py's `intended`).
+differences between the servers (tests/dns/differential.py's `intended`).
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from openflame.protocol.publication import PublishedChanges, PublishedService, P
 
 from . import authservers
 from .conftest import APEX
-from .test_differential import ZoneSet, ask, intended, questions, services, settings, shape
+from .differential import ZoneSet, ask, intended, questions, services, settings, shape
 
 
 def serials(port: int, origins: list[str]) -> dict[str, int | None]:

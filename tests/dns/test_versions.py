@@ -18,13 +18,13 @@ from openflame.testbed.peers import DnsServer
 
 from . import v1
 from .conftest import APEX
-from .federation import Federation
+from .federation import CoreDnsPublication
 from .v1 import discovery as v1_discovery
 
 LAT, LON = 40.4433, -79.9436
 
 
-def rooms(fed: Federation, n: int) -> list:
+def rooms(fed: CoreDnsPublication, n: int) -> list:
     """n rooms of 8 m x 8 m, 12 m apart in a row, so a 60 m fix meets them all."""
     d = 1 / 111_320
     out = []
@@ -36,14 +36,14 @@ def rooms(fed: Federation, n: int) -> list:
 
 
 @pytest.fixture(scope="module")
-def fed(coredns_binary: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Federation]:
-    f = Federation(tmp_path_factory.mktemp("versions"), coredns_binary)
+def fed(coredns_binary: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[CoreDnsPublication]:
+    f = CoreDnsPublication(tmp_path_factory.mktemp("versions"), coredns_binary)
     f.publish(rooms(f, 5))
     yield f
     f.close()
 
 
-def test_a_version_1_client_still_finds_every_service(fed: Federation, tmp_path: Path):
+def test_a_version_1_client_still_finds_every_service(fed: CoreDnsPublication, tmp_path: Path):
     """The frozen version-1 client (tests/dns/v1) follows the version-1 PTRs to the version-1
     instance names (txtvers=1) and verifies every manifest; the version-2 PTRs it does not
     understand are dropped one by one as bad records, never the services."""
@@ -57,7 +57,7 @@ def test_a_version_1_client_still_finds_every_service(fed: Federation, tmp_path:
     assert queried == {dnssd.legacy_instance_name(sid, APEX) + "." for sid in fed.services}
 
 
-def test_a_version_2_client_uses_the_sharded_names(fed: Federation, tmp_path: Path):
+def test_a_version_2_client_uses_the_sharded_names(fed: CoreDnsPublication, tmp_path: Path):
     res, d = fed.discover(Discoverer, tmp_path, LAT, LON + 0.0003, 60)
     assert sorted(s.service_id for s in res.services) == sorted(fed.services)
     assert res.dropped == []
@@ -65,7 +65,7 @@ def test_a_version_2_client_uses_the_sharded_names(fed: Federation, tmp_path: Pa
     assert queried == {dnssd.instance_name(sid, APEX) + "." for sid in fed.services}
 
 
-def test_a_version_2_client_reads_a_version_1_registry(fed: Federation, tmp_path: Path):
+def test_a_version_2_client_reads_a_version_1_registry(fed: CoreDnsPublication, tmp_path: Path):
     """A registry not yet upgraded publishes only version-1 records (v1.dnssd): still found."""
     records = []
     for s in fed.services.values():

@@ -38,7 +38,7 @@ from openflame.protocol.dnssd import NEGATIVE_TTL, browse_name, instance_name, i
 from openflame.protocol.publication import PublishedChanges, PublishedService, PublishedSet
 
 from .conftest import APEX, make_settings
-from .test_coredns import service
+from .helpers import service
 
 
 def _load(zone_dir: Path, origin: str) -> dns.zone.Zone:

@@ -17,7 +17,7 @@ from openflame.client.policy import Policy
 from openflame.client.selector import QuarantineRule, Selector
 from openflame.client.session import Session
 from openflame.testbed.demo import Walker
-from tests.protocol.test_covering import star_polygon
+from tests.protocol.helpers import star_polygon
 
 HERE = Path(__file__).parent
 

@@ -18,7 +18,7 @@ from openflame.protocol.localization import LocalizationResponse
 from tests.conftest import VECTORS
 
 from .conftest import SACRE, guess_intrinsics, need
-from .test_server import good_request
+from .helpers import good_request
 
 QUERY = SACRE / "mapping" / "17295357_9106075285.jpg"
 ISSUER = "https://tokens.cmu.edu"

@@ -14,8 +14,8 @@ from openflame.node.config import NodeSettings
 from openflame.node.localizer import INLIER_CALIBRATED, RENDER_COMPARE, Localizer
 from openflame.protocol.localization import LocalizationRequest
 
+from .helpers import queries
 from .scenes import K
-from .test_gate import queries
 
 METHODS = (INLIER_CALIBRATED, RENDER_COMPARE)
 

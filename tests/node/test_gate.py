@@ -15,16 +15,7 @@ from openflame.node.images import read_image
 from openflame.node.localizer import Localizer
 from openflame.protocol.localization import LocalizationRequest
 
-from .conftest import guess_intrinsics
-from .scenes import K
-
-
-def queries(fed):
-    """(scene, name, rgb, intrinsics) of every query: held-out sacre photos, room views, other places."""
-    out = [("sacre", p.name, read_image(p), None) for p in fed.sacre_queries]
-    out += [("room", v.name, v.image, K) for v in fed.room_queries]
-    out += [("other", p.name, read_image(p), None) for p in fed.other_queries]
-    return [(s, n, rgb, k or guess_intrinsics(rgb.shape[1], rgb.shape[0])) for s, n, rgb, k in out]
+from .helpers import queries
 
 
 def rates(loc: Localizer, own: str, qs) -> dict:

@@ -138,7 +138,7 @@ def test_over_http_with_the_write_token_the_served_map_is_placed_and_swapped_in(
     from openflame.node.config import NodeSettings
     from openflame.node.server import create_app
 
-    from .test_waypoints import KEY, WP, bearer
+    from .helpers import KEY, WP, bearer
 
     lab = living.copy_map(living.base_map(), tmp_path / "lab")
     B, M = _lab_points()
@@ -239,7 +239,7 @@ def test_the_dry_run_previews_the_fit_and_a_placed_anchor_scales_a_map_without_s
     from openflame.node.config import NodeSettings
     from openflame.node.server import create_app
 
-    from .test_waypoints import KEY, bearer
+    from .helpers import KEY, bearer
 
     new = living.copy_map(living.rescan_map(), tmp_path / "rescan")
     S = living.rescan_frame()

@@ -18,7 +18,7 @@ from openflame.protocol.geometry import Sim3
 from openflame.protocol.pose import quat_to_matrix
 from openflame.protocol.waypoints import LandmarkError
 
-from .test_waypoints import WP, bearer, make
+from .helpers import WP, bearer, make
 
 
 def test_landmarks_are_written_served_and_placed_in_the_app_frame(tmp_path: Path):

@@ -14,7 +14,7 @@ from openflame.node.privacy import QueryStore, manifest_policy
 from openflame.node.server import create_app
 
 from .conftest import SACRE, need
-from .test_server import good_request
+from .helpers import good_request
 
 QUERY = SACRE / "mapping" / "17295357_9106075285.jpg"
 

@@ -9,10 +9,7 @@ registry going away leaves the node serving; a restarted registry gets the node 
 from __future__ import annotations
 
 import json
-import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -23,26 +20,13 @@ from openflame.dns.coredns import free_port
 from openflame.protocol.keys import SigningKey
 from openflame.testbed.onboarding import bearer, spec
 from openflame.testbed.peers import TxtDnsServer
-from tests.registry.test_restart import RegistryProcess
+from openflame.testbed.processes import RegistryProcess
 
 from .conftest import SACRE, need
-from .test_server import good_request
+from .helpers import NodeProcess, good_request, wait_for
 
 LAT, LON = 40.4433, -79.9436
 LEASE = 10
-
-
-def wait_for(pred, timeout: float, what: str, every: float = 0.2):
-    end = time.time() + timeout
-    while time.time() < end:
-        try:
-            v = pred()
-            if v:
-                return v
-        except (httpx.HTTPError, OSError, ValueError, KeyError):
-            pass
-        time.sleep(every)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 @pytest.fixture
@@ -50,24 +34,6 @@ def dns_server():
     s = TxtDnsServer()
     yield s
     s.close()
-
-
-class NodeProcess:
-    def __init__(self, config: Path, port: int) -> None:
-        self.url = f"http://127.0.0.1:{port}"
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "openflame.cli", "node", "serve", "--config", str(config)],
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-        )
-
-    def health(self) -> dict:
-        return httpx.get(self.url + "/health", timeout=5).json()
-
-    def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)  # uvicorn's clean shutdown: the lifespan deregisters
-            return self.proc.wait(30)
-        return self.proc.returncode
 
 
 def published(reg: RegistryProcess) -> list[str]:

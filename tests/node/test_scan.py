@@ -25,7 +25,7 @@ from openflame.protocol.pose import RigidPose
 
 from . import capture_apps as ca
 from .conftest import rotation_error_deg
-from .test_waypoints import ISSUER, KEY, StubLocalizer, bearer
+from .helpers import ISSUER, KEY, StubLocalizer, bearer
 
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 

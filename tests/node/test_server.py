@@ -21,6 +21,7 @@ from openflame.node.server import create_app
 from openflame.protocol.localization import LocalizationRequest, LocalizationResponse
 
 from .conftest import SACRE, SHARED, guess_intrinsics, need
+from .helpers import good_request
 
 
 @pytest.fixture(scope="module")
@@ -54,16 +55,7 @@ def post(url, image: bytes, request: dict | str, name="q.jpg"):
     )
 
 
-def jpeg_size(data: bytes):
-    return Image.open(io.BytesIO(data)).size
-
-
 QUERY = SACRE / "mapping" / "17295357_9106075285.jpg"
-
-
-def good_request(data: bytes, **kw):
-    w, h = jpeg_size(data)
-    return {"intrinsics": guess_intrinsics(w, h), "request_id": "r1", "timestamp": 12.5, **kw}
 
 
 def test_good_request_localizes_with_protocol_answer(server):

@@ -16,7 +16,7 @@ from openflame.node.server import create_app
 from openflame.protocol.access import issue_token
 from openflame.protocol.keys import SigningKey
 
-from .test_waypoints import ISSUER, KEY, StubLocalizer
+from .helpers import ISSUER, KEY, StubLocalizer
 
 OTHER = SigningKey.generate()
 WRITES = {"POST", "PUT", "PATCH", "DELETE"}

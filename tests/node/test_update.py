@@ -40,9 +40,9 @@ from openflame.protocol.keys import SigningKey
 from openflame.testbed import living
 from openflame.testbed.onboarding import bearer, spec
 from openflame.testbed.peers import TxtDnsServer
-from tests.registry.test_restart import RegistryProcess
+from openflame.testbed.processes import RegistryProcess
 
-from .test_registration import NodeProcess, wait_for
+from .helpers import NodeProcess, wait_for
 
 LAT, LON = 40.4433, -79.9436
 

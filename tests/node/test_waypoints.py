@@ -8,49 +8,16 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from types import SimpleNamespace
 
-import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
 from openflame.node.config import NodeSettings
 from openflame.node.server import create_app
 from openflame.node.waypoints import FORMAT
-from openflame.protocol.access import issue_token
-from openflame.protocol.keys import SigningKey
 from openflame.testbed.federation import ANCHOR
 
-ISSUER = "https://id.lab.example"
-KEY = SigningKey.generate()
-OTHER = SigningKey.generate()
-
-
-class StubLocalizer:
-    """A localizer with a bundle's waypoint-relevant parts (frame, anchor, points, path)."""
-
-    calibration = None
-
-    def __init__(self, path: Path, anchor=ANCHOR) -> None:
-        meta = SimpleNamespace(frame_id="lab-scan", geo_anchor=anchor, metric_scale=True)
-        xyz = np.array([[0, 0, 0], [4, 3, 2.5]], float)
-        self.bundle = SimpleNamespace(meta=meta, xyz=xyz, path=path)
-
-    def confidence_method(self) -> str:
-        return "inlier-logistic"
-
-
-def make(tmp_path: Path, **kw) -> TestClient:
-    kw.setdefault("access", {"issuer_keys": [KEY.public_key.public_hex], "issuer": ISSUER})
-    s = NodeSettings(service_id="lab", web={"enabled": False}, **kw)
-    return TestClient(create_app(s, localizer=StubLocalizer(tmp_path / "map")))  # type: ignore[arg-type]
-
-
-def bearer(scope: str | None = "waypoints:write", key: SigningKey = KEY, aud: str = "lab") -> dict[str, str]:
-    return {"Authorization": f"Bearer {issue_token(key, aud, issuer=ISSUER, scope=scope)}"}
-
-
-WP = {"name": "Fire exit", "tags": ["exit", "safety"], "position": {"x": 1.0, "y": 2.0, "z": 0.5}}
+from .helpers import ISSUER, KEY, OTHER, WP, StubLocalizer, bearer, make
 
 
 def test_write_read_move_delete_and_restart(tmp_path: Path):

@@ -12,35 +12,11 @@ from shapely.geometry import Polygon
 from openflame.protocol import coverage, covering, geocell
 from tests.conftest import load_vectors
 
+from .helpers import destination, haversine_m, star_polygon
+
 COV = load_vectors("coverings.json")
 QRY = load_vectors("query_cells.json")
 R = covering.EARTH_RADIUS_M
-
-
-def destination(lat, lon, bearing_deg, dist_m):
-    """Point reached from (lat, lon) along a great circle (spherical, radius R)."""
-    d, b = dist_m / R, math.radians(bearing_deg)
-    la, lo = math.radians(lat), math.radians(lon)
-    la2 = math.asin(math.sin(la) * math.cos(d) + math.cos(la) * math.sin(d) * math.cos(b))
-    lo2 = lo + math.atan2(math.sin(b) * math.sin(d) * math.cos(la), math.cos(d) - math.sin(la) * math.sin(la2))
-    return math.degrees(la2), (math.degrees(lo2) + 540.0) % 360.0 - 180.0
-
-
-def haversine_m(lat1, lon1, lat2, lon2):
-    la1, la2 = math.radians(lat1), math.radians(lat2)
-    s = math.sin((la2 - la1) / 2) ** 2 + math.cos(la1) * math.cos(la2) * math.sin(math.radians(lon2 - lon1) / 2) ** 2
-    return 2 * R * math.asin(min(1.0, math.sqrt(s)))
-
-
-def star_polygon(lat, lon, radii_m, rotation):
-    """A simple polygon, star-shaped around (lat, lon), so it contains that point."""
-    n = len(radii_m)
-    pts = []
-    for i, r in enumerate(radii_m):
-        la, lo = destination(lat, lon, rotation + 360.0 * i / n, r)
-        pts.append((lo, la))
-    pts.append(pts[0])
-    return Polygon(pts)
 
 
 def found(plan, cov):

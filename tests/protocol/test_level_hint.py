@@ -88,10 +88,10 @@ LV = load_vectors("client_levels.json")
 
 @pytest.mark.parametrize("case", LV["cases"], ids=[c["device"] for c in LV["cases"]])
 def test_the_hint_excludes_only_what_the_levels_exclude(case):
-    from tests.protocol.test_levels import _device
+    from .helpers import device_vertical
 
     geom = V["coverage_hints"][0]["coverage"]["geometry"]
-    dev = _device(case)
+    dev = device_vertical(case)
     got = []
     for s in LV["services"]:
         cov = Coverage.model_validate({"geometry": geom, **{k: s[k] for k in ("building", "levels") if k in s}})

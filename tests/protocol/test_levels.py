@@ -7,6 +7,8 @@ from pydantic import ValidationError
 from openflame.protocol.manifest import Coverage, ServiceManifest
 from tests.conftest import load_vectors
 
+from .helpers import device_vertical
+
 V = load_vectors("coverage_levels.json")
 
 
@@ -55,18 +57,6 @@ def test_a_shared_boundary_is_not_an_overlap_but_a_millimetre_is():
 LV = load_vectors("client_levels.json")
 
 
-def _device(c: dict):
-    from openflame.protocol.levels import NamedLevel, Vertical
-
-    lv = c.get("level")
-    return Vertical(
-        c.get("altitude_m"),
-        c.get("vertical_accuracy_m"),
-        c["datum"],
-        NamedLevel(lv["building"], lv["ordinal"]) if lv else None,
-    )
-
-
 def _services():
     out = []
     for s in LV["services"]:
@@ -81,7 +71,7 @@ def _services():
 def test_vertical_rule_vectors(case):
     from openflame.protocol.levels import keep_and_rank
 
-    kept, verdicts = keep_and_rank(_services(), _device(case))
+    kept, verdicts = keep_and_rank(_services(), device_vertical(case))
     assert kept == case["kept"]
     assert {sid: {"verdict": v.verdict, "ordinals": list(v.ordinals)} for sid, v in verdicts.items()} == case[
         "verdicts"
@@ -122,6 +112,6 @@ def test_the_level_a_pose_is_on(case):
     cov = Coverage.model_validate(
         {"geometry": V["manifest"]["coverage"]["geometry"], **{k: svc[k] for k in ("building", "levels") if k in svc}}
     )
-    dev = _device(next(c for c in LV["cases"] if c["device"] == case["device"])) if case["device"] else None
+    dev = device_vertical(next(c for c in LV["cases"] if c["device"] == case["device"])) if case["device"] else None
     ref = level_at(cov, case["height_m"], case["datum"], dev)
     assert (ref.to_json() if ref else None) == case["level"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from openflame.testbed.onboarding import admin, enroll, make_org, node_request, prove_domain_dns, spec
-from tests.protocol.test_covering import star_polygon
+from tests.protocol.helpers import star_polygon
 
 
 @pytest.fixture

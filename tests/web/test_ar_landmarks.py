@@ -34,7 +34,7 @@ from openflame.testbed.browser import Browser
 from openflame.testbed.federation import DEMO_NODE_ENV, LocalFederation, geo_of
 from tests.fakecamera import CODE_BITS, CODE_ROWS, camera_args, frame_code, serve_site, walk, write_y4m
 from tests.web.conftest import SHOTS
-from tests.web.test_pages import assert_clean
+from tests.web.helpers import assert_clean
 
 TOLERANCE_PX = 20.0  # as the verifier's waypoint test: the camera image is 640 px wide
 FPS, FRAMES = 10, 60

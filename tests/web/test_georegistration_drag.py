@@ -30,8 +30,8 @@ from openflame.protocol.pose import GeoPose, RigidPose, geodetic_to_ecef, map_po
 from openflame.testbed.browser import Browser
 from openflame.testbed.federation import DEMO_NODE_ENV, LocalFederation
 from tests.web.conftest import ISSUER, ISSUER_KEY, SHOTS, write_token
+from tests.web.helpers import assert_clean
 from tests.web.nodepage import NEAREST_MAP_POINT_JS
-from tests.web.test_pages import assert_clean
 
 #: A drag ends on a whole pixel (about 3 cm at the page's zoom) and the handle is about 4 m from the
 #: centre: a pixel there turns the map by about 0.5 degree, 4 cm at the far end of the lab.

@@ -21,8 +21,8 @@ from openflame.protocol.pose import GeoPose, RigidPose, geodetic_to_ecef, map_po
 from openflame.testbed.browser import Browser
 from openflame.testbed.federation import DEMO_NODE_ENV, LocalFederation
 from tests.web.conftest import ISSUER, ISSUER_KEY, SHOTS, write_token
+from tests.web.helpers import assert_clean
 from tests.web.nodepage import NEAREST_MAP_POINT_JS
-from tests.web.test_pages import assert_clean
 
 TOLERANCE_M = 0.25  # a click on the world map is about 3 cm a pixel at the page's zoom; the 3D pick is a map point
 

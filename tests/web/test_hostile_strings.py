@@ -39,6 +39,7 @@ from openflame.server.asgi import SecurityHeaders
 from openflame.server.webpages import content_security_policy, serve_page
 from openflame.testbed.browser import Browser, BrowserError
 from tests.web.conftest import SHOTS
+from tests.web.helpers import Served
 
 #: What a hostile party puts in every field: each piece would act if it were parsed as HTML.
 MARKUP = (
@@ -94,28 +95,6 @@ INJECTED = """() => ({
   text: document.body.textContent,
 })"""
 
-
-
-class Served:
-    """A Starlette app on a loopback port (uvicorn in a thread)."""
-
-    def __init__(self, app: Any) -> None:
-        import uvicorn
-
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning"))
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-        self.thread.start()
-        deadline = time.monotonic() + 20
-        while not self.server.started:
-            if time.monotonic() > deadline:
-                raise RuntimeError("the hostile server did not start")
-            time.sleep(0.05)
-
-    def stop(self) -> None:
-        self.server.should_exit = True
-        self.thread.join(10)
 
 
 def json_answer(doc: Any) -> Response:

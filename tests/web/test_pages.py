@@ -25,22 +25,11 @@ from openflame.testbed.browser import Browser
 from openflame.testbed.federation import APEX, geo_of
 from tests.fakecamera import CODE_BITS, CODE_ROWS, camera_args, frame_code, serve_site, walk, write_y4m
 from tests.web.conftest import SHOTS, write_token
+from tests.web.helpers import assert_clean
 
 
 def node_url(fed, sid: str) -> str:
     return f"http://127.0.0.1:{fed.nodes[sid]['port']}"
-
-
-def assert_clean(b: Browser, stopped: bool = False) -> None:
-    """No console error and no request off this host. ``stopped``: the page's Stop aborted its
-    session, so a localization it had in flight is cancelled by the page itself (ERR_ABORTED)."""
-    got = b.problems()
-    errors = [
-        m for m in got["errors"]
-        if not (stopped and m["type"] == "requestfailed" and "/v1/localize" in m["text"] and "ERR_ABORTED" in m["text"])
-    ]  # fmt: skip
-    assert errors == [], errors
-    assert got["outside"] == [], got["outside"]
 
 
 def canvas_stats(b: Browser) -> dict:

@@ -29,9 +29,9 @@ from tests import ts_sdk
 from tests.fakecamera import CODE_BITS, CODE_ROWS, frame_code, write_y4m
 from tests.node import capture_apps as ca
 from tests.node.conftest import rotation_error_deg
-from tests.node.test_waypoints import ISSUER, KEY, StubLocalizer, bearer
+from tests.node.helpers import ISSUER, KEY, StubLocalizer, bearer
 
-from .test_hostile_strings import Served
+from .helpers import Served
 
 FPS, FRAMES = 2, 16
 W, H, F = ca.W, ca.H, ca.F
