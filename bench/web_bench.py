@@ -36,7 +36,8 @@ from pathlib import Path
 from openflame.dns.coredns import free_port
 from openflame.testbed import building as bld
 from openflame.testbed.browser import Browser
-from openflame.testbed.federation import Proc, build_maps, cli, maps_cache
+from openflame.testbed.federation import build_maps, maps_cache
+from openflame.testbed.processes import Process, cli
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -85,7 +86,7 @@ def main() -> None:
     cfg = work / "node.json"
     cfg.write_text(json.dumps({"node": {"waypoints": {"file": str(work / "waypoints.json")}}}))
     port = free_port()
-    node = Proc("node", [*cli("node", "serve", "--map", str(lab), "--config", str(cfg), "--port", str(port))],
+    node = Process("node", [*cli("node", "serve", "--map", str(lab), "--config", str(cfg), "--port", str(port))],
                 work / "node.log").start()  # fmt: skip
     try:
         node.wait_http(f"http://127.0.0.1:{port}/health", timeout=180)

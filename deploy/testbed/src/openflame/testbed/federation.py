@@ -13,12 +13,9 @@ import fcntl
 import json
 import os
 import shutil
-import signal
-import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +32,8 @@ from openflame.protocol.pose import GeoPose, GeoPosition, QuaternionXYZW, RigidP
 from openflame.protocol.registration import ServiceSpec, sign_node_request
 
 from . import building as bld
-from .processes import wait_healthy
+from .onboarding import bearer, enroll, make_org
+from .processes import Process, RegistryProcess, cli
 
 APEX = "vps.test"
 ORGS = {  # room -> (organization slug, name, domain)
@@ -135,43 +133,6 @@ def _build_room_map(
 # ----------------------------------------------------------------------------- processes
 
 
-@dataclass
-class Proc:
-    name: str
-    args: list[str]
-    log: Path
-    env: dict[str, str] = field(default_factory=dict)
-    proc: subprocess.Popen | None = None
-
-    def start(self) -> Proc:
-        self._f = open(self.log, "ab")
-        self.proc = subprocess.Popen(
-            self.args, stdout=self._f, stderr=subprocess.STDOUT, env={**os.environ, **self.env}, start_new_session=True
-        )
-        return self
-
-    def wait_http(self, url: str, timeout: float = 90.0) -> None:
-        try:
-            wait_healthy(url, self.proc, timeout, self.name)
-        except RuntimeError as e:
-            raise RuntimeError(f"{e}; see {self.log}") from None
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        if getattr(self, "_f", None):
-            self._f.close()
-
-
-def cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "openflame.cli", *args]
-
-
 def org_zone(domain: str, serial: int, txt: str | None) -> str:
     lines = [
         f"; organization zone of {domain} (demo)",
@@ -227,7 +188,8 @@ class LocalFederation:
         self.logs = self.work / "logs"
         self.zone_dir = self.work / "zones"
         self.dns_cfg = self.work / "dns.toml"
-        self.procs: dict[str, Proc] = {}
+        self.procs: dict[str, Process] = {}  # the registry and the nodes, by name and service id
+        self.registry: RegistryProcess | None = None
         self.coredns = None
         self.node_env = node_env or {}
         self.nodes: dict[str, dict[str, Any]] = {}  # service id -> port, key, spec
@@ -249,29 +211,23 @@ class LocalFederation:
         ZonePublisher(self.zone_dir, load_settings(self.dns_cfg)).publish(PublishedSet(APEX, 0, ()))
         for domain in self.extra_domains:
             (self.zone_dir / f"db.{domain}").write_text(org_zone(domain, 1, None))
-        self.dns_port, self.registry_port = free_port(), free_port()
-        self.registry_url = f"http://127.0.0.1:{self.registry_port}"
+        self.dns_port = free_port()
         self.start_dns()
-        self.reg_env = {
-            "OPENFLAME_REGISTRY_DATA_DIR": str(self.work / "registry"),
-            "OPENFLAME_REGISTRY_APEX": APEX,
-            "OPENFLAME_REGISTRY_PUBLIC_URL": self.registry_url,
-            "OPENFLAME_REGISTRY_PORT": str(self.registry_port),
-            "OPENFLAME_REGISTRY_PUBLISHER": "dns",
-            "OPENFLAME_REGISTRY_PUBLISHER_OPTIONS": json.dumps(
-                {"zone_dir": str(self.zone_dir), "config": str(self.dns_cfg)}
-            ),
-            "OPENFLAME_REGISTRY_CHALLENGE_RESOLVERS": json.dumps([f"127.0.0.1:{self.dns_port}"]),
-            "OPENFLAME_REGISTRY_DEBOUNCE_SECONDS": "0.1",
-            "OPENFLAME_REGISTRY_SWEEP_SECONDS": "1",
-        }
-        shutil.rmtree(self.work / "registry", ignore_errors=True)
-        init = subprocess.run(
-            cli("registry", "init"), env={**os.environ, **self.reg_env}, capture_output=True, text=True, timeout=120
+        self.registry = RegistryProcess(
+            self.work / "registry",
+            None,
+            f"127.0.0.1:{self.dns_port}",
+            log=self.logs / "registry.log",
+            own_session=True,
+            apex=APEX,
+            publisher="dns",
+            publisher_options=json.dumps({"zone_dir": str(self.zone_dir), "config": str(self.dns_cfg)}),
+            debounce_seconds="0.1",
+            sweep_seconds="1",
         )
-        if init.returncode != 0:
-            raise RuntimeError(f"registry init failed: {init.stderr}")
-        self.admin = {"Authorization": f"Bearer {json.loads(init.stdout)['admin_token']}"}
+        self.registry_port, self.registry_url = self.registry.port, self.registry.url
+        shutil.rmtree(self.work / "registry", ignore_errors=True)
+        self.admin = bearer(self.registry.cli("init")["admin_token"])
         self.start_registry()
         self.api = httpx.Client(base_url=self.registry_url, timeout=30)
         self.keyset = self.api.get("/.well-known/openflame/keys.json").json()
@@ -301,30 +257,23 @@ class LocalFederation:
             self.coredns = None
 
     def start_registry(self) -> None:
-        reg = Proc(
-            "registry", cli("registry", "serve", "--log-level", "warning"), self.logs / "registry.log", self.reg_env
-        ).start()
-        self.procs["registry"] = reg
-        reg.wait_http(f"{self.registry_url}/health")
+        """Start the registry (again, after :meth:`kill`) on its port and data."""
+        assert self.registry is not None, "start() first"
+        try:
+            self.registry.start(timeout=90.0)
+        finally:  # one that never answered is still stopped by stop()
+            if self.registry.process is not None:
+                self.procs["registry"] = self.registry.process
 
     def kill(self, name: str) -> None:
         """SIGKILL a process (a crash, not a shutdown)."""
-        p = self.procs[name]
-        if p.proc is not None and p.proc.poll() is None:
-            p.proc.kill()
-            p.proc.wait(10)
+        self.procs[name].kill()
 
     # ------------------------------------------------------------------ organizations and nodes
 
     def onboard(self, slug: str, name: str, domain: str) -> dict[str, str]:
         """Create the organization and prove its domain by dns-01; returns its token header."""
-        self.api.post(
-            "/v1/admin/organizations", json={"slug": slug, "name": name}, headers=self.admin
-        ).raise_for_status()
-        tok = self.api.post(
-            f"/v1/admin/organizations/{slug}/tokens", json={"scopes": ["read", "write"]}, headers=self.admin
-        ).json()["token"]
-        h = {"Authorization": f"Bearer {tok}"}
+        h = make_org(self.api, self.admin, slug, name)
         ch = self.api.post("/v1/org/domains", json={"name": domain, "method": "dns-01"}, headers=h).json()
         (self.zone_dir / f"db.{domain}").write_text(org_zone(domain, 2, ch["challenge"]["value"]))
         wait_dns(self.dns_port, f"_openflame-challenge.{domain}.", "TXT")
@@ -377,11 +326,8 @@ class LocalFederation:
         slug, name, domain = org or ORGS[room.name]
         sid = f"{slug}-{room.name}"
         h = token or self.onboard(slug, name, domain)
-        key = SigningKey.generate()
+        key = enroll(self.api, h, label=sid)
         key.save(self.work / "nodes" / sid / "node.pem")
-        self.api.post(
-            "/v1/org/node-keys", json={"public_hex": key.public_key.public_hex, "label": sid}, headers=h
-        ).raise_for_status()
         port = free_port()
         spec = self.room_spec(sid, f"{name}: {room.name}", domain, port, room)
         t0 = time.time()
@@ -410,7 +356,7 @@ class LocalFederation:
             args = [*cli("node", "serve", "--map", str(map_dir), "--config", str(cfg))]
         else:
             args = command
-        node = Proc(
+        node = Process(
             f"node {sid}",
             [*args, "--port", str(port)],
             self.logs / f"node-{sid}.log",
@@ -437,7 +383,7 @@ class LocalFederation:
         """Stop a node (SIGTERM: it deregisters) and start it again with the same settings and port."""
         old = self.procs[sid]
         old.stop()
-        node = Proc(old.name, old.args, old.log, old.env).start()
+        node = old.again().start()
         self.procs[sid] = node
         node.wait_http(f"http://127.0.0.1:{self.nodes[sid]['port']}/health", timeout=120)
         self._wait_registered(sid, self.nodes[sid]["token"])
@@ -552,5 +498,3 @@ def maps_cache(seed: int) -> Path:
     path = root / "demo-maps" / f"v{MAP_VERSION}-seed{seed}"
     path.mkdir(parents=True, exist_ok=True)
     return path
-
-

@@ -23,8 +23,10 @@ def admin(store: RegistryStore) -> dict[str, str]:
     return bearer(token)
 
 
-def make_org(client: httpx.Client, admin_h: dict[str, str], slug: str) -> dict[str, str]:
-    r = client.post("/v1/admin/organizations", json={"slug": slug, "name": slug.title()}, headers=admin_h)
+def make_org(client: httpx.Client, admin_h: dict[str, str], slug: str, name: str | None = None) -> dict[str, str]:
+    """Create organization ``slug`` (named ``name``, else the slug in title case); its read and
+    write token's header."""
+    r = client.post("/v1/admin/organizations", json={"slug": slug, "name": name or slug.title()}, headers=admin_h)
     assert r.status_code == 201, r.text
     r = client.post(f"/v1/admin/organizations/{slug}/tokens", json={"scopes": ["read", "write"]}, headers=admin_h)
     assert r.status_code == 201, r.text
@@ -40,9 +42,10 @@ def prove_domain_dns(client: httpx.Client, h: dict[str, str], dns_server, domain
     assert r.status_code == 200 and r.json()["status"] == "verified", r.text
 
 
-def enroll(client: httpx.Client, h: dict[str, str]) -> SigningKey:
+def enroll(client: httpx.Client, h: dict[str, str], label: str = "node") -> SigningKey:
+    """A new node key, enrolled with the organization of token header ``h``."""
     key = SigningKey.generate()
-    r = client.post("/v1/org/node-keys", json={"public_hex": key.public_key.public_hex, "label": "node"}, headers=h)
+    r = client.post("/v1/org/node-keys", json={"public_hex": key.public_key.public_hex, "label": label}, headers=h)
     assert r.status_code == 201, r.text
     return key
 
