@@ -39,7 +39,7 @@ import httpx
 import numpy as np
 from PIL import Image
 
-from openflame.dns.coredns import free_port
+from openflame.dns.coredns import free_port, stop_process
 from openflame.testbed.processes import wait_healthy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -221,11 +221,7 @@ def run(label: str, map_dir: Path, extra: dict, building: Any, room: Any, args: 
         sampler.stop.set()
         health = httpx.get(url + "/health", timeout=5).json()
     finally:
-        proc.terminate()
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_process(proc, 20.0)
 
     def count(pred) -> int:
         return sum(1 for r in results if pred(r))

@@ -38,7 +38,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from openflame.dns.coredns import free_port
+from openflame.dns.coredns import free_port, stop_process
 from openflame.testbed.processes import wait_healthy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -155,12 +155,7 @@ def http_run(map_path: Path, overrides: dict, jpegs: list[tuple[bytes, dict]], c
             out["memory_mb"] = {"after_warmup": loaded, "end": mem_mb(proc.pid)}
             return out
         finally:
-            proc.terminate()
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            stop_process(proc, 20.0)
 
 
 def latency_summary(out: dict) -> str:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from openflame.dns.coredns import free_port
+from openflame.dns.coredns import free_port, stop_process
 from tests.deploy.deployfiles import DEPLOY, as_list, container_env, load_compose, parse_env_file
 
 VENV_BIN = Path(sys.executable).parent
@@ -93,16 +93,6 @@ def start(argv: list[str], env: dict[str, str], log: Path) -> subprocess.Popen:
     return proc
 
 
-def stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 @pytest.fixture
 def coredns_binary() -> Path:
     from openflame.dns.coredns import CoreDnsError, build_coredns
@@ -151,7 +141,7 @@ def test_coredns_entrypoint_initialises_an_empty_zone_volume_and_serves(layout, 
         assert r.rcode() == dns.rcode.NXDOMAIN
         assert r.authority and r.authority[0].name.to_text() == "r.d.vps.example.org."
     finally:
-        stop(proc)
+        stop_process(proc)
     # The health check fails once CoreDNS is gone.
     r = subprocess.run(check, env=env, capture_output=True, text=True, timeout=30)
     assert r.returncode == 1 and "unhealthy: dns" in r.stderr
@@ -240,5 +230,5 @@ def test_registry_on_postgis_publishes_zones_that_coredns_serves(layout, coredns
         assert "already holds zones" in log  # the registry's zones, not an empty init
     finally:
         if dns_proc is not None:
-            stop(dns_proc)
-        stop(registry)
+            stop_process(dns_proc)
+        stop_process(registry)

@@ -16,6 +16,7 @@ import dns.query
 import pytest
 from shapely.geometry import box
 
+from openflame.dns.coredns import stop_process
 from openflame.protocol import dnssd
 from openflame.protocol.covering import cover_polygon
 from openflame.protocol.publication import PublishedService
@@ -63,9 +64,8 @@ class Resolver:
         raise RuntimeError("unbound did not answer")
 
     def stop(self) -> None:
-        if self.proc and self.proc.poll() is None:
-            self.proc.terminate()
-            self.proc.wait(5)
+        if self.proc is not None:
+            stop_process(self.proc, 5.0)
 
     def restart(self) -> None:  # a cold cache
         self.stop()

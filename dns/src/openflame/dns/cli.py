@@ -28,6 +28,7 @@ from .coredns import (
     die_with_parent,
     render_corefile,
     served_origins,
+    stop_process,
 )
 from .keys import KeyFileError, find_keys, generate_key
 from .settings import SettingsError, load_settings
@@ -257,14 +258,7 @@ def run_coredns(binary: Path, corefile_text: str, what: str, verbose: bool = Fal
                 proc.wait(timeout=0.2)
             except subprocess.TimeoutExpired:
                 pass
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        rc = proc.returncode
+        rc = stop_process(proc, 10.0)
         relay.join(timeout=2)
     finally:
         for s, h in previous.items():

@@ -287,6 +287,19 @@ def free_port() -> int:
     raise CoreDnsError("no free port on 127.0.0.1")
 
 
+def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> int:
+    """Stop ``proc``: SIGTERM (a clean shutdown), SIGKILL when it is still running after
+    ``timeout`` seconds; its exit status."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
+
+
 def answers_soa(zone: str, host: str, port: int, timeout: float = 0.3) -> bool:
     """Whether the DNS server at host:port answers the SOA of ``zone`` over UDP."""
     q = dns.message.make_query(zone.rstrip(".") + ".", dns.rdatatype.SOA)
@@ -330,13 +343,8 @@ class ServerProcess:
             return ""
 
     def _terminate(self, timeout: float = 5.0) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        if self.proc is not None:
+            stop_process(self.proc, timeout)
         if getattr(self, "_log", None):
             self._log.close()
 

@@ -15,7 +15,7 @@ from typing import IO
 
 import httpx
 
-from openflame.dns.coredns import free_port
+from openflame.dns.coredns import free_port, stop_process
 
 
 def wait_healthy(url: str, proc: subprocess.Popen | None = None, timeout: float = 60.0, what: str = "server") -> None:
@@ -92,14 +92,8 @@ class Process:
 
     def stop(self, timeout: float = 10.0) -> None:
         """SIGTERM (a clean shutdown), SIGKILL after ``timeout`` seconds."""
-        if self.running:
-            assert self.proc is not None
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        if self.proc is not None:
+            stop_process(self.proc, timeout)
         self._close()
 
     def _close(self) -> None:
