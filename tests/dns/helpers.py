@@ -44,6 +44,35 @@ def unbound_binary() -> str:
     return path
 
 
+def unbound_conf(conf: Path, port: int, ds: str, stubs: dict[str, int], *extra: str) -> Path:
+    """Write unbound's configuration to ``conf``: validating on 127.0.0.1:``port`` with ``ds`` (the
+    apex's DS record's text) as its only trust anchor, each zone of ``stubs`` a stub zone at that
+    loopback port, ``extra`` server lines; its log beside it (``unbound.log``)."""
+    lines = "".join(f"    {x}\n" for x in extra)
+    zones = "".join(f'stub-zone:\n    name: "{o}"\n    stub-addr: 127.0.0.1@{p}\n' for o, p in stubs.items())
+    conf.write_text(
+        f"""server:
+    interface: 127.0.0.1
+    port: {port}
+    do-ip6: no
+    chroot: ""
+    username: ""
+    directory: "{conf.parent}"
+    pidfile: ""
+    use-syslog: no
+    logfile: "{conf.with_suffix(".log")}"
+    verbosity: 1
+    val-log-level: 2
+    do-not-query-localhost: no
+    module-config: "validator iterator"
+    trust-anchor: "{APEX}. IN DS {ds}"
+    qname-minimisation: yes
+{lines}    val-bogus-ttl: 1
+{zones}"""
+    )
+    return conf
+
+
 @dataclass
 class Resolver:
     conf: Path

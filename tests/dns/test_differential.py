@@ -65,7 +65,7 @@ from .differential import (
     settings,
     shape,
 )
-from .helpers import Resolver
+from .helpers import Resolver, unbound_conf
 
 
 @pytest.fixture(scope="module", params=["signed", "unsigned"])
@@ -192,30 +192,8 @@ def test_every_signed_answer_validates_through_unbound(zoneset: ZoneSet, tmp_pat
     uport = free_port()
     # Every zone is a stub at ofzones: the zones' NS (ns1 at 127.0.0.1, port 53) is not where
     # this test's ofzones listens, so unbound must not follow the delegations to it.
-    stubs = "".join(
-        f'stub-zone:\n    name: "{o}"\n    stub-addr: 127.0.0.1@{zoneset.ports["ofzones"]}\n' for o in zoneset.origins
-    )
-    conf = tmp_path / "unbound.conf"
-    conf.write_text(
-        f"""server:
-    interface: 127.0.0.1
-    port: {uport}
-    do-ip6: no
-    chroot: ""
-    username: ""
-    directory: "{tmp_path}"
-    pidfile: ""
-    use-syslog: no
-    logfile: "{tmp_path / "unbound.log"}"
-    verbosity: 1
-    val-log-level: 2
-    do-not-query-localhost: no
-    module-config: "validator iterator"
-    trust-anchor: "{APEX}. IN DS {zoneset.key.ds(APEX).to_text()}"
-    qname-minimisation: yes
-    val-bogus-ttl: 1
-{stubs}"""
-    )
+    stubs = dict.fromkeys(zoneset.origins, zoneset.ports["ofzones"])
+    conf = unbound_conf(tmp_path / "unbound.conf", uport, zoneset.key.ds(APEX).to_text(), stubs)
     resolver = Resolver(conf, uport).start()
     bogus, checked = [], 0
     try:

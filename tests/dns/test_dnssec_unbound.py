@@ -29,7 +29,7 @@ from openflame.protocol.dnssd import browse_name, instance_name, legacy_instance
 from openflame.protocol.publication import PublishedSet
 
 from .conftest import APEX, make_settings
-from .helpers import Resolver, service
+from .helpers import Resolver, service, unbound_conf
 
 
 def verdict(r: dns.message.Message) -> tuple[str, bool]:
@@ -56,31 +56,8 @@ def env(coredns_binary: Path, tmp_path_factory: pytest.TempPathFactory) -> Itera
         binary=coredns_binary,
         workdir=base / "run",
     ).start()
-    conf = base / "unbound.conf"
-    conf.write_text(
-        f"""server:
-    interface: 127.0.0.1
-    port: {uport}
-    do-ip6: no
-    chroot: ""
-    username: ""
-    directory: "{base}"
-    pidfile: ""
-    use-syslog: no
-    logfile: "{conf.with_suffix(".log")}"
-    verbosity: 1
-    val-log-level: 2
-    do-not-query-localhost: no
-    module-config: "validator iterator"
-    trust-anchor: "{APEX}. IN DS {key.ds(APEX).to_text()}"
-    qname-minimisation: yes
-    harden-below-nxdomain: yes
-    val-bogus-ttl: 1
-stub-zone:
-    name: "{APEX}"
-    stub-addr: 127.0.0.1@{port}
-"""
-    )
+    ds = key.ds(APEX).to_text()
+    conf = unbound_conf(base / "unbound.conf", uport, ds, {APEX: port}, "harden-below-nxdomain: yes")
     resolver = Resolver(conf, uport).start()
     try:
         yield Env(base / "zones", key, server, resolver)
