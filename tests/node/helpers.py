@@ -5,6 +5,7 @@ place-gate tests ask, and a ``openflame node serve`` process."""
 from __future__ import annotations
 
 import io
+import json
 import os
 import signal
 import subprocess
@@ -13,6 +14,7 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
+import cv2
 import httpx
 import numpy as np
 from fastapi.testclient import TestClient
@@ -23,6 +25,8 @@ from openflame.node.images import read_image
 from openflame.node.server import create_app
 from openflame.protocol.access import issue_token
 from openflame.protocol.keys import SigningKey
+from openflame.protocol.pose import RigidPose, map_pose_to_geopose
+from openflame.testbed import living
 from openflame.testbed.federation import ANCHOR
 
 from .conftest import guess_intrinsics
@@ -110,3 +114,40 @@ class NodeProcess:
             self.proc.send_signal(signal.SIGTERM)  # uvicorn's clean shutdown: the lifespan deregisters
             return self.proc.wait(30)
         return self.proc.returncode
+
+
+# ---------------------------------------------------------------- the scan and geo-registration tests
+
+#: OpenGL camera axes from OpenCV's (x right, y up, z back against y down, z forward).
+GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def jpeg(rgb: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 92])
+    assert ok
+    return buf.tobytes()
+
+
+def frame_header(T_world_cv: np.ndarray, flip: bool = False) -> str:
+    """What the scan page sends: the camera-to-world pose with OpenGL camera axes, row-major."""
+    from . import capture_apps as ca
+
+    T = T_world_cv if flip else T_world_cv @ GL_FROM_CV
+    return json.dumps({"transform_matrix": T.tolist(), "fl_x": ca.F, "fl_y": ca.F, "cx": ca.CX, "cy": ca.CY,
+                       "w": ca.W, "h": ca.H, "t": 0.0})  # fmt: skip
+
+
+def lab_geo(p_B: np.ndarray) -> tuple[float, float, float]:
+    """Where a point of the living building (its frame B) is on the Earth under the testbed's anchor."""
+    g = map_pose_to_geopose(RigidPose(np.eye(3), np.asarray(p_B, float)), ANCHOR).position
+    return g.lat, g.lon, g.h
+
+
+def lab_points() -> tuple[np.ndarray, np.ndarray]:
+    """Five corners of the living lab, in the building's frame and in the lab map's."""
+    b = living.building()
+    room = living.lab(b)
+    corners_B = np.array([[room.x0, room.y0, 0.0], [room.x1, room.y0, 0.3], [room.x1, room.y1, 2.5],
+                          [room.x0, room.y1, 1.0], [room.door_x, room.y0, 2.0]])  # fmt: skip
+    T_M_B = np.linalg.inv(room.T_B_M)
+    return corners_B, corners_B @ T_M_B[:3, :3].T + T_M_B[:3, 3]

@@ -25,10 +25,7 @@ from openflame.protocol.pose import RigidPose, geodetic_to_ecef, map_pose_to_geo
 from openflame.testbed import living
 from openflame.testbed.federation import ANCHOR
 
-
-def _geo(p_B: np.ndarray) -> tuple[float, float, float]:
-    g = map_pose_to_geopose(RigidPose(np.eye(3), np.asarray(p_B, float)), ANCHOR).position
-    return g.lat, g.lon, g.h
+from .helpers import lab_geo, lab_points
 
 
 def _ecef_error(anchor, map_points: np.ndarray, true_lla: list[tuple[float, float, float]]) -> float:
@@ -37,15 +34,6 @@ def _ecef_error(anchor, map_points: np.ndarray, true_lla: list[tuple[float, floa
         g = map_pose_to_geopose(RigidPose(np.eye(3), p), anchor).position
         worst = max(worst, float(np.linalg.norm(geodetic_to_ecef(g.lat, g.lon, g.h) - geodetic_to_ecef(*t))))
     return worst
-
-
-def _lab_points():
-    b = living.building()
-    room = living.lab(b)
-    corners_B = np.array([[room.x0, room.y0, 0.0], [room.x1, room.y0, 0.3], [room.x1, room.y1, 2.5],
-                          [room.x0, room.y1, 1.0], [room.door_x, room.y0, 2.0]])  # fmt: skip
-    T_M_B = np.linalg.inv(room.T_B_M)
-    return corners_B, corners_B @ T_M_B[:3, :3].T + T_M_B[:3, 3]
 
 
 def _csv(path, xyz, lla, swap=False):
@@ -64,8 +52,8 @@ def _cli(*args):
 
 def test_control_points_place_the_map_within_a_centimetre(tmp_path):
     lab = living.copy_map(living.base_map(), tmp_path / "lab")
-    B, M = _lab_points()
-    lla = [_geo(p) for p in B]
+    B, M = lab_points()
+    lla = [lab_geo(p) for p in B]
     r = _cli(lab, "--control-points", _csv(tmp_path / "cp.csv", M[:4], lla[:4]), "--json")
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout)
@@ -79,21 +67,21 @@ def test_control_points_place_the_map_within_a_centimetre(tmp_path):
 
 def test_swapped_latitude_and_longitude_are_refused(tmp_path):
     lab = living.copy_map(living.base_map(), tmp_path / "lab")
-    B, M = _lab_points()
-    lla = [_geo(p) for p in B]
+    B, M = lab_points()
+    lla = [lab_geo(p) for p in B]
     r = _cli(lab, "--control-points", _csv(tmp_path / "cp.csv", M, lla, swap=True))
     assert r.returncode == 2 and "RMS residual" in r.stderr, r.stderr
     assert resolve(lab).version == 1  # nothing written
 
 
 def test_too_few_or_collinear_points_and_bad_files_are_refused(tmp_path):
-    B, M = _lab_points()
-    lla = [_geo(p) for p in B]
+    B, M = lab_points()
+    lla = [lab_geo(p) for p in B]
     lab = living.copy_map(living.base_map(), tmp_path / "lab")
     r = _cli(lab, "--control-points", _csv(tmp_path / "two.csv", M[:2], lla[:2]))
     assert r.returncode == 2 and "at least 3" in r.stderr
     line = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0.0]])
-    r = _cli(lab, "--control-points", _csv(tmp_path / "line.csv", line, [_geo(p) for p in line]))
+    r = _cli(lab, "--control-points", _csv(tmp_path / "line.csv", line, [lab_geo(p) for p in line]))
     assert r.returncode == 2 and "line" in r.stderr
     (tmp_path / "bad.csv").write_text("x,y,lat\n1,2,3\n")
     with pytest.raises(ControlPointError, match="header lacks"):
@@ -106,9 +94,9 @@ def test_too_few_or_collinear_points_and_bad_files_are_refused(tmp_path):
 def test_a_map_without_scale_is_scaled_to_metres_with_its_waypoints(tmp_path):
     new = living.copy_map(living.rescan_map(), tmp_path / "rescan")
     S = living.rescan_frame()
-    B, M = _lab_points()
+    B, M = lab_points()
     X = M @ S[:3, :3].T + S[:3, 3]  # the points in the re-scan's frame (scale 0.4)
-    lla = [_geo(p) for p in B]
+    lla = [lab_geo(p) for p in B]
     t = "2026-12-23T00:00:00.000000Z"
     default_path(new).write_text(json.dumps({"format": "openflame-waypoints/1", "frame_id": "lab-rescan", "waypoints": [
         {"id": "door-lab", "name": "Door", "kind": "door", "position": dict(zip("xyz", map(float, X[4]), strict=True)),
@@ -141,8 +129,8 @@ def test_over_http_with_the_write_token_the_served_map_is_placed_and_swapped_in(
     from .helpers import KEY, WP, bearer
 
     lab = living.copy_map(living.base_map(), tmp_path / "lab")
-    B, M = _lab_points()
-    lla = [_geo(p) for p in B]
+    B, M = lab_points()
+    lla = [lab_geo(p) for p in B]
     access = {"issuer_keys": [KEY.public_key.public_hex], "issuer": "https://id.lab.example"}
     s = NodeSettings(map=lab, service_id="lab", web={"enabled": False}, map_watch_s=0, access=access)
     body = {"control_points": [{"map": list(map(float, p)), "lat": g[0], "lon": g[1], "h": g[2]}
@@ -190,8 +178,8 @@ def _room_up() -> np.ndarray:
 
 def test_two_points_place_a_gravity_aligned_map_about_the_vertical(tmp_path):
     lab = living.copy_map(living.base_map(), tmp_path / "lab")
-    B, M = _lab_points()
-    lla = [_geo(p) for p in B]
+    B, M = lab_points()
+    lla = [lab_geo(p) for p in B]
     two = _csv(tmp_path / "two.csv", M[[0, 2]], [lla[0], lla[2]])
     r = _cli(lab, "--control-points", two)
     assert r.returncode == 2 and "at least 3" in r.stderr  # no map.up: two points cannot fix the tilt
@@ -208,8 +196,8 @@ def test_two_points_with_the_up_axis_flipped_misplace_the_map(tmp_path):
     # The convention check: an up axis pointing down turns the map upside down about the line
     # between the points; the other points then land metres off (or the fit is refused).
     lab = living.copy_map(living.base_map(), tmp_path / "lab")
-    B, M = _lab_points()
-    lla = [_geo(p) for p in B]
+    B, M = lab_points()
+    lla = [lab_geo(p) for p in B]
     _declare_up(lab, -_room_up())
     r = _cli(
         lab, "--control-points", _csv(tmp_path / "two.csv", M[[0, 2]], [lla[0], lla[2]]), "--json", "--max-rms", "1000"
@@ -221,9 +209,9 @@ def test_two_points_with_the_up_axis_flipped_misplace_the_map(tmp_path):
 def test_two_points_scale_a_map_without_metric_scale(tmp_path):
     new = living.copy_map(living.rescan_map(), tmp_path / "rescan")
     S = living.rescan_frame()
-    B, M = _lab_points()
+    B, M = lab_points()
     X = M @ S[:3, :3].T + S[:3, 3]
-    lla = [_geo(p) for p in B]
+    lla = [lab_geo(p) for p in B]
     up = S[:3, :3] @ _room_up()
     _declare_up(new, up / np.linalg.norm(up))
     r = _cli(new, "--control-points", _csv(tmp_path / "two.csv", X[[0, 2]], [lla[0], lla[2]]), "--json")
@@ -243,9 +231,9 @@ def test_the_dry_run_previews_the_fit_and_a_placed_anchor_scales_a_map_without_s
 
     new = living.copy_map(living.rescan_map(), tmp_path / "rescan")
     S = living.rescan_frame()
-    B, M = _lab_points()
+    B, M = lab_points()
     X = M @ S[:3, :3].T + S[:3, 3]
-    lla = [_geo(p) for p in B]
+    lla = [lab_geo(p) for p in B]
     access = {"issuer_keys": [KEY.public_key.public_hex], "issuer": "https://id.lab.example"}
     s = NodeSettings(map=new, service_id="lab", web={"enabled": False}, map_watch_s=0, access=access)
     cps = [

@@ -25,9 +25,7 @@ from openflame.protocol.pose import RigidPose
 
 from . import capture_apps as ca
 from .conftest import rotation_error_deg
-from .helpers import ISSUER, KEY, StubLocalizer, bearer
-
-GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
+from .helpers import ISSUER, KEY, StubLocalizer, bearer, frame_header, jpeg
 
 
 def make(tmp_path: Path, **scan) -> TestClient:
@@ -37,19 +35,6 @@ def make(tmp_path: Path, **scan) -> TestClient:
         scan={"dir": str(tmp_path / "scans"), "conf": "sift", **scan},
     )  # fmt: skip
     return TestClient(create_app(s, localizer=StubLocalizer(tmp_path / "map")))  # type: ignore[arg-type]
-
-
-def jpeg(rgb: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 92])
-    assert ok
-    return buf.tobytes()
-
-
-def frame_header(T_world_cv: np.ndarray, flip: bool = False) -> str:
-    """What the page sends: the camera-to-world pose with OpenGL camera axes, row-major."""
-    T = T_world_cv if flip else T_world_cv @ GL_FROM_CV
-    return json.dumps({"transform_matrix": T.tolist(), "fl_x": ca.F, "fl_y": ca.F, "cx": ca.CX, "cy": ca.CY,
-                       "w": ca.W, "h": ca.H, "t": 0.0})  # fmt: skip
 
 
 def put(c: TestClient, sid: str, i: int, body: bytes, header: str, auth=None):

@@ -22,9 +22,7 @@ from openflame.protocol.waypoints import WaypointDeleted, WaypointWritten
 from openflame.testbed import living
 
 from . import capture_apps as ca
-from .test_georegister import _geo, _lab_points
-from .test_scan import frame_header, jpeg
-from .test_waypoints import ISSUER, KEY, WP, StubLocalizer, bearer
+from .helpers import ISSUER, KEY, WP, StubLocalizer, bearer, frame_header, jpeg, lab_geo, lab_points
 
 
 def _named(doc: dict, path: str, method: str, status: str = "200") -> str:
@@ -80,9 +78,9 @@ def test_scan_and_waypoint_answers_are_their_models(tmp_path: Path):
 
 def test_georegistration_and_node_health_are_their_models(tmp_path: Path):
     lab = living.copy_map(living.base_map(), tmp_path / "lab")
-    B, M = _lab_points()
+    B, M = lab_points()
     cps = [{"map": list(map(float, p)), "lat": g[0], "lon": g[1], "h": g[2]}
-           for p, g in zip(M[:4], [_geo(p) for p in B[:4]], strict=True)]  # fmt: skip
+           for p, g in zip(M[:4], [lab_geo(p) for p in B[:4]], strict=True)]  # fmt: skip
     s = NodeSettings(map=lab, service_id="lab", web={"enabled": False}, map_watch_s=0,
                      access={"issuer_keys": [KEY.public_key.public_hex], "issuer": ISSUER})  # fmt: skip
     with TestClient(create_app(s)) as c:
