@@ -34,8 +34,8 @@ class Rule:
 
 
 _SERVER_RULE = (
-    "the servers import only the protocol and the servers' plumbing (openflame.server), and the one"
-    " command's host (openflame.cli.main, whose --verbose sets their log level)"
+    "the servers import only the protocol, the shared helpers (openflame.common), the servers' plumbing"
+    " (openflame.server), and the one command's host (openflame.cli.main, whose --verbose sets their log level)"
 )
 RULES: tuple[Rule, ...] = (
     Rule("bench", "benchmarks never import tests (their peers live in the testbed)", deny=("tests",)),
@@ -50,27 +50,36 @@ RULES: tuple[Rule, ...] = (
     ),
     Rule(
         "client-sdk/src/openflame/protocol",
-        "the protocol imports no part",
-        allow=("openflame.protocol",),
+        "the protocol imports no part (only the shared helpers, openflame.common)",
+        allow=("openflame.protocol", "openflame.common"),
+        deny=("tests",),
+    ),
+    Rule(
+        "client-sdk/src/openflame/common",
+        "the shared helpers (atomic writes, the plug-in loader, the resolver override) import nothing else"
+        " of openflame",
+        allow=("openflame.common",),
         deny=("tests",),
     ),
     Rule(
         "deploy/server/src",
         "the servers' plumbing imports the protocol only (the servers install it, the SDK does not)",
-        allow=("openflame.protocol", "openflame.server"),
+        allow=("openflame.protocol", "openflame.common", "openflame.server"),
         deny=("tests",),
     ),
     Rule(
         "client-sdk/src",
         "the SDK holds nothing an app does not need: no server part, no testbed",
-        allow=("openflame.protocol", "openflame.client", "openflame.cli"),
+        allow=("openflame.protocol", "openflame.common", "openflame.client", "openflame.cli"),
         deny=("tests",),
     ),
     *(
         Rule(
             folder,
             _SERVER_RULE,
-            allow=("openflame.protocol", "openflame.server", "openflame.cli.main", f"openflame.{name}"),
+            allow=(
+                "openflame.protocol", "openflame.common", "openflame.server", "openflame.cli.main", f"openflame.{name}"
+            ),
             deny=("tests",),
         )
         for name, folder in SERVERS.items()
@@ -156,7 +165,9 @@ def _write(root: Path, rel: str, text: str) -> None:
 def _tree(tmp_path: Path) -> Path:
     """A tree with every rule's folder and one file that keeps the rules."""
     for rule in RULES:
-        _write(tmp_path, f"{rule.folder}/ok.py", "import json\nfrom openflame.protocol import dnssd\n")
+        common = rule.folder.endswith("common")
+        allowed = "openflame.common import files" if common else "openflame.protocol import dnssd"
+        _write(tmp_path, f"{rule.folder}/ok.py", f"import json\nfrom {allowed}\n")
     _write(tmp_path, "client-sdk/src/openflame/protocol/__init__.py", "")
     _write(tmp_path, "vps-node/src/openflame/node/__init__.py", "")
     return tmp_path
@@ -177,6 +188,7 @@ def test_a_clean_tree_passes(tmp_path: Path) -> None:
         ("registry/src/openflame/registry/x.py", "import openflame.dns.zones\n", "openflame.dns.zones"),
         ("dns/src/openflame/dns/x.py", "from openflame.testbed import peers\n", "openflame.testbed.peers"),
         ("client-sdk/src/openflame/protocol/x.py", "from ..client import session\n", "openflame.client.session"),
+        ("client-sdk/src/openflame/common/x.py", "from openflame.protocol import keys\n", "openflame.protocol.keys"),
         ("client-sdk/src/openflame/client/x.py", "from openflame.node import server\n", "openflame.node.server"),
         ("client-sdk/src/openflame/cli/x.py", "from openflame.server import asgi\n", "openflame.server.asgi"),
         ("deploy/server/src/openflame/server/x.py", "from openflame.client import config\n", "openflame.client.config"),

@@ -17,8 +17,8 @@ from cryptography.x509.oid import NameOID
 
 from openflame.client.config import ConfigError, config_from_dict
 from openflame.client.policy import Policy
+from openflame.common.resolve import ResolveError, async_client, client, is_overridden, parse_resolve
 from openflame.protocol.keys import KeySet, SigningKey
-from openflame.protocol.resolve import ResolveError, async_client, client, is_overridden, parse_resolve
 from openflame.testbed.peers import HttpServer
 
 HOST = "vps.lab.example"

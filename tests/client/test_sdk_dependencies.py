@@ -62,7 +62,7 @@ def test_declared_dependencies_cover_what_the_sdk_imports() -> None:
             continue
         if top == "openflame":
             part = module.split(".")[1] if "." in module else ""
-            if part not in ("protocol", "client", "cli"):
+            if part not in ("protocol", "common", "client", "cli"):
                 forbidden[module] = sorted(files)  # a server part, the servers' plumbing or the testbed
             continue
         if top in NEVER:

@@ -1,5 +1,5 @@
 """Plug-ins shipped by another distribution: an entry point is all it takes, for extractors,
-global descriptors and detectors alike (one loader, openflame.protocol.plugins)."""
+global descriptors and detectors alike (one loader, openflame.common.plugins)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import textwrap
 import numpy as np
 import pytest
 
+from openflame.common.plugins import PluginError
 from openflame.node import extractors, masking, retrieval
-from openflame.protocol.plugins import PluginError
 
 
 @pytest.fixture

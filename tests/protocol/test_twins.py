@@ -19,15 +19,11 @@ PYTHON_ONLY: dict[str, str] = {
     "as an opaque string (the vectors in access_tokens.json are checked by Python)",
     "api": "the registry API's bodies; the web SDK reads only the discovery answer, whose row is "
     "localization.ts's DiscoveryRow (no protocol/api.ts of its own yet)",
-    "cli": "the `openflame geo` and `openflame manifest` commands: a browser has no command line",
     "envelope": "the one envelope parser; TypeScript's is in verify.ts, beside the verifier that uses it",
-    "files": "atomic file writes of every part: a browser writes no files",
     "geodesy": "ECEF and ENU by PROJ; the few formulas the web SDK needs are in pose.ts (geodeticToEcef, "
     "ecefFromEnuRotation), held to the same pose_conversions.json",
-    "plugins": "entry points of installed Python distributions (commands, extractors, publishers)",
     "publication": "the registry-to-DNS-part contract: both ends are Python processes",
     "registration": "service specs and node-signed requests, written by organizations' tools and nodes (Python)",
-    "resolve": "a development override of name resolution (curl's --resolve): a browser cannot override it",
     "signing": "manifest signing is the registry's; TypeScript only verifies (verify.ts is ManifestVerifier's twin)",
 }
 #: TypeScript protocol modules with no Python twin, and why.

@@ -13,7 +13,7 @@ import sys
 
 import typer
 
-from openflame.protocol import plugins
+from openflame.common import plugins
 
 app = typer.Typer(
     name="openflame",

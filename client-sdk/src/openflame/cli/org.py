@@ -29,8 +29,8 @@ import httpx
 import typer
 from pydantic import ValidationError
 
+from openflame.common.files import write_atomic
 from openflame.protocol.api import DomainOut, ErrorOut, NodeKeyOut, ServiceOut
-from openflame.protocol.files import write_atomic
 from openflame.protocol.keys import KeyFormatError, PublicKey, SigningKey
 from openflame.protocol.levels import LEVEL_FORM, LevelSpecError, building_from, levels_from, merge_into_coverage
 from openflame.protocol.registration import ServiceSpec

@@ -41,7 +41,7 @@ def discover(
     ),
 ) -> None:
     """Discover and verify the services around a fix; prints JSON (services, and dropped ones with reasons)."""
-    from openflame.protocol.resolve import parse_resolve
+    from openflame.common.resolve import parse_resolve
 
     from .discovery import Discoverer
 

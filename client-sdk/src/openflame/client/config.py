@@ -20,10 +20,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from openflame.common.files import write_atomic
+from openflame.common.resolve import ResolveError, parse_resolve
 from openflame.protocol import covering, geocell
-from openflame.protocol.files import write_atomic
 from openflame.protocol.keys import KeyFormatError, KeySet
-from openflame.protocol.resolve import ResolveError, parse_resolve
 
 
 class ConfigError(ValueError):

@@ -38,11 +38,11 @@ from urllib.parse import urlsplit
 import httpx
 from pydantic import ValidationError
 
+from openflame.common.resolve import async_client, is_overridden
 from openflame.protocol import covering, dnssd, levels
 from openflame.protocol.api import DiscoveredService as DiscoveryRow
 from openflame.protocol.api import DiscoveryAnswer
 from openflame.protocol.manifest import MAX_MANIFEST_BYTES, ServiceManifest
-from openflame.protocol.resolve import async_client, is_overridden
 from openflame.protocol.signing import ManifestRejected, ManifestVerifier, VersionStore
 from openflame.protocol.timefmt import parse_time
 

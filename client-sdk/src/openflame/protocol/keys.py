@@ -20,8 +20,9 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
+from openflame.common.files import write_atomic
+
 from .canonical import canonical_bytes
-from .files import write_atomic
 from .timefmt import format_time, parse_time
 
 _HEX64 = re.compile(r"^[0-9a-f]{64}$")

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import typer
 
-from openflame.protocol.files import write_atomic
+from openflame.common.files import write_atomic
 from openflame.protocol.publication import PublishedSet
 
 from .coredns import (

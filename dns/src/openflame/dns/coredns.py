@@ -33,7 +33,7 @@ import dns.exception
 import dns.message
 import dns.query
 import dns.rdatatype
-from openflame.protocol.files import write_atomic
+from openflame.common.files import write_atomic
 
 from .zones import ZONE_MARKER, zone_file_name
 

@@ -32,7 +32,7 @@ import dns.rdataclass
 import dns.rdatatype
 import dns.rdtypes.ANY.DNSKEY
 import dns.rdtypes.ANY.DS
-from openflame.protocol.files import write_atomic
+from openflame.common.files import write_atomic
 
 ALGORITHM = dns.dnssec.Algorithm.ED25519
 SEP_FLAGS = 257  # zone key + secure entry point: one combined key signs everything

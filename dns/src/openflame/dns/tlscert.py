@@ -14,7 +14,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import NameOID
 
-from openflame.protocol.files import write_atomic
+from openflame.common.files import write_atomic
 
 CERT_NAME, KEY_NAME = "doh-cert.pem", "doh-key.pem"
 

@@ -111,7 +111,7 @@ def org_create(
     ),
 ) -> None:
     """Create an organization and print a read/write token for it (shown once)."""
-    from openflame.protocol.files import write_atomic
+    from openflame.common.files import write_atomic
 
     from .store import RegistryError
 

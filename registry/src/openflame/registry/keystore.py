@@ -16,7 +16,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from openflame.protocol.files import write_atomic
+from openflame.common.files import write_atomic
 from openflame.protocol.keys import KeySet, PublicKey, SigningKey
 
 

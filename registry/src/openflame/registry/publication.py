@@ -39,8 +39,8 @@ from typing import Any
 from sqlalchemy import create_engine, text
 from sqlalchemy.pool import NullPool
 
-from openflame.protocol import plugins
-from openflame.protocol.files import write_atomic
+from openflame.common import plugins
+from openflame.common.files import write_atomic
 from openflame.protocol.health import DnsPublicationStatus
 from openflame.protocol.publication import PublishedSet, Publisher
 

@@ -13,7 +13,8 @@ from typing import Any, ClassVar
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
-from openflame.protocol import covering, plugins
+from openflame.common import plugins
+from openflame.protocol import covering
 from openflame.server.settings import PartSettings
 
 BUILTIN_PUBLISHERS = ("json", "none")

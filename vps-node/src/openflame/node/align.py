@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from openflame.protocol.files import write_atomic
+from openflame.common.files import write_atomic
 from openflame.protocol.geometry import AlignmentError, Sim3, rotation_angle_deg, umeyama
 from openflame.protocol.pose import Vector3
 from openflame.protocol.waypoints import Position, WaypointDocument

@@ -316,7 +316,7 @@ def localize_cmd(
     import httpx
     from PIL import Image
 
-    from openflame.protocol.resolve import ResolveError, client, parse_resolve
+    from openflame.common.resolve import ResolveError, client, parse_resolve
 
     try:
         overrides = parse_resolve(resolve)

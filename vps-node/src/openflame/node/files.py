@@ -1,5 +1,5 @@
 """Node file helpers: the file of an image's features (keyed by image name) and atomic writes of
-arrays and text, on the one :func:`openflame.protocol.files.write_atomic`."""
+arrays and text, on the one :func:`openflame.common.files.write_atomic`."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from openflame.protocol.files import write_atomic, write_atomic_text
+from openflame.common.files import write_atomic, write_atomic_text
 
 
 def feature_path(out_dir: Path, name: str) -> Path:

@@ -240,7 +240,7 @@ def georegister_map(
     import time
     from pathlib import Path
 
-    from openflame.protocol.files import write_atomic
+    from openflame.common.files import write_atomic
 
     from . import versions
     from .bundle import MapBundle

@@ -15,7 +15,7 @@ import time
 import uuid
 from pathlib import Path
 
-from openflame.protocol.files import write_atomic, write_atomic_text
+from openflame.common.files import write_atomic, write_atomic_text
 from openflame.protocol.manifest import PrivacyPolicy
 
 from .config import PrivacySettings

@@ -26,7 +26,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from openflame.protocol.files import write_atomic_text
+from openflame.common.files import write_atomic_text
 
 POINTER = "current.json"
 VERSIONS = "versions"

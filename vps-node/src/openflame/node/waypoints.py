@@ -1,7 +1,7 @@
 """The node's store of its map's waypoints (docs/protocol.md §18; the document and its validation
 are ``openflame.protocol.waypoints``): one JSON document in one file beside the map bundle.
 
-Writes replace the file atomically (:func:`openflame.protocol.files.write_atomic`), so a crash
+Writes replace the file atomically (:func:`openflame.common.files.write_atomic`), so a crash
 leaves the old or the new document, and the in-memory copy changes only after the file is on
 disk. A file that does not parse, or belongs to another map frame, stops the node at start
 rather than being overwritten.
@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
-from openflame.protocol.files import write_atomic
+from openflame.common.files import write_atomic
 from openflame.protocol.waypoints import (
     FORMAT,
     ID_RE,

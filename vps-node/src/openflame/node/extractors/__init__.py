@@ -13,7 +13,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from openflame.protocol import plugins
+from openflame.common import plugins
 
 
 @dataclass(frozen=True)

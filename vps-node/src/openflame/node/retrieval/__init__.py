@@ -10,7 +10,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from openflame.protocol import plugins
+from openflame.common import plugins
 
 
 class GlobalDescriptor(Protocol):

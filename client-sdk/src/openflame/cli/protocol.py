@@ -8,11 +8,11 @@ from pathlib import Path
 
 import typer
 
-from . import coverage, covering, dnssd, geocell
-from .canonical import CanonicalJSONError, strict_loads
-from .keys import KeyFormatError, KeySet, SigningKey
-from .manifest import ServiceManifest, manifest_json_schema
-from .signing import ManifestRejected, ManifestVerifier, sign_manifest
+from openflame.protocol import coverage, covering, dnssd, geocell
+from openflame.protocol.canonical import CanonicalJSONError, strict_loads
+from openflame.protocol.keys import KeyFormatError, KeySet, SigningKey
+from openflame.protocol.manifest import ServiceManifest, manifest_json_schema
+from openflame.protocol.signing import ManifestRejected, ManifestVerifier, sign_manifest
 
 geo_app = typer.Typer(help="Geohash cells, coverings and DNS names.", no_args_is_help=True)
 manifest_app = typer.Typer(help="Sign, verify and describe service manifests.", no_args_is_help=True)

@@ -1,0 +1,4 @@
+"""What every part needs and is not a wire format: the one atomic file write (``files``), the one
+plug-in loader of entry points (``plugins``) and the development override of name resolution
+(``resolve``, curl's ``--resolve``). In the SDK's distribution, so an app, the servers and the
+testbed import the same code; it imports nothing else of openflame (tests/test_import_rules.py)."""
