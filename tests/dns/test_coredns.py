@@ -19,8 +19,9 @@ import dns.rrset
 import dns.zone
 import pytest
 
+from openflame.common.processes import free_port
 from openflame.dns import zones as zones_mod
-from openflame.dns.coredns import CoreDnsServer, CorefileOptions, free_port
+from openflame.dns.coredns import CoreDnsServer, CorefileOptions
 from openflame.dns.zones import RenderError, ZonePublisher, legacy_instance_zone, shard_origin, zone_file_name
 from openflame.protocol import dnssd, geocell
 from openflame.protocol.dnssd import NEGATIVE_TTL, browse_name, instance_name, legacy_instance_name, parse_instance
@@ -385,11 +386,14 @@ def test_the_level_hint_reaches_a_client_through_coredns(dns_env: DnsEnv):
     name = instance_name("floor-hinted", APEX)
     dns_env.wait_for(lambda: bool(dns_env.query(name, "TXT").answer), timeout=30.0)
     dns_env.wait_for(lambda: bool(dns_env.query(instance_name("floor-plain", APEX), "TXT").answer), timeout=30.0)
+    # The version-1 zone is written after the version-2 ones (legacy_pending): wait for it too.
+    legacy = legacy_instance_name("floor-hinted", APEX)
+    dns_env.wait_for(lambda: bool(dns_env.query(legacy, "TXT").answer), timeout=30.0)
     txt = dns_env.query(name, "TXT").answer[0][0].strings
     assert b"alt=280.0:287.0" in txt and b"lvl=0:1@gates" in txt
     srv = dns_env.query(name, "SRV").answer[0][0]
     assert parse_instance("floor-hinted", srv, list(txt)) == hinted.instance
-    old = dns_env.query(legacy_instance_name("floor-hinted", APEX), "TXT").answer[0][0].strings
+    old = dns_env.query(legacy, "TXT").answer[0][0].strings
     assert b"txtvers=1" in old and not any(s.startswith((b"alt=", b"lvl=")) for s in old)
     plain_txt = dns_env.query(instance_name("floor-plain", APEX), "TXT").answer[0][0].strings
     assert not any(s.startswith((b"alt=", b"lvl=")) for s in plain_txt)
