@@ -51,7 +51,8 @@ import dns.flags
 import dns.message
 import dns.query
 
-from openflame.dns.coredns import BACKENDS, DEFAULT_BACKEND, CoreDnsServer, CorefileOptions, build_coredns, free_port
+from openflame.common.processes import free_port
+from openflame.dns.coredns import BACKENDS, DEFAULT_BACKEND, CoreDnsServer, CorefileOptions, build_coredns
 from openflame.dns.keys import generate_key
 from openflame.dns.settings import DnsSettings
 from openflame.dns.signer import SignatureCache, ZoneSigner

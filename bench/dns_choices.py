@@ -21,7 +21,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 import dns_bench as bb
 
-from openflame.dns.coredns import CoreDnsServer, CorefileOptions, build_coredns, free_port
+from openflame.common.processes import free_port
+from openflame.dns.coredns import CoreDnsServer, CorefileOptions, build_coredns
 from openflame.dns.zones import ZonePublisher
 from openflame.protocol.publication import PublishedSet
 

@@ -26,7 +26,7 @@ import dns.query
 sys.path.insert(0, str(Path(__file__).parent))
 import dns_bench as bb
 
-from openflame.dns.coredns import free_port
+from openflame.common.processes import free_port
 from openflame.protocol.publication import PublishedSet
 
 

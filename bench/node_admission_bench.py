@@ -39,7 +39,7 @@ import httpx
 import numpy as np
 from PIL import Image
 
-from openflame.dns.coredns import free_port, stop_process
+from openflame.common.processes import free_port, stop_process
 from openflame.testbed.processes import wait_healthy
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -38,7 +38,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from openflame.dns.coredns import free_port, stop_process
+from openflame.common.processes import free_port, stop_process
 from openflame.testbed.processes import wait_healthy
 
 ROOT = Path(__file__).resolve().parents[1]

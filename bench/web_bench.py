@@ -33,7 +33,7 @@ import threading
 from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
-from openflame.dns.coredns import free_port
+from openflame.common.processes import free_port
 from openflame.testbed import building as bld
 from openflame.testbed.browser import Browser
 from openflame.testbed.federation import build_maps, maps_cache

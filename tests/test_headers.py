@@ -213,7 +213,8 @@ def test_the_node_busy_answer_has_the_headers(node):
 
 @pytest.fixture(scope="module")
 def doh(tmp_path_factory) -> Iterator[tuple[str, Path]]:
-    from openflame.dns.coredns import CoreDnsServer, CorefileOptions, DohOptions, build_coredns, free_port
+    from openflame.common.processes import free_port
+    from openflame.dns.coredns import CoreDnsServer, CorefileOptions, DohOptions, build_coredns
     from openflame.dns.settings import DnsSettings
     from openflame.dns.tlscert import ensure_local_cert
     from openflame.dns.zones import ZonePublisher

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from openflame.dns.coredns import free_port
+from openflame.common.processes import free_port
 
 from .conftest import ROOT, SHARED
 

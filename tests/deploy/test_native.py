@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from openflame.dns.coredns import free_port, stop_process
+from openflame.common.processes import free_port, stop_process
 from tests.deploy.deployfiles import DEPLOY, as_list, container_env, load_compose, parse_env_file
 
 VENV_BIN = Path(sys.executable).parent

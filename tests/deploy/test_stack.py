@@ -37,7 +37,7 @@ import httpx
 import numpy as np
 import pytest
 
-from openflame.dns.coredns import free_port
+from openflame.common.processes import free_port
 from tests.deploy.deployfiles import ROOT
 from tests.deploy.stack import IMAGES, Stack, base_images, image_info, write_settings
 

@@ -13,7 +13,8 @@ import dns.query
 import dns.rdatatype
 import pytest
 
-from openflame.dns.coredns import CoreDnsError, CoreDnsServer, CorefileOptions, build_coredns, free_port
+from openflame.common.processes import free_port
+from openflame.dns.coredns import CoreDnsError, CoreDnsServer, CorefileOptions, build_coredns
 from openflame.dns.keys import ZoneKey, generate_key
 from openflame.dns.settings import DnsSettings
 from openflame.dns.zones import ZonePublisher

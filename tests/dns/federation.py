@@ -14,7 +14,8 @@ import dns.query
 from shapely.geometry import mapping
 
 from openflame.client.config import ClientConfig, RegistryPin, ResolverConfig
-from openflame.dns.coredns import CoreDnsServer, CorefileOptions, free_port
+from openflame.common.processes import free_port
+from openflame.dns.coredns import CoreDnsServer, CorefileOptions
 from openflame.dns.zones import ZonePublisher
 from openflame.protocol import covering, dnssd
 from openflame.protocol.keys import KeySet, SigningKey

@@ -16,7 +16,7 @@ import dns.query
 import pytest
 from shapely.geometry import box
 
-from openflame.dns.coredns import stop_process
+from openflame.common.processes import stop_process
 from openflame.protocol import dnssd
 from openflame.protocol.covering import cover_polygon
 from openflame.protocol.publication import PublishedService

@@ -43,7 +43,8 @@ import dns.rrset
 import dns.zone
 import pytest
 
-from openflame.dns.coredns import CoreDnsServer, CorefileOptions, free_port
+from openflame.common.processes import free_port
+from openflame.dns.coredns import CoreDnsServer, CorefileOptions
 from openflame.dns.keys import generate_key
 from openflame.dns.zones import ZonePublisher
 from openflame.protocol.dnssd import browse_name

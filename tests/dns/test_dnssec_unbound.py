@@ -21,7 +21,8 @@ import dns.query
 import dns.rcode
 import pytest
 
-from openflame.dns.coredns import CoreDnsServer, CorefileOptions, free_port
+from openflame.common.processes import free_port
+from openflame.dns.coredns import CoreDnsServer, CorefileOptions
 from openflame.dns.keys import ZoneKey, generate_key
 from openflame.dns.zones import ZonePublisher, shard_origin, zone_file_name
 from openflame.protocol import dnssd

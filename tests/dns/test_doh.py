@@ -15,7 +15,8 @@ import dns.rdatatype
 import httpx
 import pytest
 
-from openflame.dns.coredns import CoreDnsError, CoreDnsServer, CorefileOptions, DohOptions, free_port, render_corefile
+from openflame.common.processes import free_port
+from openflame.dns.coredns import CoreDnsError, CoreDnsServer, CorefileOptions, DohOptions, render_corefile
 from openflame.dns.tlscert import ensure_local_cert, spki_sha256_b64
 from openflame.dns.zones import ZonePublisher
 from openflame.protocol import dnssd

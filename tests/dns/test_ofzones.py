@@ -26,7 +26,8 @@ import dns.rcode
 import dns.rdatatype
 import pytest
 
-from openflame.dns.coredns import CoreDnsServer, CorefileOptions, free_port, render_corefile
+from openflame.common.processes import free_port
+from openflame.dns.coredns import CoreDnsServer, CorefileOptions, render_corefile
 from openflame.dns.keys import generate_key
 from openflame.dns.zones import ZonePublisher
 from openflame.protocol import geocell

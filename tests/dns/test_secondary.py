@@ -24,7 +24,8 @@ import dns.rdatatype
 import dns.zone
 import pytest
 
-from openflame.dns.coredns import CoreDnsServer, CorefileOptions, free_port
+from openflame.common.processes import free_port
+from openflame.dns.coredns import CoreDnsServer, CorefileOptions
 from openflame.dns.keys import generate_key
 from openflame.dns.zones import ZonePublisher
 from openflame.protocol.publication import PublishedChanges, PublishedService, PublishedSet

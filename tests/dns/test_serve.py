@@ -15,7 +15,7 @@ import dns.message
 import dns.query
 import pytest
 
-from openflame.dns.coredns import free_port
+from openflame.common.processes import free_port
 
 from .conftest import APEX
 

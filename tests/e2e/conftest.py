@@ -9,7 +9,7 @@ import httpx
 import pytest
 import uvicorn
 
-from openflame.dns.coredns import free_port
+from openflame.common.processes import free_port
 
 
 class ThreadedServer:

@@ -23,7 +23,7 @@ import pytest
 import uvicorn
 from PIL import Image
 
-from openflame.dns.coredns import free_port
+from openflame.common.processes import free_port
 from openflame.node.admission import Admission, Busy
 from openflame.node.images import ImageError, decode_query
 from openflame.protocol.localization import LocalizationRequest

@@ -16,7 +16,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from openflame.dns.coredns import free_port
+from openflame.common.processes import free_port
 from openflame.protocol.keys import SigningKey
 from openflame.testbed.onboarding import bearer, spec
 from openflame.testbed.peers import TxtDnsServer

@@ -15,7 +15,7 @@ import pytest
 import uvicorn
 from PIL import Image
 
-from openflame.dns.coredns import free_port
+from openflame.common.processes import free_port
 from openflame.node.config import NodeSettings
 from openflame.node.server import create_app
 from openflame.protocol.localization import LocalizationRequest, LocalizationResponse

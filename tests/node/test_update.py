@@ -30,7 +30,7 @@ import numpy as np
 import pycolmap
 import pytest
 
-from openflame.dns.coredns import free_port
+from openflame.common.processes import free_port
 from openflame.node.bundle import MapBundle
 from openflame.node.config import NodeSettings
 from openflame.node.localizer import Localizer

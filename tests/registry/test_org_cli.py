@@ -10,7 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from openflame.dns.coredns import free_port
+from openflame.common.processes import free_port
 from openflame.protocol.keys import SigningKey
 from openflame.testbed.onboarding import spec
 from openflame.testbed.processes import RegistryProcess

@@ -17,7 +17,8 @@ from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, Phase, event, example, given, settings
 from hypothesis import strategies as st
 
-from openflame.dns.coredns import CoreDnsServer, CorefileOptions, build_coredns, free_port
+from openflame.common.processes import free_port
+from openflame.dns.coredns import CoreDnsServer, CorefileOptions, build_coredns
 from openflame.protocol import covering, dnssd
 from openflame.protocol.registration import ServiceSpec
 from openflame.registry.api import create_app

@@ -7,7 +7,7 @@ import threading
 import time
 from typing import Any
 
-from openflame.dns.coredns import free_port
+from openflame.common.processes import free_port
 from openflame.testbed.browser import Browser
 
 

@@ -33,7 +33,7 @@ from starlette.requests import Request
 from starlette.responses import JSONResponse, Response
 from starlette.routing import Route
 
-from openflame.dns.coredns import free_port
+from openflame.common.processes import free_port
 from openflame.protocol.explorer import ExplorerConfig, ExplorerServices
 from openflame.protocol.nodeinfo import POINTS_LAYOUT, MapInfo, NodeInfo
 from openflame.server.asgi import SecurityHeaders

@@ -34,6 +34,7 @@ import dns.message
 import dns.query
 import dns.rdatatype
 from openflame.common.files import write_atomic
+from openflame.common.processes import stop_process
 
 from .zones import ZONE_MARKER, zone_file_name
 
@@ -270,34 +271,6 @@ def served_origins(zone_dir: Path) -> list[str]:
             if f.readline().startswith(ZONE_MARKER):
                 origins.append(p.name[3:])
     return origins
-
-
-def free_port() -> int:
-    """A port free for both UDP and TCP on loopback (DNS needs both)."""
-    for _ in range(50):
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as t:
-            t.bind(("127.0.0.1", 0))
-            port = t.getsockname()[1]
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
-                try:
-                    u.bind(("127.0.0.1", port))
-                except OSError:
-                    continue
-            return port
-    raise CoreDnsError("no free port on 127.0.0.1")
-
-
-def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> int:
-    """Stop ``proc``: SIGTERM (a clean shutdown), SIGKILL when it is still running after
-    ``timeout`` seconds; its exit status."""
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return proc.returncode
 
 
 def answers_soa(zone: str, host: str, port: int, timeout: float = 0.3) -> bool:

@@ -25,7 +25,7 @@ import dns.rdatatype
 import httpx
 import numpy as np
 
-from openflame.dns.coredns import free_port
+from openflame.common.processes import free_port
 from openflame.protocol import covering, dnssd
 from openflame.protocol.keys import KeySet, SigningKey
 from openflame.protocol.pose import GeoPose, GeoPosition, QuaternionXYZW, RigidPose, map_pose_to_geopose

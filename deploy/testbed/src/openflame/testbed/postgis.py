@@ -15,7 +15,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-from openflame.dns.coredns import free_port
+from openflame.common.processes import free_port
 
 
 class PostgisCluster:

@@ -15,7 +15,7 @@ from typing import IO
 
 import httpx
 
-from openflame.dns.coredns import free_port, stop_process
+from openflame.common.processes import free_port, stop_process
 
 
 def wait_healthy(url: str, proc: subprocess.Popen | None = None, timeout: float = 60.0, what: str = "server") -> None:
